@@ -1,0 +1,42 @@
+"""User-facing input errors.
+
+Bad input (a mission file, a CLI argument, a key file, a value on the wire that the user
+configured) is reported as one line that names the field, the value and what was expected, and
+the process exits with :data:`EXIT_BAD_INPUT` without a traceback. Code raises
+:class:`InputError`; only ``controller.__main__`` turns it into the exit.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = ["InputError", "EXIT_BAD_INPUT", "describe_value"]
+
+#: Exit code for bad input, as argparse uses for usage errors.
+EXIT_BAD_INPUT = 2
+
+
+def describe_value(value: Any, limit: int = 60) -> str:
+    """A short ``repr`` of a user-supplied value for an error line (never multi-line)."""
+    text = repr(value).replace("\n", " ")
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+class InputError(ValueError):
+    """Bad user input. ``str(err)`` is the single line shown to the user.
+
+    Parameters
+    ----------
+    field:
+        Where the bad value sits, e.g. ``"missions/paper.toml: radio.alpha_a2g"`` or ``"--count"``.
+    value:
+        The offending value as the user gave it.
+    expected:
+        What would have been accepted, e.g. ``"a number > 0"``.
+    """
+
+    def __init__(self, field: str, value: Any, expected: str) -> None:
+        self.field = field
+        self.value = value
+        self.expected = expected
+        super().__init__(f"{field} = {describe_value(value)}: expected {expected}")

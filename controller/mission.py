@@ -1,0 +1,632 @@
+"""The mission file: a TOML description of one relay mission, validated into a :class:`Mission`.
+
+The format is documented in ``docs/MISSION_FORMAT.md``; ``missions/paper.toml`` is the paper's
+Table I scenario. Every value is checked on load, and the first bad one is reported as an
+:class:`~controller.errors.InputError` naming the file, the dotted key, the value and what was
+expected (``paper.toml: radio.alpha_a2g = -2.3: expected a number > 0``). Unknown keys are errors
+too, so a typo never silently falls back to a default.
+
+Units follow the key names: ``_m`` metres (mission ENU frame), ``_dbm`` dBm, ``_hz`` hertz,
+``_s`` seconds, ``_deg`` degrees. The loaded :class:`Mission` converts to SI where the model
+needs it (``p_max_w`` and friends), so nothing downstream converts dBm again.
+
+Positions (``nodes.bs_m``, ``uavs.initial_m``, ...) are in the mission frame: ENU metres about the
+geodetic point ``[mission.origin]``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from controller.errors import InputError
+from controller.frames import GeoOrigin
+from controller.units import dbm_to_w
+
+__all__ = [
+    "Mission",
+    "RadioConfig",
+    "SafetyTermConfig",
+    "InterferenceConfig",
+    "GraphConfig",
+    "PlannerConfig",
+    "SafetyBox",
+    "VehicleLink",
+    "VehiclesConfig",
+    "SigningConfig",
+    "load_mission",
+    "parse_mission",
+    "si_layout",
+]
+
+SPEED_OF_LIGHT_M_S = 299_792_458.0
+PLANE_MODES = ("3d", "xy", "xz", "yz")
+
+
+# ----------------------------------------------------------------------------------------------
+# Typed sections
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RadioConfig:
+    """Radio and propagation settings (paper Sec. II, Table I).
+
+    ``reference_loss`` selects the reading of the paper's eta: ``"free_space"`` uses
+    ``eta = 20 log10(4 pi f_c / c)`` (about 38.5 dB at 2 GHz, Table I as written); ``"none"``
+    uses eta = 0 dB. Which one reproduces the paper's Fig. 3 is measured in ``docs/RESULTS.md``.
+    """
+
+    carrier_hz: float = 2.0e9
+    bandwidth_hz: float = 10.0e3
+    alpha_a2a: float = 2.05
+    alpha_a2g: float = 2.32
+    reference_loss: str = "free_space"
+    p_max_dbm: float = 20.0
+    p_min_dbm: float = -30.0
+    bs_power_dbm: float = 20.0
+    ue_power_dbm: float = 20.0
+    fading: str = "none"
+    fading_seed: int = 0
+
+    @property
+    def eta_db(self) -> float:
+        """Path loss at the 1 m reference distance, dB (same for A2A and A2G, as in the paper)."""
+        if self.reference_loss == "none":
+            return 0.0
+        return 20.0 * math.log10(4.0 * math.pi * self.carrier_hz / SPEED_OF_LIGHT_M_S)
+
+    @property
+    def p_max_w(self) -> float:
+        """UAV transmit power cap, W."""
+        return float(dbm_to_w(self.p_max_dbm))
+
+    @property
+    def p_min_w(self) -> float:
+        """Lowest transmit power the relay radio can be set to, W."""
+        return float(dbm_to_w(self.p_min_dbm))
+
+    @property
+    def bs_power_w(self) -> float:
+        """BS transmit power, W (fixed: the BS is not a decision variable)."""
+        return float(dbm_to_w(self.bs_power_dbm))
+
+    @property
+    def ue_power_w(self) -> float:
+        """UE transmit power, W (fixed: the UE is not a decision variable)."""
+        return float(dbm_to_w(self.ue_power_dbm))
+
+
+@dataclass(frozen=True)
+class SafetyTermConfig:
+    """The smoothed-step safety term of ``eq:sir``/``eq:smooth_step``: ``chi * sum_k u(d_jk / r_int)``.
+
+    ``chi`` is in watts: the term is added to the interference power in the SIR denominator.
+    """
+
+    chi_w: float = 1.0
+    zeta: float = 1.0
+    kappa: float = 10.0
+    y0: float = 1e-3
+    r_int_m: float = 5.0
+
+
+@dataclass(frozen=True)
+class InterferenceConfig:
+    """The co-existing network: SI positions (mission ENU, m), powers and interference caps.
+
+    ``i_th_dbm`` may be ``inf`` for an SI without a cap (the paper's "no threshold" curve).
+    """
+
+    si_m: NDArray[np.float64]
+    si_power_dbm: NDArray[np.float64]
+    i_th_dbm: NDArray[np.float64]
+
+    @property
+    def count(self) -> int:
+        return int(self.si_m.shape[0])
+
+    @property
+    def si_power_w(self) -> NDArray[np.float64]:
+        return np.asarray(dbm_to_w(self.si_power_dbm), dtype=float).reshape(-1)
+
+    @property
+    def i_th_w(self) -> NDArray[np.float64]:
+        """Interference caps in W; ``inf`` where an SI has no cap."""
+        return np.asarray(dbm_to_w(self.i_th_dbm), dtype=float).reshape(-1)
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """Topology and Laplacian variant.
+
+    ``laplacian``: ``"weighted"`` is ``W^-1/2 L W^-1/2`` (the matrix the paper's gradient
+    ``eq:spatial_gradient_unintended_2`` fits); ``"normalized"`` is
+    ``W^-1/2 D^-1/2 L D^-1/2 W^-1/2`` (``eq:weighted_laplacian`` as written).
+    """
+
+    topology: str = "line"
+    laplacian: str = "weighted"
+    endpoint_weight: float = 1.0
+    uav_weight: float = 0.01
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Algorithm 1 settings. ``mode`` restricts motion to 3D or one plane (xy, xz, yz)."""
+
+    objective: str = "lambda2"
+    mode: str = "3d"
+    max_step_m: float = 5.0
+    max_iterations: int = 200
+    epsilon_bps: float = 1.0
+    min_power_stage: bool = True
+    softmin_temperature_bps: float = 50.0
+
+
+@dataclass(frozen=True)
+class SafetyBox:
+    """Where the relays may be: altitude bounds and geofence box (mission ENU, m), separation, speed."""
+
+    altitude_min_m: float = 5.0
+    altitude_max_m: float = 120.0
+    geofence_min_m: tuple[float, float] = (-100.0, -150.0)
+    geofence_max_m: tuple[float, float] = (300.0, 150.0)
+    min_separation_m: float = 2.0
+    max_speed_m_s: float = 10.0
+
+
+@dataclass(frozen=True)
+class VehicleLink:
+    """One vehicle's MAVLink connection: a pymavlink-style URL and the system id expected on it."""
+
+    url: str
+    sysid: int
+
+
+@dataclass(frozen=True)
+class VehiclesConfig:
+    """How ``skyrelay run`` talks to the vehicles. With no ``links`` the embedded mock swarm flies."""
+
+    links: tuple[VehicleLink, ...] = ()
+    power_param: str = "RLY_TX_PWR_DBM"
+    power_param_component: int = 1
+    heartbeat_timeout_s: float = 5.0
+    ack_timeout_s: float = 1.0
+    retries: int = 5
+    arm_timeout_s: float = 60.0
+    takeoff_altitude_m: float = 10.0
+    control_period_s: float = 2.0
+    arrival_tolerance_m: float = 0.5
+    power_deadband_db: float = 0.5
+    end_action: str = "land"
+    loss_policy: str = "replan"
+    mock_base_port: int = 14560
+    mock_speedup: float = 10.0
+    mock_ekf_warmup_s: float = 2.0
+
+
+@dataclass(frozen=True)
+class SigningConfig:
+    """MAVLink 2 signing. ``key_file`` holds 64 hex characters or a passphrase (SHA-256, as MAVProxy)."""
+
+    key_file: Path | None = None
+    link_id: int = 0
+
+
+@dataclass(frozen=True)
+class Mission:
+    """A validated mission. Positions are mission-frame ENU metres about ``origin``."""
+
+    name: str
+    origin: GeoOrigin
+    radio: RadioConfig
+    safety_term: SafetyTermConfig
+    bs_m: NDArray[np.float64]
+    ue_m: NDArray[np.float64]
+    ue_aerial: bool
+    interference: InterferenceConfig
+    uav_initial_m: NDArray[np.float64]
+    uav_sysids: tuple[int, ...]
+    graph: GraphConfig = field(default_factory=GraphConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    safety: SafetyBox = field(default_factory=SafetyBox)
+    vehicles: VehiclesConfig = field(default_factory=VehiclesConfig)
+    signing: SigningConfig = field(default_factory=SigningConfig)
+    source: str = "<mission>"
+
+    @property
+    def n_uav(self) -> int:
+        return int(self.uav_initial_m.shape[0])
+
+    def replace(self, **changes: Any) -> "Mission":
+        """A copy with some fields changed (``dataclasses.replace``), for sweeps and tests."""
+        return dataclasses.replace(self, **changes)
+
+
+# ----------------------------------------------------------------------------------------------
+# Validation helpers: each names the dotted key and what was expected.
+# ----------------------------------------------------------------------------------------------
+
+_MISSING = object()
+
+
+class _Table:
+    """A TOML table being read, remembering its dotted path and which keys were consumed."""
+
+    def __init__(self, source: str, path: str, data: Any) -> None:
+        self.source = source
+        self.path = path
+        if not isinstance(data, dict):
+            raise InputError(self._where(""), data, "a table")
+        self.data: dict[str, Any] = data
+        self.used: set[str] = set()
+
+    def _where(self, key: str) -> str:
+        dotted = f"{self.path}.{key}" if self.path and key else (self.path or key)
+        return f"{self.source}: {dotted}"
+
+    def fail(self, key: str, value: Any, expected: str) -> InputError:
+        return InputError(self._where(key), value, expected)
+
+    def raw(self, key: str, default: Any = _MISSING) -> Any:
+        self.used.add(key)
+        if key in self.data:
+            return self.data[key]
+        if default is _MISSING:
+            raise InputError(self._where(key), "<missing>", "a value (the key is required)")
+        return default
+
+    def sub(self, key: str, required: bool = False) -> "_Table":
+        value = self.raw(key, _MISSING if required else {})
+        return _Table(self.source, f"{self.path}.{key}" if self.path else key, value)
+
+    def number(
+        self,
+        key: str,
+        default: Any = _MISSING,
+        *,
+        low: float | None = None,
+        high: float | None = None,
+        low_open: bool = False,
+        allow_inf: bool = False,
+    ) -> float:
+        value = self.raw(key, default)
+        return _check_number(self, key, value, low, high, low_open, allow_inf)
+
+    def integer(self, key: str, default: Any = _MISSING, *, low: int | None = None,
+                high: int | None = None) -> int:
+        value = self.raw(key, default)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.fail(key, value, _range_text("an integer", low, high, False))
+        if (low is not None and value < low) or (high is not None and value > high):
+            raise self.fail(key, value, _range_text("an integer", low, high, False))
+        return value
+
+    def boolean(self, key: str, default: Any = _MISSING) -> bool:
+        value = self.raw(key, default)
+        if not isinstance(value, bool):
+            raise self.fail(key, value, "true or false")
+        return value
+
+    def string(self, key: str, default: Any = _MISSING, *, choices: Sequence[str] | None = None) -> str:
+        value = self.raw(key, default)
+        if not isinstance(value, str) or (choices is not None and value not in choices):
+            expected = "one of " + ", ".join(f'"{c}"' for c in choices) if choices else "a string"
+            raise self.fail(key, value, expected)
+        return value
+
+    def vector(self, key: str, length: int, default: Any = _MISSING) -> NDArray[np.float64]:
+        value = self.raw(key, default)
+        return _check_vector(self, key, value, length)
+
+    def points(self, key: str, default: Any = _MISSING) -> NDArray[np.float64]:
+        value = self.raw(key, default)
+        if not isinstance(value, list):
+            raise self.fail(key, value, "a list of [x, y, z] points in metres")
+        out = np.zeros((len(value), 3))
+        for i, item in enumerate(value):
+            out[i] = _check_vector(self, f"{key}[{i}]", item, 3)
+        return out
+
+    def finish(self) -> None:
+        extra = sorted(set(self.data) - self.used)
+        if extra:
+            raise self.fail(extra[0], self.data[extra[0]], "no such key here (check the spelling)")
+
+
+def _range_text(kind: str, low: float | None, high: float | None, low_open: bool) -> str:
+    if low is not None and high is not None:
+        return f"{kind} in {'(' if low_open else '['}{low:g}, {high:g}]"
+    if low is not None:
+        return f"{kind} {'>' if low_open else '>='} {low:g}"
+    if high is not None:
+        return f"{kind} <= {high:g}"
+    return kind
+
+
+def _check_number(t: _Table, key: str, value: Any, low: float | None, high: float | None,
+                  low_open: bool, allow_inf: bool) -> float:
+    expected = _range_text("a finite number", low, high, low_open)
+    if allow_inf:
+        expected += " (or inf for none)"
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise t.fail(key, value, expected)
+    x = float(value)
+    if math.isnan(x) or (math.isinf(x) and not (allow_inf and x > 0)):
+        raise t.fail(key, value, expected)
+    if math.isinf(x):
+        return x
+    if low is not None and (x < low or (low_open and x == low)):
+        raise t.fail(key, value, expected)
+    if high is not None and x > high:
+        raise t.fail(key, value, expected)
+    return x
+
+
+def _check_vector(t: _Table, key: str, value: Any, length: int) -> NDArray[np.float64]:
+    expected = f"a list of {length} finite numbers"
+    if not isinstance(value, list) or len(value) != length:
+        raise t.fail(key, value, expected)
+    for v in value:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+            raise t.fail(key, value, expected)
+    return np.asarray(value, dtype=float)
+
+
+def _scalar_or_list(t: _Table, key: str, count: int, default: Any, *, allow_inf: bool,
+                    high: float | None = None) -> NDArray[np.float64]:
+    value = t.raw(key, default)
+    if isinstance(value, list):
+        if len(value) != count:
+            raise t.fail(key, value, f"one number, or a list of {count} (one per SI)")
+        return np.array([_check_number(t, f"{key}[{i}]", v, None, high, False, allow_inf)
+                         for i, v in enumerate(value)])
+    return np.full(count, _check_number(t, key, value, None, high, False, allow_inf))
+
+
+def si_layout(count: int, seed: int, x_range_m: Sequence[float], y_range_m: Sequence[float],
+              altitude_m: float) -> NDArray[np.float64]:
+    """Seeded uniform SI layout in the xy box at a fixed altitude (mission ENU, m), as in Sec. V."""
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform([x_range_m[0], y_range_m[0]], [x_range_m[1], y_range_m[1]], size=(count, 2))
+    return np.column_stack([xy, np.full(count, float(altitude_m))])
+
+
+# ----------------------------------------------------------------------------------------------
+# Parsing
+# ----------------------------------------------------------------------------------------------
+
+
+def load_mission(path: str | Path) -> Mission:
+    """Read and validate a mission TOML file; raise :class:`InputError` on the first bad value."""
+    p = Path(path)
+    source = str(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError("mission file", source, "an existing TOML file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError("mission file", source, f"a readable UTF-8 file ({exc.__class__.__name__})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{source}: TOML syntax", str(exc), "valid TOML") from None
+    return parse_mission(data, source=source, base_dir=p.parent)
+
+
+def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Path | None = None) -> Mission:
+    """Validate an already-parsed TOML document (a dict) into a :class:`Mission`."""
+    root = _Table(source, "", data)
+
+    m = root.sub("mission", required=True)
+    name = m.string("name", "mission")
+    o = m.sub("origin", required=True)
+    origin = GeoOrigin(
+        lat_deg=o.number("lat_deg", low=-90.0, high=90.0),
+        lon_deg=o.number("lon_deg", low=-180.0, high=180.0),
+        alt_m=o.number("alt_m", 0.0, low=-500.0, high=9000.0),
+    )
+    o.finish()
+    m.finish()
+
+    r = root.sub("radio")
+    radio = RadioConfig(
+        carrier_hz=r.number("carrier_hz", RadioConfig.carrier_hz, low=1e6, high=1e12),
+        bandwidth_hz=r.number("bandwidth_hz", RadioConfig.bandwidth_hz, low=0.0, low_open=True),
+        alpha_a2a=r.number("alpha_a2a", RadioConfig.alpha_a2a, low=0.0, low_open=True, high=10.0),
+        alpha_a2g=r.number("alpha_a2g", RadioConfig.alpha_a2g, low=0.0, low_open=True, high=10.0),
+        reference_loss=r.string("reference_loss", RadioConfig.reference_loss, choices=("free_space", "none")),
+        p_max_dbm=r.number("p_max_dbm", RadioConfig.p_max_dbm, low=-60.0, high=60.0),
+        p_min_dbm=r.number("p_min_dbm", RadioConfig.p_min_dbm, low=-100.0, high=60.0),
+        bs_power_dbm=r.number("bs_power_dbm", RadioConfig.bs_power_dbm, low=-60.0, high=60.0),
+        ue_power_dbm=r.number("ue_power_dbm", RadioConfig.ue_power_dbm, low=-60.0, high=60.0),
+        fading=r.string("fading", RadioConfig.fading, choices=("none", "rayleigh")),
+        fading_seed=r.integer("fading_seed", RadioConfig.fading_seed, low=0),
+    )
+    if radio.p_min_dbm >= radio.p_max_dbm:
+        raise r.fail("p_min_dbm", radio.p_min_dbm, f"a number < radio.p_max_dbm ({radio.p_max_dbm:g})")
+    r.finish()
+
+    s = root.sub("safety_term")
+    safety_term = SafetyTermConfig(
+        chi_w=s.number("chi_w", SafetyTermConfig.chi_w, low=0.0),
+        zeta=s.number("zeta", SafetyTermConfig.zeta, low=0.0),
+        kappa=s.number("kappa", SafetyTermConfig.kappa, low=0.0, low_open=True),
+        y0=s.number("y0", SafetyTermConfig.y0, low=0.0, low_open=True, high=1.0),
+        r_int_m=s.number("r_int_m", SafetyTermConfig.r_int_m, low=0.0, low_open=True),
+    )
+    s.finish()
+
+    n = root.sub("nodes", required=True)
+    bs_m = n.vector("bs_m", 3)
+    ue_m = n.vector("ue_m", 3)
+    ue_kind = n.string("ue_kind", "aerial", choices=("aerial", "ground"))
+    n.finish()
+
+    sb = root.sub("safety")
+    fmin = sb.vector("geofence_min_m", 2, list(SafetyBox.geofence_min_m))
+    fmax = sb.vector("geofence_max_m", 2, list(SafetyBox.geofence_max_m))
+    safety = SafetyBox(
+        altitude_min_m=sb.number("altitude_min_m", SafetyBox.altitude_min_m),
+        altitude_max_m=sb.number("altitude_max_m", SafetyBox.altitude_max_m),
+        geofence_min_m=(float(fmin[0]), float(fmin[1])),
+        geofence_max_m=(float(fmax[0]), float(fmax[1])),
+        min_separation_m=sb.number("min_separation_m", SafetyBox.min_separation_m, low=0.0),
+        max_speed_m_s=sb.number("max_speed_m_s", SafetyBox.max_speed_m_s, low=0.0, low_open=True),
+    )
+    if safety.altitude_max_m <= safety.altitude_min_m:
+        raise sb.fail("altitude_max_m", safety.altitude_max_m,
+                      f"a number > safety.altitude_min_m ({safety.altitude_min_m:g})")
+    for axis, label in ((0, "x"), (1, "y")):
+        if fmax[axis] <= fmin[axis]:
+            raise sb.fail("geofence_max_m", list(fmax), f"{label} > geofence_min_m {label} ({fmin[axis]:g})")
+    sb.finish()
+
+    i = root.sub("interference", required=True)
+    if "si_m" in i.data and "layout" in i.data:
+        raise i.fail("layout", i.data["layout"], "either interference.si_m or interference.layout, not both")
+    if "layout" in i.data:
+        lay = i.sub("layout")
+        count = lay.integer("count", low=0, high=10_000)
+        xr = lay.vector("x_range_m", 2)
+        yr = lay.vector("y_range_m", 2)
+        if xr[1] < xr[0]:
+            raise lay.fail("x_range_m", list(xr), "[low, high] with low <= high")
+        if yr[1] < yr[0]:
+            raise lay.fail("y_range_m", list(yr), "[low, high] with low <= high")
+        si_m = si_layout(count, lay.integer("seed", 0, low=0), xr, yr, lay.number("altitude_m", 20.0))
+        lay.finish()
+    else:
+        si_m = i.points("si_m")
+    m_si = si_m.shape[0]
+    si_power_dbm = _scalar_or_list(i, "si_power_dbm", m_si, 30.0, allow_inf=False, high=90.0)
+    i_th_dbm = _scalar_or_list(i, "i_th_dbm", m_si, -30.0, allow_inf=True, high=90.0)
+    for k, th in enumerate(i_th_dbm):
+        if math.isfinite(th) and th >= radio.p_max_dbm:
+            key = "i_th_dbm" if not isinstance(i.data.get("i_th_dbm"), list) else f"i_th_dbm[{k}]"
+            raise i.fail(key, float(th), f"a cap below radio.p_max_dbm ({radio.p_max_dbm:g}) or inf: "
+                         "a UAV can never put more than its own power into an SI, so this cap never binds")
+    i.finish()
+    interference = InterferenceConfig(si_m=si_m, si_power_dbm=si_power_dbm, i_th_dbm=i_th_dbm)
+
+    u = root.sub("uavs", required=True)
+    initial = u.points("initial_m")
+    count = u.integer("count", len(initial), low=1, high=100_000)
+    if count != len(initial):
+        raise u.fail("initial_m", f"{len(initial)} points", f"{count} points (uavs.count)")
+    sysids_raw = u.raw("sysids", list(range(1, count + 1)))
+    if (not isinstance(sysids_raw, list) or len(sysids_raw) != count
+            or any(isinstance(x, bool) or not isinstance(x, int) or not 1 <= x <= 255 for x in sysids_raw)):
+        raise u.fail("sysids", sysids_raw, f"a list of {count} integers in [1, 255]")
+    dup = sorted({x for x in sysids_raw if sysids_raw.count(x) > 1})
+    if dup:
+        raise u.fail("sysids", sysids_raw, f"distinct system ids (duplicated: {dup[0]})")
+    for k, p in enumerate(initial):
+        if not safety.altitude_min_m <= p[2] <= safety.altitude_max_m:
+            raise u.fail(f"initial_m[{k}]", list(p), f"z within safety altitude bounds "
+                         f"[{safety.altitude_min_m:g}, {safety.altitude_max_m:g}] m")
+        if not (fmin[0] <= p[0] <= fmax[0] and fmin[1] <= p[1] <= fmax[1]):
+            raise u.fail(f"initial_m[{k}]", list(p), "x, y inside the safety geofence box")
+    u.finish()
+
+    g = root.sub("graph")
+    graph = GraphConfig(
+        topology=g.string("topology", GraphConfig.topology, choices=("line", "mesh")),
+        laplacian=g.string("laplacian", GraphConfig.laplacian, choices=("weighted", "normalized")),
+        endpoint_weight=g.number("endpoint_weight", GraphConfig.endpoint_weight, low=0.0, low_open=True),
+        uav_weight=g.number("uav_weight", GraphConfig.uav_weight, low=0.0, low_open=True),
+    )
+    g.finish()
+
+    pl = root.sub("planner")
+    planner = PlannerConfig(
+        objective=pl.string("objective", PlannerConfig.objective, choices=("lambda2", "softmin")),
+        mode=pl.string("mode", PlannerConfig.mode, choices=PLANE_MODES),
+        max_step_m=pl.number("max_step_m", PlannerConfig.max_step_m, low=0.0, low_open=True),
+        max_iterations=pl.integer("max_iterations", PlannerConfig.max_iterations, low=1),
+        epsilon_bps=pl.number("epsilon_bps", PlannerConfig.epsilon_bps, low=0.0),
+        min_power_stage=pl.boolean("min_power_stage", PlannerConfig.min_power_stage),
+        softmin_temperature_bps=pl.number("softmin_temperature_bps", PlannerConfig.softmin_temperature_bps,
+                                          low=0.0, low_open=True),
+    )
+    pl.finish()
+
+    v = root.sub("vehicles")
+    links_raw = v.raw("links", [])
+    if not isinstance(links_raw, list):
+        raise v.fail("links", links_raw, "a list of {url = ..., sysid = ...} tables")
+    links = []
+    for k, item in enumerate(links_raw):
+        lt = _Table(source, f"vehicles.links[{k}]", item)
+        links.append(VehicleLink(url=lt.string("url"), sysid=lt.integer("sysid", low=1, high=255)))
+        lt.finish()
+    if links:
+        if len(links) != count:
+            raise v.fail("links", f"{len(links)} links", f"one link per UAV ({count})")
+        link_ids = [lk.sysid for lk in links]
+        if sorted(link_ids) != sorted(sysids_raw):
+            raise v.fail("links", link_ids, f"the system ids of uavs.sysids {sysids_raw}")
+    vd = VehiclesConfig()
+    vehicles = VehiclesConfig(
+        links=tuple(links),
+        power_param=v.string("power_param", vd.power_param),
+        power_param_component=v.integer("power_param_component", vd.power_param_component, low=0, high=255),
+        heartbeat_timeout_s=v.number("heartbeat_timeout_s", vd.heartbeat_timeout_s, low=0.0, low_open=True),
+        ack_timeout_s=v.number("ack_timeout_s", vd.ack_timeout_s, low=0.0, low_open=True),
+        retries=v.integer("retries", vd.retries, low=0, high=100),
+        arm_timeout_s=v.number("arm_timeout_s", vd.arm_timeout_s, low=0.0, low_open=True),
+        takeoff_altitude_m=v.number("takeoff_altitude_m", vd.takeoff_altitude_m, low=0.0, low_open=True),
+        control_period_s=v.number("control_period_s", vd.control_period_s, low=0.0, low_open=True),
+        arrival_tolerance_m=v.number("arrival_tolerance_m", vd.arrival_tolerance_m, low=0.0, low_open=True),
+        power_deadband_db=v.number("power_deadband_db", vd.power_deadband_db, low=0.0),
+        end_action=v.string("end_action", vd.end_action, choices=("land", "rtl", "hold")),
+        loss_policy=v.string("loss_policy", vd.loss_policy, choices=("replan", "abort")),
+        mock_base_port=v.integer("mock_base_port", vd.mock_base_port, low=1024, high=65535 - count),
+        mock_speedup=v.number("mock_speedup", vd.mock_speedup, low=0.0, low_open=True, high=1000.0),
+        mock_ekf_warmup_s=v.number("mock_ekf_warmup_s", vd.mock_ekf_warmup_s, low=0.0),
+    )
+    if len(vehicles.power_param) > 16 or not vehicles.power_param:
+        raise v.fail("power_param", vehicles.power_param, "a parameter name of 1 to 16 characters")
+    v.finish()
+
+    sg = root.sub("signing")
+    key_file_raw = sg.raw("key_file", None)
+    key_file: Path | None = None
+    if key_file_raw is not None:
+        if not isinstance(key_file_raw, str) or not key_file_raw:
+            raise sg.fail("key_file", key_file_raw, "a path to a key file")
+        key_file = Path(key_file_raw)
+        if not key_file.is_absolute() and base_dir is not None:
+            key_file = base_dir / key_file
+    signing = SigningConfig(key_file=key_file, link_id=sg.integer("link_id", 0, low=0, high=255))
+    sg.finish()
+
+    root.finish()
+    return Mission(
+        name=name,
+        origin=origin,
+        radio=radio,
+        safety_term=safety_term,
+        bs_m=bs_m,
+        ue_m=ue_m,
+        ue_aerial=(ue_kind == "aerial"),
+        interference=interference,
+        uav_initial_m=initial,
+        uav_sysids=tuple(int(x) for x in sysids_raw),
+        graph=graph,
+        planner=planner,
+        safety=safety,
+        vehicles=vehicles,
+        signing=signing,
+        source=source,
+    )
+
+
