@@ -1,0 +1,148 @@
+"""``skyrelay mock``: run a mock ArduCopter swarm on UDP until Ctrl-C or SIGTERM.
+
+Vehicle ``i`` (system id ``i + 1``, or the mission's ``uavs.sysids``) listens on
+``127.0.0.1:(base_port + i)`` and answers whoever last sent it a valid packet; ``--gcs`` also
+streams every vehicle's traffic to one address, as SITL's ``--out``. Every bad argument is one
+:class:`~controller.errors.InputError` line and exit code 2. The signing key is never printed.
+Top-level imports are light: the swarm (numpy, pymavlink) loads only when the command runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+from controller.errors import InputError
+
+__all__ = ["add_arguments", "run", "parse_home", "parse_hostport"]
+
+DEFAULT_BASE_PORT = 14560
+#: ArduCopter SITL needs about this long from boot to a position estimate, simulated seconds.
+DEFAULT_EKF_WARMUP_S = 40.0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Define the ``skyrelay mock`` options (values are checked in :func:`run`)."""
+    parser.add_argument("--count", metavar="N", help="number of vehicles (default: the mission's UAV count, else 1)")
+    parser.add_argument("--base-port", metavar="P", default=str(DEFAULT_BASE_PORT),
+                        help=f"UDP port of vehicle 0; vehicle i uses P+i (default {DEFAULT_BASE_PORT})")
+    parser.add_argument("--speedup", metavar="K", default="1", help="simulated time runs K times faster (default 1)")
+    parser.add_argument("--home", metavar="LAT,LON,ALT",
+                        help="geodetic origin without a mission (deg, deg, m AMSL); vehicles in a row along east")
+    parser.add_argument("--mission", metavar="MISSION.toml",
+                        help="mission file: origin, initial positions (vehicles start on the ground below them)")
+    parser.add_argument("--gcs", metavar="HOST:PORT", help="also stream every vehicle to this address (as SITL --out)")
+    parser.add_argument("--ekf-warmup", metavar="S", default=str(DEFAULT_EKF_WARMUP_S),
+                        help=f"simulated seconds until the EKF has a position and arming is allowed "
+                             f"(default {DEFAULT_EKF_WARMUP_S:g}, as ArduCopter SITL)")
+    parser.add_argument("--signing-key", metavar="FILE",
+                        help="MAVLink 2 signing key file: 64 hex characters, or a passphrase (SHA-256, as MAVProxy)")
+
+
+def _number(field: str, text: str, *, low: float, high: float, low_open: bool = False) -> float:
+    try:
+        x = float(text)
+    except (TypeError, ValueError):
+        x = math.nan
+    ok = math.isfinite(x) and (x > low if low_open else x >= low) and x <= high
+    if not ok:
+        raise InputError(field, text, f"a number in {'(' if low_open else '['}{low:g}, {high:g}]")
+    return x
+
+
+def _integer(field: str, text: str, low: int, high: int) -> int:
+    try:
+        x = int(text)
+    except (TypeError, ValueError):
+        raise InputError(field, text, f"an integer in [{low}, {high}]") from None
+    if not low <= x <= high:
+        raise InputError(field, text, f"an integer in [{low}, {high}]")
+    return x
+
+
+def parse_home(text: str) -> tuple[float, float, float]:
+    """``LAT,LON,ALT`` (deg, deg, m AMSL) -> tuple; InputError naming ``--home`` otherwise."""
+    parts = text.split(",")
+    expected = "LAT,LON,ALT: latitude in [-90, 90], longitude in [-180, 180], altitude in m AMSL"
+    if len(parts) != 3:
+        raise InputError("--home", text, expected)
+    try:
+        lat, lon, alt = (float(p) for p in parts)
+    except ValueError:
+        raise InputError("--home", text, expected) from None
+    if not (all(math.isfinite(v) for v in (lat, lon, alt)) and -90 <= lat <= 90 and -180 <= lon <= 180
+            and -500 <= alt <= 10000):
+        raise InputError("--home", text, expected)
+    return lat, lon, alt
+
+
+def parse_hostport(text: str, field: str = "--gcs") -> tuple[str, int]:
+    """``HOST:PORT`` -> (host, port); InputError otherwise."""
+    host, sep, port = text.rpartition(":")
+    if not sep or not host:
+        raise InputError(field, text, "HOST:PORT, e.g. 127.0.0.1:14550")
+    return host, _integer(field, port, 1, 65535)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Validate the options, start the swarm and run it until interrupted; returns 0."""
+    import signal
+    import socket
+
+    mission = None
+    if args.mission is not None:
+        from controller.mission import load_mission
+
+        mission = load_mission(args.mission)
+        if args.home is not None:
+            raise InputError("--home", args.home, "no --home with --mission (the mission gives the origin)")
+    count = None
+    if args.count is not None:
+        count = _integer("--count", args.count, 1, 1000)
+        if mission is not None and count != mission.n_uav:
+            raise InputError("--count", args.count, f"{mission.n_uav}, the mission's UAV count (or leave it out)")
+    n = count if count is not None else (mission.n_uav if mission is not None else 1)
+    base_port = _integer("--base-port", args.base_port, 1024, 65535 - n + 1)
+    speedup = _number("--speedup", args.speedup, low=0.0, high=100.0, low_open=True)
+    warmup = _number("--ekf-warmup", args.ekf_warmup, low=0.0, high=3600.0)
+    home = parse_home(args.home) if args.home is not None else None
+    gcs = None
+    if args.gcs is not None:
+        host, port = parse_hostport(args.gcs)
+        try:
+            gcs = (socket.gethostbyname(host), port)
+        except OSError:
+            raise InputError("--gcs", args.gcs, "a resolvable HOST:PORT") from None
+    key = None
+    if args.signing_key is not None:
+        from controller.signing_key import load_signing_key
+
+        key = load_signing_key(args.signing_key, "--signing-key")
+
+    from sitl_mock.swarm import MockSwarm
+
+    swarm = MockSwarm(count=n, base_port=base_port, speedup=speedup, home=home, mission=mission, gcs=gcs,
+                      ekf_warmup_s=warmup, signing_key=key)
+    try:
+        swarm.bind()
+    except OSError as err:
+        raise InputError("--base-port", args.base_port,
+                         f"{n} free UDP ports {base_port}..{base_port + n - 1} on 127.0.0.1 ({err.strerror})") from None
+
+    def _stop(_signum: int, _frame: object) -> None:
+        swarm.request_stop()
+
+    previous = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    sysids = [v.sysid for v in swarm.vehicles]
+    print(f"skyrelay mock: {n} vehicle(s), sysid {sysids[0]}..{sysids[-1]} on udp 127.0.0.1:{base_port}"
+          f"..{base_port + n - 1}, speedup {speedup:g}, EKF warm-up {warmup:g} s"
+          f"{', signing on' if key is not None else ''}{f', streaming to {gcs[0]}:{gcs[1]}' if gcs else ''}",
+          flush=True)
+    try:
+        swarm.run()
+    finally:
+        swarm.close()
+        for s, h in previous.items():
+            signal.signal(s, h)
+    print("skyrelay mock: stopped", flush=True)
+    return 0

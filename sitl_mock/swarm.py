@@ -1,0 +1,462 @@
+"""The mock swarm: N vehicles, their UDP sockets and one event loop in one thread.
+
+:class:`MockSwarm` binds one non-blocking UDP socket per vehicle (``host:base_port + i``) and runs a
+single ``selectors`` loop that (1) steps the shared flight model in fixed 20 ms simulated steps,
+``speedup`` times faster than the wall clock, and the vehicles' slow logic every fifth step,
+(2) reads every datagram that arrived and hands it to that vehicle's :class:`~sitl_mock.protocol.VehicleLink`,
+(3) sends the telemetry that is due according to the vectorized stream table, and (4) applies the
+injected faults (loss, latency, duplication, kill) to traffic in both directions.
+
+A vehicle replies to the address that last sent it an accepted packet (a frame that parsed, was
+addressed to it or broadcast, and passed signing when a key is set) and, if a GCS address is set,
+also streams there, as SITL's ``--out``. Geodetic positions are computed for all vehicles at once
+per physics step through the mission's :class:`~controller.frames.GeoOrigin`.
+
+Homes: with a mission, vehicle ``i`` starts on the ground (``z = 0`` of the mission ENU frame)
+under ``mission.uav_initial_m[i]``'s x, y, and the mission origin is the geodetic origin. Without one,
+the origin is the ``home`` point and vehicles stand in a row along east, ``spacing_m`` apart.
+"""
+
+from __future__ import annotations
+
+import errno
+import heapq
+import logging
+import math
+import random
+import selectors
+import socket
+import threading
+import time
+from typing import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from controller.frames import GeoOrigin
+from sitl_mock.params import ParamStore
+from sitl_mock.protocol import STREAM_MSG_IDS, Clock, StreamTable, VehicleLink
+from sitl_mock.vehicle import PHYSICS_DT_S, Fleet, Vehicle
+
+__all__ = ["MockSwarm", "Clock", "DEFAULT_HOME", "find_free_port_range"]
+
+log = logging.getLogger(__name__)
+
+#: ArduPilot SITL's default home (CMAC, Canberra): lat, lon (deg), alt (m AMSL).
+DEFAULT_HOME = (-35.363261, 149.165230, 584.0)
+#: Logic update every this many physics steps (10 Hz simulated).
+LOGIC_EVERY = 5
+#: At most this many physics steps per loop turn; beyond, simulated time slips instead of stalling.
+MAX_STEPS_PER_TURN = 50
+#: Loop turns coalesce events due within this wall time.
+COALESCE_S = 0.002
+MAX_DATAGRAMS_PER_TURN = 64
+
+
+def _bind_udp(host: str, port: int) -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        s.bind((host, port))
+        s.setblocking(False)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+    except OSError:
+        s.close()
+        raise
+    return s
+
+
+def _bind_range(host: str, base_port: int, count: int) -> list[socket.socket]:
+    socks: list[socket.socket] = []
+    try:
+        for i in range(count):
+            socks.append(_bind_udp(host, base_port + i))
+    except OSError:
+        for s in socks:
+            s.close()
+        raise
+    return socks
+
+
+def find_free_port_range(count: int, host: str = "127.0.0.1", tries: int = 200,
+                         low: int = 20000, high: int = 60000) -> tuple[int, list[socket.socket]]:
+    """Bind ``count`` consecutive free UDP ports; returns the base port and the bound sockets.
+
+    The sockets stay bound, so another test cannot take the range between discovery and use.
+    """
+    rng = random.Random()
+    for _ in range(tries):
+        base = rng.randrange(low, high - count)
+        try:
+            return base, _bind_range(host, base, count)
+        except OSError:
+            continue
+    raise OSError(errno.EADDRINUSE, f"no {count} consecutive free UDP ports found")
+
+
+class MockSwarm:
+    """N mock ArduCopter vehicles on UDP, run by one event loop.
+
+    Parameters
+    ----------
+    count:
+        Number of vehicles (default: the mission's UAV count, else 1).
+    base_port:
+        Vehicle ``i`` binds ``host:base_port + i``. ``None`` picks a free consecutive range (tests).
+    speedup:
+        Simulated seconds per wall-clock second.
+    home:
+        (lat_deg, lon_deg, alt_m AMSL) geodetic origin when there is no mission.
+    mission:
+        A :class:`controller.mission.Mission`: origin, initial positions and system ids.
+    gcs:
+        Optional (host, port) every vehicle also streams to.
+    ekf_warmup_s:
+        Simulated seconds from boot until the EKF has a position estimate (arming refused before).
+    signing_key:
+        32-byte MAVLink 2 signing key, or None.
+    host:
+        Address the vehicles bind.
+    spacing_m:
+        Distance between vehicles along east when there is no mission, m.
+    seed:
+        Seed for the fault-injection random numbers.
+    sysids:
+        System ids (default ``i + 1``, repeating after 255, or the mission's ``uavs.sysids``).
+    """
+
+    def __init__(self, count: int | None = None, base_port: int | None = 14560, speedup: float = 1.0,
+                 home: Sequence[float] | None = None, mission=None, gcs: tuple[str, int] | None = None,
+                 ekf_warmup_s: float = 40.0, signing_key: bytes | None = None, host: str = "127.0.0.1",
+                 spacing_m: float = 3.0, seed: int = 0, sysids: Sequence[int] | None = None) -> None:
+        if mission is not None:
+            origin: GeoOrigin = mission.origin
+            n = mission.n_uav if count is None else int(count)
+            if n != mission.n_uav:
+                raise ValueError(f"count {n} differs from the mission's {mission.n_uav} UAVs")
+            home_m = np.column_stack([mission.uav_initial_m[:, 0], mission.uav_initial_m[:, 1], np.zeros(n)])
+            ids = list(mission.uav_sysids) if sysids is None else list(sysids)
+        else:
+            lat, lon, alt = DEFAULT_HOME if home is None else home
+            origin = GeoOrigin(float(lat), float(lon), float(alt))
+            n = 1 if count is None else int(count)
+            home_m = np.column_stack([np.arange(n) * spacing_m, np.zeros(n), np.zeros(n)])
+            # MAVLink has 255 system ids; beyond that they repeat (each vehicle has its own port)
+            ids = [i % 255 + 1 for i in range(n)] if sysids is None else list(sysids)
+        if n < 1 or len(ids) != n:
+            raise ValueError("need at least one vehicle and one system id per vehicle")
+        if not (speedup > 0 and math.isfinite(speedup)):
+            raise ValueError("speedup must be a finite number > 0")
+        self.n = n
+        self.host = host
+        self.base_port = base_port
+        self.speedup = float(speedup)
+        self.origin = origin
+        self.gcs = gcs
+        self.clock = Clock(0.0, time.time(), self.speedup)
+        self.fleet = Fleet(home_m)
+        self.streams = StreamTable(n)
+        self._geo = origin.enu_to_geodetic(self.fleet.pos_m)
+        self._geo_step = -1
+        self._step = 0
+        home_lla = origin.enu_to_geodetic(home_m)
+        self.vehicles: list[Vehicle] = []
+        self.links: list[VehicleLink] = []
+        for i in range(n):
+            params = ParamStore({"MAV_SYSID": ids[i]})
+            veh = Vehicle(i, ids[i], self.fleet, params, float(ekf_warmup_s))
+            params.on_change = veh.apply_params
+            veh.apply_params()
+            veh.update(0.0)  # boot: with no warm-up the EKF is ready from the start
+            link = VehicleLink(veh, self.geo, home_lla[i], origin, self.clock, signing_key)
+            link.streams = self.streams
+            self.vehicles.append(veh)
+            self.links.append(link)
+        self._rng = random.Random(seed)
+        self._peers: list[tuple[str, int] | None] = [None] * n
+        self._socks: list[socket.socket] = []
+        self._delayed: list[tuple[float, int, str, int, bytes, tuple[str, int] | None]] = []
+        self._counter = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._wake_r: socket.socket | None = None
+        self._wake_w: socket.socket | None = None
+        self.wall_started_s = 0.0
+        #: exceptions caught in the loop (a correct mock keeps this at zero)
+        self.errors = 0
+        #: the exception that ended the loop, if one did; :meth:`stop` re-raises it
+        self.failure: BaseException | None = None
+
+    # ------------------------------------------------------------------ public API
+    @property
+    def ports(self) -> list[int]:
+        """The UDP port of each vehicle (after :meth:`bind`)."""
+        return [s.getsockname()[1] for s in self._socks]
+
+    def bind(self) -> None:
+        """Bind every vehicle's socket (``OSError`` if a port is taken)."""
+        if self._socks:
+            return
+        if self.base_port is None:
+            self.base_port, self._socks = find_free_port_range(self.n, self.host)
+        else:
+            self._socks = _bind_range(self.host, self.base_port, self.n)
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+
+    def start(self) -> "MockSwarm":
+        """Bind and run the event loop in one background thread; returns self."""
+        self.bind()
+        self._stop.clear()
+        self._thread = threading.Thread(target=self.run, name="sitl-mock", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop the loop, join its thread and close every socket."""
+        self._stop.set()
+        if self._wake_w is not None:
+            try:
+                self._wake_w.send(b"x")
+            except OSError:
+                pass
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            self._thread = None
+        self.close()
+        if self.failure is not None:
+            raise RuntimeError("the mock swarm's event loop failed") from self.failure
+
+    @property
+    def alive(self) -> bool:
+        """Whether the background event loop is running."""
+        return self._thread is not None and self._thread.is_alive()
+
+    def close(self) -> None:
+        for s in self._socks:
+            s.close()
+        self._socks = []
+        for s in (self._wake_r, self._wake_w):
+            if s is not None:
+                s.close()
+        self._wake_r = self._wake_w = None
+
+    def __enter__(self) -> "MockSwarm":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def request_stop(self) -> None:
+        """Ask the loop to end (safe from a signal handler or another thread)."""
+        self._stop.set()
+        if self._wake_w is not None:
+            try:
+                self._wake_w.send(b"x")
+            except OSError:
+                pass
+
+    def position_enu_m(self, i: int) -> NDArray[np.float64]:
+        """Vehicle ``i``'s position now, mission ENU metres (a copy)."""
+        return self.fleet.pos_m[i].copy()
+
+    def home_enu_m(self, i: int) -> NDArray[np.float64]:
+        """Vehicle ``i``'s home, mission ENU metres (a copy)."""
+        return self.fleet.home_m[i].copy()
+
+    def param(self, i: int, name: str) -> float:
+        """Vehicle ``i``'s stored value of parameter ``name``."""
+        return self.vehicles[i].params.get(name)
+
+    def set_faults(self, i: int, *, drop_prob: float | None = None, latency_s: float | None = None,
+                   duplicate_prob: float | None = None, reject_commands: dict[int, int] | None = None) -> None:
+        """Set vehicle ``i``'s injected faults (None leaves one unchanged)."""
+        f = self.links[i].faults
+        if drop_prob is not None:
+            f.drop_prob = float(drop_prob)
+        if latency_s is not None:
+            f.latency_s = float(latency_s)
+        if duplicate_prob is not None:
+            f.duplicate_prob = float(duplicate_prob)
+        if reject_commands is not None:
+            f.reject_commands = dict(reject_commands)
+
+    def kill(self, i: int) -> None:
+        """Stop all of vehicle ``i``'s traffic (it keeps its state and keeps flying)."""
+        self.links[i].faults.killed = True
+
+    def revive(self, i: int) -> None:
+        """Resume vehicle ``i``'s traffic after :meth:`kill`."""
+        self.links[i].faults.killed = False
+
+    def geo(self) -> NDArray[np.float64]:
+        """(N, 3) lat_deg, lon_deg, alt_m AMSL of every vehicle, computed once per physics step."""
+        if self._geo_step != self._step:
+            self._geo = self.origin.enu_to_geodetic(self.fleet.pos_m)
+            self._geo_step = self._step
+        return self._geo
+
+    # ------------------------------------------------------------------ the loop
+    def run(self) -> None:
+        """Run the event loop until :meth:`request_stop` (binds first if needed)."""
+        self.bind()
+        sel = selectors.DefaultSelector()
+        for i, s in enumerate(self._socks):
+            sel.register(s, selectors.EVENT_READ, i)
+        assert self._wake_r is not None
+        sel.register(self._wake_r, selectors.EVENT_READ, -1)
+        wall0 = time.monotonic()
+        self.wall_started_s = wall0
+        sim0 = self.clock.sim_s
+        phys_s = sim0
+        speedup = self.speedup
+        fleet, links, vehicles, streams = self.fleet, self.links, self.vehicles, self.streams
+        logic_step = 0
+        try:
+            while not self._stop.is_set():
+                now_w = time.monotonic()
+                target_sim = sim0 + (now_w - wall0) * speedup
+                steps = int((target_sim - phys_s) / PHYSICS_DT_S)
+                if steps > MAX_STEPS_PER_TURN:
+                    # overloaded: let simulated time slip rather than fall ever further behind
+                    sim0 -= (steps - MAX_STEPS_PER_TURN) * PHYSICS_DT_S
+                    steps = MAX_STEPS_PER_TURN
+                for _ in range(steps):
+                    fleet.step(PHYSICS_DT_S)
+                    phys_s += PHYSICS_DT_S
+                    self._step += 1
+                    logic_step += 1
+                    if logic_step >= LOGIC_EVERY:
+                        logic_step = 0
+                        self.clock.sim_s = phys_s
+                        for veh in vehicles:
+                            veh.update(phys_s)
+                self.clock.sim_s = phys_s
+                if self._delayed:
+                    self._release_delayed(now_w)
+                # telemetry follows continuous simulated time; it reports the last physics step
+                self._send_telemetry(target_sim + COALESCE_S * speedup)
+                for link in links:
+                    if link.param_cursor is not None:
+                        link.pump_params()
+                    if link.v.texts or link.v.home_changed:
+                        link.flush_texts()
+                    if link.checker is not None and self._step % 50 == 0:
+                        link.tick_signing()
+                self._flush()
+                # sleep until the next physics step, telemetry message or delayed datagram
+                next_sim = min(phys_s + PHYSICS_DT_S, streams.next_due())
+                wait = (next_sim - (sim0 + (time.monotonic() - wall0) * speedup)) / speedup
+                if self._delayed:
+                    wait = min(wait, self._delayed[0][0] - time.monotonic())
+                if any(link.param_cursor is not None for link in links):
+                    wait = 0.0
+                for key, _ in sel.select(max(0.0, min(wait, 0.05))):
+                    i = key.data
+                    if i < 0:
+                        try:
+                            self._wake_r.recv(64)
+                        except OSError:
+                            pass
+                        continue
+                    self._read(i)
+                self._flush()
+        except BaseException as err:
+            self.failure = err
+            raise
+        finally:
+            sel.close()
+
+    def _read(self, i: int) -> None:
+        sock = self._socks[i]
+        link = self.links[i]
+        for _ in range(MAX_DATAGRAMS_PER_TURN):
+            try:
+                data, addr = sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                # ICMP port unreachable from an earlier send, reported on this socket: harmless
+                continue
+            f = link.faults
+            if f.active:
+                if f.killed or (f.drop_prob > 0 and self._rng.random() < f.drop_prob):
+                    continue
+                if f.latency_s > 0:
+                    self._delay(time.monotonic() + f.latency_s, "in", i, data, addr)
+                    continue
+            self._deliver(i, data, addr)
+
+    def _deliver(self, i: int, data: bytes, addr: tuple[str, int]) -> None:
+        if self.links[i].receive(data):
+            self._peers[i] = addr
+
+    def _delay(self, due: float, direction: str, i: int, data: bytes, addr) -> None:
+        self._counter += 1
+        heapq.heappush(self._delayed, (due, self._counter, direction, i, data, addr))
+
+    def _release_delayed(self, now_w: float) -> None:
+        while self._delayed and self._delayed[0][0] <= now_w:
+            _, _, direction, i, data, addr = heapq.heappop(self._delayed)
+            if self.links[i].faults.killed:
+                continue
+            if direction == "in":
+                self._deliver(i, data, addr)
+            else:
+                self._sendto(i, data, addr)
+
+    def _send_telemetry(self, now_s: float) -> None:
+        rows, cols = self.streams.take_due(now_s)
+        if not rows.size:
+            return
+        links, peers, gcs = self.links, self._peers, self.gcs
+        for i, c in zip(rows.tolist(), cols.tolist()):
+            link = links[i]
+            if (peers[i] is None and gcs is None) or link.faults.killed:
+                continue  # nobody listening: do not spend the encoding
+            try:
+                link.telemetry(STREAM_MSG_IDS[c])
+            except Exception:
+                # one bad encoding must not stop the swarm; counted so that tests can insist on zero
+                self.errors += 1
+                log.exception("vehicle %d: encoding message %d failed", i, STREAM_MSG_IDS[c])
+
+    def _flush(self) -> None:
+        for i, link in enumerate(self.links):
+            out = link.out
+            if not out:
+                continue
+            link.out = []
+            peer = self._peers[i]
+            dests = [d for d in (peer, self.gcs) if d is not None]
+            if self.gcs is not None and peer == self.gcs:
+                dests = [peer]
+            f = link.faults
+            if not dests or f.killed:
+                continue
+            if not f.active:
+                sock = self._socks[i]
+                for data in out:
+                    for d in dests:
+                        try:
+                            sock.sendto(data, d)
+                        except OSError:
+                            pass
+                continue
+            for data in out:
+                for d in dests:
+                    copies = 2 if f.duplicate_prob > 0 and self._rng.random() < f.duplicate_prob else 1
+                    for _ in range(copies):
+                        if f.drop_prob > 0 and self._rng.random() < f.drop_prob:
+                            continue
+                        if f.latency_s > 0:
+                            self._delay(time.monotonic() + f.latency_s, "out", i, data, d)
+                        else:
+                            self._sendto(i, data, d)
+
+    def _sendto(self, i: int, data: bytes, addr: tuple[str, int]) -> None:
+        try:
+            self._socks[i].sendto(data, addr)
+        except OSError:
+            pass
+

@@ -1,0 +1,460 @@
+"""Mock ArduCopter vehicles: the vectorized point-mass flight model and each vehicle's flight logic.
+
+:class:`Fleet` holds the state of all N vehicles as numpy arrays (positions and velocities in the
+mission ENU frame, metres and m/s) and steps them together at 50 Hz simulated: a position or
+velocity target is turned into a desired velocity by ArduPilot's square-root position controller
+(linear near the target, constant deceleration further out), limited by the vehicle's speed,
+climb and descent parameters, then reached under its acceleration limits. The ground is the plane
+``z = 0`` of the mission frame: vehicles start on it, cannot go below it, and stop sliding on it.
+
+:class:`Vehicle` is one vehicle's ArduCopter behaviour on top of the model: flight modes and their
+numbers, arming checks (the simulated EKF needs ``ekf_warmup_s`` simulated seconds before it has a
+position estimate), guided takeoff and setpoints, LAND and RTL sequences, the landing detector and
+auto-disarm, the guided velocity timeout (``GUID_TIMEOUT``), the GCS failsafe, and battery drain.
+It speaks in MAV_RESULT values and STATUSTEXT strings but knows nothing about encoding.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from controller.units import dbm_to_w
+from sitl_mock.params import ParamStore
+
+__all__ = [
+    "Fleet",
+    "Vehicle",
+    "MODE_NUMBERS",
+    "MODE_NAMES",
+    "PHYSICS_DT_S",
+    "CTRL_OFF",
+    "CTRL_POS",
+    "CTRL_VEL",
+    "CTRL_LAND",
+]
+
+#: Flight model step, simulated seconds (50 Hz).
+PHYSICS_DT_S = 0.02
+GRAVITY_M_S2 = 9.80665
+
+# ArduCopter custom_mode numbers
+STABILIZE, ACRO, ALT_HOLD, AUTO, GUIDED, LOITER, RTL, CIRCLE, LAND, BRAKE = 0, 1, 2, 3, 4, 5, 6, 7, 9, 17
+MODE_NUMBERS: dict[str, int] = {
+    "STABILIZE": STABILIZE, "ALT_HOLD": ALT_HOLD, "AUTO": AUTO, "GUIDED": GUIDED,
+    "LOITER": LOITER, "RTL": RTL, "LAND": LAND, "BRAKE": BRAKE,
+}
+MODE_NAMES: dict[int, str] = {v: k for k, v in MODE_NUMBERS.items()}
+_NEEDS_POSITION = {AUTO, GUIDED, LOITER, RTL, BRAKE}
+_ARMABLE = {STABILIZE, ALT_HOLD, GUIDED, LOITER}
+_PILOT_MODES = {STABILIZE, ALT_HOLD, LOITER}
+
+# MAV_RESULT
+ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
+# MAV_SEVERITY
+SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 4, 5, 6
+
+#: Magic param2 of MAV_CMD_COMPONENT_ARM_DISARM that skips the checks (ArduPilot's force value).
+FORCE_ARM_MAGIC = 21196.0
+
+# Fleet control kinds
+CTRL_OFF, CTRL_POS, CTRL_VEL, CTRL_LAND = 0, 1, 2, 3
+
+# ArduPilot's default position-controller gains (PSC_POSXY_P, PSC_POSZ_P), 1/s
+KP_XY = 1.0
+KP_Z = 1.0
+LANDED_SPEED_M_S = 0.2
+#: Seconds on the ground in LAND before the landing detector trips and the motors disarm.
+LAND_DISARM_DELAY_S = 2.0
+#: Battery model: 4S LiPo, hover current and a per-speed increment.
+BATT_CELLS = 4
+HOVER_CURRENT_A = 12.0
+CURRENT_PER_SPEED_A = 0.8
+AVIONICS_CURRENT_A = 0.6
+RADIO_PA_EFFICIENCY = 0.25
+BATT_RESISTANCE_OHM = 0.015
+
+
+def _sqrt_speed(dist_m: NDArray[np.float64], accel_m_s2: NDArray[np.float64], kp: float) -> NDArray[np.float64]:
+    """ArduPilot's sqrt_controller speed for a distance: kp*d near, sqrt(2 a (d - a/(2 kp^2))) far."""
+    linear_m = accel_m_s2 / (kp * kp)
+    far = np.sqrt(np.maximum(2.0 * accel_m_s2 * (dist_m - 0.5 * linear_m), 0.0))
+    return np.where(dist_m > linear_m, far, kp * dist_m)
+
+
+class Fleet:
+    """Point-mass state of all vehicles, stepped together (mission ENU frame, m, m/s, m/s/s).
+
+    Parameters
+    ----------
+    home_m:
+        ``(N, 3)`` home positions in the mission ENU frame; vehicles start there at rest.
+    """
+
+    def __init__(self, home_m: NDArray[np.float64]) -> None:
+        home = np.asarray(home_m, dtype=float).reshape(-1, 3)
+        n = home.shape[0]
+        self.n = n
+        self.home_m = home.copy()
+        self.pos_m = home.copy()
+        self.vel_m_s = np.zeros((n, 3))
+        self.acc_m_s2 = np.zeros((n, 3))
+        self.yaw_rad = np.zeros(n)
+        self.kind = np.zeros(n, dtype=np.int8)
+        self.target_pos_m = home.copy()
+        self.target_vel_m_s = np.zeros((n, 3))
+        self.target_yaw_rad = np.zeros(n)
+        self.armed = np.zeros(n, dtype=bool)
+        self.vxy_max = np.full(n, 10.0)
+        self.vup_max = np.full(n, 2.5)
+        self.vdn_max = np.full(n, 1.5)
+        self.axy_max = np.full(n, 2.5)
+        self.az_max = np.full(n, 1.0)
+        self.land_low_m_s = np.full(n, 0.5)
+        self.land_high_m_s = np.full(n, 1.5)
+        self.land_alt_low_m = np.full(n, 10.0)
+        self.batt_capacity_mah = np.full(n, 3300.0)
+        self.batt_consumed_mah = np.zeros(n)
+        self.current_a = np.zeros(n)
+        self.voltage_v = np.full(n, BATT_CELLS * 4.2)
+        self.tx_power_w = np.full(n, float(dbm_to_w(20.0)))
+
+    def step(self, dt_s: float) -> None:
+        """Advance every vehicle by ``dt_s`` simulated seconds."""
+        p, v = self.pos_m, self.vel_m_s
+        err = self.target_pos_m - p
+        dxy = np.hypot(err[:, 0], err[:, 1])
+        sp = np.minimum(_sqrt_speed(dxy, self.axy_max, KP_XY), self.vxy_max)
+        scale = np.divide(sp, dxy, out=np.zeros_like(dxy), where=dxy > 1e-9)
+        vdes = np.empty_like(v)
+        vdes[:, 0] = err[:, 0] * scale
+        vdes[:, 1] = err[:, 1] * scale
+        vz = np.sign(err[:, 2]) * _sqrt_speed(np.abs(err[:, 2]), self.az_max, KP_Z)
+        vdes[:, 2] = np.clip(vz, -self.vdn_max, self.vup_max)
+
+        kind = self.kind
+        vel_mode = kind == CTRL_VEL
+        if vel_mode.any():
+            tv = self.target_vel_m_s[vel_mode]
+            txy = np.hypot(tv[:, 0], tv[:, 1])
+            lim = np.minimum(1.0, np.divide(self.vxy_max[vel_mode], txy, out=np.ones_like(txy), where=txy > 1e-9))
+            vdes[vel_mode, 0] = tv[:, 0] * lim
+            vdes[vel_mode, 1] = tv[:, 1] * lim
+            vdes[vel_mode, 2] = np.clip(tv[:, 2], -self.vdn_max[vel_mode], self.vup_max[vel_mode])
+        land = kind == CTRL_LAND
+        if land.any():
+            high = p[land, 2] > self.land_alt_low_m[land]
+            vdes[land, 2] = -np.where(high, self.land_high_m_s[land], self.land_low_m_s[land])
+
+        dv = vdes - v
+        dvxy = np.hypot(dv[:, 0], dv[:, 1])
+        max_dxy = self.axy_max * dt_s
+        k = np.minimum(1.0, np.divide(max_dxy, dvxy, out=np.ones_like(dvxy), where=dvxy > 1e-12))
+        dv[:, 0] *= k
+        dv[:, 1] *= k
+        max_dz = self.az_max * dt_s
+        np.clip(dv[:, 2], -max_dz, max_dz, out=dv[:, 2])
+        off = kind == CTRL_OFF
+        if off.any():
+            # no thrust: free fall, with air drag bleeding off horizontal speed
+            dv[off, 0] = -v[off, 0] * min(1.0, 0.5 * dt_s)
+            dv[off, 1] = -v[off, 1] * min(1.0, 0.5 * dt_s)
+            dv[off, 2] = -GRAVITY_M_S2 * dt_s
+        v += dv
+        self.acc_m_s2 = dv / dt_s
+        p += v * dt_s
+
+        ground = p[:, 2] <= 0.0
+        if ground.any():
+            p[ground, 2] = 0.0
+            v[ground, 2] = np.maximum(v[ground, 2], 0.0)
+            # friction: a vehicle resting on the ground does not slide
+            resting = ground & (vdes[:, 2] <= 0.0)
+            v[resting, 0] = 0.0
+            v[resting, 1] = 0.0
+
+        yaw_err = (self.target_yaw_rad - self.yaw_rad + math.pi) % (2 * math.pi) - math.pi
+        # ArduCopter's default yaw rate limit is about 90 deg/s
+        self.yaw_rad += np.clip(yaw_err, -math.pi / 2 * dt_s, math.pi / 2 * dt_s)
+
+        speed = np.sqrt(np.einsum("ij,ij->i", v, v))
+        remaining = np.clip(1.0 - self.batt_consumed_mah / self.batt_capacity_mah, 0.0, 1.0)
+        v_nominal = BATT_CELLS * (3.5 + 0.7 * remaining)
+        radio_a = self.tx_power_w / RADIO_PA_EFFICIENCY / v_nominal
+        self.current_a = AVIONICS_CURRENT_A + radio_a + self.armed * (HOVER_CURRENT_A + CURRENT_PER_SPEED_A * speed)
+        self.batt_consumed_mah += self.current_a * dt_s / 3.6
+        self.voltage_v = v_nominal - self.current_a * BATT_RESISTANCE_OHM
+
+    def battery_remaining(self, i: int) -> float:
+        """Remaining battery fraction of vehicle ``i``, in [0, 1]."""
+        return min(1.0, max(0.0, 1.0 - float(self.batt_consumed_mah[i]) / float(self.batt_capacity_mah[i])))
+
+
+@dataclass
+class Vehicle:
+    """One mock ArduCopter: flight logic over its row ``index`` of the :class:`Fleet`.
+
+    Positions handed to and from this class are mission ENU metres.
+    """
+
+    index: int
+    sysid: int
+    fleet: Fleet
+    params: ParamStore
+    ekf_warmup_s: float
+    mode: int = STABILIZE
+    ekf_ready: bool = False
+    flying: bool = False
+    texts: list[tuple[int, str]] = field(default_factory=list)
+    home_changed: bool = False
+    touchdown_s: float | None = None
+    armed_on_ground_s: float | None = None
+    vel_target_s: float = 0.0
+    rtl_phase: str = ""
+    rtl_phase_s: float = 0.0
+    gcs_seen: bool = False
+    gcs_last_s: float = 0.0
+    gcs_failsafe: bool = False
+    target_set: bool = False
+
+    # ---------------------------------------------------------------- state views
+    @property
+    def armed(self) -> bool:
+        return bool(self.fleet.armed[self.index])
+
+    @property
+    def pos_m(self) -> NDArray[np.float64]:
+        return self.fleet.pos_m[self.index]
+
+    @property
+    def home_m(self) -> NDArray[np.float64]:
+        return self.fleet.home_m[self.index]
+
+    def text(self, severity: int, message: str) -> None:
+        """Queue a STATUSTEXT (at most 50 characters on the wire)."""
+        self.texts.append((severity, message[:50]))
+
+    def apply_params(self, name: str | None = None) -> None:
+        """Copy the flight-model limits from the parameters (cm, cm/s, cm/s/s -> m, m/s, m/s/s)."""
+        f, i, g = self.fleet, self.index, self.params.get
+        f.vxy_max[i] = g("WPNAV_SPEED") / 100.0
+        f.vup_max[i] = g("WPNAV_SPEED_UP") / 100.0
+        f.vdn_max[i] = g("WPNAV_SPEED_DN") / 100.0
+        f.axy_max[i] = g("WPNAV_ACCEL") / 100.0
+        f.az_max[i] = g("WPNAV_ACCEL_Z") / 100.0
+        f.land_low_m_s[i] = g("LAND_SPEED") / 100.0
+        high = g("LAND_SPEED_HIGH")
+        f.land_high_m_s[i] = (high if high > 0 else g("WPNAV_SPEED_DN")) / 100.0
+        f.land_alt_low_m[i] = g("LAND_ALT_LOW") / 100.0
+        f.batt_capacity_mah[i] = max(g("BATT_CAPACITY"), 1.0)
+        f.tx_power_w[i] = float(dbm_to_w(g("RLY_TX_PWR_DBM")))
+
+    # ---------------------------------------------------------------- control helpers
+    def _hold(self) -> None:
+        f, i = self.fleet, self.index
+        f.target_pos_m[i] = f.pos_m[i]
+        f.kind[i] = CTRL_POS if self.armed else CTRL_OFF
+
+    def _land_here(self) -> None:
+        f, i = self.fleet, self.index
+        f.target_pos_m[i] = f.pos_m[i]
+        f.kind[i] = CTRL_LAND if self.armed else CTRL_OFF
+
+    def _disarm(self, reason: str) -> None:
+        f, i = self.fleet, self.index
+        f.armed[i] = False
+        f.kind[i] = CTRL_OFF
+        self.flying = False
+        self.touchdown_s = None
+        self.armed_on_ground_s = None
+        self.rtl_phase = ""
+        self.text(SEV_INFO, f"Disarming motors ({reason})")
+
+    # ---------------------------------------------------------------- commands
+    def arm(self, arm: bool, force: bool, now_s: float) -> int:
+        """MAV_CMD_COMPONENT_ARM_DISARM: returns the MAV_RESULT."""
+        if arm:
+            if self.armed:
+                return ACCEPTED
+            if not force:
+                if not self.ekf_ready:
+                    self.text(SEV_CRITICAL, "Arm: Need Position Estimate")
+                    return FAILED
+                if self.mode not in _ARMABLE:
+                    self.text(SEV_CRITICAL, "Arm: Mode not armable")
+                    return FAILED
+            self.fleet.armed[self.index] = True
+            self._hold()
+            self.armed_on_ground_s = now_s
+            self.text(SEV_INFO, "Arming motors")
+            return ACCEPTED
+        if not self.armed:
+            return ACCEPTED
+        if self.flying and not force:
+            return FAILED
+        self._disarm("command")
+        return ACCEPTED
+
+    def set_mode(self, mode: int, now_s: float) -> int:
+        """SET_MODE / MAV_CMD_DO_SET_MODE with an ArduCopter custom mode number."""
+        if mode not in MODE_NAMES:
+            return FAILED
+        name = MODE_NAMES[mode]
+        if mode in _NEEDS_POSITION and not self.ekf_ready:
+            self.text(SEV_WARNING, f"Mode change to {name} failed: requires position")
+            return FAILED
+        if mode == AUTO and self.armed:
+            self.text(SEV_WARNING, "Auto: Missing Takeoff Cmd")
+            return FAILED
+        if mode == self.mode:
+            return ACCEPTED
+        self.mode = mode
+        self.target_set = False
+        if mode == LAND:
+            self._land_here()
+        elif mode == RTL:
+            self._start_rtl(now_s)
+        else:
+            self.rtl_phase = ""
+            self._hold()
+        return ACCEPTED
+
+    def takeoff(self, alt_rel_m: float, now_s: float) -> int:
+        """MAV_CMD_NAV_TAKEOFF to ``alt_rel_m`` above home: GUIDED, armed and landed only."""
+        if self.mode != GUIDED or not self.armed or self.flying or not math.isfinite(alt_rel_m):
+            return FAILED
+        f, i = self.fleet, self.index
+        z = self.home_m[2] + alt_rel_m
+        if z <= f.pos_m[i, 2] + 0.1:
+            return FAILED
+        f.target_pos_m[i] = (f.pos_m[i, 0], f.pos_m[i, 1], z)
+        f.kind[i] = CTRL_POS
+        self.flying = True
+        self.touchdown_s = None
+        self.target_set = True
+        return ACCEPTED
+
+    def _guided_target(self, kind: int, target: NDArray[np.float64], yaw_rad: float | None) -> bool:
+        if self.mode != GUIDED or not self.armed or not self.flying:
+            return False
+        f, i = self.fleet, self.index
+        if kind == CTRL_POS:
+            f.target_pos_m[i] = target
+        else:
+            f.target_vel_m_s[i] = target
+        f.kind[i] = kind
+        if yaw_rad is not None:
+            f.target_yaw_rad[i] = yaw_rad
+        self.target_set = True
+        return True
+
+    def goto(self, target_m: NDArray[np.float64], yaw_rad: float | None = None) -> bool:
+        """Guided position target (mission ENU, m), held until replaced; ignored outside GUIDED or on the ground."""
+        return self._guided_target(CTRL_POS, target_m, yaw_rad)
+
+    def set_velocity(self, vel_m_s: NDArray[np.float64], now_s: float, yaw_rad: float | None = None) -> bool:
+        """Guided velocity target (ENU, m/s), held for GUID_TIMEOUT simulated seconds."""
+        if not self._guided_target(CTRL_VEL, vel_m_s, yaw_rad):
+            return False
+        self.vel_target_s = now_s
+        return True
+
+    def set_speed(self, speed_m_s: float) -> int:
+        """MAV_CMD_DO_CHANGE_SPEED: a new horizontal speed until the parameter changes."""
+        if not math.isfinite(speed_m_s) or speed_m_s <= 0:
+            return ACCEPTED if speed_m_s == -1 else FAILED
+        self.fleet.vxy_max[self.index] = speed_m_s
+        return ACCEPTED
+
+    # ---------------------------------------------------------------- RTL
+    def _start_rtl(self, now_s: float) -> None:
+        if not self.armed or not self.flying:
+            self.rtl_phase = ""
+            self._hold()
+            return
+        self.rtl_phase = "climb"
+        self.rtl_phase_s = now_s
+        f, i = self.fleet, self.index
+        rtl_z = self.home_m[2] + self.params.get("RTL_ALT") / 100.0
+        f.target_pos_m[i] = (f.pos_m[i, 0], f.pos_m[i, 1], max(f.pos_m[i, 2], rtl_z))
+        f.kind[i] = CTRL_POS
+
+    def _rtl_update(self, now_s: float) -> None:
+        f, i = self.fleet, self.index
+        p, tgt = f.pos_m[i], f.target_pos_m[i]
+        if self.rtl_phase == "climb" and abs(p[2] - tgt[2]) < 0.5:
+            self.rtl_phase, self.rtl_phase_s = "return", now_s
+            f.target_pos_m[i, 0:2] = self.home_m[0:2]
+        elif self.rtl_phase == "return" and math.hypot(p[0] - tgt[0], p[1] - tgt[1]) < 1.0:
+            self.rtl_phase, self.rtl_phase_s = "loiter", now_s
+        elif self.rtl_phase == "loiter" and now_s - self.rtl_phase_s >= self.params.get("RTL_LOIT_TIME") / 1000.0:
+            self.rtl_phase = "land"
+            f.kind[i] = CTRL_LAND
+
+    # ---------------------------------------------------------------- periodic logic
+    def gcs_heartbeat(self, now_s: float) -> None:
+        """A HEARTBEAT from the GCS system id (MAV_GCS_SYSID) arrived."""
+        self.gcs_seen = True
+        self.gcs_last_s = now_s
+        if self.gcs_failsafe:
+            self.gcs_failsafe = False
+            self.text(SEV_CRITICAL, "GCS Failsafe Cleared")
+
+    def update(self, now_s: float) -> None:
+        """Slow logic (10 Hz simulated): EKF, landing detector, disarm, timeouts, RTL, failsafe."""
+        f, i = self.fleet, self.index
+        if not self.ekf_ready and now_s >= self.ekf_warmup_s:
+            self.ekf_ready = True
+            self.home_changed = True
+            self.text(SEV_INFO, "EKF3 IMU0 is using GPS")
+        if not self.armed:
+            return
+        p, v = f.pos_m[i], f.vel_m_s[i]
+        on_ground = p[2] <= 0.01 and abs(v[2]) < LANDED_SPEED_M_S
+        if self.flying:
+            descending = f.kind[i] in (CTRL_LAND, CTRL_VEL) or f.target_pos_m[i, 2] <= 0.05
+            if on_ground and descending:
+                if self.touchdown_s is None:
+                    self.touchdown_s = now_s
+                elif now_s - self.touchdown_s >= LAND_DISARM_DELAY_S:
+                    self.flying = False
+                    self.touchdown_s = None
+                    if self.mode in (LAND, RTL):
+                        self._disarm("landed")
+                        return
+                    self.armed_on_ground_s = now_s
+            else:
+                self.touchdown_s = None
+        else:
+            delay = self.params.get("DISARM_DELAY")
+            if delay > 0 and self.armed_on_ground_s is not None and now_s - self.armed_on_ground_s >= delay:
+                self._disarm("auto disarm")
+                return
+        if f.kind[i] == CTRL_VEL and now_s - self.vel_target_s > self.params.get("GUID_TIMEOUT"):
+            # ArduCopter stops (zero velocity) when velocity targets stop arriving
+            f.target_vel_m_s[i] = 0.0
+        if self.mode == RTL and self.rtl_phase:
+            self._rtl_update(now_s)
+        self._failsafe_check(now_s)
+
+    def _failsafe_check(self, now_s: float) -> None:
+        action = int(self.params.get("FS_GCS_ENABLE"))
+        if action == 0 or not self.gcs_seen or self.gcs_failsafe:
+            return
+        if now_s - self.gcs_last_s < self.params.get("FS_GCS_TIMEOUT"):
+            return
+        self.gcs_failsafe = True
+        self.text(SEV_CRITICAL, "GCS Failsafe")
+        options = int(self.params.get("FS_OPTIONS"))
+        if not self.flying:
+            self._disarm("GCS failsafe")
+            return
+        if (options & 16 and self.mode in _PILOT_MODES) or (options & 2 and self.mode == AUTO):
+            return
+        if options & 8 and (self.mode == LAND or self.rtl_phase == "land"):
+            return
+        # 1, 2, 3, 6: RTL (SmartRTL and DO_LAND_START fall back to RTL); 4, 5, 7: LAND
+        self.set_mode(RTL if action in (1, 2, 3, 6) else LAND, now_s)
