@@ -1,0 +1,209 @@
+"""BS-to-UE maximum flow of the relay network (``fflow``, ``eqn:joint_opt_1``-``3``).
+
+One job: given link rates, the largest data rate the BS (node 0) can push to the UE (node N+1),
+with the bottleneck that limits it. Node indexing follows ``docs/ARCHITECTURE.md`` ("Chain
+indexing"): ``0 = BS, 1..N = UAVs in chain order, N+1 = UE``.
+
+- Line topology: the flow is the minimum hop rate and the bottleneck is that hop
+  (:func:`line_max_flow`).
+- Mesh (all pairs, undirected links of capacity ``a_ij = a_ji`` usable in either direction, each
+  modelled as two opposite arcs): :func:`mesh_max_flow` runs ``scipy.sparse.csgraph.maximum_flow``
+  (Dinic) on integer capacities. scipy computes in int32 (it silently wraps int64 input), so the
+  rates are scaled by ``s = (2^31 - 1) / (2 U)`` where ``U`` is an upper bound on the flow (the
+  smaller of the capacity leaving the source and entering the sink), arc capacities are clipped
+  at ``U`` (no arc of some maximum flow carries more than the flow value, so clipping changes
+  nothing) and floored. Every integer quantity scipy forms (arc flow, residual ``c_ij + c_ji``,
+  flow value) then stays below 2^31. Flooring only lowers capacities, so the integer flow divided
+  by ``s`` is a feasible flow of the true network (a lower bound); the true capacity of the cut it
+  finds is an upper bound, and the two differ by at most ``(number of cut arcs)/s``. The residual
+  network is then solved again at a fresh scale (refinement) until the gap is below
+  ``rtol * flow``; ``MeshFlow.gap_bps`` reports the certified remaining gap.
+
+:func:`min_cut_edges` gives the subgradient of the max flow with respect to the symmetric rates
+``a_ij``: by max-flow/min-cut the flow equals the capacity of a minimum cut, so (where that cut is
+unique) ``d flow / d a_ij`` is 1 for the pairs straddling the cut and 0 elsewhere.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import ArrayLike, NDArray
+from scipy.sparse.csgraph import maximum_flow
+
+from controller.errors import InputError
+
+__all__ = ["LineFlow", "MeshFlow", "line_max_flow", "mesh_max_flow", "min_cut_edges", "cut_capacity_bps"]
+
+_INT32_MAX = 2**31 - 1
+
+
+@dataclass(frozen=True)
+class LineFlow:
+    """Max flow of the line topology.
+
+    Attributes
+    ----------
+    flow_bps:
+        ``min_k a_k``, bit/s.
+    bottleneck_hop:
+        Index k of the slowest hop (joins nodes k and k+1); the first one on ties.
+    """
+
+    flow_bps: float
+    bottleneck_hop: int
+
+
+@dataclass(frozen=True)
+class MeshFlow:
+    """Max flow of the mesh.
+
+    Attributes
+    ----------
+    flow_bps:
+        Value of :attr:`flow_matrix_bps`, a feasible flow (a certified lower bound on the max flow).
+    flow_matrix_bps:
+        ``(n, n)`` net flow, antisymmetric: ``F[i, j] = -F[j, i]``, ``F[i, j] <= a_ij`` (bit/s).
+    source_side:
+        ``(n,)`` bool, the source side S of the minimum cut found (BS in S, UE not).
+    cut_bps:
+        True capacity of that cut, ``sum_{i in S, j not in S} a_ij`` (an upper bound on the max flow).
+    gap_bps:
+        ``cut_bps - flow_bps >= 0``: the true max flow lies in ``[flow_bps, cut_bps]``.
+    rounds:
+        Integer max-flow solves used (1 + refinements).
+    """
+
+    flow_bps: float
+    flow_matrix_bps: NDArray[np.float64]
+    source_side: NDArray[np.bool_]
+    cut_bps: float
+    gap_bps: float
+    rounds: int
+
+
+def line_max_flow(hop_rates_bps: ArrayLike) -> LineFlow:
+    """Max flow of the BS-UAVs-UE line: the minimum hop rate and its hop index.
+
+    Parameters
+    ----------
+    hop_rates_bps:
+        ``(N+1,)`` hop rates in bit/s; hop k joins nodes k and k+1.
+    """
+    a = np.asarray(hop_rates_bps, dtype=float).reshape(-1)
+    if a.shape[0] < 1 or not np.all(np.isfinite(a)) or np.any(a < 0):
+        raise InputError("hop_rates_bps", a, "one or more finite rates >= 0 bit/s")
+    k = int(np.argmin(a))
+    return LineFlow(float(a[k]), k)
+
+
+def _check_capacity(capacity_bps: ArrayLike, source: int, sink: int) -> NDArray[np.float64]:
+    c = np.array(capacity_bps, dtype=float)
+    if c.ndim != 2 or c.shape[0] != c.shape[1] or c.shape[0] < 2:
+        raise InputError("capacity_bps", c.shape, "a square (n, n) matrix with n >= 2")
+    if not np.all(np.isfinite(c)) or np.any(c < 0):
+        raise InputError("capacity_bps", c, "finite rates >= 0 bit/s")
+    n = c.shape[0]
+    for name, v in (("source", source), ("sink", sink)):
+        if not (0 <= v < n):
+            raise InputError(name, v, f"a node index in 0..{n - 1}")
+    if source == sink:
+        raise InputError("sink", sink, "a node other than the source")
+    np.fill_diagonal(c, 0.0)
+    return c
+
+
+def cut_capacity_bps(capacity_bps: ArrayLike, source_side: ArrayLike) -> float:
+    """Capacity ``sum_{i in S, j not in S} a_ij`` of the cut with source side ``S`` (bool mask)."""
+    c = np.asarray(capacity_bps, dtype=float)
+    s = np.asarray(source_side, dtype=bool)
+    return float(c[np.ix_(s, ~s)].sum())
+
+
+def _int_max_flow(residual: NDArray[np.float64], source: int, sink: int, bound: float
+                  ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """One scaled integer max flow on ``residual``; returns (net flow in bit/s, source side)."""
+    n = residual.shape[0]
+    scale = _INT32_MAX / (2.0 * bound)
+    caps = np.floor(np.minimum(residual, bound) * scale)
+    caps_i = caps.astype(np.int32)
+    graph = sp.csr_array(caps_i)
+    res = maximum_flow(graph, source, sink, method="dinic")
+    flow_i = res.flow.toarray().astype(np.int64)
+    # source side: reachable from the source through arcs with integer residual left (dense
+    # frontier expansion: n is at most a few hundred, and this avoids sparse-matrix overhead)
+    open_arc = (caps_i.astype(np.int64) - flow_i) > 0
+    side = np.zeros(n, dtype=bool)
+    side[source] = True
+    frontier = side.copy()
+    while frontier.any():
+        reached = open_arc[frontier].any(axis=0) & ~side
+        side |= reached
+        frontier = reached
+    return flow_i / scale, side
+
+
+def mesh_max_flow(
+    capacity_bps: ArrayLike, source: int = 0, sink: int | None = None, rtol: float = 1e-12, max_rounds: int = 4
+) -> MeshFlow:
+    """Max flow from ``source`` (default the BS, node 0) to ``sink`` (default the UE, node n-1).
+
+    Parameters
+    ----------
+    capacity_bps:
+        ``(n, n)`` capacities in bit/s; ``capacity[i, j]`` is the arc i->j (pass the symmetric
+        ``a_ij`` matrix for the undirected mesh). The diagonal is ignored.
+    source, sink:
+        Node indices.
+    rtol:
+        Stop refining once ``gap_bps <= rtol * flow_bps``.
+    max_rounds:
+        At most this many integer solves.
+    """
+    n = np.shape(capacity_bps)[0] if np.ndim(capacity_bps) == 2 else 0
+    sink = n - 1 if sink is None else sink
+    c = _check_capacity(capacity_bps, source, sink)
+    net = np.zeros_like(c)
+    side = np.zeros(n, dtype=bool)
+    side[source] = True
+    rounds = 0
+    upper = min(float(c[source].sum()), float(c[:, sink].sum()))
+    cut = upper
+    while rounds < max_rounds and upper > 0:
+        rounds += 1
+        # residual capacities of the true network under the current net flow
+        residual = np.maximum(c - net, 0.0)
+        np.fill_diagonal(residual, 0.0)
+        add, side = _int_max_flow(residual, source, sink, upper)
+        net = net + add
+        flow = float(net[source].sum())
+        cut = cut_capacity_bps(c, side)
+        gap = max(cut - flow, 0.0)
+        if gap <= rtol * max(flow, 0.0) or gap == 0.0:
+            break
+        # the remaining max flow of the residual network is at most the gap
+        upper = gap
+    flow = float(net[source].sum())
+    cut = cut_capacity_bps(c, side)
+    return MeshFlow(flow, net, side, cut, max(cut - flow, 0.0), rounds)
+
+
+def min_cut_edges(source_side: ArrayLike) -> NDArray[np.float64]:
+    """Subgradient of the max flow with respect to the symmetric rates ``a_ij``.
+
+    Parameters
+    ----------
+    source_side:
+        ``(n,)`` bool mask of a minimum cut's source side (``MeshFlow.source_side``).
+
+    Returns
+    -------
+    ``(n, n)`` symmetric 0/1 matrix, 1 where exactly one of i, j lies in S: raising a symmetric
+    rate ``a_ij = a_ji`` by ``delta`` raises that cut's capacity by ``delta`` (only its arc from S
+    to the other side counts), so this is ``d flow / d a_ij`` where the minimum cut is unique and
+    a subgradient (of the concave max flow) otherwise.
+    """
+    s = np.asarray(source_side, dtype=bool).reshape(-1)
+    return (s[:, None] != s[None, :]).astype(float)

@@ -1,0 +1,228 @@
+"""Power allocation (controller.power): OSQP max-min vs the TDMA closed form, the min-power stage vs
+an independent SLSQP solve, caps, warm starting and input checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from controller.errors import InputError
+from controller.power import (
+    FEAS_RTOL,
+    MIN_POWER_RATE_SLACK,
+    PowerAllocator,
+    chain_hop_rates_bps,
+    max_min_closed_form,
+    power_caps_w,
+)
+
+B_HZ = 10.0e3
+
+
+def instance(rng: np.random.Generator, n: int, kind: str = "random") -> dict:
+    """A chain of n UAVs: SIR coefficients over 6 decades, caps from SIs (some tight), p_low 1 uW."""
+    c_fwd = 10.0 ** rng.uniform(2.0, 8.0, n + 1)
+    c_bwd = 10.0 ** rng.uniform(2.0, 8.0, n + 1)
+    gains = 10.0 ** rng.uniform(-9.0, -5.0, (n, 3))
+    i_th = np.array([1e-6, 1e-7, np.inf])
+    cap = power_caps_w(gains, i_th, 0.1)
+    low = 1e-6
+    if kind == "tight":
+        # one SI right next to a UAV: its cap far below p_low (the cap wins)
+        cap[rng.integers(n)] = 1e-8
+    if kind == "fixed":
+        low = np.full(n, 1e-6)
+        i = rng.integers(n)
+        low[i] = cap[i]  # p_low == p_cap: that UAV's power is fixed
+    return dict(c_fwd_per_w=c_fwd, c_bwd_per_w=c_bwd, p_bs_w=0.1, p_ue_w=0.1, p_low_w=low, p_cap_w=cap)
+
+
+CASES = [(seed, n, kind) for seed in range(8) for n, kind in ((1, "random"), (2, "tight"), (5, "fixed"),
+                                                              (8, "random"), (8, "tight"))]
+CASES += [(100, 64, "random"), (101, 64, "tight")]
+
+
+@pytest.mark.parametrize("seed,n,kind", CASES)
+def test_max_min_matches_closed_form(seed: int, n: int, kind: str) -> None:
+    rng = np.random.default_rng(seed)
+    inst = instance(rng, n, kind)
+    res = PowerAllocator(n, B_HZ).max_min(**inst)
+    ref = max_min_closed_form(**inst, bandwidth_hz=B_HZ)
+    assert res.converged
+    assert abs(res.min_rate_bps - ref.min_rate_bps) <= 1e-6 * ref.min_rate_bps
+    lo = np.minimum(inst["p_low_w"], inst["p_cap_w"])
+    assert np.all(res.p_w <= inst["p_cap_w"]) and np.all(res.p_w >= lo)
+    # the certified gap closes (a start that is already optimal needs no QP at all)
+    assert res.max_min_gap_bps <= 1e-9 * res.min_rate_bps
+    assert res.osqp_iterations > 0 or res.scp_iterations == 0
+    np.testing.assert_allclose(res.hop_rates_bps, chain_hop_rates_bps(
+        res.p_w, inst["c_fwd_per_w"], inst["c_bwd_per_w"], 0.1, 0.1, B_HZ), rtol=1e-12)
+
+
+def slsqp_min_power(inst: dict, r_target: float) -> float:
+    """Independent reference: SLSQP in the log powers u = ln P (well scaled over many decades),
+    with hand-written derivatives, started at the caps. UAVs whose power is fixed (lo == cap) are
+    taken out, as SLSQP misbehaves on equal bounds."""
+    cap = inst["p_cap_w"]
+    lo = np.minimum(inst["p_low_w"], cap)
+    n = cap.shape[0]
+    free = lo < cap
+    k_b = 0.5 * B_HZ / np.log(2.0)
+    c_f, c_b = inst["c_fwd_per_w"], inst["c_bwd_per_w"]
+    p_ref = float(cap.sum())
+
+    def powers(u: np.ndarray) -> np.ndarray:
+        p = cap.copy()
+        p[free] = np.exp(u)
+        return p
+
+    def rates(p: np.ndarray) -> np.ndarray:
+        p_all = np.concatenate(([0.1], p, [0.1]))
+        return k_b * (np.log1p(p_all[:-1] * c_f) + np.log1p(p_all[1:] * c_b))
+
+    def jac(u: np.ndarray) -> np.ndarray:
+        # d a_k / d u_j = P_j d a_k / d P_j, written out independently of controller.power
+        p = powers(u)
+        out = np.zeros((n + 1, n))
+        j = np.arange(n)
+        out[j, j] = k_b * p * c_b[:-1] / (1 + p * c_b[:-1])
+        out[j + 1, j] = k_b * p * c_f[1:] / (1 + p * c_f[1:])
+        return out[:, free] / r_target
+
+    out = minimize(lambda u: float(np.exp(u).sum()) / p_ref, np.log(cap[free]),
+                   jac=lambda u: np.exp(u) / p_ref, method="SLSQP",
+                   bounds=list(zip(np.log(lo[free]), np.log(cap[free]))),
+                   constraints=[{"type": "ineq", "fun": lambda u: rates(powers(u)) / r_target - 1.0, "jac": jac}],
+                   options={"ftol": 1e-14, "maxiter": 2000})
+    assert out.success, out.message
+    assert rates(powers(out.x)).min() >= r_target * (1 - 1e-7)
+    return float(powers(out.x).sum())
+
+
+@pytest.mark.parametrize("seed,n,kind", [(s, n, k) for s in range(6) for n, k in ((1, "random"), (3, "tight"),
+                                                                                   (5, "fixed"), (8, "random"))])
+def test_min_power_matches_slsqp_and_keeps_caps(seed: int, n: int, kind: str) -> None:
+    rng = np.random.default_rng(1000 + seed)
+    inst = instance(rng, n, kind)
+    res = PowerAllocator(n, B_HZ).allocate(**inst, min_power_stage=True)
+    r_star = max_min_closed_form(**inst, bandwidth_hz=B_HZ).min_rate_bps
+    r_target = r_star * (1 - MIN_POWER_RATE_SLACK)
+    assert res.converged and res.stage == "min_power"
+    assert res.max_min_rate_bps == pytest.approx(r_star, rel=1e-6)
+    assert np.all(res.p_w <= inst["p_cap_w"])
+    assert np.all(res.p_w >= np.minimum(inst["p_low_w"], inst["p_cap_w"]))
+    assert res.min_rate_bps >= r_target * (1 - FEAS_RTOL)
+    ref = slsqp_min_power(inst, r_target)
+    assert abs(res.total_power_w - ref) <= 1e-4 * ref
+    # the second stage never costs power: it is at most the all-caps total
+    assert res.total_power_w <= inst["p_cap_w"].sum() * (1 + 1e-12)
+
+
+def test_cold_max_min_is_solved_by_osqp_steps() -> None:
+    # every hop touches a UAV with room below its cap, so the cold start (half-way in dB) is not
+    # optimal and only the OSQP steps can close the gap
+    n = 6
+    inst = dict(c_fwd_per_w=np.full(n + 1, 1e5), c_bwd_per_w=np.full(n + 1, 1e5), p_bs_w=0.1, p_ue_w=0.1,
+                p_low_w=1e-6, p_cap_w=np.full(n, 0.05))
+    res = PowerAllocator(n, B_HZ).max_min(**inst)
+    assert res.scp_iterations >= 1 and res.osqp_iterations > 0
+    assert res.min_rate_bps == pytest.approx(max_min_closed_form(**inst, bandwidth_hz=B_HZ).min_rate_bps, rel=1e-9)
+
+
+def test_min_power_standalone_target_and_infeasible_target() -> None:
+    rng = np.random.default_rng(7)
+    inst = instance(rng, 6)
+    alloc = PowerAllocator(6, B_HZ)
+    r_star = max_min_closed_form(**inst, bandwidth_hz=B_HZ).min_rate_bps
+    half = alloc.min_power(**inst, r_target_bps=0.5 * r_star)
+    assert half.converged and half.min_rate_bps >= 0.5 * r_star * (1 - FEAS_RTOL)
+    assert abs(half.total_power_w - slsqp_min_power(inst, 0.5 * r_star)) <= 1e-4 * half.total_power_w
+    with pytest.raises(InputError, match="r_target_bps"):
+        alloc.min_power(**inst, r_target_bps=1.01 * r_star)
+
+
+def test_warm_start_saves_osqp_iterations() -> None:
+    rng = np.random.default_rng(3)
+    inst = instance(rng, 16)
+    moved = dict(inst, c_fwd_per_w=inst["c_fwd_per_w"] * (1 + 0.01 * rng.standard_normal(17)),
+                 c_bwd_per_w=inst["c_bwd_per_w"] * (1 + 0.01 * rng.standard_normal(17)))
+    warm = PowerAllocator(16, B_HZ)
+    warm.allocate(**inst)
+    again = warm.allocate(**moved)
+    cold = PowerAllocator(16, B_HZ).allocate(**moved)
+    never = PowerAllocator(16, B_HZ, warm_start=False)
+    never.allocate(**inst)
+    cold2 = never.allocate(**moved)
+    # stage 2 restarts from last tick's allocation and multipliers: fewer sequential steps
+    assert again.scp_iterations < cold.scp_iterations
+    assert again.scp_iterations < cold2.scp_iterations
+    assert again.total_power_w == pytest.approx(cold.total_power_w, rel=1e-4)
+    # stage 1 (the planner's per-iteration call): warm OSQP and SCP start, far fewer ADMM iterations
+    fresh = PowerAllocator(16, B_HZ)
+    fresh.max_min(**inst)
+    m_cold = PowerAllocator(16, B_HZ).max_min(**moved)
+    m_warm = fresh.max_min(**moved)
+    assert m_warm.osqp_iterations < m_cold.osqp_iterations
+    assert m_warm.min_rate_bps == pytest.approx(m_cold.min_rate_bps, rel=1e-9)
+
+
+def test_chain_length_change_resets_up() -> None:
+    rng = np.random.default_rng(11)
+    alloc = PowerAllocator(3, B_HZ)
+    for n in (3, 5, 1, 3):
+        inst = instance(rng, n)
+        res = alloc.allocate(**inst, min_power_stage=False)
+        assert res.p_w.shape == (n,) and res.hop_rates_bps.shape == (n + 1,)
+        ref = max_min_closed_form(**inst, bandwidth_hz=B_HZ)
+        assert res.min_rate_bps == pytest.approx(ref.min_rate_bps, rel=1e-6)
+
+
+def test_cap_below_p_low_wins() -> None:
+    inst = dict(c_fwd_per_w=np.full(4, 1e6), c_bwd_per_w=np.full(4, 1e6), p_bs_w=0.1, p_ue_w=0.1,
+                p_low_w=1e-3, p_cap_w=np.array([0.1, 1e-5, 0.1]))
+    res = PowerAllocator(3, B_HZ).allocate(**inst)
+    assert res.p_w[1] <= 1e-5
+    # UAV 2 (index 1) caps both hops it touches, so its cap is binding and it stays at it
+    assert res.p_w[1] == pytest.approx(1e-5, rel=1e-5)
+
+
+def test_interference_thresholds_hold_at_every_si() -> None:
+    # eqn:joint_opt_4: P_i |h_im|^2 <= I_th_m for every UAV i and SI m, with caps from the gains
+    rng = np.random.default_rng(42)
+    n, m = 10, 5
+    gains = 10.0 ** rng.uniform(-8.0, -3.0, (n, m))
+    i_th = np.array([1e-6, 1e-7, 1e-9, np.inf, 1e-8])
+    cap = power_caps_w(gains, i_th, 0.1)
+    inst = dict(c_fwd_per_w=10.0 ** rng.uniform(3, 8, n + 1), c_bwd_per_w=10.0 ** rng.uniform(3, 8, n + 1),
+                p_bs_w=0.1, p_ue_w=0.1, p_low_w=1e-6, p_cap_w=cap)
+    for stage2 in (False, True):
+        res = PowerAllocator(n, B_HZ).allocate(**inst, min_power_stage=stage2)
+        interference = res.p_w[:, None] * gains
+        assert np.all(interference <= i_th[None, :])
+        assert np.all(res.p_w <= 0.1)
+
+
+def test_power_caps() -> None:
+    gains = np.array([[1e-6, 1e-9, 0.0], [1e-3, 1e-9, 1e-4]])
+    caps = power_caps_w(gains, np.array([1e-6, np.inf, 1e-6]), 0.1)
+    np.testing.assert_allclose(caps, [min(0.1, 1.0), 1e-3])
+    with pytest.raises(InputError, match="i_th_w"):
+        power_caps_w(gains, np.array([1e-6, 0.0, 1e-6]), 0.1)
+    with pytest.raises(InputError, match="gain_uav_si"):
+        power_caps_w(gains[:, :2], np.array([1e-6, 1e-6, 1e-6]), 0.1)
+
+
+def test_bad_inputs_are_input_errors() -> None:
+    inst = instance(np.random.default_rng(0), 4)
+    alloc = PowerAllocator(4, B_HZ)
+    with pytest.raises(InputError, match="c_fwd_per_w"):
+        alloc.max_min(**dict(inst, c_fwd_per_w=inst["c_fwd_per_w"][:-1]))
+    with pytest.raises(InputError, match="c_bwd_per_w"):
+        alloc.max_min(**dict(inst, c_bwd_per_w=-inst["c_bwd_per_w"]))
+    with pytest.raises(InputError, match="p_low_w"):
+        alloc.max_min(**dict(inst, p_low_w=0.0))
+    with pytest.raises(InputError, match="p_cap_w"):
+        alloc.max_min(**dict(inst, p_cap_w=np.array([0.1, np.nan, 0.1, 0.1])))
+    with pytest.raises(InputError, match="n_uav"):
+        PowerAllocator(0, B_HZ)
