@@ -1,0 +1,206 @@
+"""Time one iteration of Algorithm 1 (``Planner.step``) against a finite-difference, dense baseline.
+
+Run ``python benchmarks/planner.py`` (not part of the tests). One JSON line per case::
+
+    {"case": "line"|"mesh", "n_uav": N, "ms_per_iteration": t, "baseline_ms_per_iteration": tb,
+     "speedup": tb / t, ...}
+
+for N = 8, 64, 512 on the line topology and 8, 64 on the mesh. ``ms_per_iteration`` is the
+product's :meth:`Planner.step` (exact gradient, tridiagonal or subset eigensolver, k-d tree
+neighbour search, backtracking, max-min power, max flow); the baseline is the same iteration with
+the gradient by central finite differences (``2 * 3N`` objective evaluations) and every eigenpair
+from a full dense ``numpy.linalg.eigh``, timed in the same run. Both use the power stage as
+configured: the headline figures run with ``planner.min_power_stage = false`` (max-min power in
+closed form); ``ms_per_iteration_min_power_stage`` adds the OSQP least-total-power stage of
+:mod:`controller.power` to the product's iteration.
+
+``python benchmarks/planner.py --compare [SEED ...]`` instead prints, per SI layout seed of the
+paper mission, the final max flow of each planner objective and Laplacian variant (the figures
+behind the default choices), then their means.
+
+Scenario per N: the paper's geometry stretched along x so the UAVs keep the paper's 22 m spacing
+(BS at the origin, 15 m; UE at ``22.2 (N + 1)`` m east, 25 m), ``7 ceil(N / 64)`` SIs at 20 m in a
+seeded uniform layout 100 m either side of the corridor, Table I radio values. Timings are medians
+over repeats of the same step from the same state; the baseline runs fewer repeats at large N
+(one iteration there takes minutes). BLAS runs single-threaded in both paths (set before numpy is
+imported; an explicit ``OPENBLAS_NUM_THREADS`` in the environment wins).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+# One BLAS thread for both paths: on the shared 2-core machine a multi-threaded OpenBLAS
+# oversubscribes and a 514 x 514 dense eigh went from 65 ms to 800 ms. Must precede numpy's import.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
+from numpy.typing import NDArray  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from controller.mission import Mission, parse_mission  # noqa: E402
+from controller.planner import Planner  # noqa: E402
+from controller.spectral import ObjectiveValue, fiedler_dense, node_weights, softmin  # noqa: E402
+
+FD_STEP_M = 1e-4
+
+
+def scenario(n_uav: int, topology: str, min_power_stage: bool) -> Mission:
+    """The stretched paper scenario for ``n_uav`` UAVs (see the module docstring)."""
+    spacing = 22.2
+    length = spacing * (n_uav + 1)
+    x = spacing * np.arange(1, n_uav + 1)
+    z = 15.0 + 10.0 * x / length
+    doc: dict[str, Any] = {
+        "mission": {"name": f"bench-{topology}-{n_uav}", "origin": {"lat_deg": 35.7275, "lon_deg": -78.696}},
+        "nodes": {"bs_m": [0.0, 0.0, 15.0], "ue_m": [length, 0.0, 25.0], "ue_kind": "aerial"},
+        "interference": {"layout": {"count": 7 * math.ceil(n_uav / 64), "seed": 1, "x_range_m": [0.0, length],
+                                    "y_range_m": [-100.0, 100.0], "altitude_m": 20.0},
+                         "si_power_dbm": 30.0, "i_th_dbm": -30.0},
+        "uavs": {"initial_m": np.column_stack([x, np.zeros(n_uav), z]).tolist(),
+                 "sysids": [1 + (k % 255) for k in range(n_uav)] if n_uav <= 255 else None},
+        "graph": {"topology": topology},
+        "planner": {"min_power_stage": min_power_stage},
+        "safety": {"geofence_min_m": [-100.0, -150.0], "geofence_max_m": [length + 100.0, 150.0]},
+    }
+    if doc["uavs"]["sysids"] is None:
+        # more UAVs than MAVLink system ids: the planner does not care, so give the validator a
+        # count without ids by building a smaller mission and swapping the placement in
+        small = dict(doc, uavs={"initial_m": doc["uavs"]["initial_m"][:1]})
+        m = parse_mission(small, source="bench")
+        return m.replace(uav_initial_m=np.asarray(doc["uavs"]["initial_m"]), uav_sysids=tuple(range(n_uav)))
+    return parse_mission(doc, source="bench")
+
+
+class BaselinePlanner(Planner):
+    """The same iteration with central finite-difference gradients and dense ``numpy.linalg.eigh``."""
+
+    def objective(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64], *, gradient: bool,
+                  state: Any = None) -> ObjectiveValue:
+        st = self.model.evaluate(uav_m, p_w) if state is None else state
+        w = node_weights(st.n_uav, self.graph)
+        lam = fiedler_dense(st.rates_bps, st.topology, w, self.graph.laplacian).lambda2
+        value = lam
+        if self.config.objective == "softmin":
+            value = softmin(st.chain_rates_bps, self.config.softmin_temperature_bps)[0]
+        return ObjectiveValue(value, lam, st, None)
+
+    def gradient(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64]) -> ObjectiveValue:
+        x = np.asarray(uav_m, dtype=float).reshape(-1, 3)
+        here = self.objective(x, p_w, gradient=False)
+        g = np.zeros_like(x)
+        axes = [a for a in range(3) if a != self._frozen_axis]
+        for i in range(x.shape[0]):
+            for a in axes:
+                up, dn = x.copy(), x.copy()
+                up[i, a] += FD_STEP_M
+                dn[i, a] -= FD_STEP_M
+                g[i, a] = (self.objective(up, p_w, gradient=False).value
+                           - self.objective(dn, p_w, gradient=False).value) / (2 * FD_STEP_M)
+        return ObjectiveValue(here.value, here.lambda2, here.state, g)
+
+
+def time_step(planner: Planner, uav: NDArray[np.float64], p: NDArray[np.float64], repeats: int,
+              budget_s: float, warm_up: bool = True) -> float:
+    """Median wall time (ms) of ``planner.step(uav, p)`` over ``repeats`` runs (fewer if over budget)."""
+    if warm_up:
+        planner.step(uav, p)  # per-N structures, OSQP setup
+    times: list[float] = []
+    start = time.perf_counter()
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        planner.step(uav, p)
+        times.append(time.perf_counter() - t0)
+        if time.perf_counter() - start > budget_s:
+            break
+    return 1e3 * statistics.median(times)
+
+
+def run_case(topology: str, n_uav: int, emit: Callable[[dict[str, Any]], None]) -> None:
+    m = scenario(n_uav, topology, min_power_stage=False)
+    fast = Planner(m)
+    # start one iteration in, so the step is a typical one (not the very first from a straight line)
+    first = fast.step(m.uav_initial_m)
+    uav, p = first.uav_positions_m, first.p_cap_w
+    repeats = {8: 400, 64: 100, 512: 30}.get(n_uav, 20)
+    t = time_step(fast, uav, p, repeats, budget_s=20.0)
+    with_stage = Planner(scenario(n_uav, topology, min_power_stage=True))
+    t_stage = time_step(with_stage, uav, p, max(3, repeats // 10), budget_s=30.0)
+    base = BaselinePlanner(m)
+    # a 512-UAV baseline iteration takes minutes: no warm-up there (its per-N setup is negligible)
+    tb = time_step(base, uav, p, {8: 20, 64: 3}.get(n_uav, 1), budget_s=60.0, warm_up=n_uav <= 64)
+    emit({"case": topology, "n_uav": n_uav, "ms_per_iteration": round(t, 4),
+          "baseline_ms_per_iteration": round(tb, 3), "speedup": round(tb / t, 1),
+          "ms_per_iteration_min_power_stage": round(t_stage, 3), "n_si": m.interference.count})
+
+
+def compare(paper_path: Path, seeds: list[int], emit: Callable[[dict[str, Any]], None]) -> None:
+    """Final max flow of each objective / Laplacian variant on the paper mission over SI layouts.
+
+    One JSON line per layout seed (the mission's SI layout redrawn with that seed), then a summary
+    line with the means. Runs ``Planner.run`` to its stopping rule or ``planner.max_iterations``.
+    """
+    import dataclasses
+
+    from controller.mission import InterferenceConfig, load_mission, si_layout
+
+    base = load_mission(paper_path)
+    variants = {
+        "lambda2_weighted": dict(objective="lambda2", laplacian="weighted", T=base.planner.softmin_temperature_bps),
+        "lambda2_normalized": dict(objective="lambda2", laplacian="normalized", T=base.planner.softmin_temperature_bps),
+        "softmin_T50": dict(objective="softmin", laplacian="weighted", T=50.0),
+        "softmin_T300": dict(objective="softmin", laplacian="weighted", T=300.0),
+        "softmin_T1000": dict(objective="softmin", laplacian="weighted", T=1000.0),
+    }
+    totals: dict[str, float] = {k: 0.0 for k in ["initial", *variants]}
+    inter = base.interference
+    for seed in seeds:
+        si = si_layout(inter.count, seed, [0.0, 200.0], [-100.0, 100.0], 20.0)
+        layout = InterferenceConfig(si_m=si, si_power_dbm=inter.si_power_dbm, i_th_dbm=inter.i_th_dbm)
+        row: dict[str, Any] = {"seed": seed}
+        for name, v in variants.items():
+            m = base.replace(interference=layout,
+                             planner=dataclasses.replace(base.planner, objective=v["objective"],
+                                                         softmin_temperature_bps=v["T"]),
+                             graph=dataclasses.replace(base.graph, laplacian=v["laplacian"]))
+            res = Planner(m).run()
+            row["initial"] = round(res[0].max_flow_bps, 1)
+            row[name] = round(res[-1].max_flow_bps, 1)
+            row[name + "_iterations"] = res[-1].iteration
+        for k in totals:
+            totals[k] += row[k]
+        emit(row)
+    emit({"summary": "mean final max flow, bit/s", "seeds": seeds,
+          **{k: round(v / len(seeds), 1) for k, v in totals.items()}})
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--cases", nargs="*", default=["line:8", "line:64", "line:512", "mesh:8", "mesh:64"],
+                        help="topology:N pairs (default: the five cases of the issue)")
+    parser.add_argument("--compare", type=int, nargs="*", metavar="SEED", default=None,
+                        help="instead of timing, compare the objectives and Laplacian variants on "
+                             "missions/paper.toml over these SI layout seeds (default 1..8)")
+    args = parser.parse_args(argv)
+    emit = lambda row: print(json.dumps(row), flush=True)  # noqa: E731
+    if args.compare is not None:
+        compare(Path(__file__).resolve().parents[1] / "missions" / "paper.toml", args.compare or list(range(1, 9)), emit)
+        return 0
+    for spec in args.cases:
+        topology, n = spec.split(":")
+        run_case(topology, int(n), emit)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,500 @@
+"""The radio model of the relay network (paper Sec. II-III): path loss, gains, safety term, SIR, rates.
+
+One job: given the UAV positions (mission ENU metres, chain order) and the UAV powers (W), compute
+every quantity of the primary network's link model, and the exact vector-Jacobian product of the
+link rates with respect to the UAV positions (used by :mod:`controller.spectral` for the exact
+Fiedler and softmin gradients).
+
+Model (all in SI units, W and m):
+
+- Path loss ``PL_dB(d) = 10 alpha log10(d) + eta`` (Sec. II). ``eta`` is ``mission.radio.eta_db``
+  (``reference_loss = "none"`` gives 0 dB). The A2A exponent is used for links whose two ends are
+  both aerial; the A2G exponent for every link touching a ground node: the BS, a ground UE, any SI.
+  The UE is aerial when ``mission.ue_aerial`` (then BS-UE is A2G, UAV-UE is A2A; SI-UE stays A2G
+  because the SI is on the ground).
+- Gain ``|h_ij|^2 = |g_ij|^2 / PL_lin(d_ij)`` with ``|g|^2 = 1`` for optimization or, for
+  Monte-Carlo evaluation, seeded Rayleigh fading ``|g|^2 ~ Exp(1)`` drawn once per link and
+  reciprocal (``g_ij = g_ji``, Sec. II's last remark).
+- ``SIR_{i->j} = P_i |h_ij|^2 / (sum_m P^J_m |h_mj|^2 + chi sum_{k in N \\ {i,j}} u(d_jk / r_int))``
+  (``eq:sir``), ``u(y) = zeta * sigmoid(-kappa y - ln y0)`` (``eq:smooth_step``), where ``N`` is
+  the primary network (BS, UAVs, UE).
+- ``a_ij = B/2 (log2(1 + SIR_ij) + log2(1 + SIR_ji))`` (``eq:edge``).
+
+Safety-term truncation: ``chi u(d/r_int)`` is summed only over pairs closer than
+:func:`safety_cutoff_m`, the distance beyond which ``chi u < SAFETY_TOL_W = 1e-30 W`` (about
+38 m for the paper's ``r_int = 5 m, kappa = 10, y0 = 1e-3``). The smallest SI interference power in
+the paper scenario is about 1e-10 W, so the truncation changes an SIR denominator by less than
+1e-20 relative; with no SI at all, ``SAFETY_TOL_W`` is also used as a floor of the denominator so
+that an SIR never becomes infinite. Neighbours are found with ``scipy.spatial.cKDTree`` (a dense
+pair scan below 64 nodes, where building a tree costs more than it saves), so N = 512 is not O(N^2).
+
+Node indexing follows docs/ARCHITECTURE.md: ``0 = BS, 1..N = UAVs in chain order, N+1 = UE``.
+Undirected edges are listed with the chain hops ``(k, k+1), k = 0..N`` first (the only edges of the
+line topology; the mesh appends every other pair), so the chain's hop rates are ``rates[:N+1]``
+in both topologies. Directed hops are ``h = e`` (``edges[e,0] -> edges[e,1]``) and
+``h = E + e`` (the reverse).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+from scipy.special import expit
+
+from controller.mission import Mission
+
+__all__ = [
+    "SAFETY_TOL_W",
+    "DENSE_PAIR_LIMIT",
+    "path_loss_db",
+    "channel_gain",
+    "smooth_step",
+    "smooth_step_slope",
+    "safety_cutoff_m",
+    "Topology",
+    "LinkState",
+    "RadioModel",
+]
+
+#: ``chi * u`` below this (W) is dropped from the safety sum; also the SIR denominator's floor.
+SAFETY_TOL_W = 1e-30
+#: Up to this many primary nodes, neighbour pairs come from a dense scan instead of a k-d tree.
+DENSE_PAIR_LIMIT = 64
+_LN2 = math.log(2.0)
+
+
+def path_loss_db(d_m: NDArray[np.float64] | float, alpha: NDArray[np.float64] | float,
+                 eta_db: float) -> NDArray[np.float64] | float:
+    """Path loss in dB, ``10 alpha log10(d) + eta`` (Sec. II, A2A and A2G alike).
+
+    Parameters
+    ----------
+    d_m:
+        Link distance(s), m.
+    alpha:
+        Path-loss exponent(s) (``alpha_a2a`` or ``alpha_a2g``).
+    eta_db:
+        Loss at the 1 m reference distance, dB.
+    """
+    return 10.0 * np.asarray(alpha) * np.log10(d_m) + eta_db
+
+
+def channel_gain(d_m: NDArray[np.float64] | float, alpha: NDArray[np.float64] | float, eta_db: float,
+                 g2: NDArray[np.float64] | float = 1.0) -> NDArray[np.float64]:
+    """Power gain ``|h|^2 = |g|^2 / PL_lin(d) = |g|^2 10^(-eta/10) d^-alpha`` (linear, 1/1)."""
+    return np.asarray(g2) * 10.0 ** (-eta_db / 10.0) * np.power(d_m, -np.asarray(alpha))
+
+
+def smooth_step(y: NDArray[np.float64] | float, zeta: float, kappa: float,
+                y0: float) -> NDArray[np.float64]:
+    """``u(y) = zeta exp(-kappa y - ln y0) / (1 + exp(-kappa y - ln y0))`` (``eq:smooth_step``)."""
+    return zeta * expit(-kappa * np.asarray(y) - math.log(y0))
+
+
+def smooth_step_slope(y: NDArray[np.float64] | float, zeta: float, kappa: float,
+                      y0: float) -> NDArray[np.float64]:
+    """``du/dy = -kappa zeta s (1 - s)`` with ``s = sigmoid(-kappa y - ln y0)``."""
+    t = -kappa * np.asarray(y) - math.log(y0)
+    return -kappa * zeta * expit(t) * expit(-t)
+
+
+def safety_cutoff_m(chi_w: float, zeta: float, kappa: float, y0: float, r_int_m: float,
+                    tol_w: float = SAFETY_TOL_W) -> float:
+    """Distance (m) beyond which ``chi u(d / r_int) < tol_w``.
+
+    ``sigmoid(t) < e^t``, so ``chi zeta exp(-kappa y - ln y0) <= tol`` is sufficient:
+    ``y >= (ln(chi zeta / tol) - ln y0) / kappa``.
+    """
+    scale = chi_w * zeta
+    if scale <= tol_w:
+        return 0.0
+    y_cut = (math.log(scale / tol_w) - math.log(y0)) / kappa
+    return max(y_cut, 0.0) * r_int_m
+
+
+@dataclass(frozen=True)
+class Topology:
+    """Edges and directed hops of the primary network for one UAV count (see module docstring).
+
+    Attributes
+    ----------
+    n_uav:
+        Number of UAVs N; nodes are ``0..N+1``.
+    kind:
+        ``"line"`` or ``"mesh"``.
+    edges:
+        ``(E, 2)`` node pairs, chain hops first.
+    tx, rx:
+        ``(2E,)`` transmitter and receiver of each directed hop.
+    """
+
+    n_uav: int
+    kind: str
+    edges: NDArray[np.intp]
+    tx: NDArray[np.intp]
+    rx: NDArray[np.intp]
+
+    @property
+    def n_nodes(self) -> int:
+        return self.n_uav + 2
+
+    @property
+    def n_edges(self) -> int:
+        return int(self.edges.shape[0])
+
+    @staticmethod
+    def build(n_uav: int, kind: str) -> "Topology":
+        """The line (chain hops only) or mesh (all pairs, chain hops first) of ``n_uav`` UAVs."""
+        n = n_uav + 2
+        chain = np.column_stack([np.arange(n - 1), np.arange(1, n)])
+        if kind == "line":
+            edges = chain
+        elif kind == "mesh":
+            iu, ju = np.triu_indices(n, k=2)
+            edges = np.vstack([chain, np.column_stack([iu, ju])])
+        else:
+            raise ValueError(f"unknown topology {kind!r}")
+        edges = np.ascontiguousarray(edges, dtype=np.intp)
+        tx = np.concatenate([edges[:, 0], edges[:, 1]])
+        rx = np.concatenate([edges[:, 1], edges[:, 0]])
+        return Topology(n_uav=n_uav, kind=kind, edges=edges, tx=tx, rx=rx)
+
+
+@dataclass
+class LinkState:
+    """Every link quantity at one configuration (positions mission ENU m, powers W).
+
+    Built by :meth:`RadioModel.evaluate`; read-only by convention (it is a cache for the gradient).
+
+    Attributes
+    ----------
+    topology:
+        The edges and hops this state was computed for.
+    nodes_m:
+        ``(N+2, 3)`` positions of BS, UAVs, UE (mission ENU, m).
+    p_node_w:
+        ``(N+2,)`` transmit powers (BS, UAVs, UE), W.
+    d_m, h2, u_hop:
+        Per directed hop: distance, gain ``|h|^2`` and the transmitter's own safety term ``u`` at the
+        receiver (0 beyond the cutoff, consistent with the truncated sum).
+    den_w:
+        Per hop SIR denominator: SI interference plus safety term at the receiver, W.
+    coef:
+        Per hop ``c_{i->j} = |h_ij|^2 / den`` (1/W), so ``SIR = P_i c``.
+    sir:
+        Per hop SIR.
+    rates_bps:
+        ``(E,)`` edge rates ``a_e`` (bit/s).
+    interference_rx_w:
+        ``(N+2,)`` SI interference power at each primary node, W.
+    safety_sum_w:
+        ``(N+2,)`` ``chi sum_{k != j} u(d_jk / r_int)`` at each node, W (truncated at the cutoff).
+    pair_i, pair_j, pair_d_m:
+        Unordered node pairs within the safety cutoff and their distances.
+    si_diff_m, si_d_m, si_h2:
+        ``(N+2, M, 3)`` node-minus-SI vectors, ``(N+2, M)`` distances and gains node <-> SI.
+    """
+
+    topology: Topology
+    nodes_m: NDArray[np.float64]
+    p_node_w: NDArray[np.float64]
+    d_m: NDArray[np.float64]
+    h2: NDArray[np.float64]
+    u_hop: NDArray[np.float64]
+    den_w: NDArray[np.float64]
+    coef: NDArray[np.float64]
+    sir: NDArray[np.float64]
+    rates_bps: NDArray[np.float64]
+    interference_rx_w: NDArray[np.float64]
+    safety_sum_w: NDArray[np.float64]
+    pair_i: NDArray[np.intp]
+    pair_j: NDArray[np.intp]
+    pair_d_m: NDArray[np.float64]
+    si_diff_m: NDArray[np.float64]
+    si_d_m: NDArray[np.float64]
+    si_h2: NDArray[np.float64]
+
+    @property
+    def n_uav(self) -> int:
+        return self.topology.n_uav
+
+    @property
+    def chain_rates_bps(self) -> NDArray[np.float64]:
+        """``(N+1,)`` rates of the chain hops ``k -> k+1`` (the line topology's edges)."""
+        return self.rates_bps[: self.n_uav + 1]
+
+    @property
+    def chain_coef_fwd(self) -> NDArray[np.float64]:
+        """``(N+1,)`` ``c_{k->k+1}`` (1/W), the power module's ``c_fwd``."""
+        return self.coef[: self.n_uav + 1]
+
+    @property
+    def chain_coef_bwd(self) -> NDArray[np.float64]:
+        """``(N+1,)`` ``c_{k+1->k}`` (1/W), the power module's ``c_bwd``."""
+        e = self.topology.n_edges
+        return self.coef[e: e + self.n_uav + 1]
+
+    @property
+    def uav_si_gain(self) -> NDArray[np.float64]:
+        """``(N, M)`` gains ``|h_im|^2`` from each UAV to each SI."""
+        return self.si_h2[1:-1]
+
+
+@dataclass
+class _Structure:
+    """Per-N precomputation: topology, exponents and fading draws (rebuilt when N changes)."""
+
+    topology: Topology
+    alpha_hop: NDArray[np.float64]
+    g2_hop: NDArray[np.float64]
+    g2_si: NDArray[np.float64]
+    dense_pairs: tuple[NDArray[np.intp], NDArray[np.intp]] | None = field(default=None)
+
+
+class RadioModel:
+    """The link model of one mission (see the module docstring for the equations).
+
+    Parameters
+    ----------
+    mission:
+        The validated mission: radio, safety term, BS/UE/SI positions (mission ENU, m).
+    fading:
+        ``"none"`` (``|g|^2 = 1``) or ``"rayleigh"`` (seeded ``|g|^2 ~ Exp(1)``); default
+        ``mission.radio.fading``.
+    fading_seed:
+        Seed of the Rayleigh draws; default ``mission.radio.fading_seed``.
+    topology:
+        ``"line"`` or ``"mesh"``; default ``mission.graph.topology``.
+    """
+
+    def __init__(self, mission: Mission, fading: str | None = None, fading_seed: int | None = None,
+                 topology: str | None = None) -> None:
+        r = mission.radio
+        st = mission.safety_term
+        self.mission = mission
+        self.alpha_a2a = float(r.alpha_a2a)
+        self.alpha_a2g = float(r.alpha_a2g)
+        self.eta_db = float(r.eta_db)
+        self.gain_scale = 10.0 ** (-self.eta_db / 10.0)
+        self.bandwidth_hz = float(r.bandwidth_hz)
+        self.p_max_w = float(r.p_max_w)
+        self.bs_power_w = float(r.bs_power_w)
+        self.ue_power_w = float(r.ue_power_w)
+        self.chi_w = float(st.chi_w)
+        self.zeta = float(st.zeta)
+        self.kappa = float(st.kappa)
+        self.y0 = float(st.y0)
+        self.r_int_m = float(st.r_int_m)
+        self.cutoff_m = safety_cutoff_m(self.chi_w, self.zeta, self.kappa, self.y0, self.r_int_m)
+        self.bs_m = np.asarray(mission.bs_m, dtype=float)
+        self.ue_m = np.asarray(mission.ue_m, dtype=float)
+        self.ue_aerial = bool(mission.ue_aerial)
+        self.si_m = np.asarray(mission.interference.si_m, dtype=float).reshape(-1, 3)
+        self.si_power_w = np.asarray(mission.interference.si_power_w, dtype=float)
+        self.i_th_w = np.asarray(mission.interference.i_th_w, dtype=float)
+        self.fading = r.fading if fading is None else fading
+        if self.fading not in ("none", "rayleigh"):
+            raise ValueError(f"unknown fading {self.fading!r}")
+        self.fading_seed = int(r.fading_seed if fading_seed is None else fading_seed)
+        self.topology_kind = mission.graph.topology if topology is None else topology
+        self._structures: dict[int, _Structure] = {}
+
+    # ------------------------------------------------------------------ structure
+    def structure(self, n_uav: int) -> _Structure:
+        """Per-N arrays, built on first use and cached (a lost vehicle changes N mid-mission)."""
+        s = self._structures.get(n_uav)
+        if s is None:
+            s = self._build_structure(n_uav)
+            self._structures[n_uav] = s
+        return s
+
+    def _build_structure(self, n_uav: int) -> _Structure:
+        topo = Topology.build(n_uav, self.topology_kind)
+        n = topo.n_nodes
+        aerial = np.ones(n, dtype=bool)
+        aerial[0] = False
+        aerial[-1] = self.ue_aerial
+        both_aerial = aerial[topo.tx] & aerial[topo.rx]
+        alpha_hop = np.where(both_aerial, self.alpha_a2a, self.alpha_a2g)
+        m = self.si_m.shape[0]
+        if self.fading == "rayleigh":
+            # One draw per undirected link (reciprocity): the forward and reverse hop share it.
+            rng = np.random.default_rng([self.fading_seed, n_uav])
+            g2_edge = rng.exponential(1.0, size=topo.n_edges)
+            g2_hop = np.concatenate([g2_edge, g2_edge])
+            g2_si = rng.exponential(1.0, size=(n, m))
+        else:
+            g2_hop = np.ones(2 * topo.n_edges)
+            g2_si = np.ones((n, m))
+        dense = None
+        if n <= DENSE_PAIR_LIMIT:
+            iu, ju = np.triu_indices(n, k=1)
+            dense = (iu.astype(np.intp), ju.astype(np.intp))
+        return _Structure(topology=topo, alpha_hop=alpha_hop, g2_hop=g2_hop, g2_si=g2_si, dense_pairs=dense)
+
+    def nodes(self, uav_m: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``(N+2, 3)`` BS, UAVs (chain order), UE positions, mission ENU m."""
+        return np.vstack([self.bs_m[None, :], np.asarray(uav_m, dtype=float).reshape(-1, 3), self.ue_m[None, :]])
+
+    def node_powers(self, p_w: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``(N+2,)`` BS, UAV and UE transmit powers, W."""
+        return np.concatenate([[self.bs_power_w], np.asarray(p_w, dtype=float).reshape(-1), [self.ue_power_w]])
+
+    # ------------------------------------------------------------------ evaluation
+    def _pairs(self, s: _Structure, nodes: NDArray[np.float64]) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64]]:
+        """Unordered node pairs closer than the safety cutoff, with their distances."""
+        if self.cutoff_m <= 0.0:
+            empty = np.zeros(0, dtype=np.intp)
+            return empty, empty, np.zeros(0)
+        if s.dense_pairs is not None:
+            iu, ju = s.dense_pairs
+            diff = nodes[iu] - nodes[ju]
+            d = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+            keep = d < self.cutoff_m
+            return iu[keep], ju[keep], d[keep]
+        pairs = cKDTree(nodes).query_pairs(self.cutoff_m, output_type="ndarray")
+        pi = pairs[:, 0].astype(np.intp)
+        pj = pairs[:, 1].astype(np.intp)
+        diff = nodes[pi] - nodes[pj]
+        d = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        keep = d < self.cutoff_m
+        return pi[keep], pj[keep], d[keep]
+
+    def evaluate(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64]) -> LinkState:
+        """All link quantities at UAV positions ``uav_m`` (``(N, 3)``, mission ENU m) and powers ``p_w`` (W)."""
+        uav = np.asarray(uav_m, dtype=float).reshape(-1, 3)
+        n_uav = uav.shape[0]
+        s = self.structure(n_uav)
+        topo = s.topology
+        nodes = self.nodes(uav)
+        p_node = self.node_powers(p_w)
+        n = topo.n_nodes
+
+        # SI interference at every primary node (the SIs are ground nodes: A2G).
+        si_diff = nodes[:, None, :] - self.si_m[None, :, :]
+        si_d = np.sqrt(np.einsum("nmk,nmk->nm", si_diff, si_diff))
+        si_h2 = s.g2_si * self.gain_scale * np.power(si_d, -self.alpha_a2g)
+        interference = si_h2 @ self.si_power_w
+
+        # Safety sum over neighbours within the cutoff.
+        pi, pj, pd = self._pairs(s, nodes)
+        u_pair = self.chi_w * smooth_step(pd / self.r_int_m, self.zeta, self.kappa, self.y0)
+        safety = np.bincount(pi, u_pair, minlength=n) + np.bincount(pj, u_pair, minlength=n)
+
+        tx, rx = topo.tx, topo.rx
+        diff = nodes[rx] - nodes[tx]
+        d = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+        h2 = s.g2_hop * self.gain_scale * np.power(d, -s.alpha_hop)
+        u_hop = np.where(d < self.cutoff_m,
+                         self.chi_w * smooth_step(d / self.r_int_m, self.zeta, self.kappa, self.y0), 0.0)
+        # The transmitter is excluded from its own receiver's safety sum (Q_ij = N \ {i, j}).
+        own = np.maximum(safety[rx] - u_hop, 0.0)
+        den = interference[rx] + own + SAFETY_TOL_W
+        coef = h2 / den
+        sir = p_node[tx] * coef
+        e = topo.n_edges
+        log_terms = np.log1p(sir)
+        rates = (0.5 * self.bandwidth_hz / _LN2) * (log_terms[:e] + log_terms[e:])
+        return LinkState(
+            topology=topo, nodes_m=nodes, p_node_w=p_node, d_m=d, h2=h2, u_hop=u_hop, den_w=den,
+            coef=coef, sir=sir, rates_bps=rates, interference_rx_w=interference, safety_sum_w=safety,
+            pair_i=pi, pair_j=pj, pair_d_m=pd, si_diff_m=si_diff, si_d_m=si_d, si_h2=si_h2,
+        )
+
+    def with_powers(self, state: LinkState, p_w: NDArray[np.float64]) -> LinkState:
+        """The same positions at new UAV powers ``p_w`` (W): only SIRs and rates change (TDMA)."""
+        p_node = self.node_powers(p_w)
+        sir = p_node[state.topology.tx] * state.coef
+        e = state.topology.n_edges
+        log_terms = np.log1p(sir)
+        rates = (0.5 * self.bandwidth_hz / _LN2) * (log_terms[:e] + log_terms[e:])
+        return dataclasses.replace(state, p_node_w=p_node, sir=sir, rates_bps=rates)
+
+    # ------------------------------------------------------------------ power-side quantities
+    def uav_interference_w(self, state: LinkState) -> NDArray[np.float64]:
+        """``(N, M)`` interference ``P_i |h_im|^2`` each UAV puts into each SI, W."""
+        return state.p_node_w[1:-1, None] * state.uav_si_gain
+
+    def power_caps_w(self, state: LinkState) -> NDArray[np.float64]:
+        """``(N,)`` ``p_cap_w = min(P_max, min_m I_th_m / |h_im|^2)`` (``eqn:joint_opt_4``, ``_5``), W."""
+        caps = np.full(state.n_uav, self.p_max_w)
+        if self.si_m.shape[0]:
+            with np.errstate(divide="ignore"):
+                per_si = self.i_th_w[None, :] / state.uav_si_gain
+            caps = np.minimum(caps, per_si.min(axis=1))
+        return caps
+
+    # ------------------------------------------------------------------ exact derivatives
+    def rate_vjp(self, state: LinkState, g_edge: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Exact ``sum_e g_e d a_e / d r`` for every UAV coordinate: ``(N, 3)`` (mission ENU, per m).
+
+        With ``w_h = g_e B / (2 ln 2) SIR_h / (1 + SIR_h)`` for hop ``h = i -> j`` of edge ``e``,
+        ``d a_e = sum_h w_h d ln SIR_h`` and
+        ``d ln SIR_{i->j} = d ln |h_ij|^2 - (d I_j + d S_ij) / den_ij``. Three position dependences:
+
+        - the gain, through ``d_ij`` (both ends);
+        - the SI interference ``I_j``, through the receiver's position (SIs are fixed);
+        - the safety sum ``S_ij = chi sum_{k != i, j} u(d_jk / r_int)``, through the receiver and
+          every node ``k`` near it (what ``eq:partial_derivative`` drops when it claims
+          ``d a_pq / d x_i = 0`` for ``i`` not in ``{p, q}``).
+
+        The sums over ``k`` use the neighbour pairs of ``state`` (both orientations) and then remove
+        the transmitter's own term, so the cost is O(hops + pairs + N M).
+        """
+        topo = state.topology
+        n = topo.n_nodes
+        tx, rx = topo.tx, topo.rx
+        e = topo.n_edges
+        g_hop = np.concatenate([g_edge, g_edge])
+        w = g_hop * (0.5 * self.bandwidth_hz / _LN2) * state.sir / (1.0 + state.sir)
+        cw = w / state.den_w
+        nodes = state.nodes_m
+        s = self.structure(topo.n_uav)
+        # Every contribution is a (node, 3-vector) pair; they are gathered and summed by one
+        # bincount per axis at the end (much faster than np.add.at on small arrays).
+        idx: list[NDArray[np.intp]] = []
+        vals: list[NDArray[np.float64]] = []
+
+        # Gain: d ln |h|^2 / d r_rx = -alpha (r_rx - r_tx) / d^2, opposite sign at the transmitter.
+        diff = nodes[rx] - nodes[tx]
+        vec = (w * s.alpha_hop / (state.d_m * state.d_m))[:, None] * diff
+        idx += [rx, tx]
+        vals += [-vec, vec]
+
+        # SI interference at the receiver: dI_j/dr_j = -alpha sum_m P_m |h_mj|^2 (r_j - r_m) / d^2.
+        c_node = np.bincount(rx, cw, minlength=n)
+        if self.si_m.shape[0]:
+            coeff = (self.si_power_w[None, :] * state.si_h2 * (-self.alpha_a2g)) / (state.si_d_m ** 2)
+            d_int = np.einsum("nm,nmk->nk", coeff, state.si_diff_m)
+            idx.append(np.arange(n))
+            vals.append(-c_node[:, None] * d_int)
+
+        # Safety sum: every pair (j, k) within the cutoff, j as receiver and k as receiver.
+        if state.pair_i.size:
+            pi, pj = state.pair_i, state.pair_j
+            slope = self.chi_w * smooth_step_slope(state.pair_d_m / self.r_int_m, self.zeta, self.kappa, self.y0)
+            # d[chi u(d_ij / r)] / d r_i = chi u' / (r d) (r_i - r_j)
+            evec = (slope / (self.r_int_m * state.pair_d_m))[:, None] * (nodes[pi] - nodes[pj])
+            # receiver pi: d S_pi / d r_pi = +evec and d S_pi / d r_pj = -evec;
+            # receiver pj: d S_pj / d r_pj = -evec and d S_pj / d r_pi = +evec
+            f = (c_node[pi] + c_node[pj])[:, None] * evec
+            idx += [pi, pj]
+            vals += [-f, f]
+            # remove the transmitter's own term from the receiver's sum
+            hs = np.flatnonzero(state.u_hop > 0.0)
+            if hs.size:
+                slope_h = self.chi_w * smooth_step_slope(state.d_m[hs] / self.r_int_m, self.zeta, self.kappa, self.y0)
+                evec_h = (cw[hs] * slope_h / (self.r_int_m * state.d_m[hs]))[:, None] * diff[hs]
+                idx += [rx[hs], tx[hs]]
+                vals += [evec_h, -evec_h]
+        all_idx = np.concatenate(idx)
+        all_vals = np.concatenate(vals)
+        grad = np.empty((n, 3))
+        for axis in range(3):
+            grad[:, axis] = np.bincount(all_idx, all_vals[:, axis], minlength=n)
+        return grad[1:-1]

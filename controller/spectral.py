@@ -1,0 +1,254 @@
+"""Spectral graph math of the relay network (paper Sec. IV-A): Laplacians, lambda_2, exact gradients.
+
+One job: from the edge rates ``a_e`` of :mod:`controller.radio`, build the node-weighted Laplacian,
+compute its algebraic connectivity ``lambda_2`` and Fiedler vector, and the exact derivative of
+``lambda_2`` (and of the second planner objective, a smooth minimum of the hop rates) with respect
+to every UAV coordinate (mission ENU metres).
+
+Two matrices, both written by the paper
+---------------------------------------
+With ``L = D - A`` (``D = diag(beta)``, ``beta_i = sum_j a_ij``) and node weights ``W`` (BS and UE
+``graph.endpoint_weight``, UAVs ``graph.uav_weight``):
+
+- ``"weighted"``: ``M = W^-1/2 L W^-1/2``;
+- ``"normalized"``: ``M = W^-1/2 D^-1/2 L D^-1/2 W^-1/2``, which is ``eq:weighted_laplacian``
+  as written (``W^-1/2 calL W^-1/2`` with ``calL = D^-1/2 L D^-1/2`` the normalized Laplacian of
+  ``eq:cheeger``).
+
+The paper is not consistent about which one it differentiates. Its gradient
+``eq:spatial_gradient_unintended_2``, ``sum_{p~q} (x_p/sqrt(w_p) - x_q/sqrt(w_q))^2 d a_pq/dx_i``,
+is the exact eigenvalue perturbation ``v^T dM v`` of the *first* matrix only: for
+``M = W^-1/2 L W^-1/2`` and ``y = W^-1/2 v``, ``d lambda / d a_pq = (y_p - y_q)^2``. For the
+normalized matrix ``D`` moves with every rate, and with ``y = W^-1/2 v``, ``z = D^-1/2 y``,
+``lambda = y^T y - z^T A z`` one gets (derivation in :func:`lambda2_edge_sensitivity`)
+``d lambda / d a_pq = -(2 z_p z_q - z_p (A z)_p / beta_p - z_q (A z)_q / beta_q)``.
+Both are implemented exactly.
+
+Two more simplifications of the paper are not made here: ``eq:partial_derivative`` drops the factor
+``1/2`` and the ``1/ln 2`` of ``eq:edge`` (``d a / d SIR = B / (2 ln 2 (1 + SIR))``), and it states
+``d a_pq / d x_i = 0`` for ``i`` not in ``{p, q}``, which the safety term of ``eq:sir`` breaks: every
+UAV within a few ``r_int`` of ``p`` or ``q`` changes ``a_pq`` (:meth:`RadioModel.rate_vjp`).
+
+Eigensolvers: the line topology's matrix is tridiagonal (the LAPACK bisection and inverse iteration
+of ``scipy.linalg.eigh_tridiagonal`` with ``select='i', select_range=(1, 1)``, O(N) per
+eigenpair); the mesh is dense
+(``scipy.linalg.eigh`` with ``subset_by_index=[1, 1]``). :func:`fiedler_dense` (full
+``numpy.linalg.eigh``) is the reference for tests and the benchmark baseline only. The perturbation
+formula needs a simple ``lambda_2``; a repeated one has no gradient (only a subdifferential), and the
+planner's backtracking test then still guards every step.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import NDArray
+
+from controller.mission import GraphConfig
+from controller.radio import LinkState, RadioModel, Topology
+
+__all__ = [
+    "VARIANTS",
+    "Fiedler",
+    "node_weights",
+    "laplacian_dense",
+    "fiedler",
+    "fiedler_dense",
+    "lambda2_edge_sensitivity",
+    "softmin",
+    "ObjectiveValue",
+    "lambda2_objective",
+    "softmin_objective",
+]
+
+VARIANTS = ("weighted", "normalized")
+
+
+@dataclass(frozen=True)
+class Fiedler:
+    """``lambda_2`` of the chosen matrix and its unit eigenvector ``v`` (``(N+2,)``)."""
+
+    lambda2: float
+    vector: NDArray[np.float64]
+
+
+def node_weights(n_uav: int, graph: GraphConfig) -> NDArray[np.float64]:
+    """``(N+2,)`` node weights ``w``: BS and UE ``endpoint_weight``, UAVs ``uav_weight``."""
+    w = np.full(n_uav + 2, float(graph.uav_weight))
+    w[0] = w[-1] = float(graph.endpoint_weight)
+    return w
+
+
+def _degrees(rates: NDArray[np.float64], topo: Topology) -> NDArray[np.float64]:
+    n = topo.n_nodes
+    return np.bincount(topo.edges[:, 0], rates, minlength=n) + np.bincount(topo.edges[:, 1], rates, minlength=n)
+
+
+def laplacian_dense(rates: NDArray[np.float64], topo: Topology, weights: NDArray[np.float64],
+                    variant: str) -> NDArray[np.float64]:
+    """The dense ``(N+2, N+2)`` matrix ``M`` of ``variant`` (``"weighted"`` or ``"normalized"``)."""
+    n = topo.n_nodes
+    a = np.zeros((n, n))
+    i, j = topo.edges[:, 0], topo.edges[:, 1]
+    a[i, j] = rates
+    a[j, i] = rates
+    beta = a.sum(axis=1)
+    lap = np.diag(beta) - a
+    if variant == "weighted":
+        s = 1.0 / np.sqrt(weights)
+    elif variant == "normalized":
+        s = 1.0 / np.sqrt(weights * beta)
+    else:
+        raise ValueError(f"unknown Laplacian variant {variant!r}")
+    return s[:, None] * lap * s[None, :]
+
+
+_STEBZ = scipy.linalg.lapack.dstebz
+_STEIN = scipy.linalg.lapack.dstein
+
+
+def _tridiagonal_second(diag: NDArray[np.float64], off: NDArray[np.float64]) -> Fiedler:
+    """Second-smallest eigenpair of a symmetric tridiagonal matrix, O(N).
+
+    The LAPACK routines ``scipy.linalg.eigh_tridiagonal(select='i', select_range=(1, 1))`` runs
+    (``dstebz`` by bisection, then ``dstein`` by inverse iteration), called directly: the wrapper's
+    argument checks cost more than the solve itself at N = 8. Any LAPACK complaint falls back to
+    the wrapper, which raises the proper error.
+    """
+    m, w, iblock, isplit, info = _STEBZ(diag, off, 2, 0.0, 1.0, 2, 2, 0.0, "B")
+    if info == 0 and m == 1:
+        vec, info = _STEIN(diag, off, w[:1], iblock, isplit)
+        if info == 0:
+            return Fiedler(float(w[0]), vec[:, 0])
+    vals, vecs = scipy.linalg.eigh_tridiagonal(diag, off, select="i", select_range=(1, 1))
+    return Fiedler(float(vals[0]), vecs[:, 0])
+
+
+def fiedler(rates: NDArray[np.float64], topo: Topology, weights: NDArray[np.float64], variant: str) -> Fiedler:
+    """``lambda_2`` and Fiedler vector using the structure: tridiagonal on the line, dense subset on the mesh."""
+    if topo.kind == "line":
+        beta = _degrees(rates, topo)
+        if variant == "weighted":
+            diag = beta / weights
+            off = -rates / np.sqrt(weights[:-1] * weights[1:])
+        elif variant == "normalized":
+            diag = 1.0 / weights
+            off = -rates / np.sqrt(weights[:-1] * weights[1:] * beta[:-1] * beta[1:])
+        else:
+            raise ValueError(f"unknown Laplacian variant {variant!r}")
+        return _tridiagonal_second(diag, off)
+    m = laplacian_dense(rates, topo, weights, variant)
+    vals, vecs = scipy.linalg.eigh(m, subset_by_index=[1, 1], check_finite=False)
+    return Fiedler(float(vals[0]), vecs[:, 0])
+
+
+def fiedler_dense(rates: NDArray[np.float64], topo: Topology, weights: NDArray[np.float64], variant: str) -> Fiedler:
+    """Reference ``lambda_2`` by a full dense ``numpy.linalg.eigh`` (tests and benchmark baseline only)."""
+    vals, vecs = np.linalg.eigh(laplacian_dense(rates, topo, weights, variant))
+    return Fiedler(float(vals[1]), vecs[:, 1])
+
+
+def lambda2_edge_sensitivity(f: Fiedler, rates: NDArray[np.float64], topo: Topology,
+                             weights: NDArray[np.float64], variant: str) -> NDArray[np.float64]:
+    """``(E,)`` exact ``d lambda_2 / d a_e`` for a simple ``lambda_2`` (``d lambda = v^T dM v``).
+
+    Weighted: ``M = W^-1/2 (D - A) W^-1/2``, ``y = W^-1/2 v``; edge ``e = (p, q)`` adds
+    ``a_e (1_p - 1_q)(1_p - 1_q)^T`` to ``L``, so ``d lambda / d a_e = (y_p - y_q)^2``.
+
+    Normalized: ``M = W^-1/2 (I - D^-1/2 A D^-1/2) W^-1/2`` so ``v^T M v = y^T y - z^T A z`` with
+    ``z = D^-1/2 y`` (v, hence y, held fixed by the perturbation formula). ``a_pq`` enters ``A``
+    at ``(p, q)`` and ``(q, p)`` (giving ``2 z_p z_q``) and ``beta_p``, ``beta_q``; since
+    ``d z_p / d beta_p = -z_p / (2 beta_p)`` and ``d (z^T A z) / d z_p = 2 (A z)_p``,
+    ``d (z^T A z) / d a_pq = 2 z_p z_q - z_p (A z)_p / beta_p - z_q (A z)_q / beta_q`` and
+    ``d lambda / d a_pq`` is minus that.
+    """
+    y = f.vector / np.sqrt(weights)
+    p, q = topo.edges[:, 0], topo.edges[:, 1]
+    if variant == "weighted":
+        return (y[p] - y[q]) ** 2
+    if variant != "normalized":
+        raise ValueError(f"unknown Laplacian variant {variant!r}")
+    beta = _degrees(rates, topo)
+    z = y / np.sqrt(beta)
+    n = topo.n_nodes
+    az = np.bincount(p, rates * z[q], minlength=n) + np.bincount(q, rates * z[p], minlength=n)
+    return -(2.0 * z[p] * z[q] - z[p] * az[p] / beta[p] - z[q] * az[q] / beta[q])
+
+
+def softmin(values: NDArray[np.float64], temperature: float) -> tuple[float, NDArray[np.float64]]:
+    """Smooth minimum ``-T log sum_k exp(-x_k / T)`` and its gradient (softmax weights, sum 1).
+
+    It lies in ``[min x - T ln K, min x]``; shifted by ``min x`` so no exponent overflows.
+    """
+    x = np.asarray(values, dtype=float)
+    lo = float(x.min())
+    ex = np.exp(-(x - lo) / temperature)
+    total = float(ex.sum())
+    return lo - temperature * math.log(total), ex / total
+
+
+@dataclass(frozen=True)
+class ObjectiveValue:
+    """An objective value with its link state, and (when asked) the gradient.
+
+    ``gradient_m`` is ``(N, 3)``: d objective / d UAV coordinate in the mission ENU frame (per m).
+    """
+
+    value: float
+    lambda2: float
+    state: LinkState
+    gradient_m: NDArray[np.float64] | None
+
+
+def lambda2_objective(model: RadioModel, uav_m: NDArray[np.float64], p_w: NDArray[np.float64],
+                      graph: GraphConfig, *, gradient: bool = True, variant: str | None = None,
+                      state: LinkState | None = None) -> ObjectiveValue:
+    """``lambda_2`` of ``graph.laplacian`` (or ``variant``) at UAV positions ``uav_m`` (mission ENU m).
+
+    Parameters
+    ----------
+    model:
+        The mission's radio model (its topology decides line or mesh).
+    uav_m, p_w:
+        ``(N, 3)`` UAV positions (mission ENU, m) and ``(N,)`` powers (W).
+    graph:
+        Node weights and the default Laplacian variant.
+    gradient:
+        Also return the exact ``(N, 3)`` gradient ``d lambda_2 / d r``.
+    state:
+        A link state already computed at exactly these positions and powers (saves one evaluation).
+    """
+    st = model.evaluate(uav_m, p_w) if state is None else state
+    var = graph.laplacian if variant is None else variant
+    w = node_weights(st.n_uav, graph)
+    f = fiedler(st.rates_bps, st.topology, w, var)
+    grad = None
+    if gradient:
+        sens = lambda2_edge_sensitivity(f, st.rates_bps, st.topology, w, var)
+        grad = model.rate_vjp(st, sens)
+    return ObjectiveValue(f.lambda2, f.lambda2, st, grad)
+
+
+def softmin_objective(model: RadioModel, uav_m: NDArray[np.float64], p_w: NDArray[np.float64],
+                      graph: GraphConfig, temperature_bps: float, *, gradient: bool = True,
+                      state: LinkState | None = None) -> ObjectiveValue:
+    """Smooth minimum of the chain hop rates (bit/s) at UAV positions ``uav_m`` (mission ENU m).
+
+    The chain hops ``k -> k+1`` carry the line topology's max flow (their minimum); on the mesh the
+    chain is one BS-UE path, so this is a smooth lower bound of the mesh max flow. The gradient is
+    exact: the softmax weights pushed through :meth:`RadioModel.rate_vjp`. ``lambda2`` is reported
+    alongside (not differentiated).
+    """
+    st = model.evaluate(uav_m, p_w) if state is None else state
+    n_chain = st.n_uav + 1
+    value, weights_k = softmin(st.rates_bps[:n_chain], temperature_bps)
+    f = fiedler(st.rates_bps, st.topology, node_weights(st.n_uav, graph), graph.laplacian)
+    grad = None
+    if gradient:
+        g_edge = np.zeros(st.topology.n_edges)
+        g_edge[:n_chain] = weights_k
+        grad = model.rate_vjp(st, g_edge)
+    return ObjectiveValue(value, f.lambda2, st, grad)

@@ -1,0 +1,255 @@
+"""Algorithm 1 (controller.planner) and the safety box (controller.safety)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller import power
+from controller.mission import InterferenceConfig, Mission, SafetyBox, load_mission
+from controller.planner import IterationResult, Planner
+from controller.safety import clip_setpoint, project, separate
+
+PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper.toml"
+FROZEN = {"xy": 2, "xz": 1, "yz": 0}
+
+
+def paper(**planner: object) -> Mission:
+    m = load_mission(PAPER)
+    return m.replace(planner=dataclasses.replace(m.planner, **planner)) if planner else m
+
+
+def in_box(p: np.ndarray, box: SafetyBox) -> bool:
+    return bool(np.all(p[:, 2] >= box.altitude_min_m - 1e-9) and np.all(p[:, 2] <= box.altitude_max_m + 1e-9)
+                and np.all(p[:, :2] >= np.array(box.geofence_min_m) - 1e-9)
+                and np.all(p[:, :2] <= np.array(box.geofence_max_m) + 1e-9))
+
+
+def min_distance(p: np.ndarray) -> float:
+    d = np.linalg.norm(p[:, None] - p[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    return float(d.min())
+
+
+# ------------------------------------------------------------------------------------ planner
+
+
+@pytest.mark.parametrize("mode", ["xy", "xz", "yz"])
+def test_plane_modes_move_only_within_their_plane(mode: str) -> None:
+    m = paper(mode=mode)
+    pl = Planner(m)
+    x = m.uav_initial_m
+    caps = pl.evaluate(x).p_cap_w
+    g = pl.gradient(x, caps).gradient_m
+    axis = FROZEN[mode]
+    assert np.all(g[:, axis] == 0.0) and np.any(g != 0.0)
+    res = pl.step(x)
+    np.testing.assert_array_equal(res.uav_positions_m[:, axis], x[:, axis])
+    assert res.step_m > 0
+
+
+@pytest.mark.parametrize("objective", ["lambda2", "softmin"])
+@pytest.mark.parametrize("mode", ["3d", "xy", "xz", "yz"])
+def test_planner_gradient_matches_finite_differences_in_each_mode(mode: str, objective: str) -> None:
+    m = paper(mode=mode, objective=objective, softmin_temperature_bps=300.0)
+    pl = Planner(m)
+    rng = np.random.default_rng(11)
+    x = m.uav_initial_m + rng.normal(0.0, 3.0, size=(8, 3))
+    x[4] = x[3] + np.array([5.0, 4.0, 2.0])  # within 2 r_int
+    p = rng.uniform(0.03, 0.1, 8)
+    g = pl.gradient(x, p).gradient_m
+    h = 1e-3
+    fd = np.zeros_like(x)
+    for i in range(8):
+        for a in range(3):
+            if FROZEN.get(mode) == a:
+                continue
+            up, dn = x.copy(), x.copy()
+            up[i, a] += h
+            dn[i, a] -= h
+            fd[i, a] = (pl.objective(up, p, gradient=False).value - pl.objective(dn, p, gradient=False).value) / (2 * h)
+    assert np.max(np.abs(g - fd)) / np.max(np.abs(fd)) < 1e-4
+    if mode in FROZEN:
+        assert np.all(g[:, FROZEN[mode]] == 0.0)
+
+
+def test_step_is_capped_projected_and_never_lowers_the_objective() -> None:
+    m = paper(max_step_m=3.0)
+    pl = Planner(m)
+    x = m.uav_initial_m.copy()
+    for _ in range(5):
+        caps = pl.evaluate(x).p_cap_w
+        before = pl.objective(x, caps, gradient=False).value
+        res = pl.step(x, caps)
+        after = pl.objective(res.uav_positions_m, caps, gradient=False).value
+        assert after >= before
+        assert np.max(np.linalg.norm(res.uav_positions_m - x, axis=1)) <= 3.0 + 1e-9
+        assert res.step_m <= 3.0 + 1e-9
+        assert in_box(res.uav_positions_m, m.safety)
+        x = res.uav_positions_m
+
+
+def test_step_respects_the_box_when_the_gradient_points_out_of_it() -> None:
+    # a low ceiling: the lambda_2 ascent wants to climb (away from the 20 m SIs) and must stop at it
+    m = load_mission(PAPER)
+    box = dataclasses.replace(m.safety, altitude_max_m=26.0, min_separation_m=15.0)
+    m = m.replace(safety=box)
+    pl = Planner(m)
+    x = m.uav_initial_m
+    for _ in range(10):
+        x = pl.step(x).uav_positions_m
+    assert in_box(x, box)
+    assert np.isclose(x[:, 2].max(), 26.0)
+    assert min_distance(x) >= 15.0 - 1e-6
+
+
+def test_power_holds_every_cap_when_caps_bind() -> None:
+    # I_th = -60 dBm binds for UAVs near the SIs; every iteration must still hold every cap
+    m = load_mission(PAPER)
+    inter = InterferenceConfig(si_m=m.interference.si_m, si_power_dbm=m.interference.si_power_dbm,
+                               i_th_dbm=np.full(m.interference.count, -60.0))
+    m = m.replace(interference=inter, planner=dataclasses.replace(m.planner, max_iterations=8))
+    results = Planner(m).run()
+    assert np.any(results[0].p_cap_w < m.radio.p_max_w * 0.999)
+    for r in results:
+        assert np.all(r.uav_power_w <= r.p_cap_w * (1 + 1e-12))
+        assert np.all(r.interference_w <= inter.i_th_w[None, :] * (1 + 1e-9))
+        assert r.worst_margin_db >= -1e-9
+
+
+def test_power_stage_is_max_min_then_min_total_power() -> None:
+    m = paper()
+    pl = Planner(m)
+    res = pl.evaluate(m.uav_initial_m)
+    state = pl.model.evaluate(m.uav_initial_m, res.p_cap_w)
+    exact = power.max_min_closed_form(state.chain_coef_fwd, state.chain_coef_bwd, m.radio.bs_power_w,
+                                      m.radio.ue_power_w, m.radio.p_min_w, res.p_cap_w, m.radio.bandwidth_hz)
+    # the transmitted powers keep the max-min flow (up to the min-power stage's rate slack) ...
+    assert exact.min_rate_bps * (1 - power.MIN_POWER_RATE_SLACK - 1e-9) <= res.max_flow_bps <= exact.min_rate_bps
+    # ... with less total power than all-at-cap
+    assert res.total_power_w < res.maxmin_total_power_w
+    no_trim = Planner(paper(min_power_stage=False)).evaluate(m.uav_initial_m)
+    np.testing.assert_allclose(no_trim.uav_power_w, no_trim.p_cap_w)
+
+
+def test_run_raises_the_flow_and_stops_by_the_rule() -> None:
+    m = paper(max_iterations=200)
+    pl = Planner(m)
+    seen: list[int] = []
+    results = pl.run(progress=lambda r: seen.append(r.iteration))
+    assert seen == [r.iteration for r in results] == list(range(len(results)))
+    assert results[-1].max_flow_bps > 3.0 * results[0].max_flow_bps
+    assert pl.converged and len(results) - 1 < 200
+    last, prev, prev2 = results[-1], results[-2], results[-3]
+    eps = m.planner.epsilon_bps
+    assert (abs(last.max_flow_bps - prev.max_flow_bps) <= eps
+            and (abs(prev.max_flow_bps - prev2.max_flow_bps) <= eps or last.step_m == 0.0))
+
+
+def test_a_lost_vehicle_changes_n_without_a_new_planner() -> None:
+    m = paper()
+    pl = Planner(m)
+    x8 = m.uav_initial_m
+    r8 = pl.step(x8)
+    x7 = np.delete(r8.uav_positions_m, 3, axis=0)
+    r7 = pl.step(x7)
+    assert r7.uav_positions_m.shape == (7, 3) and r7.uav_power_w.shape == (7,)
+    assert r7.hop_rates_bps.shape == (8,) and r7.interference_w.shape == (7, m.interference.count)
+    assert r7.max_flow_bps == pytest.approx(float(r7.hop_rates_bps.min()))
+    r8b = pl.step(r8.uav_positions_m)
+    assert r8b.uav_positions_m.shape == (8, 3)
+    with pytest.raises(ValueError):
+        pl.step(x7, np.full(8, 0.1))
+
+
+def test_mesh_flow_is_at_least_the_chain_flow() -> None:
+    m = load_mission(PAPER)
+    mesh = m.replace(graph=dataclasses.replace(m.graph, topology="mesh"))
+    line_res = Planner(paper(min_power_stage=False)).evaluate(m.uav_initial_m)
+    mesh_res = Planner(mesh.replace(planner=dataclasses.replace(m.planner, min_power_stage=False))).evaluate(
+        m.uav_initial_m)
+    assert mesh_res.max_flow_bps >= line_res.max_flow_bps * (1 - 1e-9)
+    res = Planner(mesh).step(m.uav_initial_m)
+    assert res.max_flow_bps > 0 and np.isfinite(res.lambda2)
+
+
+@pytest.mark.parametrize("objective", ["lambda2", "softmin"])
+def test_iteration_result_is_frozen_and_serializes_inf_as_null(objective: str) -> None:
+    m = load_mission(PAPER)
+    inter = InterferenceConfig(si_m=m.interference.si_m, si_power_dbm=m.interference.si_power_dbm,
+                               i_th_dbm=np.full(m.interference.count, np.inf))
+    m = m.replace(interference=inter, planner=dataclasses.replace(m.planner, objective=objective))
+    res = Planner(m).step(m.uav_initial_m)
+    assert isinstance(res, IterationResult)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        res.iteration = 5  # type: ignore[misc]
+    doc = res.to_json()
+    text = json.dumps(doc, allow_nan=False)
+    back = json.loads(text)
+    assert back["worst_margin_db"] is None
+    assert np.array(back["uav_positions_m"]).shape == (8, 3)
+    assert len(back["uav_power_dbm"]) == 8 and len(back["hop_rates_bps"]) == 9
+    assert np.array(back["interference_dbm"]).shape == (8, m.interference.count)
+
+
+# ------------------------------------------------------------------------------------ safety
+
+
+def test_project_enforces_altitude_geofence_and_separation() -> None:
+    box = SafetyBox(altitude_min_m=5.0, altitude_max_m=50.0, geofence_min_m=(0.0, -10.0),
+                    geofence_max_m=(100.0, 10.0), min_separation_m=4.0)
+    rng = np.random.default_rng(0)
+    p = np.column_stack([rng.uniform(-20, 120, 40), rng.uniform(-20, 20, 40), rng.uniform(0, 60, 40)])
+    p[5] = p[6]  # coincident pair
+    out = project(p, box)
+    assert in_box(out, box)
+    assert min_distance(out) >= 4.0 - 1e-9
+    fixed = np.array([[50.0, 0.0, 20.0]])
+    near = np.array([[50.5, 0.0, 20.0], [80.0, 0.0, 20.0]])
+    out2 = project(near, box, fixed)
+    assert np.linalg.norm(out2[0] - fixed[0]) >= 4.0 - 1e-9
+    np.testing.assert_array_equal(out2[1], near[1])  # nothing to do: untouched
+
+
+def test_project_in_a_plane_keeps_the_frozen_coordinate() -> None:
+    box = SafetyBox(min_separation_m=5.0)
+    p = np.array([[10.0, 0.0, 20.0], [10.0, 0.0, 22.0], [11.0, 1.0, 20.0]])
+    out = project(p, box, frozen_axis=2)
+    np.testing.assert_array_equal(out[:, 2], p[:, 2])
+    assert min_distance(out) >= 5.0 - 1e-9
+
+
+def test_separate_reports_which_pairs_it_pushed() -> None:
+    box = SafetyBox(min_separation_m=3.0)
+    p = np.array([[0.0, 0.0, 20.0], [1.0, 0.0, 20.0], [50.0, 0.0, 20.0]])
+    out, events = separate(p, box)
+    assert [(i, j) for i, j, _ in events] == [(0, 1)]
+    assert events[0][2] == pytest.approx(1.0)
+    assert np.linalg.norm(out[0] - out[1]) >= 3.0 - 1e-9
+
+
+def test_clip_setpoint_limits_speed_and_box_and_says_so() -> None:
+    box = SafetyBox(altitude_min_m=5.0, altitude_max_m=120.0, geofence_min_m=(-100.0, -150.0),
+                    geofence_max_m=(300.0, 150.0), min_separation_m=2.0, max_speed_m_s=10.0)
+    cur = np.array([[0.0, 0.0, 20.0], [50.0, 0.0, 20.0], [100.0, 0.0, 115.0], [200.0, 0.0, 20.0]])
+    tgt = np.array([[30.0, 40.0, 20.0], [52.0, 0.0, 20.0], [101.0, 0.0, 130.0], [200.5, 0.0, 20.0]])
+    out, events = clip_setpoint(cur, tgt, box, period_s=2.0)
+    # vehicle 0 wanted 50 m in 2 s: limited to 20 m along its direction
+    np.testing.assert_allclose(out[0], [12.0, 16.0, 20.0])
+    np.testing.assert_allclose(out[1], tgt[1])
+    assert out[2, 2] == pytest.approx(120.0)
+    np.testing.assert_allclose(out[3], tgt[3])
+    text = "\n".join(events)
+    assert "vehicle 0: move 50.00 m limited to 20.00 m" in text and "max_speed_m_s" in text
+    assert "vehicle 2: altitude 130.00 m clipped to 120.00 m (safety.altitude_max_m)" in text
+    assert not any(e.startswith("vehicle 1") or e.startswith("vehicle 3") for e in events)
+    # two targets closer than the minimum separation are pushed apart and reported
+    out2, events2 = clip_setpoint(cur[:2], np.array([[50.0, 0.5, 20.0], [50.0, -0.5, 20.0]]), box, 10.0)
+    assert np.linalg.norm(out2[0] - out2[1]) >= 2.0 - 1e-9
+    assert any("vehicles 0 and 1: separation 1.00 m raised to 2 m" in e for e in events2)
+    with pytest.raises(ValueError):
+        clip_setpoint(cur, tgt[:2], box, 1.0)

@@ -1,0 +1,180 @@
+"""The radio model against hand computations: path loss, gains, SIR, rates, safety term, caps, fading."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from controller.mission import Mission, load_mission, parse_mission
+from controller.radio import (
+    SAFETY_TOL_W,
+    RadioModel,
+    channel_gain,
+    path_loss_db,
+    safety_cutoff_m,
+    smooth_step,
+)
+from controller.units import dbm_to_w, w_to_dbm
+
+PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper.toml"
+
+
+def small_mission(ue_kind: str = "aerial", **radio: Any) -> Mission:
+    """Two UAVs, two SIs: small enough to compute every SIR by hand."""
+    doc: dict[str, Any] = {
+        "mission": {"name": "hand", "origin": {"lat_deg": 35.0, "lon_deg": -78.0}},
+        "radio": {"alpha_a2a": 2.05, "alpha_a2g": 2.32, "p_max_dbm": 20.0, "bs_power_dbm": 20.0,
+                  "ue_power_dbm": 17.0, "bandwidth_hz": 10e3, **radio},
+        "safety_term": {"chi_w": 1.0, "zeta": 1.0, "kappa": 10.0, "y0": 1e-3, "r_int_m": 5.0},
+        "nodes": {"bs_m": [0.0, 0.0, 15.0], "ue_m": [60.0, 0.0, 25.0 if ue_kind == "aerial" else 0.0],
+                  "ue_kind": ue_kind},
+        "interference": {"si_m": [[20.0, 30.0, 20.0], [45.0, -20.0, 20.0]], "si_power_dbm": [30.0, 27.0],
+                         "i_th_dbm": [-30.0, -45.0]},
+        "uavs": {"initial_m": [[20.0, 0.0, 30.0], [27.0, 1.0, 31.0]]},
+        "safety": {"altitude_min_m": 0.0 if ue_kind == "ground" else 5.0},
+    }
+    return parse_mission(doc, source="hand.toml")
+
+
+def hand_sir(m: Mission, nodes: np.ndarray, powers: np.ndarray, aerial: list[bool], i: int, j: int) -> float:
+    """eq:sir written out with plain loops and the math module."""
+    eta = m.radio.eta_db
+
+    def gain(a: np.ndarray, b: np.ndarray, alpha: float) -> float:
+        d = math.dist(a, b)
+        return 1.0 / (10.0 ** ((10.0 * alpha * math.log10(d) + eta) / 10.0))
+
+    alpha_ij = m.radio.alpha_a2a if (aerial[i] and aerial[j]) else m.radio.alpha_a2g
+    signal = powers[i] * gain(nodes[i], nodes[j], alpha_ij)
+    interference = 0.0
+    for sm, pj in zip(m.interference.si_m, m.interference.si_power_w):
+        interference += pj * gain(sm, nodes[j], m.radio.alpha_a2g)
+    st = m.safety_term
+    safety = 0.0
+    for k in range(len(nodes)):
+        if k in (i, j):
+            continue
+        y = math.dist(nodes[j], nodes[k]) / st.r_int_m
+        t = -st.kappa * y - math.log(st.y0)
+        safety += st.chi_w * st.zeta * math.exp(t) / (1.0 + math.exp(t))
+    return signal / (interference + safety)
+
+
+def test_path_loss_and_free_space_reference() -> None:
+    # Table I: f_c = 2 GHz gives eta = 20 log10(4 pi f_c / c) = 38.47 dB
+    m = load_mission(PAPER)
+    assert m.radio.eta_db == pytest.approx(38.4684, abs=1e-3)
+    assert path_loss_db(100.0, 2.32, 38.4684) == pytest.approx(46.4 + 38.4684)
+    assert channel_gain(100.0, 2.32, 38.4684) == pytest.approx(10.0 ** (-(46.4 + 38.4684) / 10.0))
+    none = small_mission(reference_loss="none")
+    assert RadioModel(none).eta_db == 0.0
+
+
+@pytest.mark.parametrize("ue_kind", ["aerial", "ground"])
+def test_sir_and_rates_match_hand_computation(ue_kind: str) -> None:
+    m = small_mission(ue_kind)
+    model = RadioModel(m)
+    p_uav = np.array([0.05, 0.02])
+    state = model.evaluate(m.uav_initial_m, p_uav)
+    nodes = np.vstack([m.bs_m, m.uav_initial_m, m.ue_m])
+    powers = np.array([m.radio.bs_power_w, *p_uav, m.radio.ue_power_w])
+    aerial = [False, True, True, ue_kind == "aerial"]
+    topo = state.topology
+    for h in range(topo.tx.size):
+        expected = hand_sir(m, nodes, powers, aerial, int(topo.tx[h]), int(topo.rx[h]))
+        assert state.sir[h] == pytest.approx(expected, rel=1e-12)
+    e = topo.n_edges
+    rates = 0.5 * m.radio.bandwidth_hz * (np.log2(1 + state.sir[:e]) + np.log2(1 + state.sir[e:]))
+    np.testing.assert_allclose(state.rates_bps, rates, rtol=1e-12)
+    # the close UAV pair (7.1 m) is dominated by the safety term at each other's receiver
+    assert state.safety_sum_w[1] > 100 * state.interference_rx_w[1]
+
+
+def test_ue_kind_selects_the_exponent_of_the_last_hop() -> None:
+    aerial, ground = small_mission("aerial"), small_mission("ground")
+    for m, alpha in ((aerial, aerial.radio.alpha_a2a), (ground, ground.radio.alpha_a2g)):
+        state = RadioModel(m).evaluate(m.uav_initial_m, np.full(2, 0.1))
+        last = m.n_uav  # hop N joins UAV N and the UE
+        expected = channel_gain(float(state.d_m[last]), alpha, m.radio.eta_db)
+        assert state.h2[last] == pytest.approx(float(expected), rel=1e-12)
+    # BS-UAV is always air-to-ground
+    state = RadioModel(aerial).evaluate(aerial.uav_initial_m, np.full(2, 0.1))
+    assert state.h2[0] == pytest.approx(float(channel_gain(float(state.d_m[0]), 2.32, aerial.radio.eta_db)))
+
+
+def test_safety_cutoff_makes_the_dropped_terms_negligible() -> None:
+    st = load_mission(PAPER).safety_term
+    cut = safety_cutoff_m(st.chi_w, st.zeta, st.kappa, st.y0, st.r_int_m)
+    assert 30.0 < cut < 45.0
+    assert st.chi_w * smooth_step(cut / st.r_int_m, st.zeta, st.kappa, st.y0) <= SAFETY_TOL_W * (1 + 1e-9)
+    assert st.chi_w * smooth_step(0.9 * cut / st.r_int_m, st.zeta, st.kappa, st.y0) > SAFETY_TOL_W
+    assert safety_cutoff_m(0.0, 1.0, 10.0, 1e-3, 5.0) == 0.0
+
+
+def test_neighbour_search_matches_the_full_sum_for_a_large_swarm() -> None:
+    # 120 UAVs (k-d tree path) in a 300 m box, some closer than 2 r_int: the truncated, tree-based
+    # safety sum must equal the untruncated O(N^2) sum to far below any interference power.
+    m = load_mission(PAPER)
+    rng = np.random.default_rng(3)
+    uav = np.column_stack([rng.uniform(0, 200, 120), rng.uniform(-60, 60, 120), rng.uniform(10, 60, 120)])
+    m = m.replace(uav_initial_m=uav, uav_sysids=tuple(range(1, 121)))
+    model = RadioModel(m)
+    state = model.evaluate(uav, np.full(120, 0.1))
+    nodes = model.nodes(uav)
+    d = np.linalg.norm(nodes[:, None] - nodes[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    s = m.safety_term
+    full = s.chi_w * smooth_step(d / s.r_int_m, s.zeta, s.kappa, s.y0).sum(axis=1)
+    np.testing.assert_allclose(state.safety_sum_w, full, rtol=1e-9, atol=1e-25)
+    assert np.min(d) < 2 * s.r_int_m
+
+
+def test_power_caps_and_interference() -> None:
+    m = small_mission()
+    model = RadioModel(m)
+    state = model.evaluate(m.uav_initial_m, np.full(2, 0.1))
+    gains = state.uav_si_gain
+    expected = np.minimum(m.radio.p_max_w, (m.interference.i_th_w[None, :] / gains).min(axis=1))
+    np.testing.assert_allclose(model.power_caps_w(state), expected, rtol=1e-12)
+    capped = model.with_powers(state, model.power_caps_w(state))
+    assert np.all(model.uav_interference_w(capped) <= m.interference.i_th_w[None, :] * (1 + 1e-12))
+    # with_powers recomputes rates at new powers exactly as a fresh evaluation does
+    fresh = model.evaluate(m.uav_initial_m, model.power_caps_w(state))
+    np.testing.assert_allclose(capped.rates_bps, fresh.rates_bps, rtol=1e-14)
+
+
+@settings(max_examples=60, deadline=None)
+@given(i_th_dbm=st.floats(-90.0, 19.0), d_m=st.floats(1.0, 2000.0))
+def test_cap_in_dbm_is_threshold_plus_path_loss(i_th_dbm: float, d_m: float) -> None:
+    # a dBm <-> W round trip through the model: I_th [dBm] + PL [dB] = cap [dBm] unless P_max binds
+    eta = 38.4684
+    gain = float(channel_gain(d_m, 2.32, eta))
+    cap_w = min(float(dbm_to_w(20.0)), float(dbm_to_w(i_th_dbm)) / gain)
+    expected_dbm = min(20.0, i_th_dbm + float(path_loss_db(d_m, 2.32, eta)))
+    assert float(w_to_dbm(cap_w)) == pytest.approx(expected_dbm, abs=1e-9)
+    assert float(w_to_dbm(dbm_to_w(i_th_dbm))) == pytest.approx(i_th_dbm, abs=1e-12)
+
+
+def test_rayleigh_fading_is_seeded_reciprocal_and_unit_mean() -> None:
+    m = load_mission(PAPER)
+    a = RadioModel(m, fading="rayleigh", fading_seed=7)
+    b = RadioModel(m, fading="rayleigh", fading_seed=7)
+    c = RadioModel(m, fading="rayleigh", fading_seed=8)
+    p = np.full(8, 0.1)
+    sa, sb, sc = (x.evaluate(m.uav_initial_m, p) for x in (a, b, c))
+    np.testing.assert_array_equal(sa.h2, sb.h2)
+    assert not np.allclose(sa.h2, sc.h2)
+    e = sa.topology.n_edges
+    np.testing.assert_array_equal(sa.h2[:e], sa.h2[e:])  # g_ij = g_ji
+    # Exp(1): mean 1 and variance 1 (10 002 draws: a standard error of 0.01)
+    draws = RadioModel(m, fading="rayleigh", fading_seed=1).structure(5000).g2_hop[:5001]
+    assert np.mean(draws) == pytest.approx(1.0, abs=0.05)
+    assert np.var(draws) == pytest.approx(1.0, abs=0.1)
+    plain = RadioModel(m).evaluate(m.uav_initial_m, p)
+    assert np.all(plain.h2 > 0) and not np.allclose(plain.h2, sa.h2)

@@ -1,0 +1,173 @@
+"""lambda_2 against a dense eigensolver, and every exact gradient against central finite differences."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import pytest
+
+from controller.mission import Mission, load_mission
+from controller.radio import RadioModel
+from controller.spectral import (
+    fiedler,
+    fiedler_dense,
+    lambda2_edge_sensitivity,
+    lambda2_objective,
+    laplacian_dense,
+    node_weights,
+    softmin,
+    softmin_objective,
+)
+
+PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper.toml"
+# Central differences with h = 1e-3 m: the shortest length scale of the model is the safety term's
+# r_int / kappa = 0.5 m, so the truncation error is ~(h / 0.5 m)^2 ~ 4e-6 relative, and the round-off
+# of lambda_2 (~1e-16 |M|) divided by h stays far below 1e-4 of the gradient at these configurations.
+H_M = 1e-3
+REL_TOL = 1e-4
+
+
+def mission(topology: str = "line", laplacian: str = "weighted", n_uav: int = 8) -> Mission:
+    m = load_mission(PAPER)
+    x = np.linspace(0, 200, n_uav + 2)[1:-1]
+    uav = np.column_stack([x, np.zeros(n_uav), np.linspace(16, 24, n_uav)])
+    return m.replace(uav_initial_m=uav, uav_sysids=tuple(range(1, n_uav + 1)),
+                     graph=dataclasses.replace(m.graph, topology=topology, laplacian=laplacian))
+
+
+def crowded_configuration(m: Mission, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """A random chain with one adjacent and one non-adjacent pair 6.5-9.5 m apart (< 2 r_int).
+
+    The non-adjacent pair makes the safety term couple a hop rate to a UAV off that hop, which is
+    the dependence eq:partial_derivative drops.
+    """
+    rng = np.random.default_rng(seed)
+    n = m.n_uav
+    uav = m.uav_initial_m + rng.normal(0.0, 4.0, size=(n, 3))
+    uav[:, 2] = np.clip(uav[:, 2], 8.0, None)
+
+    def near(a: int, b: int) -> None:
+        u = rng.normal(size=3)
+        uav[b] = uav[a] + rng.uniform(6.5, 9.5) * u / np.linalg.norm(u)
+
+    near(1, 2)
+    near(4, 6)
+    p = rng.uniform(0.02, 0.1, size=n)
+    return uav, p
+
+
+def central_difference(f: Callable[[np.ndarray], float], x: np.ndarray) -> np.ndarray:
+    g = np.zeros_like(x)
+    for idx in np.ndindex(*x.shape):
+        up, dn = x.copy(), x.copy()
+        up[idx] += H_M
+        dn[idx] -= H_M
+        g[idx] = (f(up) - f(dn)) / (2 * H_M)
+    return g
+
+
+def relative_error(exact: np.ndarray, fd: np.ndarray) -> float:
+    return float(np.max(np.abs(exact - fd)) / np.max(np.abs(fd)))
+
+
+@pytest.mark.parametrize("variant", ["weighted", "normalized"])
+@pytest.mark.parametrize("topology,n_uav", [("line", 8), ("line", 150), ("mesh", 8), ("mesh", 20)])
+def test_lambda2_matches_dense_eigh(topology: str, n_uav: int, variant: str) -> None:
+    m = mission(topology, variant, n_uav)
+    model = RadioModel(m)
+    rng = np.random.default_rng(n_uav)
+    uav = m.uav_initial_m + rng.normal(0.0, 3.0, size=m.uav_initial_m.shape)
+    state = model.evaluate(uav, rng.uniform(0.02, 0.1, n_uav))
+    w = node_weights(n_uav, m.graph)
+    fast = fiedler(state.rates_bps, state.topology, w, variant)
+    ref = fiedler_dense(state.rates_bps, state.topology, w, variant)
+    scale = np.linalg.norm(laplacian_dense(state.rates_bps, state.topology, w, variant), 2)
+    assert fast.lambda2 == pytest.approx(ref.lambda2, rel=1e-8, abs=1e-12 * scale)
+    assert abs(float(fast.vector @ ref.vector)) == pytest.approx(1.0, abs=1e-6)
+    # the smallest eigenvalue is 0 with eigenvector W^1/2 1 (weighted) or W^1/2 D^1/2 1 (normalized)
+    vals = np.linalg.eigvalsh(laplacian_dense(state.rates_bps, state.topology, w, variant))
+    assert abs(vals[0]) <= 1e-12 * scale and fast.lambda2 > 0
+
+
+@pytest.mark.parametrize("variant", ["weighted", "normalized"])
+@pytest.mark.parametrize("topology", ["line", "mesh"])
+def test_edge_sensitivity_matches_finite_differences_in_the_rates(topology: str, variant: str) -> None:
+    m = mission(topology, variant)
+    model = RadioModel(m)
+    state = model.evaluate(m.uav_initial_m, np.full(8, 0.1))
+    w = node_weights(8, m.graph)
+    a = state.rates_bps.copy()
+    sens = lambda2_edge_sensitivity(fiedler(a, state.topology, w, variant), a, state.topology, w, variant)
+    fd = np.zeros_like(a)
+    for e in range(a.size):
+        h = 1e-4 * a[e]
+        up, dn = a.copy(), a.copy()
+        up[e] += h
+        dn[e] -= h
+        fd[e] = (fiedler_dense(up, state.topology, w, variant).lambda2
+                 - fiedler_dense(dn, state.topology, w, variant).lambda2) / (2 * h)
+    assert relative_error(sens, fd) < REL_TOL
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("variant", ["weighted", "normalized"])
+@pytest.mark.parametrize("topology", ["line", "mesh"])
+def test_lambda2_spatial_gradient_matches_finite_differences(topology: str, variant: str, seed: int) -> None:
+    m = mission(topology, variant)
+    model = RadioModel(m)
+    uav, p = crowded_configuration(m, seed)
+    exact = lambda2_objective(model, uav, p, m.graph).gradient_m
+    fd = central_difference(lambda x: lambda2_objective(model, x, p, m.graph, gradient=False).value, uav)
+    assert relative_error(exact, fd) < REL_TOL
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+@pytest.mark.parametrize("topology", ["line", "mesh"])
+def test_softmin_gradient_matches_finite_differences(topology: str, seed: int) -> None:
+    m = mission(topology)
+    model = RadioModel(m)
+    uav, p = crowded_configuration(m, seed)
+    temp = 200.0
+    exact = softmin_objective(model, uav, p, m.graph, temp).gradient_m
+    fd = central_difference(lambda x: softmin_objective(model, x, p, m.graph, temp, gradient=False).value, uav)
+    assert relative_error(exact, fd) < REL_TOL
+
+
+def test_gradient_with_rayleigh_fading_is_exact_too() -> None:
+    m = mission("line")
+    model = RadioModel(m, fading="rayleigh", fading_seed=5)
+    uav, p = crowded_configuration(m, 4)
+    exact = lambda2_objective(model, uav, p, m.graph).gradient_m
+    fd = central_difference(lambda x: lambda2_objective(model, x, p, m.graph, gradient=False).value, uav)
+    assert relative_error(exact, fd) < REL_TOL
+
+
+def test_safety_term_couples_a_hop_rate_to_a_third_uav() -> None:
+    # eq:partial_derivative claims d a_pq / d x_k = 0 for k not in {p, q}; with UAV k near the
+    # receiver q the safety term makes it non-zero, and rate_vjp gets it right.
+    m = mission("line")
+    model = RadioModel(m)
+    uav = m.uav_initial_m.copy()
+    uav[5] = uav[2] + np.array([3.0, 8.0, 1.0])  # UAV index 5 (node 6) near node 3
+    p = np.full(8, 0.1)
+    hop = 2  # joins nodes 2 and 3; node 6 is neither
+    g_edge = np.zeros(model.evaluate(uav, p).topology.n_edges)
+    g_edge[hop] = 1.0
+    exact = model.rate_vjp(model.evaluate(uav, p), g_edge)
+    fd = central_difference(lambda x: model.evaluate(x, p).rates_bps[hop], uav)
+    assert np.linalg.norm(exact[5]) > 1e-3 * np.linalg.norm(exact[1:3])
+    assert relative_error(exact, fd) < REL_TOL
+
+
+def test_softmin_bounds_and_weights() -> None:
+    x = np.array([1000.0, 1200.0, 5000.0, 1001.0])
+    value, weights = softmin(x, 50.0)
+    assert x.min() - 50.0 * np.log(x.size) <= value <= x.min()
+    assert weights.sum() == pytest.approx(1.0)
+    assert weights[0] > weights[3] > weights[1] > weights[2] >= 0.0
+    # no overflow for rates far above the temperature
+    v2, _ = softmin(np.array([1e9, 2e9]), 1.0)
+    assert v2 == pytest.approx(1e9)
