@@ -1,0 +1,608 @@
+"""Visual logging of a relay mission to rerun: the 3D scene and the metrics, per planner iteration.
+
+One :class:`RerunLogger` writes one rerun recording (its own :class:`rerun.RecordingStream`, never
+the SDK's global recording, so tests and sweeps can hold several at once). The recording has
+
+- ``world/bs``, ``world/ue`` and ``world/si/<k>`` (static points, mission ENU metres; every SI
+  carries its cap ``i_th_dbm`` (also in its label) and, per iteration, the interference it
+  receives ``interference_dbm`` and the margin ``margin_db`` as AnyValues), ``world/geofence``
+  (the safety box);
+- ``world/uav/<sysid>``: the UAV's position, a label with its power, and its trajectory so far
+  (LineStrips3D);
+- ``world/links``: one segment per hop, coloured by rate (red = slow, green = fast) and labelled
+  with the rate; the bottleneck hop is drawn thicker and labelled ``bottleneck``;
+- ``metrics/max_flow_bps``, ``metrics/lambda2``, ``power/<sysid>_dbm`` and ``interference/<k>_dbm``
+  (received interference and, when finite, the cap ``I_th`` as a second series) as Scalars;
+- two timelines: ``iteration`` (sequence) and ``time`` (seconds: mission time when the caller gives
+  it, otherwise wall-clock seconds since the logger was opened).
+
+The interference an SI receives is the largest over the UAVs of ``P_i |h_im|^2``: under TDMA one
+relay transmits at a time, so the worst slot is what the co-existing receiver sees and what the
+cap ``eqn:joint_opt_4`` bounds.
+
+Logging must not slow the control loop. :meth:`RerunLogger.log_iteration` only copies the
+iteration's arrays into a buffer; the buffer goes out as columns (``send_columns``, one call per
+entity for many iterations) when ``flush_interval_s`` has passed since the last flush, and on
+:meth:`RerunLogger.close`. With the mission loop's control period of seconds every iteration is
+sent at once; in ``skyrelay sim`` the viewer updates about once a second. The overhead is measured
+by ``benchmarks/viz_overhead.py``.
+
+The command-line shape mirrors rerun's ``rr.script_add_args`` / ``rr.script_setup`` /
+``rr.script_teardown``: :func:`add_arguments`, :func:`logger_from_args` and
+:meth:`RerunLogger.close`. rerun's own helpers are not used as they stand because they set up the
+global recording and open a viewer unless ``--headless`` is given; here the viewer opens only with
+``--spawn`` and the file is written with ``--rrd FILE``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from controller.errors import InputError
+from controller.mission import Mission
+from controller.units import w_to_dbm
+
+__all__ = ["RerunLogger", "RerunMissionObserver", "IterationLike", "RrdContents", "add_arguments",
+           "logger_from_args", "hop_colors", "read_rrd"]
+
+APPLICATION_ID = "skyrelay"
+
+# Colour stops (RGB) from a slow hop (red) through amber to a fast hop (green).
+_RATE_STOPS = np.array([[215, 48, 39], [252, 174, 97], [254, 224, 139], [166, 217, 106], [26, 152, 80]], float)
+_BOTTLENECK_RGB = (230, 0, 230)
+_BS_RGB, _UE_RGB, _SI_RGB, _UAV_RGB = (40, 90, 230), (20, 170, 60), (220, 40, 40), (250, 170, 20)
+
+
+class IterationLike(Protocol):
+    """What the logger reads from a planner iteration (``controller.planner.IterationResult``)."""
+
+    iteration: int
+    uav_positions_m: NDArray[np.float64]
+    uav_power_dbm: NDArray[np.float64]
+    max_flow_bps: float
+    lambda2: float
+    hop_rates_bps: NDArray[np.float64]
+    interference_w: NDArray[np.float64]
+
+
+def hop_colors(hop_rates_bps: NDArray[np.float64]) -> NDArray[np.uint8]:
+    """RGB colour per hop: the slowest hop of the iteration red, the fastest green.
+
+    Parameters
+    ----------
+    hop_rates_bps:
+        ``(H,)`` hop rates in bit/s, or ``(T, H)`` for T iterations at once.
+
+    Returns
+    -------
+    ``(H, 3)`` (or ``(T, H, 3)``) uint8 colours; each iteration's bottleneck hop (its minimum)
+    gets the bottleneck magenta.
+    """
+    rates = np.asarray(hop_rates_bps, dtype=float)
+    r2 = np.atleast_2d(rates)
+    lo = r2.min(axis=1, keepdims=True)
+    span = r2.max(axis=1, keepdims=True) - lo
+    frac = np.divide(r2 - lo, span, out=np.zeros_like(r2), where=span > 0)
+    pos = frac * (len(_RATE_STOPS) - 1)
+    k = np.minimum(pos.astype(int), len(_RATE_STOPS) - 2)
+    w = (pos - k)[..., None]
+    rgb = (1.0 - w) * _RATE_STOPS[k] + w * _RATE_STOPS[k + 1]
+    rgb[np.arange(r2.shape[0]), np.argmin(r2, axis=1)] = _BOTTLENECK_RGB
+    out = np.round(rgb).astype(np.uint8)
+    return out[0] if rates.ndim == 1 else out
+
+
+class _Arrow:
+    """A component batch that is already an arrow array, for ``rr.ComponentColumn``.
+
+    rerun's ``Archetype.columns()`` builds every column through its per-call archetype machinery
+    (about half a millisecond a call, and a strip at a time for line strips); a flush makes some
+    forty such columns, so the logger builds the arrays itself, vectorized, with the arrow types
+    rerun's own component batches report (asked once, so they follow the SDK version).
+    """
+
+    def __init__(self, descriptor: Any, array: Any) -> None:
+        self._descriptor = descriptor
+        self._array = array
+
+    def component_descriptor(self) -> Any:
+        return self._descriptor
+
+    def as_arrow_array(self) -> Any:
+        return self._array
+
+
+_ARROW_TYPES: dict[str, Any] = {}
+
+
+def _arrow_type(kind: str) -> Any:
+    """The arrow type of one rerun component batch kind (``position``, ``strip``, ``scalar``, ...)."""
+    if kind not in _ARROW_TYPES:
+        import rerun as rr
+
+        c = rr.components
+        sample = {"position": lambda: c.Position3DBatch(np.zeros((1, 3))),
+                  "strip": lambda: c.LineStrip3DBatch([np.zeros((2, 3))]),
+                  "scalar": lambda: c.ScalarBatch([0.0]),
+                  "text": lambda: c.TextBatch(["x"]),
+                  "color": lambda: c.ColorBatch([(0, 0, 0)]),
+                  "radius": lambda: c.RadiusBatch([1.0])}[kind]
+        _ARROW_TYPES[kind] = sample().as_arrow_array().type
+    return _ARROW_TYPES[kind]
+
+
+def _vec3_array(points_m: NDArray[np.float64]) -> Any:
+    import pyarrow as pa
+
+    flat = pa.array(np.ascontiguousarray(points_m, dtype=np.float32).reshape(-1), type=pa.float32())
+    return pa.FixedSizeListArray.from_arrays(flat, 3).cast(_arrow_type("position"))
+
+
+def _column(descriptor: Any, kind: str, values: Any, lengths: NDArray[np.int64] | None = None) -> Any:
+    """One ``rr.ComponentColumn`` from plain values, rows of ``lengths`` items (default one each).
+
+    ``kind``: ``position`` (``(K, 3)`` mission ENU m), ``scalar``, ``text``, ``color`` (``(K, 3)``
+    uint8 RGB), ``radius``.
+    """
+    import pyarrow as pa
+    import rerun as rr
+
+    if kind == "position":
+        arr = _vec3_array(values)
+    elif kind == "color":
+        rgb = np.asarray(values, dtype=np.uint32).reshape(-1, 3)
+        packed = (rgb[:, 0] << 24) | (rgb[:, 1] << 16) | (rgb[:, 2] << 8) | np.uint32(255)
+        arr = pa.array(packed, type=pa.uint32()).cast(_arrow_type("color"))
+    elif kind == "text":
+        arr = pa.array(list(values), type=pa.string()).cast(_arrow_type("text"))
+    else:
+        dtype = np.float64 if kind == "scalar" else np.float32
+        arr = pa.array(np.asarray(values, dtype=dtype).reshape(-1)).cast(_arrow_type(kind))
+    n = len(arr)
+    return rr.ComponentColumn(descriptor, _Arrow(descriptor, arr),
+                              lengths=np.ones(n, dtype=np.int64) if lengths is None else lengths)
+
+
+def _strip_column(points_m: NDArray[np.float64], strip_offsets: NDArray[np.int64],
+                  strips_per_row: NDArray[np.int64]) -> Any:
+    """A LineStrips3D ``strips`` column: strip ``k`` is ``points_m[offsets[k]:offsets[k+1]]``."""
+    import pyarrow as pa
+    import rerun as rr
+
+    arr = pa.ListArray.from_arrays(pa.array(strip_offsets.astype(np.int32), type=pa.int32()),
+                                   _vec3_array(points_m)).cast(_arrow_type("strip"))
+    desc = _descriptor("LineStrips3D", "strips")
+    return rr.ComponentColumn(desc, _Arrow(desc, arr), lengths=strips_per_row)
+
+
+_DESCRIPTORS: dict[tuple[str, str], Any] = {}
+
+
+def _descriptor(archetype: str, component: str) -> Any:
+    """``rr.<archetype>.descriptor_<component>()``, cached."""
+    key = (archetype, component)
+    if key not in _DESCRIPTORS:
+        import rerun as rr
+
+        _DESCRIPTORS[key] = getattr(getattr(rr, archetype), f"descriptor_{component}")()
+    return _DESCRIPTORS[key]
+
+
+def _format_rate(r_bps: float) -> str:
+    if r_bps >= 1e6:
+        return f"{r_bps / 1e6:.2f} Mbit/s"
+    if r_bps >= 1e3:
+        return f"{r_bps / 1e3:.1f} kbit/s"
+    return f"{r_bps:.0f} bit/s"
+
+
+@dataclass
+class _Row:
+    """One logged iteration, as the arrays the flush turns into columns."""
+
+    iteration: int
+    time_s: float
+    sysids: tuple[int, ...]
+    positions_m: NDArray[np.float64]          # (n, 3) where the UAVs are (targets, or measured)
+    targets_m: NDArray[np.float64] | None     # (n, 3) planner targets when positions are measured
+    power_dbm: NDArray[np.float64]            # (n,)
+    max_flow_bps: float
+    lambda2: float
+    hop_rates_bps: NDArray[np.float64]        # (n + 1,)
+    si_interference_dbm: NDArray[np.float64]  # (M,)
+    trail_len: dict[int, int]                 # sysid -> length of its trajectory so far
+
+
+def _trail_column(trail_m: NDArray[np.float64], lengths: NDArray[np.int64]) -> Any:
+    """One strip per row: the first ``lengths[r]`` points of ``trail_m`` (``(L, 3)``, mission ENU m)."""
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    idx = np.arange(int(lengths.sum())) - np.repeat(starts, lengths)
+    return _strip_column(trail_m[idx], np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
+                         np.ones(len(lengths), dtype=np.int64))
+
+
+class RerunLogger:
+    """Log a mission and its planner iterations to one rerun recording.
+
+    Parameters
+    ----------
+    mission:
+        The mission being planned or flown (node positions in mission ENU metres).
+    rrd_path:
+        Save the recording to this ``.rrd`` file.
+    spawn:
+        Open a rerun viewer and stream to it.
+    recording_id:
+        rerun recording id; a fresh UUID by default so two loggers never merge.
+    flush_interval_s:
+        Send buffered iterations when this much wall time has passed since the last send.
+    memory:
+        Keep the recording in memory only (no file, no viewer): what the overhead benchmark uses
+        to isolate the logging cost from disk speed.
+
+    Notes
+    -----
+    With neither ``rrd_path``, ``spawn`` nor ``memory`` the data stay in rerun's buffered sink;
+    use the logger as a context manager or call :meth:`close` so files are complete.
+    """
+
+    def __init__(
+        self,
+        mission: Mission,
+        *,
+        rrd_path: str | Path | None = None,
+        spawn: bool = False,
+        recording_id: str | None = None,
+        flush_interval_s: float = 1.0,
+        memory: bool = False,
+    ) -> None:
+        import rerun as rr
+
+        if flush_interval_s < 0 or not math.isfinite(flush_interval_s):
+            raise InputError("flush_interval_s", flush_interval_s, "a finite number of seconds >= 0")
+        self._rr = rr
+        self.mission = mission
+        self.flush_interval_s = float(flush_interval_s)
+        self.rrd_path = Path(rrd_path) if rrd_path is not None else None
+        self.recording = rr.RecordingStream(
+            APPLICATION_ID, recording_id=recording_id or str(uuid.uuid4()), make_default=False,
+            make_thread_default=False,
+        )
+        self._memory = None
+        sinks: list[Any] = []
+        if self.rrd_path is not None:
+            if self.rrd_path.parent and not self.rrd_path.parent.exists():
+                raise InputError("--rrd", str(self.rrd_path), "a file in an existing directory")
+            sinks.append(rr.FileSink(str(self.rrd_path)))
+        if spawn:
+            # start the viewer without connecting, so file and viewer sinks can be set together
+            self.recording.spawn(connect=False)
+            sinks.append(rr.GrpcSink())
+        if sinks:
+            self.recording.set_sinks(*sinks)
+        elif memory:
+            # held so the in-memory sink lives as long as the logger (the benchmark measures it)
+            self._memory = self.recording.memory_recording()
+        self._t0 = time.monotonic()
+        self._last_flush = self._t0
+        self._rows: list[_Row] = []
+        self._trail: dict[int, list[NDArray[np.float64]]] = {}
+        self._last_iteration = 0
+        self._styled: set[int] = set()
+        self._styled_targets: set[int] = set()
+        self._closed = False
+        self._sysids = tuple(int(s) for s in mission.uav_sysids)
+        self._i_th_dbm = np.asarray(mission.interference.i_th_dbm, dtype=float).reshape(-1)
+        self._log_scene()
+
+    # ------------------------------------------------------------------------------------------
+    # Static scene
+    # ------------------------------------------------------------------------------------------
+
+    def _log_scene(self) -> None:
+        rr, rec, m = self._rr, self.recording, self.mission
+        rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        rec.log("world/bs", rr.Points3D([m.bs_m], labels=["BS"], colors=[_BS_RGB], radii=[2.0]), static=True)
+        ue_kind = "aerial" if m.ue_aerial else "ground"
+        rec.log("world/ue", rr.Points3D([m.ue_m], labels=[f"UE ({ue_kind})"], colors=[_UE_RGB], radii=[2.0]),
+                static=True)
+        for k, (si, th) in enumerate(zip(m.interference.si_m, self._i_th_dbm)):
+            rec.log(f"world/si/{k}",
+                    rr.Points3D([si], labels=[f"SI {k}  cap {self._cap_text(th)}"], colors=[_SI_RGB], radii=[1.5]),
+                    rr.AnyValues(i_th_dbm=float(th),
+                                 si_power_dbm=float(np.asarray(m.interference.si_power_dbm).reshape(-1)[k])),
+                    static=True)
+            names = ["received"] + (["I_th"] if math.isfinite(th) else [])
+            colors = [_SI_RGB] + ([(120, 120, 120)] if math.isfinite(th) else [])
+            rec.log(f"interference/{k}_dbm", rr.SeriesLines(names=names, colors=colors), static=True)
+        box = m.safety
+        lo = np.array([box.geofence_min_m[0], box.geofence_min_m[1], box.altitude_min_m])
+        hi = np.array([box.geofence_max_m[0], box.geofence_max_m[1], box.altitude_max_m])
+        rec.log("world/geofence", rr.Boxes3D(centers=[(lo + hi) / 2], sizes=[hi - lo], colors=[(150, 150, 150)]),
+                static=True)
+        rec.log("metrics/max_flow_bps", rr.SeriesLines(names=["max flow R (bit/s)"]), static=True)
+        rec.log("metrics/lambda2", rr.SeriesLines(names=["lambda_2"]), static=True)
+        for sid in self._sysids:
+            rec.log(f"power/{sid}_dbm", rr.SeriesLines(names=[f"UAV {sid} power (dBm)"]), static=True)
+
+    @staticmethod
+    def _cap_text(th_dbm: float) -> str:
+        return f"{th_dbm:.1f} dBm" if math.isfinite(th_dbm) else "none"
+
+    # ------------------------------------------------------------------------------------------
+    # Per-iteration logging
+    # ------------------------------------------------------------------------------------------
+
+    def log_iteration(self, result: IterationLike, time_s: float | None = None, *,
+                      sysids: Sequence[int] | None = None, measured_m: NDArray[np.float64] | None = None) -> None:
+        """Buffer one planner iteration; send the buffer if ``flush_interval_s`` has passed.
+
+        Parameters
+        ----------
+        result:
+            A planner iteration (positions are mission ENU metres, in chain order).
+        time_s:
+            Mission time of the iteration, seconds; wall time since the logger opened if omitted.
+        sysids:
+            System ids of the UAVs in ``result``, chain order (default: the mission's). The mission
+            loop passes the survivors after a vehicle is lost.
+        measured_m:
+            ``(n, 3)`` measured positions (mission ENU m) of a flown iteration. When given, the UAV
+            entities show where the vehicles are and the planner targets go to
+            ``world/uav/<sysid>/target``.
+        """
+        if self._closed:
+            raise RuntimeError("RerunLogger.log_iteration after close()")
+        now = time.monotonic()
+        ids = tuple(int(x) for x in (sysids if sysids is not None else self._sysids))
+        targets = np.array(result.uav_positions_m, dtype=float).reshape(-1, 3)
+        if targets.shape[0] != len(ids):
+            raise InputError("IterationResult.uav_positions_m", targets.shape, f"({len(ids)}, 3): one per sysid")
+        pos = targets if measured_m is None else np.array(measured_m, dtype=float).reshape(len(ids), 3)
+        for sid, p in zip(ids, pos):
+            self._trail.setdefault(sid, []).append(p)
+        interf = np.asarray(result.interference_w, dtype=float).reshape(len(ids), -1)
+        with np.errstate(divide="ignore"):
+            si_dbm = (np.asarray(w_to_dbm(interf.max(axis=0)), dtype=float).reshape(-1)
+                      if interf.shape[0] and interf.shape[1] else np.full(len(self._i_th_dbm), -np.inf))
+        row = _Row(iteration=int(result.iteration), time_s=float(now - self._t0) if time_s is None else float(time_s),
+                   sysids=ids, positions_m=pos, targets_m=None if measured_m is None else targets,
+                   power_dbm=np.array(result.uav_power_dbm, dtype=float).reshape(-1),
+                   max_flow_bps=float(result.max_flow_bps), lambda2=float(result.lambda2),
+                   hop_rates_bps=np.array(result.hop_rates_bps, dtype=float).reshape(-1),
+                   si_interference_dbm=si_dbm, trail_len={sid: len(self._trail[sid]) for sid in ids})
+        self._rows.append(row)
+        self._last_iteration = row.iteration
+        for ev in getattr(result, "events", None) or ():
+            self.log_event(str(ev), time_s=row.time_s)
+        if now - self._last_flush >= self.flush_interval_s:
+            self.flush()
+
+    def log_event(self, text: str, time_s: float | None = None) -> None:
+        """A text line on ``events`` at the current iteration (rare, so logged at once)."""
+        rec = self.recording
+        rec.set_time("iteration", sequence=self._last_iteration)
+        rec.set_time("time", duration=float(time.monotonic() - self._t0) if time_s is None else float(time_s))
+        rec.log("events", self._rr.TextLog(text))
+
+    def flush(self) -> None:
+        """Send every buffered iteration to the recording's sinks as columns (one call per entity)."""
+        rows, self._rows = self._rows, []
+        self._last_flush = time.monotonic()
+        if not rows:
+            return
+        rr, rec, m = self._rr, self.recording, self.mission
+
+        def index(sel: list[_Row]) -> list[Any]:
+            return [rr.TimeColumn("iteration", sequence=np.fromiter((r.iteration for r in sel), np.int64, len(sel))),
+                    rr.TimeColumn("time", duration=np.fromiter((r.time_s for r in sel), float, len(sel)))]
+
+        idx = index(rows)
+        t = len(rows)
+        scalars = _descriptor("Scalars", "scalars")
+        rec.send_columns("metrics/max_flow_bps", indexes=idx,
+                         columns=[_column(scalars, "scalar", [r.max_flow_bps for r in rows])])
+        rec.send_columns("metrics/lambda2", indexes=idx,
+                         columns=[_column(scalars, "scalar", [r.lambda2 for r in rows])])
+
+        for sid in dict.fromkeys(s for r in rows for s in r.sysids):
+            sel = [r for r in rows if sid in r.sysids]
+            where = [r.sysids.index(sid) for r in sel]
+            n_sel = len(sel)
+            pw = np.array([r.power_dbm[i] for r, i in zip(sel, where)])
+            pos = np.array([r.positions_m[i] for r, i in zip(sel, where)])
+            trail = np.asarray(self._trail[sid])                     # (L, 3)
+            ix = idx if n_sel == t else index(sel)   # the common case: the UAV is in every row
+            rec.send_columns(f"power/{sid}_dbm", indexes=ix, columns=[_column(scalars, "scalar", pw)])
+            if sid not in self._styled:
+                # constant styling goes in once, as static data, instead of into every row
+                self._styled.add(sid)
+                rec.log(f"world/uav/{sid}", rr.Points3D.from_fields(colors=[_UAV_RGB], radii=[1.2]),
+                        rr.LineStrips3D.from_fields(colors=[_UAV_RGB], radii=[0.3]), static=True)
+            rec.send_columns(
+                f"world/uav/{sid}", indexes=ix,
+                columns=[_column(_descriptor("Points3D", "positions"), "position", pos),
+                         _column(_descriptor("Points3D", "labels"), "text", [f"UAV {sid}  {x:.1f} dBm" for x in pw]),
+                         _trail_column(trail, np.array([r.trail_len[sid] for r in sel]))])
+            if all(r.targets_m is not None for r in sel):
+                tgt = np.array([r.targets_m[i] for r, i in zip(sel, where)])  # type: ignore[index]
+                if sid not in self._styled_targets:
+                    self._styled_targets.add(sid)
+                    rec.log(f"world/uav/{sid}/target", rr.Points3D.from_fields(colors=[_UAV_RGB], radii=[0.5]),
+                            static=True)
+                rec.send_columns(f"world/uav/{sid}/target", indexes=ix,
+                                 columns=[_column(_descriptor("Points3D", "positions"), "position", tgt)])
+
+        si_dbm = np.stack([r.si_interference_dbm for r in rows])    # (T, M)
+        for k, th in enumerate(self._i_th_dbm):
+            recv = si_dbm[:, k]
+            if math.isfinite(th):
+                scal = _column(scalars, "scalar", np.column_stack([recv, np.full(t, th)]), np.full(t, 2))
+            else:
+                scal = _column(scalars, "scalar", recv)
+            rec.send_columns(f"interference/{k}_dbm", indexes=idx, columns=[scal])
+            rec.send_columns(f"world/si/{k}", indexes=idx,
+                             columns=rr.AnyValues.columns(interference_dbm=recv, margin_db=th - recv))
+
+        # hop k joins node k and k+1 with 0 = BS, 1..n = UAVs in chain order, n+1 = UE
+        hops = np.array([r.hop_rates_bps.shape[0] for r in rows])
+        for r, h in zip(rows, hops):
+            if h != r.positions_m.shape[0] + 1:
+                raise InputError("IterationResult.hop_rates_bps", (h,),
+                                 f"({r.positions_m.shape[0] + 1},) chain hop rates")
+        if np.all(hops == hops[0]):
+            # every row has the same chain (no vehicle lost in this batch): one vectorized pass
+            pos = np.stack([r.positions_m for r in rows])                                # (T, n, 3)
+            nodes = np.concatenate([np.broadcast_to(m.bs_m, (t, 1, 3)), pos,
+                                    np.broadcast_to(m.ue_m, (t, 1, 3))], axis=1)          # (T, n+2, 3)
+            rates = np.stack([r.hop_rates_bps for r in rows])                            # (T, H)
+            seg = np.stack([nodes[:, :-1], nodes[:, 1:]], axis=2).reshape(-1, 2, 3)
+            colors = hop_colors(rates).reshape(-1, 3)
+            bott = np.argmin(rates, axis=1)
+        else:
+            segs, cols, bott_l = [], [], []
+            for r in rows:
+                nd = np.vstack([m.bs_m, r.positions_m, m.ue_m])
+                segs.append(np.stack([nd[:-1], nd[1:]], axis=1))
+                cols.append(hop_colors(r.hop_rates_bps))
+                bott_l.append(int(np.argmin(r.hop_rates_bps)))
+            seg, colors, bott = np.concatenate(segs), np.concatenate(cols), np.array(bott_l)
+            rates = None
+        starts = np.concatenate([[0], np.cumsum(hops)[:-1]])
+        radii = np.full(int(hops.sum()), 0.4)
+        radii[starts + bott] = 1.0
+        flat_rates = rates.reshape(-1) if rates is not None else np.concatenate([r.hop_rates_bps for r in rows])
+        labels = [_format_rate(x) for x in flat_rates]
+        for k in starts + bott:
+            labels[k] = "bottleneck " + labels[k]
+        rec.send_columns("world/links", indexes=idx,
+                         columns=[_strip_column(seg, np.arange(0, 2 * seg.shape[0] + 1, 2, dtype=np.int64), hops),
+                                  _column(_descriptor("LineStrips3D", "colors"), "color", colors, hops),
+                                  _column(_descriptor("LineStrips3D", "radii"), "radius", radii, hops),
+                                  _column(_descriptor("LineStrips3D", "labels"), "text", labels, hops)])
+
+    def close(self) -> None:
+        """Flush, then finish the recording so the ``.rrd`` file is complete (rr.script_teardown's role)."""
+        if self._closed:
+            return
+        self.flush()
+        self.recording.flush()
+        self.recording.disconnect()
+        self._closed = True
+
+    def __enter__(self) -> "RerunLogger":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class RerunMissionObserver:
+    """A :class:`controller.mission_loop.MissionObserver` that logs a flown mission to rerun.
+
+    Unlike the loop's generic ``VizObserver`` it passes each iteration's chain of system ids (so a
+    lost vehicle drops out of the right entity) and the measured positions (the UAV entities
+    show where the vehicles are; the planner targets go to ``world/uav/<sysid>/target``), and it
+    writes the loop's events to ``events``. The loop looks hooks up by name, so no import of the
+    loop is needed here.
+    """
+
+    def __init__(self, logger: RerunLogger) -> None:
+        self.logger = logger
+
+    def on_start(self, mission: Mission, sysids: Sequence[int], backend: str) -> None:
+        self.logger.log_event(f"mission {mission.name} starts over {backend}: UAVs {list(sysids)}", time_s=0.0)
+
+    def on_event(self, event: dict[str, Any]) -> None:
+        detail = ", ".join(f"{k}={v}" for k, v in event.items() if k not in ("kind", "mission_time_s"))
+        self.logger.log_event(f"{event.get('kind', 'event')}: {detail}", time_s=event.get("mission_time_s"))
+
+    def on_iteration(self, record: Any, result: IterationLike) -> None:
+        self.logger.log_iteration(result, time_s=float(record.mission_time_s), sysids=tuple(record.sysids),
+                                  measured_m=np.asarray(record.measured_m, dtype=float))
+
+    def on_finish(self, result: dict[str, Any]) -> None:
+        self.logger.flush()
+
+    def close(self) -> None:
+        self.logger.close()
+
+
+# ----------------------------------------------------------------------------------------------
+# Command line (the shape of rr.script_add_args / rr.script_setup)
+# ----------------------------------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--rrd FILE`` and ``--spawn`` to a subcommand's parser."""
+    group = parser.add_argument_group("visual log (rerun)")
+    group.add_argument("--rrd", metavar="FILE", type=Path, default=None,
+                       help="save a rerun recording of the mission to FILE (.rrd)")
+    group.add_argument("--spawn", action="store_true",
+                       help="open the rerun viewer and stream the mission to it")
+
+
+def logger_from_args(args: argparse.Namespace, mission: Mission) -> RerunLogger | None:
+    """The logger that ``--rrd`` / ``--spawn`` ask for, or ``None`` when neither is given."""
+    rrd: Path | None = getattr(args, "rrd", None)
+    spawn: bool = bool(getattr(args, "spawn", False))
+    if rrd is None and not spawn:
+        return None
+    if rrd is not None and rrd.suffix != ".rrd":
+        raise InputError("--rrd", str(rrd), "a file name ending in .rrd")
+    return RerunLogger(mission, rrd_path=rrd, spawn=spawn)
+
+
+@dataclass
+class RrdContents:
+    """A saved recording read back: ``static[entity][column]`` and ``temporal[entity][column]``.
+
+    Temporal columns of one entity are concatenated over its chunks in file order; ``iteration``
+    holds the sequence index of every row and ``time`` its duration in nanoseconds.
+    """
+
+    static: dict[str, dict[str, list[Any]]]
+    temporal: dict[str, dict[str, list[Any]]]
+
+    @property
+    def entities(self) -> list[str]:
+        """Every entity path in the recording, sorted."""
+        return sorted(set(self.static) | set(self.temporal))
+
+    def at_iteration(self, entity: str, column: str, iteration: int) -> Any:
+        """The value a temporal column holds at one ``iteration`` (the last row logged there)."""
+        cols = self.temporal[entity]
+        rows = [k for k, it in enumerate(cols["iteration"]) if it == iteration]
+        if not rows:
+            raise KeyError(f"{entity}: no row at iteration {iteration}")
+        return cols[column][rows[-1]]
+
+
+def read_rrd(path: str | Path) -> RrdContents:
+    """Read a saved ``.rrd`` back with rerun's own reader (:class:`rerun.chunk.RrdReader`).
+
+    Meant for checks and small scripts (skyrelay recordings are small), not as a viewer.
+    """
+    from rerun.chunk import RrdReader
+
+    static: dict[str, dict[str, list[Any]]] = {}
+    temporal: dict[str, dict[str, list[Any]]] = {}
+    for chunk in RrdReader(Path(path)).stream():
+        batch = chunk.to_record_batch()
+        cols = (static if chunk.is_static else temporal).setdefault(chunk.entity_path, {})
+        for name in batch.schema.names:
+            if name in ("rerun.controls.RowId", "log_time"):
+                continue
+            col = batch.column(name)
+            values = col.cast("int64").to_pylist() if name == "time" else col.to_pylist()
+            cols.setdefault(name, []).extend(values)
+    return RrdContents(static=static, temporal=temporal)
