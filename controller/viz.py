@@ -509,7 +509,7 @@ class RerunLogger:
 class RerunMissionObserver:
     """A :class:`controller.mission_loop.MissionObserver` that logs a flown mission to rerun.
 
-    Unlike the loop's generic ``VizObserver`` it passes each iteration's chain of system ids (so a
+    It passes each iteration's chain of system ids (so a
     lost vehicle drops out of the right entity) and the measured positions (the UAV entities
     show where the vehicles are; the planner targets go to ``world/uav/<sysid>/target``), and it
     writes the loop's events to ``events``. The loop looks hooks up by name, so no import of the

@@ -1,0 +1,170 @@
+"""``skyrelay run MISSION.toml``: fly a relay mission over MAVLink, closing the loop on telemetry.
+
+One job: turn the command line into a :class:`controller.mission_loop.MissionLoop` run and its
+outputs. With no ``[vehicles] links`` in the mission it first starts the embedded mock swarm
+(``sitl_mock``, one mock ArduCopter per UAV on local UDP ports) and flies that; with links it flies
+the vehicles behind them (mock, ArduPilot SITL or real).
+
+Options: ``--out FILE`` (result JSON; stdout without it), ``--log FILE`` (JSON-lines flight log,
+written and flushed record by record; default ``flight.jsonl``), ``--backend pymavlink|mavsdk``,
+``--rrd FILE`` / ``--spawn`` (rerun visual log through :mod:`controller.viz`), ``--max-iterations N``
+(override ``planner.max_iterations``), ``--signing-key FILE`` (MAVLink 2 signing key, else the
+mission's ``signing.key_file``; the key is never logged).
+
+Exit codes: 0 success; 1 a vehicle or link failed (one line naming it) or the mission was aborted
+by its loss policy; 2 bad input (mission file, options); 130 interrupted (Ctrl-C or SIGTERM: every
+airborne vehicle is told to hold first and the logs are flushed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+__all__ = ["add_arguments", "run", "EXIT_LINK_FAILURE", "EXIT_INTERRUPTED"]
+
+EXIT_LINK_FAILURE = 1
+EXIT_INTERRUPTED = 130
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``run`` subcommand's arguments."""
+    parser.add_argument("mission", metavar="MISSION.toml", help="mission file (see docs/MISSION_FORMAT.md)")
+    parser.add_argument("--out", metavar="FILE", default=None, help="write the result JSON here (default: stdout)")
+    parser.add_argument("--log", metavar="FILE", default="flight.jsonl",
+                        help="JSON-lines flight log, flushed per record (default: flight.jsonl)")
+    parser.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink",
+                        help="MAVLink library (default: pymavlink)")
+    parser.add_argument("--max-iterations", metavar="N", type=int, default=None,
+                        help="iteration cap (default: planner.max_iterations of the mission)")
+    parser.add_argument("--signing-key", metavar="FILE", default=None,
+                        help="MAVLink 2 signing key file (64 hex characters or a passphrase); "
+                             "overrides signing.key_file of the mission")
+    from controller import viz  # light: rerun itself is imported only when a logger is opened
+
+    viz.add_arguments(parser)
+
+
+def _check_out(path: str | None) -> Path | None:
+    from controller.errors import InputError
+
+    if path is None:
+        return None
+    p = Path(path)
+    if not p.parent.exists():
+        raise InputError("--out", path, "a file in an existing directory")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    """Fly the mission; progress lines on stderr, the result JSON to ``--out`` or stdout."""
+    import asyncio
+    import json
+
+    from controller.errors import InputError
+    from controller.flight_log import FlightLog, to_jsonable
+    from controller.links.base import LinkError, MissionAbort
+    from controller.mission import load_mission
+
+    mission = load_mission(args.mission)
+    if args.max_iterations is not None and args.max_iterations < 1:
+        raise InputError("--max-iterations", args.max_iterations, "an integer >= 1")
+    out_path = _check_out(args.out)
+    signing_key = None
+    if args.signing_key is not None:
+        from controller.signing_key import load_signing_key
+
+        signing_key = load_signing_key(args.signing_key, field="--signing-key")
+    if args.backend == "mavsdk" and (signing_key is not None or mission.signing.key_file is not None):
+        raise InputError("--backend", "mavsdk", "pymavlink with a signing key (MAVSDK cannot sign)")
+    viz_logger = _viz_logger(args, mission)
+    log = FlightLog(args.log)
+    try:
+        result = asyncio.run(fly(mission, backend=args.backend, log=log, viz_logger=viz_logger,
+                                 max_iterations=args.max_iterations, signing_key=signing_key))
+    except (LinkError, MissionAbort) as exc:
+        log.write("end", status="failed", error=str(exc))
+        print(f"skyrelay run: error: {exc}", file=sys.stderr)
+        return EXIT_LINK_FAILURE
+    except (KeyboardInterrupt, asyncio.CancelledError):
+        log.write("end", status="interrupted")
+        print("skyrelay run: interrupted; vehicles told to hold", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    finally:
+        log.close()
+        if viz_logger is not None:
+            viz_logger.close()
+    text = json.dumps(to_jsonable(result), indent=1, allow_nan=False)
+    if out_path is None:
+        print(text)
+    else:
+        try:
+            out_path.write_text(text + "\n", encoding="utf-8")
+        except OSError as exc:
+            raise InputError("--out", args.out, f"a writable file ({exc.strerror})") from None
+    print(f"max flow {_flow(result.get('initial_max_flow_bps'))} -> {_flow(result.get('max_flow_bps'))} "
+          f"(measured) in {result['iterations_flown']} iterations, {len(result['sysids'])} vehicles, "
+          f"{'converged' if result.get('converged') else 'iteration cap'}", file=sys.stderr)
+    return 0
+
+
+def _flow(x: Any) -> str:
+    return "n/a" if x is None else f"{float(x):.1f} bit/s"
+
+
+def _viz_logger(args: argparse.Namespace, mission: Any) -> Any:
+    from controller import viz
+
+    return viz.logger_from_args(args, mission)
+
+
+async def fly(mission: Any, *, backend: str = "pymavlink", log: Any = None, viz_logger: Any = None,
+              max_iterations: int | None = None, progress: bool = True,
+              signing_key: bytes | None = None) -> dict[str, Any]:
+    """Fly ``mission`` (embedded mock when it has no links) and return the result JSON.
+
+    SIGINT and SIGTERM cancel the flight: the loop tells every airborne vehicle to hold, the logs
+    are flushed and :class:`asyncio.CancelledError` propagates.
+    """
+    import asyncio
+    import signal
+
+    from controller.links.base import make_backend
+    from controller.links.embedded import embedded_swarm
+    from controller import viz
+    from controller.mission_loop import FlightLogObserver, MissionLoop, ProgressPrinter
+
+    if signing_key is None and mission.signing.key_file is not None:
+        from controller.signing_key import load_signing_key
+
+        signing_key = load_signing_key(mission.signing.key_file, field="signing.key_file")
+    task = asyncio.current_task()
+    loop = asyncio.get_running_loop()
+    installed = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, task.cancel)
+            installed.append(sig)
+        except (NotImplementedError, RuntimeError, ValueError):
+            pass  # not the main thread (tests) or no signal support: Ctrl-C still raises
+    observers = []
+    if progress:
+        observers.append(ProgressPrinter())
+    if log is not None:
+        observers.append(FlightLogObserver(log))
+    if viz_logger is not None:
+        observers.append(viz.RerunMissionObserver(viz_logger))
+    try:
+        async with embedded_swarm(mission, signing_key=signing_key) as (links, time_scale):
+            link_backend = make_backend(
+                backend, mission.origin, ack_timeout_s=mission.vehicles.ack_timeout_s,
+                retries=mission.vehicles.retries, signing_key=signing_key,
+                signing_link_id=mission.signing.link_id, gcs_heartbeat_period_s=1.0 / time_scale)
+            ml = MissionLoop(mission, link_backend, links, time_scale=time_scale, observers=observers,
+                             max_iterations=max_iterations)
+            return await ml.run()
+    finally:
+        for sig in installed:
+            loop.remove_signal_handler(sig)

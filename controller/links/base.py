@@ -1,0 +1,436 @@
+"""The small interface every MAVLink link backend implements, and the types it speaks.
+
+The mission loop (:mod:`controller.mission_loop`) talks to vehicles only through
+:class:`LinkBackend`: per-vehicle operations addressed by MAVLink system id, all ``async``, each
+with an explicit timeout and a bounded number of retries, so that one slow or lost vehicle times
+out alone while the others are served concurrently (callers use :func:`asyncio.gather`).
+
+Positions crossing this interface are in the mission frame: ENU metres about
+``mission.origin``. Backends convert to MAVLink's global frames only through
+:class:`controller.frames.GeoOrigin`.
+
+Two implementations exist: :mod:`controller.links.pymavlink_link` (the default) and
+:mod:`controller.links.mavsdk_link`. :func:`make_backend` picks one by name.
+"""
+
+from __future__ import annotations
+
+import abc
+import asyncio
+import collections
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Awaitable, Callable, Mapping, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from controller.frames import DEG_E7, GeoOrigin
+from controller.mission import VehicleLink
+
+__all__ = [
+    "LinkError",
+    "MissionAbort",
+    "Identity",
+    "Telemetry",
+    "LinkEvent",
+    "StatusTextLog",
+    "EventSink",
+    "LinkBackend",
+    "BACKENDS",
+    "make_backend",
+    "COPTER_MODES",
+    "MAV_AUTOPILOT_ARDUPILOTMEGA",
+    "MAV_TYPE_NAMES",
+    "split_serial",
+]
+
+#: ArduCopter ``custom_mode`` numbers (ArduCopter ``mode.h``), used with MAV_CMD_DO_SET_MODE.
+COPTER_MODES: dict[str, int] = {
+    "STABILIZE": 0,
+    "ALT_HOLD": 2,
+    "AUTO": 3,
+    "GUIDED": 4,
+    "LOITER": 5,
+    "RTL": 6,
+    "LAND": 9,
+    "BRAKE": 17,
+}
+
+MAV_AUTOPILOT_ARDUPILOTMEGA = 3
+#: MAV_TYPE values a relay vehicle may report, for readable identities.
+MAV_TYPE_NAMES: dict[int, str] = {1: "fixed_wing", 2: "quadrotor", 3: "coaxial", 4: "helicopter",
+                                  13: "hexarotor", 14: "octorotor", 15: "tricopter"}
+MAV_AUTOPILOT_NAMES: dict[int, str] = {0: "generic", 3: "ardupilotmega", 12: "px4", 8: "invalid"}
+
+
+def split_serial(url: str) -> tuple[str, int] | None:
+    """``(device, baud)`` for a serial link URL (``/dev/ttyUSB0:57600``, ``/dev/ttyACM0,115200``,
+    ``COM3:57600``; 57600 baud when none is given), ``None`` for a network URL."""
+    if not (url.startswith("/") or url.upper().startswith("COM")):
+        return None
+    for sep in (",", ":"):
+        device, found, baud = url.rpartition(sep)
+        if found and baud.isdigit():
+            return device, int(baud)
+    return url, 57600
+
+
+class LinkError(RuntimeError):
+    """A vehicle did not do what it was asked within its timeout and retries.
+
+    ``str(err)`` is one line naming the vehicle (system id and link URL) and the reason; the CLI
+    prints it and exits 1.
+    """
+
+
+class MissionAbort(RuntimeError):
+    """The mission was stopped on purpose (loss policy ``abort``, every vehicle lost, ...)."""
+
+
+@dataclass(frozen=True)
+class Identity:
+    """What a vehicle's HEARTBEAT says it is."""
+
+    sysid: int
+    autopilot: int
+    vehicle_type: int
+
+    @property
+    def autopilot_name(self) -> str:
+        return MAV_AUTOPILOT_NAMES.get(self.autopilot, f"autopilot {self.autopilot}")
+
+    @property
+    def vehicle_name(self) -> str:
+        return MAV_TYPE_NAMES.get(self.vehicle_type, f"type {self.vehicle_type}")
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """The latest position of one vehicle.
+
+    Attributes
+    ----------
+    position_m:
+        Mission ENU metres, from GLOBAL_POSITION_INT through ``GeoOrigin.global_int_to_enu``.
+    received_s:
+        ``time.monotonic()`` when the message arrived.
+    """
+
+    position_m: NDArray[np.float64]
+    received_s: float
+
+    @property
+    def age_s(self) -> float:
+        """Wall seconds since the position arrived."""
+        return time.monotonic() - self.received_s
+
+
+@dataclass(frozen=True)
+class LinkEvent:
+    """Something worth logging that happened on a link: a retry, a refusal, a STATUSTEXT, ..."""
+
+    kind: str
+    sysid: int
+    detail: Mapping[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"kind": self.kind, "sysid": self.sysid, **dict(self.detail)}
+
+
+EventSink = Callable[[LinkEvent], None]
+
+
+class StatusTextLog:
+    """A vehicle's recent STATUSTEXT lines with their arrival times (``time.monotonic()``)."""
+
+    def __init__(self, maxlen: int = 16) -> None:
+        self._lines: collections.deque[tuple[float, str]] = collections.deque(maxlen=maxlen)
+
+    def add(self, text: str) -> None:
+        self._lines.append((time.monotonic(), text))
+
+    def __len__(self) -> int:
+        return len(self._lines)
+
+    def latest(self, since_s: float) -> str | None:
+        """The newest line that arrived at or after ``since_s``, if any."""
+        for when, text in reversed(self._lines):
+            if when >= since_s:
+                return text
+        return None
+
+
+class LinkBackend(abc.ABC):
+    """Per-vehicle MAVLink operations, addressed by system id.
+
+    Every coroutine has an explicit timeout and a bounded number of retries and raises
+    :class:`LinkError` (naming the vehicle) when they run out; none blocks the event loop.
+    Timeouts here are wall seconds: the mission loop converts mission (vehicle) seconds.
+
+    Parameters
+    ----------
+    origin:
+        The mission frame's geodetic origin; the only way positions are converted.
+    ack_timeout_s:
+        How long to wait for one COMMAND_ACK / PARAM_VALUE before a retry, wall s.
+    retries:
+        Retries after the first attempt of a command or parameter write.
+    on_event:
+        Called with every :class:`LinkEvent` (retries, STATUSTEXT reasons, ...).
+    signing_key:
+        32-byte MAVLink 2 signing secret, or ``None`` to send unsigned. Backends that cannot sign
+        raise :class:`LinkError` when given a key rather than fly unsigned.
+    signing_link_id:
+        MAVLink 2 signing link id stamped on every signed packet.
+    gcs_heartbeat_period_s:
+        Period of the GCS HEARTBEAT sent to every vehicle, wall s: 1 s of vehicle time (ArduPilot's
+        GCS failsafe counts vehicle seconds), so the embedded mock at speedup gets it faster.
+    """
+
+    name: str = "abstract"
+
+    def __init__(self, origin: GeoOrigin, *, ack_timeout_s: float = 1.0, retries: int = 5,
+                 on_event: EventSink | None = None, signing_key: bytes | None = None,
+                 signing_link_id: int = 0, gcs_heartbeat_period_s: float = 1.0) -> None:
+        if signing_key is not None and len(signing_key) != 32:
+            raise ValueError("a MAVLink 2 signing key is 32 bytes")
+        self.origin = origin
+        self.ack_timeout_s = float(ack_timeout_s)
+        self.retries = int(retries)
+        self.on_event: EventSink = on_event or (lambda event: None)
+        self.signing_key = signing_key
+        self.signing_link_id = int(signing_link_id)
+        self.gcs_heartbeat_period_s = float(gcs_heartbeat_period_s)
+        #: CPU seconds the receive path has spent on the event loop's thread (``time.thread_time``),
+        #: so the mission loop can tell its own per-iteration cost from telemetry handling.
+        self.receive_cpu_s = 0.0
+        self.urls: dict[int, str] = {}
+
+    def describe(self, sysid: int) -> str:
+        """``"vehicle 3 (udpout:127.0.0.1:14562)"``: how errors name a vehicle."""
+        url = self.urls.get(sysid)
+        return f"vehicle {sysid} ({url})" if url else f"vehicle {sysid}"
+
+    def emit(self, kind: str, sysid: int, **detail: Any) -> None:
+        self.on_event(LinkEvent(kind, sysid, detail))
+
+    async def until_accepted(self, sysid: int, what: str, attempt: Callable[[], Awaitable[str | None]],
+                             texts: StatusTextLog, wait_s: float) -> None:
+        """Repeat ``attempt`` (``None`` when accepted, else the refusal's result name) until it is
+        accepted; re-ask after each refusal for up to ``wait_s`` wall s, then raise :class:`LinkError`
+        with the autopilot's STATUSTEXT reason. ArduCopter refuses GUIDED and arming until its EKF
+        has a position estimate, so waiting and asking again is the normal path after a boot."""
+        deadline = time.monotonic() + wait_s
+        refusals = 0
+        while True:
+            started = time.monotonic()
+            refused = await attempt()
+            if refused is None:
+                return
+            reason = await self.refusal_reason(texts, started)
+            refusals += 1
+            self.emit("refused", sysid, command=what, result=refused, reason=reason, attempt=refusals)
+            if time.monotonic() + self.ack_timeout_s > deadline:
+                tries = f", {refusals} tries in {wait_s:.3g} s" if refusals > 1 else ""
+                raise LinkError(f"{self.describe(sysid)}: {what} refused ({refused}{tries}): {reason}")
+            await asyncio.sleep(self.ack_timeout_s)
+
+    async def confirm_param(self, sysid: int, name: str, value: float,
+                            exchange: Callable[[float], Awaitable[float]]) -> float:
+        """Write a parameter until its read-back matches, with bounded retries; return the read-back.
+
+        ``exchange(wanted)`` writes ``wanted`` and returns the value the vehicle reports back
+        (raising ``asyncio.TimeoutError`` or :class:`LinkError` when no answer comes). A read-back
+        that differs (a stale or duplicated PARAM_VALUE, or a vehicle that clamped the value to the
+        parameter's range) is retried too, and reported when it persists.
+        """
+        wanted = float(np.float32(value))  # PARAM_VALUE carries a float32
+        attempts = self.retries + 1
+        readback = math.nan
+        last_error = ""
+        for attempt in range(attempts):
+            try:
+                readback = float(await exchange(wanted))
+            except (asyncio.TimeoutError, LinkError) as exc:
+                last_error = str(exc) or f"no PARAM_VALUE within {self.ack_timeout_s:g} s"
+                if attempt + 1 < attempts:
+                    self.emit("retry", sysid, param=name, attempt=attempt + 1)
+                continue
+            if abs(readback - wanted) <= 1e-5 * max(1.0, abs(wanted)):
+                return readback
+            self.emit("param_mismatch", sysid, param=name, wanted=wanted, readback=readback)
+        if math.isnan(readback):
+            raise LinkError(f"{self.describe(sysid)}: parameter {name} not confirmed after {attempts} tries "
+                            f"({last_error})")
+        raise LinkError(f"{self.describe(sysid)}: parameter {name} reads back {readback:g}, set {wanted:g} "
+                        f"({attempts} tries)")
+
+    async def read_param(self, sysid: int, name: str, read: Callable[[], Awaitable[float]]) -> float:
+        """``read()`` with bounded retries (``asyncio.TimeoutError`` / :class:`LinkError` = no answer)."""
+        attempts = self.retries + 1
+        last_error = ""
+        for attempt in range(attempts):
+            try:
+                return float(await read())
+            except (asyncio.TimeoutError, LinkError) as exc:
+                last_error = str(exc) or f"no PARAM_VALUE within {self.ack_timeout_s:g} s"
+                if attempt + 1 < attempts:
+                    self.emit("retry", sysid, param=name, attempt=attempt + 1)
+        raise LinkError(f"{self.describe(sysid)}: parameter {name} not read after {attempts} tries ({last_error})")
+
+    async def refusal_reason(self, texts: StatusTextLog, since_s: float) -> str:
+        """The autopilot's STATUSTEXT explaining a refusal: ArduPilot sends it next to the ack, so
+        it may trail the ack by a moment; wait up to a quarter of the ack timeout for it."""
+        deadline = time.monotonic() + 0.25 * self.ack_timeout_s
+        while True:
+            reason = texts.latest(since_s)
+            if reason is not None or time.monotonic() >= deadline:
+                return reason or "no STATUSTEXT reason given"
+            await asyncio.sleep(0.01)
+
+    # --- lifecycle -------------------------------------------------------------------------
+    @abc.abstractmethod
+    async def connect(self, links: Sequence[VehicleLink]) -> None:
+        """Open every link and start the 1 Hz GCS heartbeat to each vehicle."""
+
+    @abc.abstractmethod
+    async def close(self) -> None:
+        """Stop background tasks and close every link (idempotent)."""
+
+    # --- identity and liveness -------------------------------------------------------------
+    @abc.abstractmethod
+    async def wait_heartbeat(self, sysid: int, timeout_s: float) -> Identity:
+        """Wait for the vehicle's HEARTBEAT; :class:`LinkError` naming the link on timeout or when a
+        different system id answers on its link."""
+
+    @abc.abstractmethod
+    def heartbeat_age(self, sysid: int) -> float:
+        """Wall seconds since the vehicle's last HEARTBEAT (``inf`` if never heard)."""
+
+    def alive(self, sysid: int, timeout_s: float) -> bool:
+        """Whether a HEARTBEAT arrived within the last ``timeout_s`` wall seconds."""
+        return self.heartbeat_age(sysid) <= timeout_s
+
+    @abc.abstractmethod
+    def armed(self, sysid: int) -> bool:
+        """Whether the last HEARTBEAT said the motors are armed."""
+
+    # --- telemetry ---------------------------------------------------------------------------
+    @abc.abstractmethod
+    async def request_telemetry(self, sysid: int, rate_hz: float) -> None:
+        """Ask for GLOBAL_POSITION_INT (and EKF/system status) at ``rate_hz`` vehicle Hz."""
+
+    @abc.abstractmethod
+    def latest_lla(self, sysid: int) -> tuple[float, float, float, float] | None:
+        """The last GLOBAL_POSITION_INT as (lat_deg, lon_deg, alt_m AMSL, arrival ``time.monotonic()``),
+        or ``None`` before the first one (or while the autopilot reports no estimate)."""
+
+    def position(self, sysid: int) -> Telemetry | None:
+        """Latest position in mission ENU metres with its arrival time, or ``None`` if none yet."""
+        pos, _ = self.positions([sysid])
+        raw = self.latest_lla(sysid)
+        return None if raw is None else Telemetry(pos[0], raw[3])
+
+    def positions(self, sysids: Sequence[int]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Latest positions ``(N, 3)`` (mission ENU m; NaN where none) and their ages ``(N,)`` wall s.
+
+        One vectorized conversion for all vehicles (``GeoOrigin.geodetic_to_enu``, the array core of
+        ``global_int_to_enu``): the loop reads every vehicle's position several times a period.
+        """
+        lla = np.full((len(sysids), 3), np.nan)
+        received = np.full(len(sysids), -np.inf)
+        for k, sysid in enumerate(sysids):
+            raw = self.latest_lla(sysid)
+            if raw is not None:
+                lla[k] = raw[:3]
+                received[k] = raw[3]
+        ok = np.isfinite(received)
+        out = np.full_like(lla, np.nan)
+        if ok.any():
+            out[ok] = self.origin.geodetic_to_enu(lla[ok])
+        return out, time.monotonic() - received
+
+    # --- commands ----------------------------------------------------------------------------
+    @abc.abstractmethod
+    async def set_mode(self, sysid: int, mode: str, wait_s: float = 0.0) -> None:
+        """Switch to an ArduCopter flight mode by name (``"GUIDED"``, ``"LAND"``, ...).
+
+        A refusal is retried for up to ``wait_s`` wall seconds: ArduCopter refuses GUIDED until its
+        EKF has a position estimate. The :class:`LinkError` carries the STATUSTEXT reason.
+        """
+
+    @abc.abstractmethod
+    async def arm(self, sysid: int, timeout_s: float) -> None:
+        """Arm, retrying while the autopilot refuses (EKF not ready) for up to ``timeout_s`` wall s;
+        the :class:`LinkError` carries the autopilot's STATUSTEXT reason."""
+
+    @abc.abstractmethod
+    async def takeoff(self, sysid: int, altitude_m: float) -> None:
+        """Take off to ``altitude_m`` above home (the vehicle must be GUIDED and armed)."""
+
+    @abc.abstractmethod
+    def send_setpoint(self, sysid: int, lat_e7: int, lon_e7: int, alt_m: float) -> None:
+        """Send SET_POSITION_TARGET_GLOBAL_INT (MAV_FRAME_GLOBAL_INT, altitude AMSL, position-only
+        type mask) with coordinates already in MAVLink GLOBAL_INT form; never blocks."""
+
+    async def goto(self, sysid: int, enu_m: NDArray[np.float64]) -> None:
+        """Send a position setpoint, mission ENU metres (fire and forget: telemetry confirms)."""
+        self.send_setpoint(sysid, *self.origin.enu_to_global_int(enu_m))
+
+    async def goto_many(self, sysids: Sequence[int], enu_m: NDArray[np.float64]) -> None:
+        """Send each vehicle its setpoint (``(N, 3)`` mission ENU m, in ``sysids`` order).
+
+        One vectorized geodetic conversion for all vehicles (``GeoOrigin.enu_to_geodetic``, the
+        array form of ``enu_to_global_int``, then degrees to degE7 as it rounds), because the
+        per-point conversion costs about 0.25 ms, 32 ms for 128 vehicles.
+        """
+        lla = self.origin.enu_to_geodetic(np.asarray(enu_m, dtype=float).reshape(-1, 3))
+        lat_e7 = np.round(lla[:, 0] * DEG_E7).astype(np.int64)
+        lon_e7 = np.round(lla[:, 1] * DEG_E7).astype(np.int64)
+        for k, sysid in enumerate(sysids):
+            self.send_setpoint(sysid, int(lat_e7[k]), int(lon_e7[k]), float(lla[k, 2]))
+
+    @abc.abstractmethod
+    async def set_param(self, sysid: int, name: str, value: float, component: int) -> float:
+        """Write a REAL32 parameter and return the value read back in PARAM_VALUE."""
+
+    @abc.abstractmethod
+    async def get_param(self, sysid: int, name: str, component: int) -> float:
+        """Read a parameter's value."""
+
+    @abc.abstractmethod
+    async def land(self, sysid: int) -> None:
+        """Land where the vehicle is."""
+
+    @abc.abstractmethod
+    async def rtl(self, sysid: int) -> None:
+        """Return to launch."""
+
+    async def hold(self, sysid: int) -> None:
+        """Hold position: GUIDED with a setpoint at the last measured position.
+
+        ArduCopter's GUIDED holds a position without pilot input (LOITER would need RC), so this
+        is the same on both backends and on every ArduCopter.
+        """
+        await self.set_mode(sysid, "GUIDED")
+        tel = self.position(sysid)
+        if tel is not None:
+            await self.goto(sysid, tel.position_m)
+
+
+#: backend name -> "module:class", imported on use so MAVSDK's native library loads only when chosen.
+BACKENDS: dict[str, str] = {
+    "pymavlink": "controller.links.pymavlink_link:PymavlinkBackend",
+    "mavsdk": "controller.links.mavsdk_link:MavsdkBackend",
+}
+
+
+def make_backend(name: str, origin: GeoOrigin, **kwargs: Any) -> LinkBackend:
+    """Build the backend called ``name`` (a key of :data:`BACKENDS`)."""
+    import importlib
+
+    module_name, cls_name = BACKENDS[name].split(":")
+    cls = getattr(importlib.import_module(module_name), cls_name)
+    return cls(origin, **kwargs)

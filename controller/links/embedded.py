@@ -1,0 +1,53 @@
+"""The embedded mock swarm: what ``skyrelay run`` flies when a mission names no vehicle links.
+
+One job: start :class:`sitl_mock.MockSwarm` in-process for a mission (one mock ArduCopter per UAV,
+homes on the ground under ``uavs.initial_m``, the mission's system ids, speedup and EKF warm-up),
+hand back the links to fly it (``udpout:127.0.0.1:PORT`` per vehicle) and the time scale, and stop
+it afterwards. With links in the mission it yields those unchanged with time scale 1.
+
+Ports: the swarm binds ``vehicles.mock_base_port .. + N - 1`` when they are free, and any free
+consecutive range otherwise (a second run, or a test, may hold the default ports).
+
+Time scale: the mock runs its clock ``mock_speedup`` times faster than the wall, so the mission's
+vehicle-time durations are divided by the speedup to get wall waits (see
+:mod:`controller.mission_loop`). A mission therefore flies the same trajectory, faster.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import AsyncIterator
+
+from controller.mission import Mission, VehicleLink
+
+__all__ = ["embedded_swarm", "swarm_links"]
+
+
+def swarm_links(swarm: object, sysids: tuple[int, ...], host: str = "127.0.0.1") -> list[VehicleLink]:
+    """The links that reach a bound :class:`sitl_mock.MockSwarm`'s vehicles (chain order)."""
+    ports = swarm.ports  # type: ignore[attr-defined]
+    return [VehicleLink(url=f"udpout:{host}:{port}", sysid=sysid) for port, sysid in zip(ports, sysids)]
+
+
+@contextlib.asynccontextmanager
+async def embedded_swarm(mission: Mission, signing_key: bytes | None = None
+                         ) -> AsyncIterator[tuple[list[VehicleLink], float]]:
+    """Yield ``(links, time_scale)`` for the mission: its own links, or a started mock swarm's."""
+    if mission.vehicles.links:
+        yield list(mission.vehicles.links), 1.0
+        return
+    from sitl_mock import MockSwarm
+
+    cfg = mission.vehicles
+    swarm = MockSwarm(mission=mission, base_port=cfg.mock_base_port, speedup=cfg.mock_speedup,
+                      ekf_warmup_s=cfg.mock_ekf_warmup_s, signing_key=signing_key)
+    try:
+        swarm.bind()
+    except OSError:
+        swarm = MockSwarm(mission=mission, base_port=None, speedup=cfg.mock_speedup,
+                          ekf_warmup_s=cfg.mock_ekf_warmup_s, signing_key=signing_key)
+    swarm.start()
+    try:
+        yield swarm_links(swarm, mission.uav_sysids), float(cfg.mock_speedup)
+    finally:
+        swarm.stop()

@@ -1,0 +1,481 @@
+"""The MAVSDK link backend: MAVSDK 4.x's native binding, one ``Mavsdk`` instance for every vehicle.
+
+One ``Mavsdk`` configured as a ground station (system 255, component 190, as the pymavlink
+backend) gets one ``add_any_connection`` per link URL; the mission's pymavlink-style URLs are
+converted by :func:`mavsdk_url` (``udpout:127.0.0.1:14560`` -> ``udpout://127.0.0.1:14560``).
+Systems are found by system id and must report ``Autopilot.ARDUPILOT``.
+
+What each operation uses, and why:
+
+- telemetry: ``TelemetryAsync.set_rate_position`` and ``subscribe_position`` (ArduCopter streams
+  nothing until a rate is set); liveness and the armed flag from a ``MavlinkDirectAsync``
+  HEARTBEAT subscription; refusal reasons from ``subscribe_status_text``;
+- GUIDED (and LAND/RTL by mode): a raw COMMAND_LONG ``MAV_CMD_DO_SET_MODE (1, custom_mode)``
+  through ``MavlinkDirect.send_command_async``, since MAVSDK's flight-mode API has no GUIDED (it
+  reports GUIDED as OFFBOARD and cannot switch to it on ArduPilot);
+- arm, takeoff, land, RTL: ``ActionAsync`` (arm retried while the EKF is not ready);
+- setpoints: a raw SET_POSITION_TARGET_GLOBAL_INT through ``MavlinkDirect.send_message``, not
+  ``ActionAsync.goto_location``: on ArduPilot ``goto_location`` is a DO_REPOSITION command that
+  waits for an ack per setpoint (a round trip per vehicle per iteration), while the raw message is
+  the very setpoint the pymavlink backend sends (frame MAV_FRAME_GLOBAL_INT, AMSL, position-only
+  type mask), so both backends fly identically and the controller cost stays a send per vehicle;
+- parameters: ``ParamAsync.set_param_float`` then ``get_param_float`` as the read-back, with
+  bounded retries.
+
+MAVSDK does not implement MAVLink 2 message signing: given a key this backend refuses to start
+(:class:`LinkError`) rather than fly unsigned.
+
+MAVSDK's blocking C calls (arm, parameters, ...) run on the backend's own thread pool, large
+enough that every vehicle can have a call in flight, so one slow vehicle never queues the others
+(see :meth:`MavsdkBackend._blocking`); subscriptions arrive through the ``*Async`` wrappers.
+Positions are mission ENU metres, converted by :class:`controller.frames.GeoOrigin`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+from controller.frames import GeoOrigin
+from controller.links.base import COPTER_MODES, Identity, LinkBackend, LinkError, StatusTextLog, split_serial
+from controller.mission import VehicleLink
+
+__all__ = ["MavsdkBackend", "mavsdk_url"]
+
+GCS_SYSID = 255
+GCS_COMPID = 190
+_MAV_CMD_DO_SET_MODE = 176
+_MAV_CMD_NAV_TAKEOFF = 22
+_MAV_RESULT_ACCEPTED = 0
+_MAV_FRAME_GLOBAL_INT = 5
+_MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+_MAV_MODE_FLAG_SAFETY_ARMED = 128
+_POSITION_ONLY_TYPE_MASK = 3576
+_RESULT_NAMES = {0: "MAV_RESULT_ACCEPTED", 1: "MAV_RESULT_TEMPORARILY_REJECTED", 2: "MAV_RESULT_DENIED",
+                 3: "MAV_RESULT_UNSUPPORTED", 4: "MAV_RESULT_FAILED", 5: "MAV_RESULT_IN_PROGRESS"}
+
+
+def mavsdk_url(url: str) -> str:
+    """A pymavlink-style link URL as MAVSDK spells it.
+
+    ``udpout:H:P`` -> ``udpout://H:P``, ``udpin:H:P`` / ``udp:H:P`` -> ``udpin://H:P``,
+    ``tcp:H:P`` -> ``tcpout://H:P``, ``tcpin:H:P`` -> ``tcpin://H:P``, a serial device
+    (``/dev/ttyUSB0:57600`` or ``/dev/ttyUSB0,57600``) -> ``serial:///dev/ttyUSB0:57600``.
+    A URL that already has ``://`` is passed through.
+    """
+    if "://" in url:
+        return url
+    serial = split_serial(url)
+    if serial is not None:
+        device, baud = serial
+        return f"serial://{device}:{baud}"
+    scheme, sep, rest = url.partition(":")
+    mapping = {"udpout": "udpout", "udpin": "udpin", "udp": "udpin", "tcp": "tcpout", "tcpin": "tcpin"}
+    if not sep or scheme not in mapping:
+        raise LinkError(f"link {url}: not a MAVLink URL (udpin:, udpout:, tcp:, tcpin: or a serial device)")
+    return f"{mapping[scheme]}://{rest}"
+
+
+@dataclass
+class _Vehicle:
+    """What the backend knows about one vehicle, fed by MAVSDK's subscriptions."""
+
+    sysid: int
+    url: str
+    system: Any = None
+    action: Any = None
+    telemetry: Any = None
+    param: Any = None
+    direct: Any = None
+    param_component: int = 1
+    last_heartbeat_s: float = -math.inf
+    base_mode: int = 0
+    mav_type: int = -1
+    lla: tuple[float, float, float] | None = None
+    position_received_s: float = -math.inf
+    statustext: StatusTextLog = field(default_factory=StatusTextLog)
+    tasks: list[asyncio.Task] = field(default_factory=list)
+
+
+class MavsdkBackend(LinkBackend):
+    """MAVSDK 4.x backend; see the module docstring. Parameters as :class:`LinkBackend`."""
+
+    name = "mavsdk"
+
+    def __init__(self, origin: GeoOrigin, **kwargs: Any) -> None:
+        super().__init__(origin, **kwargs)
+        if self.signing_key is not None:
+            raise LinkError("the mavsdk backend cannot sign MAVLink 2 packets (MAVSDK does not implement "
+                            "signing): use --backend pymavlink with a signing key")
+        self._mav: Any = None
+        self._vehicles: dict[int, _Vehicle] = {}
+        self._tasks: list[asyncio.Task] = []
+        self._t0 = time.monotonic()
+        self._closed = False
+        self._executor: concurrent.futures.ThreadPoolExecutor | None = None
+        self._inflight: set[concurrent.futures.Future] = set()
+
+    # ------------------------------------------------------------------ lifecycle
+    async def connect(self, links: Sequence[VehicleLink]) -> None:
+        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+
+        loop = asyncio.get_running_loop()
+        self._quiet_mavsdk_log(loop)
+        # every vehicle may have a blocking MAVSDK call in flight at once (see module docstring)
+        self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=min(512, 4 * len(links) + 8),
+                                                               thread_name_prefix="mavsdk")
+        cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        cfg.system_id = GCS_SYSID
+        cfg.component_id = GCS_COMPID
+        self._mav = Mavsdk(cfg)
+        for lk in links:
+            self._vehicles[lk.sysid] = _Vehicle(lk.sysid, lk.url)
+            self.urls[lk.sysid] = lk.url
+        for url in dict.fromkeys(lk.url for lk in links):
+            try:
+                await self._mav.add_any_connection(mavsdk_url(url))
+            except LinkError:
+                raise
+            except Exception as exc:
+                raise LinkError(f"link {url}: MAVSDK cannot open it: {exc}") from None
+        self._tasks.append(asyncio.create_task(self._discover()))
+        self._tasks.append(asyncio.create_task(self._gcs_heartbeat_loop()))
+
+    def _quiet_mavsdk_log(self, loop: asyncio.AbstractEventLoop) -> None:
+        """MAVSDK prints every discovery and STATUSTEXT at debug level on stdout; keep warnings and
+        errors, as events, and drop the rest (STATUSTEXT reasons are surfaced by the loop itself)."""
+        from mavsdk.logging import LogLevel, log_subscribe
+
+        def on_log(level: Any, message: str, _file: Any, _line: int) -> bool:
+            if level >= LogLevel.WARN and not loop.is_closed():
+                # called on MAVSDK's thread: hand the event to the loop
+                loop.call_soon_threadsafe(lambda: self.emit("mavsdk_log", 0, level=level.name, message=message))
+            return True
+
+        log_subscribe(on_log)
+
+    async def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        tasks = self._tasks + [t for v in self._vehicles.values() for t in v.tasks]
+        for task in tasks:
+            task.cancel()
+        for task in tasks:
+            try:
+                await task
+            except (asyncio.CancelledError, Exception):
+                pass
+        # A blocking MAVSDK call still running (a lost vehicle's parameter write) ends by its own
+        # timeout; destroying MAVSDK under it would leave its thread blocked for good.
+        pending = list(self._inflight)
+        if pending:
+            await asyncio.to_thread(concurrent.futures.wait, pending, 2.0 * self._call_timeout_s)
+        if self._mav is not None and not self._inflight:
+            self._mav.destroy()
+        if self._executor is not None:
+            self._executor.shutdown(wait=False, cancel_futures=True)
+
+    async def _discover(self) -> None:
+        """Attach plugins and subscriptions to each expected system as MAVSDK finds it."""
+        while True:
+            for system in await self._mav.get_systems():
+                sysid = await system.get_system_id()
+                v = self._vehicles.get(sysid)
+                if v is None or v.system is not None or not await system.has_autopilot():
+                    continue
+                self._attach(v, system)
+            if all(v.system is not None for v in self._vehicles.values()):
+                return
+            await asyncio.sleep(0.05)
+
+    def _attach(self, v: _Vehicle, system: Any) -> None:
+        from mavsdk.asyncio.plugins.action import ActionAsync
+        from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
+        from mavsdk.asyncio.plugins.param import ParamAsync
+        from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+        v.system = system
+        v.action = ActionAsync(system)
+        v.telemetry = TelemetryAsync(system)
+        v.param = ParamAsync(system)
+        v.direct = MavlinkDirectAsync(system)
+        v.tasks += [asyncio.create_task(self._heartbeats(v)), asyncio.create_task(self._positions(v)),
+                    asyncio.create_task(self._statustext(v))]
+
+    async def _heartbeats(self, v: _Vehicle) -> None:
+        async for msg in v.direct.subscribe_message("HEARTBEAT"):
+            t0 = time.thread_time()
+            try:
+                if msg.system_id != v.sysid:
+                    continue
+                try:
+                    fields = json.loads(msg.fields_json)
+                except ValueError:
+                    continue
+                if fields.get("autopilot") == 8:  # MAV_AUTOPILOT_INVALID: a GCS or peripheral
+                    continue
+                v.last_heartbeat_s = time.monotonic()
+                v.base_mode = int(fields.get("base_mode", 0))
+                v.mav_type = int(fields.get("type", -1))
+            finally:
+                self.receive_cpu_s += time.thread_time() - t0
+
+    async def _positions(self, v: _Vehicle) -> None:
+        async for pos in v.telemetry.subscribe_position():
+            t0 = time.thread_time()
+            if (math.isfinite(pos.latitude_deg) and math.isfinite(pos.longitude_deg)
+                    and not (pos.latitude_deg == 0.0 and pos.longitude_deg == 0.0)):  # 0, 0: no estimate yet
+                v.lla = (pos.latitude_deg, pos.longitude_deg, pos.absolute_altitude_m)
+                v.position_received_s = time.monotonic()
+            self.receive_cpu_s += time.thread_time() - t0
+
+    async def _statustext(self, v: _Vehicle) -> None:
+        async for st in v.telemetry.subscribe_status_text():
+            v.statustext.add(st.text)
+
+    async def _gcs_heartbeat_loop(self) -> None:
+        """MAVSDK beats at 1 Hz wall on its own; at a mock speedup the vehicles need it faster."""
+        if self.gcs_heartbeat_period_s >= 1.0:
+            return
+        from mavsdk.plugins.mavlink_direct import MavlinkMessage
+
+        fields = json.dumps({"type": 6, "autopilot": 8, "base_mode": 0, "custom_mode": 0, "system_status": 4,
+                             "mavlink_version": 3})
+        while True:
+            await asyncio.sleep(self.gcs_heartbeat_period_s)
+            for v in self._vehicles.values():
+                if v.direct is not None:
+                    msg = MavlinkMessage("HEARTBEAT", GCS_SYSID, GCS_COMPID, 0, 0, fields)
+                    try:
+                        v.direct._plugin.send_message(msg)
+                    except Exception:
+                        pass  # a lost beat is retried next period
+
+    # ------------------------------------------------------------------ helpers
+    def _vehicle(self, sysid: int) -> _Vehicle:
+        try:
+            return self._vehicles[sysid]
+        except KeyError:
+            raise LinkError(f"vehicle {sysid}: not in this mission's links") from None
+
+    def _ready(self, sysid: int) -> _Vehicle:
+        v = self._vehicle(sysid)
+        if v.system is None:
+            raise LinkError(f"{self.describe(sysid)}: not discovered by MAVSDK yet")
+        return v
+
+    def _blocking(self, fn: Any, *args: Any) -> "asyncio.Future[Any]":
+        """Run a blocking MAVSDK plugin call on the backend's own threads and await it.
+
+        The plugins' ``*Async`` wrappers use the event loop's default executor, which has a handful
+        of threads (one slow vehicle would queue the others) and is joined when the loop ends; here
+        every vehicle can have a call in flight and :meth:`close` knows which are still running.
+        """
+        assert self._executor is not None
+        cf = self._executor.submit(fn, *args)
+        self._inflight.add(cf)
+        cf.add_done_callback(self._inflight.discard)
+        return asyncio.wrap_future(cf)
+
+    @property
+    def _call_timeout_s(self) -> float:
+        """Bound on one MAVSDK call, which retries internally: the same budget as our retries."""
+        return self.ack_timeout_s * (self.retries + 1) + 1.0
+
+    async def _bounded(self, sysid: int, what: str, coro: Any) -> Any:
+        try:
+            return await asyncio.wait_for(coro, self._call_timeout_s)
+        except asyncio.TimeoutError:
+            raise LinkError(f"{self.describe(sysid)}: {what}: no answer within {self._call_timeout_s:g} s") from None
+
+    async def _command_long(self, sysid: int, command: int, params: Sequence[float]) -> int:
+        """A raw COMMAND_LONG through MavlinkDirect (MAVSDK retransmits); returns the MAV_RESULT."""
+        from mavsdk.plugins.mavlink_direct import MavlinkDirectResult, MavlinkMessage
+
+        v = self._ready(sysid)
+        p = list(params) + [0.0] * (7 - len(params))
+        fields = {"target_system": sysid, "target_component": 1, "command": command, "confirmation": 0}
+        fields.update({f"param{k + 1}": (float(x) if math.isfinite(x) else 0.0) for k, x in enumerate(p)})
+        msg = MavlinkMessage("COMMAND_LONG", GCS_SYSID, GCS_COMPID, sysid, 1, json.dumps(fields))
+        loop = asyncio.get_running_loop()
+        # MAVSDK's own retransmissions give up after a few lost packets: bounded retries on top,
+        # as the pymavlink backend's (every command sent this way is idempotent)
+        attempts = self.retries + 1
+        for attempt in range(attempts):
+            fut: asyncio.Future = loop.create_future()
+
+            def done(result: Any, ack: Any, _user: Any, fut: asyncio.Future = fut) -> None:
+                loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result((result, ack)))
+
+            v.direct._plugin.send_command_async(msg, done)
+            result, ack = await self._bounded(sysid, f"command {command}", fut)
+            if result == MavlinkDirectResult.SUCCESS:
+                return int(json.loads(ack.fields_json).get("result", -1))
+            if attempt + 1 < attempts:
+                self.emit("retry", sysid, command=command, attempt=attempt + 1, error=result.name)
+        raise LinkError(f"{self.describe(sysid)}: no COMMAND_ACK for command {command} after {attempts} tries "
+                        f"({result.name})")
+
+    # ------------------------------------------------------------------ identity and liveness
+    async def wait_heartbeat(self, sysid: int, timeout_s: float) -> Identity:
+        from mavsdk.asyncio import Autopilot
+
+        v = self._vehicle(sysid)
+        deadline = time.monotonic() + timeout_s
+        while v.system is None or not math.isfinite(v.last_heartbeat_s):
+            if time.monotonic() >= deadline:
+                seen = []
+                for system in await self._mav.get_systems():
+                    sid = await system.get_system_id()
+                    if sid not in self._vehicles and await system.has_autopilot():
+                        seen.append(sid)
+                if seen:
+                    raise LinkError(f"link {v.url}: heard system id {', '.join(map(str, sorted(seen)))}, "
+                                    f"expected {sysid} (check vehicles.links / uavs.sysids)")
+                raise LinkError(f"{self.describe(sysid)}: no HEARTBEAT within {timeout_s:g} s")
+            await asyncio.sleep(0.02)
+        kind = await v.system.autopilot_type()
+        # MAVSDK's own classification decides ArduPilot-ness; the MAV_TYPE comes from the HEARTBEAT
+        autopilot = 3 if kind == Autopilot.ARDUPILOT else (12 if kind == Autopilot.PX4 else 0)
+        return Identity(sysid, autopilot, v.mav_type)
+
+    def heartbeat_age(self, sysid: int) -> float:
+        return time.monotonic() - self._vehicle(sysid).last_heartbeat_s
+
+    def armed(self, sysid: int) -> bool:
+        return bool(self._vehicle(sysid).base_mode & _MAV_MODE_FLAG_SAFETY_ARMED)
+
+    # ------------------------------------------------------------------ telemetry
+    async def request_telemetry(self, sysid: int, rate_hz: float) -> None:
+        from mavsdk.plugins.telemetry import TelemetryError
+
+        v = self._ready(sysid)
+        for attempt in range(self.retries + 1):
+            try:
+                await self._bounded(sysid, "set_rate_position",
+                                    self._blocking(v.telemetry._plugin.set_rate_position, float(rate_hz)))
+                return
+            except TelemetryError as exc:
+                if attempt == self.retries:
+                    raise LinkError(f"{self.describe(sysid)}: position rate refused: {exc}") from None
+                self.emit("retry", sysid, command="set_rate_position", attempt=attempt + 1)
+
+    def latest_lla(self, sysid: int) -> tuple[float, float, float, float] | None:
+        v = self._vehicle(sysid)
+        return None if v.lla is None else (*v.lla, v.position_received_s)
+
+    # ------------------------------------------------------------------ commands
+    async def set_mode(self, sysid: int, mode: str, wait_s: float = 0.0) -> None:
+        v = self._ready(sysid)
+
+        async def attempt() -> str | None:
+            result = await self._command_long(sysid, _MAV_CMD_DO_SET_MODE,
+                                              [_MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, COPTER_MODES[mode]])
+            return None if result == _MAV_RESULT_ACCEPTED else _RESULT_NAMES.get(result, f"MAV_RESULT {result}")
+
+        await self.until_accepted(sysid, f"mode {mode}", attempt, v.statustext, wait_s)
+
+    async def arm(self, sysid: int, timeout_s: float) -> None:
+        from mavsdk.plugins.action import ActionError
+
+        v = self._ready(sysid)
+
+        async def attempt() -> str | None:
+            try:
+                await self._bounded(sysid, "arm", self._blocking(v.action._plugin.arm))
+                return None
+            except ActionError as exc:
+                return exc.result.name
+
+        await self.until_accepted(sysid, "arming", attempt, v.statustext, timeout_s)
+
+    async def takeoff(self, sysid: int, altitude_m: float) -> None:
+        from mavsdk.plugins.action import ActionError
+
+        v = self._ready(sysid)
+        started = time.monotonic()
+        try:
+            await self._bounded(sysid, "set_takeoff_altitude",
+                                self._blocking(v.action._plugin.set_takeoff_altitude, float(altitude_m)))
+            await self._bounded(sysid, "takeoff", self._blocking(v.action._plugin.takeoff))
+        except ActionError as exc:
+            reason = await self.refusal_reason(v.statustext, started)
+            raise LinkError(f"{self.describe(sysid)}: takeoff refused ({exc.result.name}): {reason}") from None
+
+    def send_setpoint(self, sysid: int, lat_e7: int, lon_e7: int, alt_m: float) -> None:
+        from mavsdk.plugins.mavlink_direct import MavlinkMessage
+
+        v = self._ready(sysid)
+        fields = {"time_boot_ms": int((time.monotonic() - self._t0) * 1000) & 0xFFFFFFFF,
+                  "target_system": sysid, "target_component": 1, "coordinate_frame": _MAV_FRAME_GLOBAL_INT,
+                  "type_mask": _POSITION_ONLY_TYPE_MASK, "lat_int": lat_e7, "lon_int": lon_e7, "alt": alt_m,
+                  "vx": 0.0, "vy": 0.0, "vz": 0.0, "afx": 0.0, "afy": 0.0, "afz": 0.0, "yaw": 0.0,
+                  "yaw_rate": 0.0}
+        msg = MavlinkMessage("SET_POSITION_TARGET_GLOBAL_INT", GCS_SYSID, GCS_COMPID, sysid, 1, json.dumps(fields))
+        try:
+            # send_message only queues the packet in MAVSDK: cheap enough to call on the loop
+            v.direct._plugin.send_message(msg)
+        except Exception as exc:
+            self.emit("send_error", sysid, message="SET_POSITION_TARGET_GLOBAL_INT", error=str(exc))
+
+    async def _select(self, v: _Vehicle, component: int) -> None:
+        if component != v.param_component:
+            from mavsdk.plugins.param import ProtocolVersion
+
+            await self._bounded(v.sysid, "select_component",
+                                self._blocking(v.param._plugin.select_component, component, ProtocolVersion.V1))
+            v.param_component = component
+
+    async def _get_float(self, v: _Vehicle, name: str) -> float:
+        from mavsdk.plugins.param import ParamError
+
+        try:
+            return float(await self._bounded(v.sysid, f"get_param_float {name}",
+                                             self._blocking(v.param._plugin.get_param_float, name)))
+        except ParamError as exc:
+            raise LinkError(f"{self.describe(v.sysid)}: get_param_float {name}: {exc}") from None
+
+    async def set_param(self, sysid: int, name: str, value: float, component: int) -> float:
+        from mavsdk.plugins.param import ParamError
+
+        v = self._ready(sysid)
+        await self._select(v, component)
+
+        async def exchange(wanted: float) -> float:
+            try:
+                await self._bounded(sysid, f"set_param_float {name}",
+                                    self._blocking(v.param._plugin.set_param_float, name, wanted))
+            except (ParamError, LinkError):
+                pass  # MAVSDK also times out when the vehicle answers with a clamped value: read back
+            return await self._get_float(v, name)
+
+        return await self.confirm_param(sysid, name, value, exchange)
+
+    async def get_param(self, sysid: int, name: str, component: int) -> float:
+        v = self._ready(sysid)
+        await self._select(v, component)
+        return await self.read_param(sysid, name, lambda: self._get_float(v, name))
+
+    async def land(self, sysid: int) -> None:
+        from mavsdk.plugins.action import ActionError
+
+        v = self._ready(sysid)
+        try:
+            await self._bounded(sysid, "land", self._blocking(v.action._plugin.land))
+        except ActionError as exc:
+            raise LinkError(f"{self.describe(sysid)}: land refused ({exc.result.name})") from None
+
+    async def rtl(self, sysid: int) -> None:
+        from mavsdk.plugins.action import ActionError
+
+        v = self._ready(sysid)
+        try:
+            await self._bounded(sysid, "return_to_launch", self._blocking(v.action._plugin.return_to_launch))
+        except ActionError as exc:
+            raise LinkError(f"{self.describe(sysid)}: RTL refused ({exc.result.name})") from None

@@ -1,0 +1,225 @@
+"""The mission loop flying 8 mock ArduCopters over UDP, on both link backends.
+
+What a user relies on: the measured max flow rises; every interference cap holds when computed
+from the vehicles' true positions and their power parameters; the UAVs end within 1 m of the
+planner's targets and never closer than the minimum separation; the mission completes through
+10 % packet loss; a vehicle killed mid-mission leaves the others finishing on a re-planned chain
+(or aborts the mission, if the policy says so), and comes back into the chain when revived; a
+vehicle that refuses to arm is a clear error; the flight log survives a truncated last line.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from controller.flight_log import FlightLog, read_flight_log
+from controller.links.base import LinkError, MissionAbort, make_backend
+from controller.links.embedded import swarm_links
+from controller.mission import load_mission
+from controller.mission_loop import FlightLogObserver, MissionLoop, MissionObserver, evaluate_configuration
+from controller.units import dbm_to_w
+from sitl_mock import MockSwarm
+
+ROOT = Path(__file__).resolve().parents[1]
+BACKENDS = ["pymavlink", "mavsdk"]
+SPEEDUP = 10.0
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def _mission(**vehicles: Any):
+    m = load_mission(ROOT / "missions" / "paper.toml")
+    v = dataclasses.replace(m.vehicles, mock_speedup=SPEEDUP, mock_ekf_warmup_s=1.0, end_action="hold",
+                            ack_timeout_s=0.3, retries=8, **vehicles)
+    return m.replace(vehicles=v)
+
+
+class _Hook(MissionObserver):
+    """Calls ``fn(iteration)`` after each iteration and ``on_event(event)`` for each event."""
+
+    def __init__(self, fn=None, on_event=None) -> None:
+        self.fn, self.ev = fn, on_event
+
+    def on_iteration(self, record, result) -> None:
+        if self.fn is not None:
+            self.fn(record.iteration)
+
+    def on_event(self, event) -> None:
+        if self.ev is not None:
+            self.ev(event)
+
+
+def _fly(mission, backend: str, *, iterations: int, setup=None, hook=None, observers=()):
+    """Start a mock swarm for ``mission``, fly ``iterations`` iterations, return (loop, result, truth).
+
+    ``truth`` is what the mock itself says at the end (before it stops): positions (mission ENU m)
+    and the power parameter of every vehicle.
+    """
+
+    async def main():
+        swarm = MockSwarm(mission=mission, base_port=None, speedup=SPEEDUP,
+                          ekf_warmup_s=mission.vehicles.mock_ekf_warmup_s).start()
+        try:
+            if setup is not None:
+                setup(swarm)
+            b = make_backend(backend, mission.origin, ack_timeout_s=mission.vehicles.ack_timeout_s,
+                             retries=mission.vehicles.retries, gcs_heartbeat_period_s=1.0 / SPEEDUP)
+            obs = list(observers) + ([hook(swarm)] if hook is not None else [])
+            loop = MissionLoop(mission, b, swarm_links(swarm, mission.uav_sysids), time_scale=SPEEDUP,
+                               observers=obs, max_iterations=iterations)
+            result = await loop.run()
+            truth = {
+                "positions_m": np.array([swarm.position_enu_m(i) for i in range(swarm.n)]),
+                "power_dbm": np.array([swarm.param(i, mission.vehicles.power_param) for i in range(swarm.n)]),
+            }
+            return loop, result, truth
+        finally:
+            swarm.stop()
+
+    return asyncio.run(main())
+
+
+def _check_flight(mission, result, truth, lost: tuple[int, ...] = ()):
+    sysids = result["sysids"]
+    idx = [mission.uav_sysids.index(s) for s in sysids]
+    assert sorted(set(mission.uav_sysids) - set(sysids)) == sorted(lost)
+    measured = np.array(result["measured_uav_positions_m"])
+    readback = np.array(result["readback_uav_power_dbm"])
+    # the controller's view matches the vehicles' own state
+    np.testing.assert_allclose(measured, truth["positions_m"][idx], atol=0.3)
+    np.testing.assert_allclose(readback, truth["power_dbm"][idx], atol=1e-4)
+    # flow rises (both measured: the flown placement at the start and at the end)
+    assert result["max_flow_bps"] > 1.05 * result["initial_measured"]["max_flow_bps"]
+    # every cap holds at the true positions with the vehicles' true powers
+    ev = evaluate_configuration(mission, truth["positions_m"][idx], dbm_to_w(truth["power_dbm"][idx]))
+    assert ev["caps_hold"] and result["caps_hold"]
+    assert ev["worst_margin_db"] >= 0.0
+    # the UAVs end within 1 m of the planner's last targets
+    targets = np.array(result["uav_positions_m"])
+    assert targets.shape == measured.shape
+    assert np.max(np.linalg.norm(truth["positions_m"][idx] - targets, axis=1)) < 1.0
+    assert ev["min_separation_m"] >= mission.safety.min_separation_m
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_mission_flies_and_holds_every_cap(backend, tmp_path):
+    mission = _mission()
+    log = FlightLog(tmp_path / "flight.jsonl")
+    loop, result, truth = _fly(mission, backend, iterations=8, observers=[FlightLogObserver(log)])
+    log.close()
+    _check_flight(mission, result, truth)
+    assert result["iterations_flown"] == 8 and result["backend"] == backend
+    # separation held at every iteration, measured
+    for rec in loop.iterations:
+        d = np.linalg.norm(rec.measured_m[:, None] - rec.measured_m[None], axis=2)
+        np.fill_diagonal(d, np.inf)
+        assert d.min() >= mission.safety.min_separation_m
+        assert rec.controller_cpu_s >= 0 and rec.alive == 8
+    # the sim result shape is there, plus the measured fields
+    for key in ("bs", "ue", "si", "history", "uav_power_dbm", "lambda2", "events", "readback_uav_power_dbm"):
+        assert key in result
+    json.dumps(json.loads(json.dumps(result, default=lambda o: np.asarray(o).tolist())))
+    records = read_flight_log(tmp_path / "flight.jsonl")
+    kinds = [r["kind"] for r in records]
+    assert kinds[0] == "start" and kinds.count("iteration") == 8 and kinds[-1] == "result"
+    assert any(r.get("event") == "phase" for r in records if r["kind"] == "event")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_mission_completes_with_ten_percent_loss(backend):
+    mission = _mission()
+
+    def lossy(swarm):
+        for i in range(swarm.n):
+            swarm.set_faults(i, drop_prob=0.1)
+
+    loop, result, truth = _fly(mission, backend, iterations=6, setup=lossy)
+    assert result["iterations_flown"] == 6
+    _check_flight(mission, result, truth)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_killed_vehicle_others_finish_on_replanned_chain(backend):
+    mission = _mission()
+
+    def hook(swarm):
+        return _Hook(fn=lambda k: swarm.kill(3) if k == 2 else None)
+
+    loop, result, truth = _fly(mission, backend, iterations=10, hook=hook)
+    kinds = [e["kind"] for e in result["events"]]
+    assert "vehicle_lost" in kinds and "replan" in kinds
+    assert result["lost_sysids"] == [4]
+    assert loop.iterations[-1].sysids == (1, 2, 3, 5, 6, 7, 8)
+    assert loop.iterations[-1].alive == 7 and loop.iterations[-1].n_vehicles == 8
+    _check_flight(mission, result, truth, lost=(4,))
+
+
+def test_vehicle_that_comes_back_rejoins_the_chain():
+    mission = _mission()
+    state: dict[str, Any] = {}
+
+    def hook(swarm):
+        def on_iteration(k):
+            if k == 2:
+                swarm.kill(5)
+            if "lost_at" in state and k == state["lost_at"] + 1:
+                swarm.revive(5)
+
+        def on_event(ev):
+            if ev["kind"] == "vehicle_lost":
+                state["lost_at"] = len(loop_ref) + 1
+
+        return _Hook(on_iteration, on_event)
+
+    loop_ref: list = []
+    counter = _Hook(fn=lambda k: loop_ref.append(k))
+    loop, result, truth = _fly(mission, "pymavlink", iterations=14, hook=hook, observers=[counter])
+    kinds = [e["kind"] for e in result["events"]]
+    assert kinds.index("vehicle_lost") < kinds.index("vehicle_back") < kinds.index("rejoined")
+    assert loop.iterations[-1].sysids == mission.uav_sysids
+    assert result["lost_sysids"] == []
+    _check_flight(mission, result, truth)
+
+
+def test_loss_policy_abort_stops_the_mission():
+    mission = _mission(loss_policy="abort")
+
+    def hook(swarm):
+        return _Hook(fn=lambda k: swarm.kill(0) if k == 1 else None)
+
+    with pytest.raises(MissionAbort, match=r"vehicle 1 .*heartbeat lost.*abort"):
+        _fly(mission, "pymavlink", iterations=10, hook=hook)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_vehicle_refusing_to_arm_is_a_clear_error(backend):
+    mission = _mission(arm_timeout_s=5.0)
+
+    def refuse(swarm):
+        swarm.set_faults(2, reject_commands={400: 4})  # MAV_CMD_COMPONENT_ARM_DISARM -> FAILED
+
+    with pytest.raises(LinkError, match=r"vehicle 3 \(udpout:127\.0\.0\.1:\d+\): arming refused \(.*FAILED"):
+        _fly(mission, backend, iterations=3, setup=refuse)
+
+
+def test_flight_log_reader_tolerates_a_truncated_last_line(tmp_path):
+    path = tmp_path / "f.jsonl"
+    log = FlightLog(path)
+    for k in range(3):
+        log.write("iteration", iteration=k + 1, measured_m=np.zeros((2, 3)), margin_db=float("inf"))
+    log.close()
+    text = path.read_text()
+    path.write_text(text + '{"kind": "iteration", "iteration": 4, "meas')  # killed mid-write
+    records = read_flight_log(path)
+    assert [r["iteration"] for r in records] == [1, 2, 3]
+    assert records[0]["margin_db"] is None  # inf is not JSON: written as null
+    path.write_text('{"kind": "start"}\nnot json\n{"kind": "end"}\n')
+    with pytest.raises(Exception, match="line 2"):
+        read_flight_log(path)
