@@ -24,14 +24,20 @@ SIGNING_KEY_BYTES = 32
 def parse_signing_key(text: str) -> bytes:
     """The 32-byte key from a key file's text: 64 hex characters, else SHA-256 of the passphrase.
 
-    Raises ``ValueError`` for empty text; :func:`load_signing_key` turns that into an
+    Raises ``ValueError`` for empty text and for text of 32 or more hex digits that are not
+    exactly 64 (a truncated or padded key); :func:`load_signing_key` turns that into an
     :class:`~controller.errors.InputError` naming the file.
     """
     stripped = text.strip()
     if not stripped:
         raise ValueError("empty signing key")
-    if len(stripped) == 2 * SIGNING_KEY_BYTES and all(c in string.hexdigits for c in stripped):
+    all_hex = all(c in string.hexdigits for c in stripped)
+    if all_hex and len(stripped) == 2 * SIGNING_KEY_BYTES:
         return bytes.fromhex(stripped)
+    if all_hex and len(stripped) >= SIGNING_KEY_BYTES:
+        # a long run of hex digits is a key cut short or padded, not a passphrase: hashing it would
+        # give a key no vehicle has, and the mistake would show only as silent vehicles
+        raise ValueError(f"{len(stripped)} hex characters")
     return hashlib.sha256(stripped.encode("utf-8")).digest()
 
 
@@ -64,5 +70,6 @@ def load_signing_key(path: str | Path, field: str = "--signing-key") -> bytes:
         raise InputError(field, str(p), f"a readable key file ({err.strerror})") from None
     try:
         return parse_signing_key(text)
-    except ValueError:
-        raise InputError(field, str(p), "a non-empty key file (64 hex characters or a passphrase)") from None
+    except ValueError as err:
+        found = f", not {err}" if "hex" in str(err) else ""
+        raise InputError(field, str(p), f"a non-empty key file (64 hex characters{found}, or a passphrase)") from None

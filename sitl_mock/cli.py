@@ -36,7 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"simulated seconds until the EKF has a position and arming is allowed "
                              f"(default {DEFAULT_EKF_WARMUP_S:g}, as ArduCopter SITL)")
     parser.add_argument("--signing-key", metavar="FILE",
-                        help="MAVLink 2 signing key file: 64 hex characters, or a passphrase (SHA-256, as MAVProxy)")
+                        help="MAVLink 2 signing key file: 64 hex characters, or a passphrase (SHA-256, as MAVProxy); "
+                             "default: the mission's signing.key_file")
 
 
 def _number(field: str, text: str, *, low: float, high: float, low_open: bool = False) -> float:
@@ -79,9 +80,13 @@ def parse_home(text: str) -> tuple[float, float, float]:
 def parse_hostport(text: str, field: str = "--gcs") -> tuple[str, int]:
     """``HOST:PORT`` -> (host, port); InputError otherwise."""
     host, sep, port = text.rpartition(":")
+    expected = "HOST:PORT with PORT in [1, 65535], e.g. 127.0.0.1:14550"
     if not sep or not host:
-        raise InputError(field, text, "HOST:PORT, e.g. 127.0.0.1:14550")
-    return host, _integer(field, port, 1, 65535)
+        raise InputError(field, text, expected)
+    try:
+        return host, _integer(field, port, 1, 65535)
+    except InputError:
+        raise InputError(field, text, expected) from None  # show the whole value the user typed
 
 
 def run(args: argparse.Namespace) -> int:
@@ -114,10 +119,12 @@ def run(args: argparse.Namespace) -> int:
         except OSError:
             raise InputError("--gcs", args.gcs, "a resolvable HOST:PORT") from None
     key = None
-    if args.signing_key is not None:
+    if args.signing_key is not None or (mission is not None and mission.signing.key_file is not None):
         from controller.signing_key import load_signing_key
 
-        key = load_signing_key(args.signing_key, "--signing-key")
+        # the option wins; else the mission's key, so `mock --mission M` and `run M` share one key
+        key = (load_signing_key(args.signing_key, "--signing-key") if args.signing_key is not None
+               else load_signing_key(mission.signing.key_file, "signing.key_file"))
 
     from sitl_mock.swarm import MockSwarm
 

@@ -1,0 +1,303 @@
+"""Bad input through the real command line: one clear line naming key and value, exit code 2, no traceback.
+
+Each case runs ``controller.__main__.main`` in-process (a few also as a ``python -m controller``
+subprocess, so interpreter start-up noise and argparse's own exits are covered too) and checks what
+a user sees: stderr is exactly one line, it names the offending key (or option) and the value the
+user gave, the exit code is 2 and there is no traceback.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from controller.__main__ import main
+
+REPO = Path(__file__).resolve().parents[1]
+
+#: A small valid mission every case edits one thing of (2 UAVs, 1 SI, mission ENU metres).
+BASE = """\
+[mission]
+name = "bad-input-base"
+origin = { lat_deg = 35.7275, lon_deg = -78.6960, alt_m = 100.0 }
+
+[radio]
+p_max_dbm = 20.0
+
+[nodes]
+bs_m = [0.0, 0.0, 15.0]
+ue_m = [60.0, 0.0, 25.0]
+
+[interference]
+si_m = [[30.0, 40.0, 20.0]]
+si_power_dbm = 30.0
+i_th_dbm = -30.0
+
+[uavs]
+count = 2
+initial_m = [[20.0, 0.0, 16.0], [40.0, 0.0, 18.0]]
+
+[safety]
+altitude_min_m = 5.0
+altitude_max_m = 120.0
+
+[planner]
+max_iterations = 3
+
+[vehicles]
+"""
+
+
+def run_cli(argv: list[str]) -> tuple[int, str, str]:
+    """``skyrelay ARGV`` in-process: (exit code, stdout, stderr)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            rc = main(argv)
+        except SystemExit as exc:  # argparse usage errors exit through parser.exit
+            rc = exc.code if isinstance(exc.code, int) else 1
+    return rc, out.getvalue(), err.getvalue()
+
+
+def assert_one_line_error(rc: int, stderr: str, key: str, value: str) -> str:
+    assert "Traceback" not in stderr, stderr
+    lines = stderr.splitlines()
+    assert len(lines) == 1, f"expected one line on stderr, got {len(lines)}: {stderr!r}"
+    line = lines[0]
+    assert rc == 2, (rc, line)
+    assert key in line, f"{key!r} not named in {line!r}"
+    assert value in line, f"value {value!r} not shown in {line!r}"
+    assert "expected" in line or "error:" in line, line
+    return line
+
+
+@pytest.fixture(autouse=True)
+def _in_tmp_dir(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Run every case from its tmp dir with relative paths, as a user types them: error lines
+    shorten long values, and the point is that the user recognises the name they typed."""
+    monkeypatch.chdir(tmp_path)
+
+
+def mission_file(tmp_path: Path, old: str | None = None, new: str = "", text: str | None = None) -> Path:
+    """BASE with one textual edit (which must apply), written to ``mission.toml`` (a relative path)."""
+    body = BASE if text is None else text
+    if old is not None:
+        assert old in body, old
+        body = body.replace(old, new, 1)
+    p = Path("mission.toml")
+    (tmp_path / p).write_text(body, encoding="utf-8")
+    return p
+
+
+def test_base_mission_is_valid(tmp_path: Path) -> None:
+    from controller.mission import load_mission
+
+    m = load_mission(mission_file(tmp_path))
+    assert m.n_uav == 2 and m.uav_sysids == (1, 2)
+
+
+# (old text, new text, key the line must name, value fragment the line must show)
+MISSION_CASES = [
+    pytest.param("altitude_max_m = 120.0", "altitude_max_m = 2.0", "safety.altitude_max_m", "2.0",
+                 id="inverted-altitude-bounds"),
+    pytest.param("i_th_dbm = -30.0", "i_th_dbm = 20.0", "interference.i_th_dbm", "20.0",
+                 id="threshold-equal-to-power-cap"),
+    pytest.param("i_th_dbm = -30.0", "i_th_dbm = 35.5", "interference.i_th_dbm", "35.5",
+                 id="threshold-above-power-cap"),
+    pytest.param("count = 2\ninitial_m = [[20.0, 0.0, 16.0], [40.0, 0.0, 18.0]]", "count = 0\ninitial_m = []",
+                 "uavs.count", "0", id="uav-count-zero"),
+    pytest.param("count = 2\ninitial_m = [[20.0, 0.0, 16.0], [40.0, 0.0, 18.0]]", "initial_m = []",
+                 "uavs.initial_m", "[]", id="empty-initial-positions"),
+    pytest.param("count = 2\n", "count = 2\nsysids = [7, 7]\n", "uavs.sysids", "[7, 7]", id="duplicate-sysids"),
+    pytest.param("p_max_dbm = 20.0", "p_max_dbm = nan", "radio.p_max_dbm", "nan", id="nan-scalar"),
+    pytest.param("bs_m = [0.0, 0.0, 15.0]", "bs_m = [nan, 0.0, 15.0]", "nodes.bs_m", "nan", id="nan-in-vector"),
+    pytest.param("[40.0, 0.0, 18.0]]", "[40.0, nan, 18.0]]", "uavs.initial_m[1]", "nan", id="nan-in-point"),
+    pytest.param("si_power_dbm = 30.0", "si_power_dbm = inf", "interference.si_power_dbm", "inf",
+                 id="inf-power"),
+    pytest.param("altitude_max_m = 120.0", "altitude_max_m = inf", "safety.altitude_max_m", "inf",
+                 id="inf-altitude"),
+    pytest.param("i_th_dbm = -30.0", "i_th_dbm = -inf", "interference.i_th_dbm", "-inf", id="minus-inf-threshold"),
+    pytest.param("p_max_dbm = 20.0", 'p_max_dbm = "20"', "radio.p_max_dbm", "'20'", id="string-for-number"),
+    pytest.param("count = 2", "count = 2.5", "uavs.count", "2.5", id="float-for-integer"),
+    pytest.param("max_iterations = 3", "max_iterations = true", "planner.max_iterations", "True",
+                 id="bool-for-integer"),
+    pytest.param("[planner]\n", "[planner]\nmax_iteration = 4\n", "planner.max_iteration", "4",
+                 id="unknown-key"),
+    pytest.param("[planner]\n", "[planer]\nmax_iterations = 4\n[planner]\n", "planer", "max_iterations",
+                 id="unknown-table"),
+    pytest.param("[vehicles]\n", '[vehicles]\nlinks = [{ url = "udpout:127.0.0.1", sysid = 1 },'
+                 ' { url = "udpout:127.0.0.1:14561", sysid = 2 }]\n',
+                 "vehicles.links[0].url", "'udpout:127.0.0.1'", id="link-url-without-port"),
+    pytest.param("[vehicles]\n", '[vehicles]\nlinks = [{ url = "udpout:127.0.0.1:99999", sysid = 1 },'
+                 ' { url = "udpout:127.0.0.1:14561", sysid = 2 }]\n',
+                 "vehicles.links[0].url", "99999", id="link-url-port-out-of-range"),
+    pytest.param("[vehicles]\n", '[vehicles]\nlinks = [{ url = "udpout:127.0.0.1:14560", sysid = 1 },'
+                 ' { url = "http://example.org/drone", sysid = 2 }]\n',
+                 "vehicles.links[1].url", "'http://example.org/drone'", id="link-url-unknown-scheme"),
+    pytest.param("[vehicles]\n", '[vehicles]\nlinks = [{ url = "udpout::14560", sysid = 1 },'
+                 ' { url = "udpout:127.0.0.1:14561", sysid = 2 }]\n',
+                 "vehicles.links[0].url", "'udpout::14560'", id="link-url-without-host"),
+]
+
+
+@pytest.mark.parametrize(("old", "new", "key", "value"), MISSION_CASES)
+def test_bad_mission_file_through_the_cli(tmp_path: Path, old: str, new: str, key: str, value: str) -> None:
+    path = mission_file(tmp_path, old, new)
+    rc, out, err = run_cli(["sim", str(path)])
+    line = assert_one_line_error(rc, err, key, value)
+    assert str(path) in line  # the file is named too, so a user with several missions knows which
+    assert out == ""
+
+
+def test_malformed_link_url_stops_skyrelay_run_before_flying(tmp_path: Path) -> None:
+    path = mission_file(tmp_path, "[vehicles]\n", '[vehicles]\nlinks = [{ url = "udpout:127.0.0.1:port", sysid = 1 },'
+                        ' { url = "udpout:127.0.0.1:14561", sysid = 2 }]\n')
+    log = tmp_path / "flight.jsonl"
+    rc, out, err = run_cli(["run", str(path), "--log", str(log)])
+    assert_one_line_error(rc, err, "vehicles.links[0].url", "udpout:127.0.0.1:port")
+    assert out == ""
+
+
+def test_missing_mission_file(tmp_path: Path) -> None:
+    missing = Path("no-such-mission.toml")
+    rc, _, err = run_cli(["sim", str(missing)])
+    assert_one_line_error(rc, err, "mission file", str(missing))
+
+
+def test_toml_syntax_error_names_file_line_and_column(tmp_path: Path) -> None:
+    path = mission_file(tmp_path, "[planner]\n", "[planner\n")
+    rc, _, err = run_cli(["sim", str(path)])
+    line = assert_one_line_error(rc, err, "TOML syntax", "line")
+    assert str(path) in line
+
+
+def test_mission_file_that_is_not_utf8(tmp_path: Path) -> None:
+    path = Path("latin1.toml")
+    path.write_bytes(BASE.replace("bad-input-base", "caf\xe9").encode("latin-1"))
+    rc, _, err = run_cli(["sim", str(path)])
+    assert_one_line_error(rc, err, "mission file", str(path))
+
+
+# ------------------------------------------------------------------ skyrelay mock options
+
+MOCK_CASES = [
+    pytest.param(["--count", "0"], "--count", "'0'", id="count-zero"),
+    pytest.param(["--count", "abc"], "--count", "'abc'", id="count-not-a-number"),
+    pytest.param(["--count", "-3"], "--count", "'-3'", id="count-negative"),
+    pytest.param(["--base-port", "70000"], "--base-port", "'70000'", id="port-above-65535"),
+    pytest.param(["--base-port", "80"], "--base-port", "'80'", id="privileged-port"),
+    pytest.param(["--home", "1,2"], "--home", "'1,2'", id="home-two-numbers"),
+    pytest.param(["--home", "95,10,100"], "--home", "'95,10,100'", id="home-latitude-out-of-range"),
+    pytest.param(["--home", "nan,10,100"], "--home", "'nan,10,100'", id="home-nan"),
+    pytest.param(["--gcs", "nohost"], "--gcs", "'nohost'", id="gcs-without-port"),
+    pytest.param(["--gcs", "127.0.0.1:0"], "--gcs", "'127.0.0.1:0'", id="gcs-port-zero"),
+    pytest.param(["--speedup", "0"], "--speedup", "'0'", id="speedup-zero"),
+    pytest.param(["--speedup", "inf"], "--speedup", "'inf'", id="speedup-inf"),
+]
+
+
+@pytest.mark.parametrize(("args", "key", "value"), MOCK_CASES)
+def test_bad_mock_options(args: list[str], key: str, value: str) -> None:
+    rc, out, err = run_cli(["mock", *args])
+    assert_one_line_error(rc, err, key, value)
+    assert out == ""  # nothing started: the banner is printed only once the swarm is bound
+
+
+def _key_files(tmp_path: Path) -> dict[str, Path]:
+    """Bad key files, as paths relative to ``tmp_path`` (the working directory of each case)."""
+    files = {name: Path(f"{name}.key") for name in ("missing", "empty", "blank", "short-hex", "long-hex")}
+    files["directory"] = Path("keydir")
+    (tmp_path / files["empty"]).write_text("", encoding="utf-8")
+    (tmp_path / files["blank"]).write_text("  \n\n", encoding="utf-8")
+    (tmp_path / files["short-hex"]).write_text("ab" * 31 + "\n", encoding="utf-8")  # 62 hex characters
+    (tmp_path / files["long-hex"]).write_text("0123456789abcdef" * 4 + "00\n", encoding="utf-8")  # 66
+    (tmp_path / files["directory"]).mkdir()
+    return files
+
+
+BAD_KEYS = ["missing", "empty", "blank", "short-hex", "long-hex", "directory"]
+
+
+@pytest.mark.parametrize("which", BAD_KEYS)
+def test_bad_signing_key_file_for_mock(tmp_path: Path, which: str) -> None:
+    path = _key_files(tmp_path)[which]
+    # a subprocess with a timeout: a key file wrongly accepted would start a swarm that runs until killed
+    proc = subprocess.run([sys.executable, "-m", "controller", "mock", "--count", "1", "--signing-key", str(path)],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=30)
+    assert_one_line_error(proc.returncode, proc.stderr, "--signing-key", str(path))
+    assert proc.stdout == ""
+    if which.endswith("hex"):
+        # never echo key material, even a wrong one
+        assert (tmp_path / path).read_text().strip() not in proc.stderr
+
+
+@pytest.mark.parametrize("which", BAD_KEYS)
+def test_bad_signing_key_file_for_run(tmp_path: Path, which: str) -> None:
+    path = _key_files(tmp_path)[which]
+    mission = mission_file(tmp_path)
+    log = tmp_path / "flight.jsonl"
+    rc, out, err = run_cli(["run", str(mission), "--log", str(log), "--signing-key", str(path)])
+    assert_one_line_error(rc, err, "--signing-key", str(path))
+    assert out == ""
+
+
+def test_bad_key_file_named_in_the_mission(tmp_path: Path) -> None:
+    mission = mission_file(tmp_path, "[vehicles]\n", '[signing]\nkey_file = "absent.key"\n\n[vehicles]\n')
+    rc, _, err = run_cli(["run", str(mission), "--log", str(tmp_path / "f.jsonl")])
+    assert_one_line_error(rc, err, "signing.key_file", "absent.key")
+
+
+def test_bad_key_file_named_in_the_mission_for_mock(tmp_path: Path) -> None:
+    mission = mission_file(tmp_path, "[vehicles]\n", '[signing]\nkey_file = "absent.key"\n\n[vehicles]\n')
+    rc, out, err = run_cli(["mock", "--mission", str(mission)])
+    assert_one_line_error(rc, err, "signing.key_file", "absent.key")
+    assert out == ""
+
+
+def test_mavsdk_backend_with_a_key_is_refused(tmp_path: Path) -> None:
+    key = Path("good.key")
+    key.write_text("correct horse battery staple\n", encoding="utf-8")
+    mission = mission_file(tmp_path)
+    rc, out, err = run_cli(["run", str(mission), "--backend", "mavsdk", "--signing-key", str(key),
+                            "--log", str(tmp_path / "f.jsonl")])
+    line = assert_one_line_error(rc, err, "--backend", "mavsdk")
+    assert "sign" in line.lower()
+    assert "correct horse" not in err and out == ""
+
+
+def test_bad_run_options(tmp_path: Path) -> None:
+    mission = mission_file(tmp_path)
+    rc, _, err = run_cli(["run", str(mission), "--max-iterations", "0", "--log", str(tmp_path / "f.jsonl")])
+    assert_one_line_error(rc, err, "--max-iterations", "0")
+    rc, _, err = run_cli(["run", str(mission), "--out", "no/dir/r.json",
+                          "--log", str(tmp_path / "f.jsonl")])
+    assert_one_line_error(rc, err, "--out", "r.json")
+    rc, _, err = run_cli(["run", str(mission), "--backend", "qgc"])
+    assert_one_line_error(rc, err, "--backend", "qgc")
+
+
+@pytest.mark.parametrize("argv", [
+    ["mock", "--count", "abc"],
+    ["sim", "{missing}"],
+    ["run", "{bad_url}"],
+    ["mock", "--signing-key", "{short_key}"],
+], ids=["mock-count", "missing-mission", "run-bad-url", "mock-bad-key"])
+def test_subprocess_sees_one_line_and_exit_2(tmp_path: Path, argv: list[str]) -> None:
+    """The same through a real ``python -m controller`` process: no warnings, no traceback."""
+    files = _key_files(tmp_path)
+    bad_url = mission_file(tmp_path, "[vehicles]\n", '[vehicles]\nlinks = [{ url = "tcp:localhost", sysid = 1 },'
+                           ' { url = "udpout:127.0.0.1:14561", sysid = 2 }]\n')
+    subs = {"{missing}": "none.toml", "{bad_url}": str(bad_url),
+            "{short_key}": str(files["short-hex"])}
+    args = [subs.get(a, a) for a in argv]
+    proc = subprocess.run([sys.executable, "-m", "controller", *args], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert len(proc.stderr.splitlines()) == 1, proc.stderr
+    assert proc.stdout == ""
