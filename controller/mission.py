@@ -168,7 +168,7 @@ class PlannerConfig:
     max_iterations: int = 200
     epsilon_bps: float = 1.0
     min_power_stage: bool = True
-    softmin_temperature_bps: float = 50.0
+    softmin_temperature_bps: float = 1000.0
 
 
 @dataclass(frozen=True)
@@ -381,6 +381,26 @@ def _check_vector(t: _Table, key: str, value: Any, length: int) -> NDArray[np.fl
     return np.asarray(value, dtype=float)
 
 
+#: Network link schemes of a vehicle URL (pymavlink's spelling; the MAVSDK backend maps them).
+LINK_SCHEMES = ("udpin", "udpout", "udp", "tcp", "tcpin")
+_LINK_URL_EXPECTED = ("udpin:HOST:PORT, udpout:HOST:PORT, udp:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT "
+                      "(PORT 1..65535) or a serial device such as /dev/ttyUSB0:57600")
+
+
+def _check_link_url(t: _Table, url: str) -> str:
+    """A vehicle link URL as the backends open it: ``scheme:host:port`` or a serial device."""
+    if url.startswith("/") or url.upper().startswith("COM"):
+        device, sep, baud = url.replace(",", ":").rpartition(":")
+        if sep and not (baud.isdigit() and 0 < int(baud) <= 10_000_000 and device):
+            raise t.fail("url", url, _LINK_URL_EXPECTED)
+        return url
+    parts = url.split(":")
+    if (len(parts) != 3 or parts[0] not in LINK_SCHEMES or not parts[1] or any(c.isspace() for c in parts[1])
+            or not parts[2].isdigit() or not 1 <= int(parts[2]) <= 65535):
+        raise t.fail("url", url, _LINK_URL_EXPECTED)
+    return url
+
+
 def _scalar_or_list(t: _Table, key: str, count: int, default: Any, *, allow_inf: bool,
                     high: float | None = None) -> NDArray[np.float64]:
     value = t.raw(key, default)
@@ -519,6 +539,8 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Pat
 
     u = root.sub("uavs", required=True)
     initial = u.points("initial_m")
+    if len(initial) == 0 and "count" not in u.data:
+        raise u.fail("initial_m", [], "at least one [x, y, z] point in metres (one per UAV)")
     count = u.integer("count", len(initial), low=1, high=100_000)
     if count != len(initial):
         raise u.fail("initial_m", f"{len(initial)} points", f"{count} points (uavs.count)")
@@ -566,7 +588,8 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Pat
     links = []
     for k, item in enumerate(links_raw):
         lt = _Table(source, f"vehicles.links[{k}]", item)
-        links.append(VehicleLink(url=lt.string("url"), sysid=lt.integer("sysid", low=1, high=255)))
+        links.append(VehicleLink(url=_check_link_url(lt, lt.string("url")),
+                                 sysid=lt.integer("sysid", low=1, high=255)))
         lt.finish()
     if links:
         if len(links) != count:
