@@ -16,10 +16,17 @@ __all__ = ["InputError", "EXIT_BAD_INPUT", "describe_value"]
 EXIT_BAD_INPUT = 2
 
 
-def describe_value(value: Any, limit: int = 60) -> str:
-    """A short ``repr`` of a user-supplied value for an error line (never multi-line)."""
+def describe_value(value: Any, limit: int = 80) -> str:
+    """A short ``repr`` of a user-supplied value for an error line (never multi-line).
+
+    A long value loses its middle, not its end: the end of a path is the file name the user
+    needs to see.
+    """
     text = repr(value).replace("\n", " ")
-    return text if len(text) <= limit else text[: limit - 3] + "..."
+    if len(text) <= limit:
+        return text
+    head = (limit - 3) // 3
+    return text[:head] + "..." + text[len(text) - (limit - 3 - head):]
 
 
 class InputError(ValueError):

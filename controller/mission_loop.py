@@ -637,14 +637,21 @@ class MissionLoop:
             self.event("rejoined", s, chain_position=self.chain.index(s))
         self.event("replan", chain=list(self.active), reason=f"vehicles {back} rejoined")
 
-    def _split_failures(self, results: dict[int, Any]) -> dict[int, Any]:
-        """Mark vehicles whose operation failed because they went silent as lost; raise on others."""
+    def _split_failures(self, results: dict[int, Any], *, retry_later: str | None = None) -> dict[int, Any]:
+        """Mark vehicles whose operation failed because they went silent as lost; raise on others.
+
+        With ``retry_later`` (an event kind), a :class:`LinkError` of a vehicle that is still alive is
+        logged under that kind instead of ending the mission: the caller retries next iteration.
+        One lossy vehicle running out of PARAM_SET retries must not abort the whole swarm.
+        """
         hb = self.heartbeat_timeout_wall_s
         ok: dict[int, Any] = {}
         fatal: dict[int, Any] = {}
         for s, r in results.items():
             if isinstance(r, VehicleLost) or (isinstance(r, LinkError) and not self.backend.alive(s, hb)):
                 self._mark_lost(s)
+            elif retry_later is not None and isinstance(r, LinkError):
+                self.event(retry_later, sysid=s, error=str(r))
             elif isinstance(r, BaseException):
                 fatal[s] = r
             else:
@@ -691,7 +698,9 @@ class MissionLoop:
         wall_s = time.monotonic() - wall0
         # the PARAM_VALUE round trips overlap with the vehicles' flight to their setpoints
         arrived = await self._wait_arrival(sysids, setpoints, self.wall(period), cfg.arrival_tolerance_m)
-        for s, readback in self._split_failures(await params_task).items():
+        # a failed write keeps the last confirmed power in power_dbm, so the next iteration's
+        # _power_changes sees the difference and writes again
+        for s, readback in self._split_failures(await params_task, retry_later="power_write_failed").items():
             self.power_dbm[s] = float(readback)
 
         alive_ids = [s for s in sysids if s in self.active]

@@ -208,6 +208,9 @@ class Faults:
         Probability that a sent datagram is sent twice.
     reject_commands:
         Command id -> MAV_RESULT to answer instead of executing it.
+    ignore_messages:
+        Message ids the vehicle silently ignores (e.g. PARAM_SET: a vehicle that is alive but never
+        confirms a parameter write).
     killed:
         No traffic at all in either direction (the vehicle keeps flying); revive clears it.
     """
@@ -217,6 +220,7 @@ class Faults:
         self.latency_s = 0.0
         self.duplicate_prob = 0.0
         self.reject_commands: dict[int, int] = {}
+        self.ignore_messages: set[int] = set()
         self.killed = False
 
     @property
@@ -540,7 +544,7 @@ class VehicleLink:
                 if msg.command in (M.MAV_CMD_REQUEST_MESSAGE, M.MAV_CMD_SET_MESSAGE_INTERVAL):
                     name = f"{name}[{int(msg.param1)}]"
             self.seen_types[name] = self.seen_types.get(name, 0) + 1
-        if not self._for_me(msg):
+        if not self._for_me(msg) or mid in self.faults.ignore_messages:
             return False
         self.received += 1
         now = self.clock.sim_s

@@ -269,8 +269,9 @@ class MockSwarm:
         return self.vehicles[i].params.get(name)
 
     def set_faults(self, i: int, *, drop_prob: float | None = None, latency_s: float | None = None,
-                   duplicate_prob: float | None = None, reject_commands: dict[int, int] | None = None) -> None:
-        """Set vehicle ``i``'s injected faults (None leaves one unchanged)."""
+                   duplicate_prob: float | None = None, reject_commands: dict[int, int] | None = None,
+                   ignore_messages: set[int] | None = None) -> None:
+        """Set vehicle ``i``'s injected faults (None leaves one unchanged); see :class:`Faults`."""
         f = self.links[i].faults
         if drop_prob is not None:
             f.drop_prob = float(drop_prob)
@@ -280,6 +281,8 @@ class MockSwarm:
             f.duplicate_prob = float(duplicate_prob)
         if reject_commands is not None:
             f.reject_commands = dict(reject_commands)
+        if ignore_messages is not None:
+            f.ignore_messages = set(ignore_messages)
 
     def kill(self, i: int) -> None:
         """Stop all of vehicle ``i``'s traffic (it keeps its state and keeps flying)."""

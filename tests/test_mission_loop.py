@@ -209,6 +209,29 @@ def test_vehicle_refusing_to_arm_is_a_clear_error(backend):
         _fly(mission, backend, iterations=3, setup=refuse)
 
 
+def test_vehicle_that_never_confirms_a_power_write_does_not_abort_the_swarm():
+    """A live vehicle whose PARAM_SETs go unanswered is retried each iteration, never fatal."""
+    mission = _mission()
+    param_set = 23  # MAVLINK_MSG_ID_PARAM_SET
+    stuck = {}
+
+    def hook(swarm):
+        def fn(k):
+            if k == 1:
+                stuck["dbm"] = swarm.param(2, mission.vehicles.power_param)
+                swarm.set_faults(2, ignore_messages={param_set})
+        return _Hook(fn=fn)
+
+    loop, result, truth = _fly(mission, "pymavlink", iterations=5, hook=hook)
+    assert result["iterations_flown"] == 5 and result["lost_sysids"] == []
+    failed = [e for e in result["events"] if e["kind"] == "power_write_failed"]
+    assert failed and {e["sysid"] for e in failed} == {3}
+    # the controller reports the power the vehicle really has, not the one it asked for
+    k = result["sysids"].index(3)
+    assert result["readback_uav_power_dbm"][k] == pytest.approx(stuck["dbm"], abs=1e-4)
+    assert truth["power_dbm"][2] == pytest.approx(stuck["dbm"], abs=1e-4)
+
+
 def test_flight_log_reader_tolerates_a_truncated_last_line(tmp_path):
     path = tmp_path / "f.jsonl"
     log = FlightLog(path)

@@ -31,3 +31,4 @@ def test_arrays_keep_shape() -> None:
     out = dbm_to_w(p)
     assert isinstance(out, np.ndarray) and out.shape == (2, 2)
     assert np.allclose(w_to_dbm(out), p)
+
