@@ -6,13 +6,21 @@ Run ``python benchmarks/planner.py`` (not part of the tests). One JSON line per 
      "speedup": tb / t, ...}
 
 for N = 8, 64, 512 on the line topology and 8, 64 on the mesh. ``ms_per_iteration`` is the
-product's :meth:`Planner.step` (exact gradient, tridiagonal or subset eigensolver, k-d tree
-neighbour search, backtracking, max-min power, max flow); the baseline is the same iteration with
-the gradient by central finite differences (``2 * 3N`` objective evaluations) and every eigenpair
-from a full dense ``numpy.linalg.eigh``, timed in the same run. Both use the power stage as
-configured: the headline figures run with ``planner.min_power_stage = false`` (max-min power in
-closed form); ``ms_per_iteration_min_power_stage`` adds the OSQP least-total-power stage of
-:mod:`controller.power` to the product's iteration.
+product's :meth:`Planner.step` as a mission runs it (exact gradient, tridiagonal or subset
+eigensolver, k-d tree neighbour search, backtracking; OSQP max-min power stage 1; the
+least-total-power stage 2, which the missions enable; max flow): the median over consecutive
+steps along the planner's own run, so the power stages' warm starts see real moves
+(``max_ms_per_iteration`` is the slowest step, usually the first ones, where the UAVs move most).
+``ms_per_iteration_without_min_power_stage`` is the same with ``planner.min_power_stage = false``.
+The baseline is the same iteration (stage 2 included) with the gradient by central finite
+differences (``2 * 3N`` objective evaluations) and every eigenpair from a full dense
+``numpy.linalg.eigh``, timed in the same run on one typical step. ``stage1_mismatches`` counts
+iterations whose OSQP max-min value missed the closed form (must be 0); ``load_avg_1min`` is the
+machine's load when the line was printed (timings on a shared machine are noisy).
+
+``python benchmarks/planner.py --hold [SEED ...]`` prints the final max flow on the paper mission
+and SI layouts redrawn with the given seeds for each choice of the powers the trajectory step
+holds fixed (``Planner(hold_powers=...)``), the measurement behind the planner's default.
 
 ``python benchmarks/planner.py --compare [SEED ...]`` instead prints, per SI layout seed of the
 paper mission, the final max flow of each planner objective and Laplacian variant (the figures
@@ -20,15 +28,15 @@ behind the default choices), then their means.
 
 Scenario per N: the paper's geometry stretched along x so the UAVs keep the paper's 22 m spacing
 (BS at the origin, 15 m; UE at ``22.2 (N + 1)`` m east, 25 m), ``7 ceil(N / 64)`` SIs at 20 m in a
-seeded uniform layout 100 m either side of the corridor, Table I radio values. Timings are medians
-over repeats of the same step from the same state; the baseline runs fewer repeats at large N
-(one iteration there takes minutes). BLAS runs single-threaded in both paths (set before numpy is
+seeded uniform layout 100 m either side of the corridor, Table I radio values. The baseline runs
+fewer repeats at large N (one iteration there takes minutes). BLAS runs single-threaded in both paths (set before numpy is
 imported; an explicit ``OPENBLAS_NUM_THREADS`` in the environment wins).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -126,22 +134,45 @@ def time_step(planner: Planner, uav: NDArray[np.float64], p: NDArray[np.float64]
     return 1e3 * statistics.median(times)
 
 
+def time_run(planner: Planner, uav: NDArray[np.float64], steps: int, budget_s: float) -> tuple[float, float]:
+    """Median and max wall time (ms) of consecutive ``Planner.step`` calls along the planner's own run.
+
+    Each step starts where the previous one ended (holding the caps, as :meth:`Planner.run` does),
+    so the power stages' warm starts see a real move, not the same state again.
+    """
+    res = planner.step(uav)  # per-N structures, OSQP setup, first (cold) power allocation
+    times: list[float] = []
+    start = time.perf_counter()
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        res = planner.step(res.uav_positions_m, planner.held_powers(res))
+        times.append(time.perf_counter() - t0)
+        if time.perf_counter() - start > budget_s:
+            break
+    return 1e3 * statistics.median(times), 1e3 * max(times)
+
+
 def run_case(topology: str, n_uav: int, emit: Callable[[dict[str, Any]], None]) -> None:
-    m = scenario(n_uav, topology, min_power_stage=False)
-    fast = Planner(m)
-    # start one iteration in, so the step is a typical one (not the very first from a straight line)
-    first = fast.step(m.uav_initial_m)
-    uav, p = first.uav_positions_m, first.p_cap_w
-    repeats = {8: 400, 64: 100, 512: 30}.get(n_uav, 20)
-    t = time_step(fast, uav, p, repeats, budget_s=20.0)
-    with_stage = Planner(scenario(n_uav, topology, min_power_stage=True))
-    t_stage = time_step(with_stage, uav, p, max(3, repeats // 10), budget_s=30.0)
+    m = scenario(n_uav, topology, min_power_stage=True)
+    steps = {8: 80, 64: 40, 512: 15}.get(n_uav, 20)
+    # the product iteration as a mission runs it: trajectory step, OSQP stage 1, stage 2, max flow
+    product = Planner(m)
+    t, t_max = time_run(product, m.uav_initial_m, steps, budget_s=60.0)
+    no_stage2 = Planner(m.replace(planner=dataclasses.replace(m.planner, min_power_stage=False)))
+    t1, t1_max = time_run(no_stage2, m.uav_initial_m, steps, budget_s=60.0)
+    # the baseline repeats one typical step (one iteration in) from the same state: at N = 512 a
+    # single one takes minutes
+    first = Planner(m).step(m.uav_initial_m)
     base = BaselinePlanner(m)
-    # a 512-UAV baseline iteration takes minutes: no warm-up there (its per-N setup is negligible)
-    tb = time_step(base, uav, p, {8: 20, 64: 3}.get(n_uav, 1), budget_s=60.0, warm_up=n_uav <= 64)
-    emit({"case": topology, "n_uav": n_uav, "ms_per_iteration": round(t, 4),
+    tb = time_step(base, first.uav_positions_m, first.p_cap_w, {8: 20, 64: 3}.get(n_uav, 1), budget_s=60.0,
+                   warm_up=n_uav <= 64)
+    emit({"case": topology, "n_uav": n_uav, "ms_per_iteration": round(t, 3),
           "baseline_ms_per_iteration": round(tb, 3), "speedup": round(tb / t, 1),
-          "ms_per_iteration_min_power_stage": round(t_stage, 3), "n_si": m.interference.count})
+          "max_ms_per_iteration": round(t_max, 3),
+          "ms_per_iteration_without_min_power_stage": round(t1, 3),
+          "max_ms_per_iteration_without_min_power_stage": round(t1_max, 3),
+          "min_power_stage": True, "stage1_mismatches": product.stage1_mismatches + no_stage2.stage1_mismatches,
+          "n_si": m.interference.count, "load_avg_1min": round(os.getloadavg()[0], 2)})
 
 
 def compare(paper_path: Path, seeds: list[int], emit: Callable[[dict[str, Any]], None]) -> None:
@@ -150,8 +181,6 @@ def compare(paper_path: Path, seeds: list[int], emit: Callable[[dict[str, Any]],
     One JSON line per layout seed (the mission's SI layout redrawn with that seed), then a summary
     line with the means. Runs ``Planner.run`` to its stopping rule or ``planner.max_iterations``.
     """
-    import dataclasses
-
     from controller.mission import InterferenceConfig, load_mission, si_layout
 
     base = load_mission(paper_path)
@@ -184,6 +213,39 @@ def compare(paper_path: Path, seeds: list[int], emit: Callable[[dict[str, Any]],
           **{k: round(v / len(seeds), 1) for k, v in totals.items()}})
 
 
+def hold_compare(paper_path: Path, seeds: list[int], emit: Callable[[dict[str, Any]], None]) -> None:
+    """Final max flow per choice of the powers the trajectory step holds fixed (``Planner.hold_powers``).
+
+    One JSON line for the paper mission as written, one per SI layout seed (the layout redrawn with
+    that seed), then the means: ``caps`` (the componentwise-largest max-min optimum), ``max_min``
+    (the OSQP stage-1 result), ``min_power`` (the transmitted stage-2 result).
+    """
+    from controller.mission import InterferenceConfig, load_mission, si_layout
+    from controller.planner import HOLD_POWERS
+
+    base = load_mission(paper_path)
+    inter = base.interference
+    missions: list[tuple[Any, Mission]] = [("paper", base)]
+    for seed in seeds:
+        si = si_layout(inter.count, seed, [0.0, 200.0], [-100.0, 100.0], 20.0)
+        missions.append((seed, base.replace(interference=InterferenceConfig(
+            si_m=si, si_power_dbm=inter.si_power_dbm, i_th_dbm=inter.i_th_dbm))))
+    totals = {h: 0.0 for h in HOLD_POWERS}
+    for label, m in missions:
+        row: dict[str, Any] = {"layout": label}
+        for hold in HOLD_POWERS:
+            pl = Planner(m, hold_powers=hold)
+            res = pl.run()
+            row["initial"] = round(res[0].max_flow_bps, 1)
+            row[hold] = round(res[-1].max_flow_bps, 1)
+            row[hold + "_iterations"] = res[-1].iteration
+            row[hold + "_stage1_mismatches"] = pl.stage1_mismatches
+            totals[hold] += res[-1].max_flow_bps
+        emit(row)
+    emit({"summary": "mean final max flow by held powers, bit/s", "layouts": [lbl for lbl, _ in missions],
+          **{h: round(v / len(missions), 1) for h, v in totals.items()}})
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--cases", nargs="*", default=["line:8", "line:64", "line:512", "mesh:8", "mesh:64"],
@@ -191,8 +253,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--compare", type=int, nargs="*", metavar="SEED", default=None,
                         help="instead of timing, compare the objectives and Laplacian variants on "
                              "missions/paper.toml over these SI layout seeds (default 1..8)")
+    parser.add_argument("--hold", type=int, nargs="*", metavar="SEED", default=None,
+                        help="instead of timing, compare the powers held in the trajectory step on "
+                             "missions/paper.toml and these SI layout seeds (default 2..6)")
     args = parser.parse_args(argv)
     emit = lambda row: print(json.dumps(row), flush=True)  # noqa: E731
+    if args.hold is not None:
+        hold_compare(Path(__file__).resolve().parents[1] / "missions" / "paper.toml", args.hold or list(range(2, 7)),
+                     emit)
+        return 0
     if args.compare is not None:
         compare(Path(__file__).resolve().parents[1] / "missions" / "paper.toml", args.compare or list(range(1, 9)), emit)
         return 0

@@ -11,11 +11,28 @@ One iteration (:meth:`Planner.step`)
    (``planner.objective = "lambda2"``, the paper) or a smooth minimum of the chain hop rates
    (``"softmin"``, beyond the paper: ``-T log sum_k exp(-a_k / T)`` with
    ``T = planner.softmin_temperature_bps``), both with exact gradients (:mod:`controller.spectral`).
-   In a plane mode (``xy``, ``xz``, ``yz``) the third coordinate's gradient is zeroed. The powers
-   are held fixed at the max-min allocation of the current positions (under TDMA: every UAV at its
-   cap), not at the transmitted min-power allocation, which levels every hop at the bottleneck rate
-   and hides from the gradient which hops have room (on the paper scenario the flow then drifts
-   from 1006 down to about 970 bit/s in 60 iterations instead of rising to 4786 bit/s).
+   In a plane mode (``xy``, ``xz``, ``yz``) the third coordinate's gradient is zeroed.
+   **Held powers.** Under TDMA the max-min optimum is not unique (UAVs off the bottleneck may sit
+   anywhere below their caps), so which optimum the step holds fixed is a choice
+   (``Planner(mission, hold_powers=...)``). Measured final max flow (bit/s, ``Planner.run`` with the
+   paper mission's settings; ``python benchmarks/planner.py --hold``), for holding (a) the caps,
+   i.e. the componentwise-largest max-min optimum, (b) the OSQP stage-1 result, (c) the
+   transmitted stage-2 (least total power) result:
+
+   ==============  =======  ======  ======  ======  ======  ======  ======
+   SI layout       paper    2       3       4       5       6       mean
+   ==============  =======  ======  ======  ======  ======  ======  ======
+   initial         1005.5   3070.9  556.8   348.7   1678.2  2921.6
+   (a) caps        4786.3   4767.4  2582.2  2940.3  6167.4  5046.3  4381.6
+   (b) stage 1     4646.1   4101.7  2067.9  820.1   2551.5  5036.1  3203.9
+   (c) stage 2     976.9    1635.8  654.8   445.5   2264.1  1754.4  1288.6
+   ==============  =======  ======  ======  ======  ======  ======  ======
+
+   The caps win on every layout, so they are the default (``hold_powers = "caps"``, what
+   :meth:`run` and the mission loop pass). Stage 2 levels every hop at the bottleneck rate, which
+   hides from the gradient which hops have room (on the paper layout the flow drifts *down*);
+   the stage-1 result depends on where OSQP's warm start left the non-bottleneck UAVs, so it
+   hides part of the same information.
 2. **Step rule.** The paper's fixed step ``x += dt * grad`` does not survive gradients whose scale
    changes by orders of magnitude (largest UAV gradient: 0.13 to 13 per metre along the paper run,
    64 for the softmin objective, 0.006 for the normalized Laplacian at the same placement), so no
@@ -26,12 +43,18 @@ One iteration (:meth:`Planner.step`)
    separation, also from the BS and UE; in a plane mode the separation push stays in the plane)
    and accepted if the objective at the held powers does not decrease; otherwise ``L`` is halved,
    at most :data:`MAX_BACKTRACKS` times, after which the UAVs stay where they are.
-3. **Power** (:mod:`controller.power`) at the new positions: the max-min allocation under
+3. **Power** (:mod:`controller.power`) at the new positions. Stage 1, the max-min allocation under
    ``P_i <= p_cap_w[i] = min(P_max, min_m I_th_m / |h_im|^2)`` (``eqn:unin_pow_opt_2`` / ``_3``),
-   which under TDMA is exactly every UAV at its cap (``power.max_min_closed_form``); then, if
-   ``planner.min_power_stage``, ``PowerAllocator.min_power`` (OSQP) picks the least-total-power
-   allocation keeping every hop at ``R* (1 - power.MIN_POWER_RATE_SLACK)``. If that stage misses
-   its target, the max-min allocation is kept and an event says so.
+   by ``PowerAllocator.max_min`` (OSQP sequential convex steps), warm-started from the previous
+   iteration's stage-1 powers clipped to the new caps. Its value is cross-checked against the TDMA
+   closed form (every UAV at its cap, ``power.max_min_closed_form``): a relative miss above
+   :data:`STAGE1_RTOL` is a solver failure, counted in :attr:`Planner.stage1_mismatches` and
+   reported as an event, and the closed form is used for that iteration (the tests and
+   ``benchmarks/planner.py`` require zero such events; there are none along the paper run). Then,
+   if ``planner.min_power_stage``, ``PowerAllocator.min_power`` picks the least-total-power
+   allocation keeping every hop at ``R* (1 - power.MIN_POWER_RATE_SLACK)``, restarting from the
+   previous iteration's stage-2 solution. If that stage misses its target, the stage-1
+   allocation is kept and an event says so.
 4. **Max flow** BS -> UE (:mod:`controller.maxflow`) at the new positions and transmitted powers.
 
 Stopping (:meth:`Planner.run`): the paper stops when ``|R(t-1) - R(t-2)| <= epsilon``, starting from
@@ -58,16 +81,24 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller import maxflow, power
+from controller.errors import InputError
 from controller.mission import Mission
 from controller.radio import LinkState, RadioModel
 from controller.safety import project
 from controller.spectral import ObjectiveValue, lambda2_objective, softmin_objective
 from controller.units import w_to_dbm
 
-__all__ = ["MAX_BACKTRACKS", "IterationResult", "Planner", "max_flow_bps", "json_float", "json_array"]
+__all__ = ["MAX_BACKTRACKS", "STAGE1_RTOL", "HOLD_POWERS", "IterationResult", "Planner", "max_flow_bps",
+           "json_float", "json_array"]
 
 #: Halvings of the step length before a trajectory step is rejected (5 m / 2^12 is about 1 mm).
 MAX_BACKTRACKS = 12
+
+#: Largest relative miss of the OSQP max-min value against the TDMA closed form that is not a bug.
+STAGE1_RTOL = 1.0e-6
+
+#: Which powers :meth:`Planner.run` holds fixed during the trajectory step (see the module docstring).
+HOLD_POWERS = ("caps", "max_min", "min_power")
 
 _PLANE_FROZEN_AXIS = {"3d": None, "xy": 2, "xz": 1, "yz": 0}
 
@@ -100,6 +131,19 @@ def max_flow_bps(state: LinkState) -> float:
 
 
 @dataclass(frozen=True)
+class _Allocation:
+    """The power stage's outputs at one placement (W, bit/s)."""
+
+    p_w: NDArray[np.float64]
+    p_cap_w: NDArray[np.float64]
+    maxmin_total_w: float
+    maxmin_p_w: NDArray[np.float64]
+    max_min_rate_bps: float
+    stage1_rel_error: float
+    osqp_iterations: int
+
+
+@dataclass(frozen=True)
 class IterationResult:
     """One iteration of Algorithm 1 (positions mission ENU m, powers W unless ``_dbm``).
 
@@ -114,8 +158,8 @@ class IterationResult:
     max_flow_bps:
         BS -> UE max flow at the new positions and powers, bit/s.
     lambda2:
-        ``lambda_2`` of the mission's Laplacian variant at the new positions and the max-min powers
-        ``p_cap_w`` (the powers the next trajectory step holds fixed).
+        ``lambda_2`` of the mission's Laplacian variant at the new positions and the caps
+        ``p_cap_w`` (the powers the next trajectory step holds fixed by default).
     objective:
         The planner objective (``lambda2`` or the softmin of hop rates) at the same point.
     hop_rates_bps:
@@ -126,15 +170,24 @@ class IterationResult:
         ``min_m 10 log10(I_th_m / max_i interference_im)``; ``inf`` without caps or SIs.
     p_cap_w:
         ``(N,)`` per-UAV power caps ``min(P_max, min_m I_th_m / |h_im|^2)``, W; under TDMA also the
-        max-min optimal allocation (power.max_min_closed_form).
+        componentwise-largest max-min optimal allocation (power.max_min_closed_form).
     maxmin_total_power_w:
-        Total UAV power of the max-min allocation before the min-power stage, W.
+        Total UAV power of the max-min allocation (``maxmin_power_w``) before the min-power stage, W.
     step_m:
         Largest UAV displacement of this iteration's trajectory step, m.
     backtracks:
         Step halvings used by the acceptance test.
     events:
         Human-readable notes (rejected steps, separation pushes, ...).
+    maxmin_power_w:
+        ``(N,)`` the OSQP max-min (stage 1) allocation, W; non-bottleneck UAVs may sit below their caps.
+    max_min_rate_bps:
+        The max-min value R* (bit/s) of stage 1 at the new positions.
+    stage1_rel_error:
+        ``|R*_closed_form - R*_OSQP| / R*_closed_form``; above :data:`STAGE1_RTOL` it is a solver
+        failure (an event says so and the closed form is used).
+    power_osqp_iterations:
+        OSQP ADMM iterations of both power stages in this iteration.
     """
 
     iteration: int
@@ -152,6 +205,10 @@ class IterationResult:
     step_m: float
     backtracks: int
     events: tuple[str, ...] = field(default_factory=tuple)
+    maxmin_power_w: NDArray[np.float64] | None = None
+    max_min_rate_bps: float = math.nan
+    stage1_rel_error: float = math.nan
+    power_osqp_iterations: int = 0
 
     @property
     def total_power_w(self) -> float:
@@ -175,6 +232,11 @@ class IterationResult:
             "p_cap_dbm": json_array(np.asarray(w_to_dbm(self.p_cap_w))),
             "total_power_w": json_float(self.total_power_w),
             "maxmin_total_power_w": json_float(self.maxmin_total_power_w),
+            "maxmin_power_dbm": None if self.maxmin_power_w is None else json_array(
+                np.asarray(w_to_dbm(self.maxmin_power_w))),
+            "max_min_rate_bps": json_float(self.max_min_rate_bps),
+            "stage1_rel_error": json_float(self.stage1_rel_error),
+            "power_osqp_iterations": int(self.power_osqp_iterations),
             "step_m": json_float(self.step_m),
             "backtracks": int(self.backtracks),
             "events": list(self.events),
@@ -188,9 +250,24 @@ class Planner:
     ----------
     mission:
         The validated mission; its ``planner``, ``graph`` and ``safety`` sections steer the loop.
+    hold_powers:
+        Which powers :meth:`run` holds fixed during each trajectory step: ``"caps"`` (default, the
+        componentwise-largest max-min optimum), ``"max_min"`` (the OSQP stage-1 result) or
+        ``"min_power"`` (the transmitted stage-2 result). The module docstring gives the measurement
+        behind the default; the others exist to repeat it (``benchmarks/planner.py --hold``).
+
+    Attributes
+    ----------
+    stage1_mismatches:
+        Power allocations so far whose OSQP max-min value missed the closed form by more than
+        :data:`STAGE1_RTOL` (relative); zero unless the solver fails.
     """
 
-    def __init__(self, mission: Mission) -> None:
+    def __init__(self, mission: Mission, hold_powers: str = "caps") -> None:
+        if hold_powers not in HOLD_POWERS:
+            raise InputError("hold_powers", hold_powers, f"one of {', '.join(HOLD_POWERS)}")
+        self.hold_powers = hold_powers
+        self.stage1_mismatches = 0
         self.mission = mission
         self.config = mission.planner
         self.graph = mission.graph
@@ -223,31 +300,51 @@ class Planner:
         p_w, p_cap_w, maxmin_total_w:
             The allocation (W), the per-UAV caps (W) and the max-min allocation's total power (W).
         """
+        alloc = self._allocate(state, events)
+        return alloc.p_w, alloc.p_cap_w, alloc.maxmin_total_w
+
+    def _allocate(self, state: LinkState, events: list[str]) -> _Allocation:
+        """Stage 1 by OSQP (cross-checked against the TDMA closed form), then stage 2 if enabled."""
         caps = self.model.power_caps_w(state)
         solver = self._power
-        args = (state.chain_coef_fwd, state.chain_coef_bwd, self.model.bs_power_w, self.model.ue_power_w,
-                self.p_min_w, caps)
-        # Under TDMA no SIR depends on another node's power and every hop rate is non-decreasing in
-        # both of its powers, so the max-min optimum is exactly "every UAV at its cap"
-        # (power.max_min_closed_form; computed inline here, it is one line and that function's
-        # argument validation would cost more than the rest of the power stage). It is used for
-        # stage 1 instead of the OSQP iteration (PowerAllocator.max_min), which reaches the same
-        # value more slowly; the min-power stage then chooses among the max-min optimal allocations.
-        p = caps
+        bs_w, ue_w = self.model.bs_power_w, self.model.ue_power_w
+        args = (state.chain_coef_fwd, state.chain_coef_bwd, bs_w, ue_w, self.p_min_w, caps)
+        # Stage 1: OSQP sequential convex steps, warm-started by the allocator from the previous
+        # iteration's stage-1 log powers clipped to the new caps (the caps move with the UAVs).
+        first = solver.max_min(*args)
+        # Cross-check against the closed form (every UAV at its cap): under TDMA it is the optimum,
+        # so a miss is a solver bug. It is counted (stage1_mismatches; the tests and the benchmark
+        # require zero on the paper scenario), reported as an event and the better allocation kept.
+        r_closed = float(power.chain_hop_rates_bps(caps, state.chain_coef_fwd, state.chain_coef_bwd, bs_w, ue_w,
+                                                   self.model.bandwidth_hz).min())
+        rel_err = abs(r_closed - first.min_rate_bps) / r_closed if r_closed > 0 else 0.0
+        p1, r_star = first.p_w, first.min_rate_bps
+        if rel_err > STAGE1_RTOL:
+            self.stage1_mismatches += 1
+            events.append(f"power: OSQP max-min stage ended at {first.min_rate_bps:.9g} bit/s, the closed form "
+                          f"gives {r_closed:.9g} bit/s (relative miss {rel_err:.2e}); using the closed form")
+            if r_closed > first.min_rate_bps:
+                p1, r_star = caps.copy(), r_closed
+        p = p1
+        iterations = first.osqp_iterations
         if self.config.min_power_stage:
-            r_star = float(self.model.with_powers(state, caps).chain_rates_bps.min())
             target = r_star * (1.0 - power.MIN_POWER_RATE_SLACK)
-            second = solver.min_power(*args, target, caps)
+            # warm start: the allocator restarts from the previous iteration's stage-2 powers and
+            # multipliers (raised just enough where the move left a hop short); cold: the stage-1 powers
+            second = solver.min_power(*args, target, None if solver.has_min_power_warm_start(caps.shape[0]) else p1)
+            iterations += second.osqp_iterations
             if second.min_rate_bps >= target * (1.0 - power.FEAS_RTOL):
                 p = second.p_w
             else:
                 events.append(f"power: min-power stage ended at {second.min_rate_bps:.6g} bit/s below its "
                               f"target {target:.6g} bit/s; keeping the max-min allocation")
-        return np.minimum(p, caps), caps, float(np.sum(caps))
+        return _Allocation(np.minimum(p, caps), caps, float(np.sum(p1)), np.minimum(p1, caps), r_star, rel_err,
+                           iterations)
 
-    def _result(self, iteration: int, state: LinkState, uav_m: NDArray[np.float64], p_w: NDArray[np.float64],
-                caps: NDArray[np.float64], maxmin_total_w: float, step_m: float, backtracks: int,
-                events: list[str], at_caps: ObjectiveValue | None = None) -> IterationResult:
+    def _result(self, iteration: int, state: LinkState, uav_m: NDArray[np.float64], alloc: _Allocation,
+                step_m: float, backtracks: int, events: list[str],
+                at_caps: ObjectiveValue | None = None) -> IterationResult:
+        p_w, caps = alloc.p_w, alloc.p_cap_w
         st = self.model.with_powers(state, p_w)
         # lambda_2 and the objective at the max-min powers: the quantity the trajectory step ascends
         # (already known when the step was evaluated at exactly these powers)
@@ -273,10 +370,14 @@ class Planner:
             interference_w=interference,
             worst_margin_db=margin,
             p_cap_w=caps,
-            maxmin_total_power_w=maxmin_total_w,
+            maxmin_total_power_w=alloc.maxmin_total_w,
             step_m=step_m,
             backtracks=backtracks,
             events=tuple(events),
+            maxmin_power_w=alloc.maxmin_p_w,
+            max_min_rate_bps=alloc.max_min_rate_bps,
+            stage1_rel_error=alloc.stage1_rel_error,
+            power_osqp_iterations=alloc.osqp_iterations,
         )
 
     # ------------------------------------------------------------------ Algorithm 1
@@ -285,8 +386,7 @@ class Planner:
         uav = np.asarray(uav_m, dtype=float).reshape(-1, 3)
         st = self.model.evaluate(uav, np.full(uav.shape[0], self.model.p_max_w))
         events: list[str] = []
-        p, caps, total = self.allocate_power(st, events)
-        return self._result(iteration, st, uav, p, caps, total, 0.0, 0, events)
+        return self._result(iteration, st, uav, self._allocate(st, events), 0.0, 0, events)
 
     def gradient(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64]) -> ObjectiveValue:
         """The objective with its exact ``(N, 3)`` gradient (mission ENU, per m) restricted to the mode's plane."""
@@ -336,12 +436,12 @@ class Planner:
             ``(N, 3)`` UAV positions in chain order, mission ENU m. N may differ from the previous
             call (lost vehicles).
         p_w:
-            ``(N,)`` powers (W) held fixed during the trajectory step. Default: the max-min
-            allocation at ``uav_m`` (every UAV at its cap, :attr:`IterationResult.p_cap_w`), which is
-            what :meth:`run` passes. Do not pass the transmitted min-power allocation
-            (``uav_power_w``): it levels every hop at the bottleneck rate, which hides from the
-            gradient which hops have room, and on the paper scenario the flow then never rises above
-            the initial value.
+            ``(N,)`` powers (W) held fixed during the trajectory step. Default: the caps at
+            ``uav_m`` (the componentwise-largest max-min optimum, :attr:`IterationResult.p_cap_w`),
+            which is what :meth:`run` passes with the default ``hold_powers``. Do not pass the
+            transmitted min-power allocation (``uav_power_w``): it levels every hop at the
+            bottleneck rate, which hides from the gradient which hops have room, and on the paper
+            scenario the flow then falls below the initial value (module docstring).
         """
         uav = np.asarray(uav_m, dtype=float).reshape(-1, 3)
         if uav.shape[0] == 0:
@@ -353,11 +453,18 @@ class Planner:
         if p.shape[0] != uav.shape[0]:
             raise ValueError(f"{uav.shape[0]} UAV positions but {p.shape[0]} powers")
         new_uav, moved, backtracks, events, there = self.trajectory_step(uav, p)
-        p_new, caps, total = self.allocate_power(there.state, events)
+        alloc = self._allocate(there.state, events)
         self._iteration += 1
-        at_caps = there if np.array_equal(caps, p) else None
-        return self._result(self._iteration, there.state, new_uav, p_new, caps, total, moved, backtracks,
-                            events, at_caps)
+        at_caps = there if np.array_equal(alloc.p_cap_w, p) else None
+        return self._result(self._iteration, there.state, new_uav, alloc, moved, backtracks, events, at_caps)
+
+    def held_powers(self, result: IterationResult) -> NDArray[np.float64]:
+        """The powers (W) :meth:`run` holds fixed in the trajectory step after ``result`` (``hold_powers``)."""
+        if self.hold_powers == "max_min" and result.maxmin_power_w is not None:
+            return result.maxmin_power_w
+        if self.hold_powers == "min_power":
+            return result.uav_power_w
+        return result.p_cap_w
 
     def run(self, progress: Callable[[IterationResult], None] | None = None) -> list[IterationResult]:
         """Iterate from ``mission.uav_initial_m`` to convergence (see the module docstring).
@@ -367,6 +474,7 @@ class Planner:
         """
         self._iteration = 0
         self.converged = False
+        self.stage1_mismatches = 0
         results = [self.evaluate(self.mission.uav_initial_m, iteration=0)]
         if progress is not None:
             progress(results[0])
@@ -374,7 +482,7 @@ class Planner:
         stalled = 0
         while len(results) <= self.config.max_iterations:
             prev = results[-1]
-            res = self.step(prev.uav_positions_m, prev.p_cap_w)
+            res = self.step(prev.uav_positions_m, self.held_powers(prev))
             results.append(res)
             if progress is not None:
                 progress(res)

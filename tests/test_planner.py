@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from controller import power
+from controller.errors import InputError
 from controller.mission import InterferenceConfig, Mission, SafetyBox, load_mission
 from controller.planner import IterationResult, Planner
 from controller.safety import clip_setpoint, project, separate
@@ -130,10 +131,46 @@ def test_power_stage_is_max_min_then_min_total_power() -> None:
                                       m.radio.ue_power_w, m.radio.p_min_w, res.p_cap_w, m.radio.bandwidth_hz)
     # the transmitted powers keep the max-min flow (up to the min-power stage's rate slack) ...
     assert exact.min_rate_bps * (1 - power.MIN_POWER_RATE_SLACK - 1e-9) <= res.max_flow_bps <= exact.min_rate_bps
-    # ... with less total power than all-at-cap
-    assert res.total_power_w < res.maxmin_total_power_w
+    # ... with less total power than the stage-1 allocation, which is below all-at-cap
+    assert res.total_power_w < res.maxmin_total_power_w <= res.p_cap_w.sum() * (1 + 1e-12)
+    # without the second stage the OSQP max-min allocation is transmitted; it reaches the closed form
     no_trim = Planner(paper(min_power_stage=False)).evaluate(m.uav_initial_m)
-    np.testing.assert_allclose(no_trim.uav_power_w, no_trim.p_cap_w)
+    np.testing.assert_array_equal(no_trim.uav_power_w, no_trim.maxmin_power_w)
+    assert no_trim.max_flow_bps == pytest.approx(exact.min_rate_bps, rel=1e-6)
+    assert no_trim.stage1_rel_error <= 1e-6 and np.all(no_trim.uav_power_w <= no_trim.p_cap_w)
+
+
+@pytest.mark.parametrize("i_th_dbm,min_power_stage", [(-30.0, True), (-50.0, False)])
+def test_osqp_stage1_matches_the_closed_form_along_a_whole_run(i_th_dbm: float, min_power_stage: bool) -> None:
+    # the product's stage 1 is OSQP, warm-started from the previous iteration clipped to the new
+    # caps; along a whole run every iteration must reach the closed form (no silent fallback)
+    m = paper(min_power_stage=min_power_stage)
+    inter = InterferenceConfig(si_m=m.interference.si_m, si_power_dbm=m.interference.si_power_dbm,
+                               i_th_dbm=np.full(m.interference.count, i_th_dbm))
+    pl = Planner(m.replace(interference=inter))
+    results = pl.run()
+    assert results[-1].max_flow_bps > 3.0 * results[0].max_flow_bps
+    assert pl.stage1_mismatches == 0
+    assert not any("OSQP max-min" in e for r in results for e in r.events)
+    for r in results:
+        state = pl.model.evaluate(r.uav_positions_m, r.p_cap_w)
+        closed = float(state.chain_rates_bps.min())
+        assert abs(r.max_min_rate_bps - closed) <= 1e-6 * closed
+        assert np.all(r.maxmin_power_w <= r.p_cap_w) and np.all(r.uav_power_w <= r.p_cap_w)
+    if i_th_dbm <= -50.0:
+        # binding caps move as the UAVs move relative to the SIs: the warm start (last iteration's
+        # powers clipped to the new caps) is then not yet optimal and the OSQP steps do the work
+        assert sum(r.power_osqp_iterations > 0 for r in results[1:]) >= len(results) // 3
+
+
+def test_held_powers_follow_the_choice() -> None:
+    m = paper()
+    res = Planner(m).evaluate(m.uav_initial_m)
+    np.testing.assert_array_equal(Planner(m).held_powers(res), res.p_cap_w)
+    np.testing.assert_array_equal(Planner(m, hold_powers="max_min").held_powers(res), res.maxmin_power_w)
+    np.testing.assert_array_equal(Planner(m, hold_powers="min_power").held_powers(res), res.uav_power_w)
+    with pytest.raises(InputError, match="hold_powers"):
+        Planner(m, hold_powers="stage3")
 
 
 def test_run_raises_the_flow_and_stops_by_the_rule() -> None:

@@ -130,6 +130,32 @@ def test_cold_max_min_is_solved_by_osqp_steps() -> None:
     assert res.min_rate_bps == pytest.approx(max_min_closed_form(**inst, bandwidth_hz=B_HZ).min_rate_bps, rel=1e-9)
 
 
+@pytest.mark.parametrize("seed,kind", [(0, "random"), (1, "tight"), (2, "fixed"), (3, "random")])
+def test_warm_min_power_along_a_moving_chain_matches_slsqp(seed: int, kind: str) -> None:
+    # the planner's use: the geometry moves a little every tick and stage 2 restarts from the last
+    # tick's allocation and multipliers (exact Newton finish on the last active set, KKT-certified)
+    rng = np.random.default_rng(500 + seed)
+    n = 8
+    inst = instance(rng, n, kind)
+    alloc = PowerAllocator(n, B_HZ)
+    warm_ticks = 0
+    for _tick in range(8):
+        inst = dict(inst, c_fwd_per_w=inst["c_fwd_per_w"] * np.exp(0.05 * rng.standard_normal(n + 1)),
+                    c_bwd_per_w=inst["c_bwd_per_w"] * np.exp(0.05 * rng.standard_normal(n + 1)),
+                    p_cap_w=np.minimum(inst["p_cap_w"] * np.exp(0.05 * rng.standard_normal(n)), 0.1))
+        r_star = max_min_closed_form(**inst, bandwidth_hz=B_HZ).min_rate_bps
+        r_target = r_star * (1 - MIN_POWER_RATE_SLACK)
+        res = alloc.min_power(**inst, r_target_bps=r_target)
+        assert res.converged
+        assert np.all(res.p_w <= inst["p_cap_w"]) and np.all(res.p_w >= np.minimum(inst["p_low_w"], inst["p_cap_w"]))
+        assert res.min_rate_bps >= r_target * (1 - FEAS_RTOL)
+        ref = slsqp_min_power(inst, r_target)
+        assert abs(res.total_power_w - ref) <= 1e-6 * ref
+        warm_ticks += res.scp_iterations == 0 and res.osqp_iterations == 0
+    # most ticks need no OSQP step at all: last tick's active set still holds
+    assert warm_ticks >= 4
+
+
 def test_min_power_standalone_target_and_infeasible_target() -> None:
     rng = np.random.default_rng(7)
     inst = instance(rng, 6)
