@@ -61,8 +61,8 @@ def _check_out(path: str | None) -> Path | None:
 def run(args: argparse.Namespace) -> int:
     """Fly the mission; progress lines on stderr, the result JSON to ``--out`` or stdout."""
     import asyncio
-    import json
 
+    from controller.commands.sim import write_result
     from controller.errors import InputError
     from controller.flight_log import FlightLog, to_jsonable
     from controller.links.base import LinkError, MissionAbort
@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     mission = load_mission(args.mission)
     if args.max_iterations is not None and args.max_iterations < 1:
         raise InputError("--max-iterations", args.max_iterations, "an integer >= 1")
-    out_path = _check_out(args.out)
+    _check_out(args.out)  # before flying: a bad --out must not cost a whole mission
     signing_key = None
     if args.signing_key is not None:
         from controller.signing_key import load_signing_key
@@ -96,14 +96,7 @@ def run(args: argparse.Namespace) -> int:
         log.close()
         if viz_logger is not None:
             viz_logger.close()
-    text = json.dumps(to_jsonable(result), indent=1, allow_nan=False)
-    if out_path is None:
-        print(text)
-    else:
-        try:
-            out_path.write_text(text + "\n", encoding="utf-8")
-        except OSError as exc:
-            raise InputError("--out", args.out, f"a writable file ({exc.strerror})") from None
+    write_result(to_jsonable(result), args.out)
     print(f"max flow {_flow(result.get('initial_max_flow_bps'))} -> {_flow(result.get('max_flow_bps'))} "
           f"(measured) in {result['iterations_flown']} iterations, {len(result['sysids'])} vehicles, "
           f"{'converged' if result.get('converged') else 'iteration cap'}", file=sys.stderr)
