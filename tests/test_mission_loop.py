@@ -128,7 +128,11 @@ def test_mission_flies_and_holds_every_cap(backend, tmp_path):
     json.dumps(json.loads(json.dumps(result, default=lambda o: np.asarray(o).tolist())))
     records = read_flight_log(tmp_path / "flight.jsonl")
     kinds = [r["kind"] for r in records]
-    assert kinds[0] == "start" and kinds.count("iteration") == 8 and kinds[-1] == "result"
+    assert kinds[0] == "start" and kinds.count("iteration") == 8 and kinds.count("result") == 1
+    # the result follows every iteration; only link events of the shutdown may come after it
+    last_iteration = len(kinds) - 1 - kinds[::-1].index("iteration")
+    assert kinds.index("result") > last_iteration
+    assert set(kinds[kinds.index("result") + 1:]) <= {"event"}
     assert any(r.get("event") == "phase" for r in records if r["kind"] == "event")
 
 
