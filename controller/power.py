@@ -428,7 +428,7 @@ def _chain_csc(n: int, with_eta: bool) -> sp.csc_matrix:
     """Constraint matrix skeleton: rows 0..N hops, rows N+1..2N the UAV bounds.
 
     Column j (UAV j+1) has entries in hop rows j (backward term) and j+1 (forward term) and in its
-    bound row; the optional eta column has a 1 in every hop row. Data are placeholders (ones) so no
+    bound row; the optional eta column has a 1 in every hop row. The initial data are ones, so no
     entry is dropped as an explicit zero; the real values arrive through ``update(Ax=...)``, whose
     order is exactly this CSC data order: ``[bwd_0, fwd_0, 1, bwd_1, fwd_1, 1, ..., (1)*(N+1)]``.
     """
