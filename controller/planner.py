@@ -141,6 +141,7 @@ class _Allocation:
     max_min_rate_bps: float
     stage1_rel_error: float
     osqp_iterations: int
+    ipm_iterations: int
 
 
 @dataclass(frozen=True)
@@ -188,6 +189,8 @@ class IterationResult:
         failure (an event says so and the closed form is used).
     power_osqp_iterations:
         OSQP ADMM iterations of both power stages in this iteration.
+    power_ipm_iterations:
+        Interior-point iterations of the min-power stage (0 when it is off).
     """
 
     iteration: int
@@ -209,6 +212,7 @@ class IterationResult:
     max_min_rate_bps: float = math.nan
     stage1_rel_error: float = math.nan
     power_osqp_iterations: int = 0
+    power_ipm_iterations: int = 0
 
     @property
     def total_power_w(self) -> float:
@@ -237,6 +241,7 @@ class IterationResult:
             "max_min_rate_bps": json_float(self.max_min_rate_bps),
             "stage1_rel_error": json_float(self.stage1_rel_error),
             "power_osqp_iterations": int(self.power_osqp_iterations),
+            "power_ipm_iterations": int(self.power_ipm_iterations),
             "step_m": json_float(self.step_m),
             "backtracks": int(self.backtracks),
             "events": list(self.events),
@@ -327,19 +332,21 @@ class Planner:
                 p1, r_star = caps.copy(), r_closed
         p = p1
         iterations = first.osqp_iterations
+        ipm_iterations = 0
         if self.config.min_power_stage:
             target = r_star * (1.0 - power.MIN_POWER_RATE_SLACK)
-            # warm start: the allocator restarts from the previous iteration's stage-2 powers and
-            # multipliers (raised just enough where the move left a hop short); cold: the stage-1 powers
+            # interior point, KKT-certified; should it not certify, the OSQP fallback starts from the
+            # previous iteration's stage-2 powers and multipliers if there are any, else the stage-1 powers
             second = solver.min_power(*args, target, None if solver.has_min_power_warm_start(caps.shape[0]) else p1)
             iterations += second.osqp_iterations
+            ipm_iterations = second.ipm_iterations
             if second.min_rate_bps >= target * (1.0 - power.FEAS_RTOL):
                 p = second.p_w
             else:
                 events.append(f"power: min-power stage ended at {second.min_rate_bps:.6g} bit/s below its "
                               f"target {target:.6g} bit/s; keeping the max-min allocation")
         return _Allocation(np.minimum(p, caps), caps, float(np.sum(p1)), np.minimum(p1, caps), r_star, rel_err,
-                           iterations)
+                           iterations, ipm_iterations)
 
     def _result(self, iteration: int, state: LinkState, uav_m: NDArray[np.float64], alloc: _Allocation,
                 step_m: float, backtracks: int, events: list[str],
@@ -378,6 +385,7 @@ class Planner:
             max_min_rate_bps=alloc.max_min_rate_bps,
             stage1_rel_error=alloc.stage1_rel_error,
             power_osqp_iterations=alloc.osqp_iterations,
+            power_ipm_iterations=alloc.ipm_iterations,
         )
 
     # ------------------------------------------------------------------ Algorithm 1

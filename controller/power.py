@@ -19,10 +19,10 @@ below ``p_low_w``, the interference cap is the hard constraint and wins: that UA
 becomes ``min(p_low_w, p_cap_w)``, so it transmits at or below its cap rather than being silenced
 (a silent relay would cut its forward direction entirely) or breaking the cap.
 
-Two stages, each driven by a sequence of OSQP quadratic programs whose sparsity is fixed by N: each
-is set up once per chain length and then only ``update()``-d (``q``, ``l``, ``u``, ``Ax``, ``Px``)
-and warm-started from the previous step and the previous tick. Stage 2 ends in an exact,
-KKT-certified Newton finish that, warm, replaces its OSQP steps entirely (see below).
+Two stages. Stage 1 is a sequence of OSQP quadratic programs whose sparsity is fixed by N, set up
+once per chain length and then only ``update()``-d (``q``, ``l``, ``u``, ``Ax``, ``Px``) and
+warm-started from the previous step and the previous tick. Stage 2 is an interior-point method on
+the chain with a KKT certificate, with OSQP steps of the same kind as its fallback (see below).
 
 Stage 1, max-min (``eqn:unin_pow_opt_2`` / ``eqn:unin_pow_opt_3``)::
 
@@ -48,8 +48,11 @@ The loop stops on a certificate, not on a stall: the P-tangents of the concave r
 them and no rate falls when a power rises, so ``eta_ub = min_k [a_k(P) + grad a_k(P) . (cap - P)]``
 bounds the optimum from above at every iterate. Iteration ends when ``eta_ub - min_k a_k(P)`` is
 at most ``rtol`` (1e-9) of the min rate; OSQP's tolerance is set each step to a hundredth of that
-gap (between 1e-5 and 1e-10), since an improvement smaller than the tolerance would be invisible to
-it. A warm start that is already certified optimal needs no QP at all.
+gap, between 1e-3 and 1e-10, since an improvement smaller than the tolerance would be invisible to
+it. The loose end matters for speed: with polishing (an exact solve on the active set OSQP has
+identified) a 1e-3 ADMM solve usually gives the exact step, and it needs a fraction of the ADMM
+iterations of a 1e-5 one (N = 512: 9.6 against 45 ms per planner iteration, the same certified
+values). A warm start that is already certified optimal needs no QP at all.
 
 Stage 2, least total power among the max-min allocations (not in the paper)::
 
@@ -60,48 +63,38 @@ with ``r_target = R* (1 - MIN_POWER_RATE_SLACK)`` in :meth:`PowerAllocator.alloc
 caps: the feasible set has no interior there (Slater's condition fails, the multipliers blow up).
 1e-4 of the rate is far below any difference the planner acts on.
 
-The problem is convex in ``P``. Its globalization is sequential quadratic programming in ``x = ln P``,
-with the hop constraints again replaced by their (lower) tangents in ``x``, so every step that meets
-the linearized rows keeps every hop at ``r_target`` exactly -- iterates never become infeasible.
-OSQP's inexact solution is made to meet the linearized rows exactly by a monotone repair (all row
-coefficients are >= 0: raising a UAV's step never hurts another hop). The QP's Hessian is the
-Lagrangian Hessian in ``x`` (diagonal: each ``a_k`` is separable in ``P_k`` and ``P_{k+1}``), split
-as ``P^2 H_P`` (PSD, the rates are concave in P) plus the first-order term ``P dL/dP``, kept where
-it is positive; the latter vanishes at an interior optimum, so near the solution the model is
-exact and the steps converge fast. A backtracking line search on the true total power (with true
-feasibility checked) globalizes the steps; OSQP's tolerance follows the decrease the model still
-promises (1e-5 down to 1e-7), each QP gets at most 400 ADMM iterations (a truncated solve is still
-a checked step), and the loop stops when the promised decrease is below 1e-6 of the total.
-If no exact finish (below) certifies a point, a last step slides every power down the path
-``P^(1-t) lo^t`` by bisection until the first hop meets ``r_target`` (rates are monotone, so this
-only removes power and keeps feasibility).
+The problem is convex in ``P``, and it is solved by a primal-dual interior-point method on the
+chain (:mod:`controller.chain_ipm`: Mehrotra predictor-corrector, one tridiagonal LAPACK
+factorization per iteration, 10-15 iterations from a cold start). This departs on purpose from the
+issue's "again by OSQP steps", by measurement: the planner levels the hop rates, so at ``R* (1 -
+1e-4)`` the feasible set is a sliver next to the caps and the problem is nearly an LP whose active
+set (which UAVs sit at a bound, which hops are tight) changes from tick to tick -- hundreds of the
+1025 elements at N = 512. OSQP's ADMM resolves that only to about 1e-5..1e-7, and the exact
+active-set Newton finish this stage used before paid for every change: stage 2 took 342 ms per
+planner iteration at N = 512 and 2.1 ms at N = 8 that way, against 2.6 ms and 0.9 ms now
+(``python benchmarks/planner.py``). The interior-point answer is used only with a KKT certificate
+(:func:`_kkt_certified`: primal and dual feasibility, and complementarity plus stationarity as a
+duality-gap bound of at most 1e-10 of the total power); the problem is convex, so a certified point
+is the global optimum to that gap.
 
-Exact finish. Hop k shares UAV k with hop k+1, so for a guessed active set (which hops are tight,
-which UAVs sit at a bound) the KKT equations -- ``a_k = r_target`` on the active hops and
-``1 = mu_k d a_k/d P_i + mu_{k+1} d a_{k+1}/d P_i`` at the free UAVs -- have a tridiagonal
-Jacobian in the interleaved order ``[hop 0, UAV 1, hop 1, ..., UAV N, hop N]``. Newton on them (in
-``x = ln P``, where a step on a short hop lands on its feasible side) costs one LAPACK ``dgtsv``
-solve per step, O(N). Each run of the chain between fixed elements is an independent system with its
-own damping; its step stops at the first bound one of its UAVs would cross. A primal-dual
-active-set loop corrects the guess (short hops join, hops with a negative multiplier and bounded
-UAVs with a negative bound multiplier leave, at most one change per stretch of the chain; a set
-produced twice means a cycle and the finish gives up). An answer is accepted only if
-``_kkt_certified`` -- an independent check of primal feasibility (within ``FEAS_RTOL``), dual
-feasibility (``mu >= 0``), and complementary slackness plus stationarity measured as a duality-gap
-bound of at most 1e-10 of the total -- passes; the problem is convex, so a certified point is the
-global optimum (to that gap).
-
-Across ticks stage 2 restarts from last tick's allocation, multipliers and active set
-(:meth:`PowerAllocator.has_min_power_warm_start`). In the warm steady state the exact finish
-certifies the optimum directly and **OSQP is not called for stage 2 at all** (``scp_iterations``
-and ``osqp_iterations`` stay 0 for that stage). This departs from the issue's "again by OSQP steps"
-on purpose: OSQP's ADMM resolves this degenerate problem (many hops and bounds active together)
-only to about 1e-5..1e-7, the Newton finish to rounding, and it is cheaper than one OSQP step.
-OSQP remains the globalization: on a cold start, or when the warm guess does not certify (a large
-move, a cycling active set), the SQP steps above run, from last tick's allocation (the UAVs of
-hops the move left below the target first raised toward their caps, just enough, by bisection) or
-from the given start, and the exact finish is tried again once two consecutive SQP iterates show
-the same active set (from the 2nd step on) and after the last step.
+OSQP remains the fallback when the interior point does not certify (never on the benchmark and
+test chains; the tests force it with ``ipm_max_iterations``): sequential quadratic programming in
+``x = ln P``, with the hop constraints replaced by their (lower) tangents in ``x``, so every step
+that meets the linearized rows keeps every hop at ``r_target`` exactly -- iterates never become
+infeasible. OSQP's inexact solution is made to meet the linearized rows exactly by a monotone
+repair (all row coefficients are >= 0: raising a UAV's step never hurts another hop). The QP's
+Hessian is the Lagrangian Hessian in ``x`` (diagonal: each ``a_k`` is separable in ``P_k`` and
+``P_{k+1}``), split as ``P^2 H_P`` (PSD, the rates are concave in P) plus the first-order term
+``P dL/dP``, kept where it is positive; the latter vanishes at an interior optimum, so near the
+solution the model is exact and the steps converge fast. A backtracking line search on the true
+total power (with true feasibility checked) globalizes the steps; OSQP's tolerance follows the
+decrease the model still promises (1e-5 down to 1e-7), each QP gets at most 400 ADMM iterations (a
+truncated solve is still a checked step), and the loop stops when the promised decrease is below
+1e-6 of the total. A last step slides every power down the path ``P^(1-t) lo^t`` by bisection until
+the first hop meets ``r_target`` (rates are monotone, so this only removes power and keeps
+feasibility). The fallback starts from last tick's allocation and multipliers (the UAVs of hops the
+move left below the target first raised toward their caps, just enough, by bisection) or from the
+given start.
 
 Bounds are constraints of both OSQP problems, and every iterate is additionally clipped to
 ``[lo, p_cap]`` (a projection onto constraints the true problem has, so it never loses
@@ -120,9 +113,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import osqp
 import scipy.sparse as sp
-from scipy.linalg.lapack import dgtsv as _dgtsv
 from numpy.typing import ArrayLike, NDArray
 
+from controller.chain_ipm import least_power_ipm
 from controller.errors import InputError
 
 __all__ = [
@@ -150,19 +143,20 @@ _LN2 = math.log(2.0)
 _OSQP_SETTINGS = dict(
     verbose=False,
     polishing=True,
-    eps_abs=1e-5,
-    eps_rel=1e-5,
+    eps_abs=1e-3,
+    eps_rel=1e-3,
     max_iter=4000,
     warm_starting=True,
     check_termination=5,
 )
 #: Stage-1 OSQP tolerance range: loose while far from the optimum, tightened to a fraction of the
 #: certified optimality gap as it closes (improvements below OSQP's tolerance would be invisible).
-_EPS_LOOSE = 1.0e-5
+_EPS_LOOSE = 1.0e-3
 _EPS_TIGHT = 1.0e-10
 #: Stage 2 stops when a step promises less than this relative decrease of the total power; its
 #: OSQP tolerance follows the promised decrease down to the floor ``_EPS_TIGHT_2``.
 _STAGE2_RTOL = 1.0e-6
+_EPS_LOOSE_2 = 1.0e-5
 _EPS_TIGHT_2 = 1.0e-7
 #: Proximal weight (relative to the objective curvature) that keeps every stage-2 QP strictly convex.
 _STAGE2_PROX = 1.0e-6
@@ -362,6 +356,8 @@ class PowerResult:
         Certified bound on how far stage 1 is from the true max-min value: the optimum lies in
         ``[max_min_rate_bps, max_min_rate_bps + max_min_gap_bps]`` (``nan`` when stage 1 did not run
         in this call, 0 for the closed form).
+    ipm_iterations:
+        Interior-point iterations of stage 2 (:mod:`controller.chain_ipm`); 0 for stage 1 alone.
     """
 
     p_w: NDArray[np.float64]
@@ -375,11 +371,12 @@ class PowerResult:
     converged: bool
     stage: str
     max_min_gap_bps: float = float("nan")
+    ipm_iterations: int = 0
 
 
 def _result(
     chain: _Chain, p_w: NDArray[np.float64], r_star: float, scp: int, admm: int, ok: bool, stage: str,
-    gap_bps: float = float("nan"),
+    gap_bps: float = float("nan"), ipm_iterations: int = 0,
 ) -> PowerResult:
     rates = chain.rates(p_w)
     k = int(np.argmin(rates))
@@ -395,6 +392,7 @@ def _result(
         converged=ok,
         stage=stage,
         max_min_gap_bps=gap_bps,
+        ipm_iterations=ipm_iterations,
     )
 
 
@@ -557,8 +555,6 @@ class _State:
     last_x: NDArray[np.float64] | None = None  # stage-1 log powers
     last_p2: NDArray[np.float64] | None = None  # stage-2 powers
     last_mu: NDArray[np.float64] | None = None  # stage-2 hop multipliers (QP units)
-    last_active: tuple[NDArray[np.float64], NDArray[np.bool_], NDArray[np.int8]] | None = None
-    # ^ certified stage-2 state: true hop multipliers (W per bit/s), active hops, UAV bounds (-1/0/+1)
     lru: int = 0
 
 
@@ -655,21 +651,12 @@ def _shrink_towards_low(chain: _Chain, p_w: NDArray[np.float64], r_target: float
 
 
 # ----------------------------------------------------------------------------------------------
-# Stage 2 exact finish: Newton on the KKT equations of a guessed active set, KKT certificate
+# Stage 2 certificate
 # ----------------------------------------------------------------------------------------------
 
-#: Relative duality-gap bound (of the total power) a stage-2 point must meet to be certified.
+#: Relative duality-gap bound (of the total power) a stage-2 point must meet to be certified
+#: (the interior-point method stops on the same bound at half of it).
 _CERT_RTOL = 1.0e-10
-#: Newton on one active set stops when every KKT residual (dimensionless) is below this.
-_NEWTON_TOL = 1.0e-12
-_NEWTON_MAX_ITER = 30
-#: Newton gives up on a set ("stall") after this many consecutive steps shorter than 1/64: that set's
-#: equations have no nearby solution, and the active-set update decides from where it stands.
-_NEWTON_STALLS = 3
-#: Active-set decisions: a hop below ``r (1 - _ADD_RTOL)`` becomes active; a multiplier or bound
-#: gradient of the wrong sign by more than ``_SIGN_TOL`` (dimensionless) releases its constraint.
-_ADD_RTOL = 1.0e-12
-_SIGN_TOL = 1.0e-11
 
 
 def _kkt_certified(chain: _Chain, p_w: NDArray[np.float64], mu: NDArray[np.float64], r_target: float) -> bool:
@@ -702,316 +689,6 @@ def _kkt_certified(chain: _Chain, p_w: NDArray[np.float64], mu: NDArray[np.float
     return slack + station <= _CERT_RTOL * total
 
 
-class _KktEval:
-    """Stage-2 KKT pieces of one tick at one target ``r``, for Newton in ``x = ln P``.
-
-    Per UAV j (chain index, node j+1): ``u_b = P c_bwd[j]`` (its receiving term on hop j) and
-    ``u_f = P c_fwd[j+1]`` (its sending term on hop j+1); the BS and UE terms are constants.
-    """
-
-    def __init__(self, chain: _Chain, r: float) -> None:
-        self.k = 0.5 * chain.bandwidth_hz / _LN2
-        self.cb, self.cf = chain.c_bwd[:-1], chain.c_fwd[1:]
-        self.t_bs = math.log1p(chain.p_bs_w * float(chain.c_fwd[0]))
-        self.t_ue = math.log1p(chain.p_ue_w * float(chain.c_bwd[-1]))
-        self.r = r
-        self.n = chain.n
-
-    def eval(self, x: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
-        """``(P, rates, d_b, d_f, e_b, e_f)``: ``d = d a/d P`` and ``e = u/(1+u)``, so that
-        ``P d = k c P/(1+u) = k e`` and ``P d^2 a/d P^2 = -d e``."""
-        p = np.exp(x)
-        u_b, u_f = p * self.cb, p * self.cf
-        i_b, i_f = 1.0 / (1.0 + u_b), 1.0 / (1.0 + u_f)
-        rates = np.empty(self.n + 1)
-        rates[:-1] = np.log1p(u_b)
-        rates[-1] = self.t_ue
-        rates[1:] += np.log1p(u_f)
-        rates[0] += self.t_bs
-        rates *= self.k
-        return p, rates, self.k * self.cb * i_b, self.k * self.cf * i_f, u_b * i_b, u_f * i_f
-
-    def residual(
-        self, ev: tuple[NDArray[np.float64], ...], mu: NDArray[np.float64], hop_on: NDArray[np.bool_],
-        free: NDArray[np.bool_],
-    ) -> NDArray[np.float64]:
-        """KKT residual of one active set, interleaved ``[hop 0, UAV 1, hop 1, ..., UAV N, hop N]``.
-
-        Hop rows ``(a_k - r)/r`` (active hops), UAV rows ``1 - mu_k d a_k/dP - mu_{k+1} d a_{k+1}/dP``
-        (free UAVs: P-space stationarity); rows of inactive hops and bounded UAVs are zero.
-        """
-        _p, rates, d_b, d_f, _e_b, _e_f = ev
-        res = np.empty(2 * self.n + 1)
-        res[0::2] = np.where(hop_on, (rates - self.r) / self.r, 0.0)
-        res[1::2] = np.where(free, 1.0 - mu[:-1] * d_b - mu[1:] * d_f, 0.0)
-        return res
-
-
-def _newton_active_set(
-    kkt: _KktEval, x: NDArray[np.float64], mu: NDArray[np.float64], hop_on: NDArray[np.bool_],
-    bound: NDArray[np.int8], x_lo: NDArray[np.float64], x_hi: NDArray[np.float64],
-) -> tuple[str, NDArray[np.float64], NDArray[np.float64]]:
-    """Newton on the KKT equations of one active set, in ``x = ln P`` (unknowns: free x, active mu).
-
-    Hop k shares UAV k with hop k+1, so in the interleaved order the Jacobian is tridiagonal and
-    each step is one LAPACK ``dgtsv`` solve (O(N), partial pivoting: the KKT matrix is indefinite).
-    Runs of the chain between fixed elements (inactive hops, bounded UAVs) are independent systems,
-    so each run gets its own damping (its residual must fall) and its step stops at the first bound
-    one of its free UAVs would cross: that UAV is fixed at the bound (``bound`` is updated in place,
-    at most one change per run) and ``"bound"`` returned so the caller re-solves. In ``x`` every
-    rate is convex, so a step on a short hop lands on its feasible side (overshooting it: a UAV
-    that reaches its cap that way while its hops are met is not fixed there, the next step comes
-    back). Returns ``("ok" | "bound" | "stall" | "fail", x, mu)``: ``"stall"`` when a run's steps
-    keep shrinking (the set is wrong there), ``"fail"`` for a singular system.
-    """
-    free = bound == 0
-    r = kkt.r
-    m = 2 * kkt.n + 1
-    kept = np.empty(m, dtype=bool)
-    kept[0::2] = hop_on
-    kept[1::2] = free
-    start = kept.copy()
-    start[1:] &= ~kept[:-1]
-    run = np.where(kept, np.cumsum(start) - 1, 0)
-    n_run = int(start.sum())
-    if n_run == 0:
-        return "ok", x, mu
-    run_uav = run[1::2]
-    ev = kkt.eval(x)
-    res = kkt.residual(ev, mu, hop_on, free)
-    norm = np.zeros(n_run)
-    np.maximum.at(norm, run[kept], np.abs(res[kept]))
-    diag, up, low = np.empty(m), np.empty(m - 1), np.empty(m - 1)
-    short = np.zeros(n_run, dtype=int)
-    for _ in range(_NEWTON_MAX_ITER):
-        if norm.max() <= _NEWTON_TOL:
-            return "ok", x, mu
-        _p, _rates, d_b, d_f, e_b, e_f = ev
-        diag[0::2] = np.where(hop_on, 0.0, 1.0)
-        diag[1::2] = np.where(free, mu[:-1] * d_b * e_b + mu[1:] * d_f * e_f, 1.0)
-        up[0::2] = np.where(hop_on[:-1], (kkt.k / r) * e_b, 0.0)  # hop row k, UAV k
-        up[1::2] = np.where(free, -d_f, 0.0)  # UAV row j, mu_{j+1}
-        low[0::2] = np.where(free, -d_b, 0.0)  # UAV row j, mu_j
-        low[1::2] = np.where(hop_on[1:], (kkt.k / r) * e_f, 0.0)  # hop row j+1, UAV j
-        _du2, _d, _du, step, info = _dgtsv(low, diag, up, -res)
-        if info != 0 or not np.all(np.isfinite(step)):
-            return "fail", x, mu
-        dx = np.where(free, step[1::2], 0.0)
-        dmu = np.where(hop_on, step[0::2], 0.0)
-        # per run: the step length at which its first free UAV reaches a bound
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t_b = np.where(dx > 0, (x_hi - x) / dx, np.where(dx < 0, (x_lo - x) / dx, np.inf))
-        t_b = np.where(free, np.maximum(t_b, 0.0), np.inf)
-        alpha_b = np.full(n_run, np.inf)
-        np.minimum.at(alpha_b, run_uav[free], t_b[free])
-        alpha = np.minimum(1.0, alpha_b)
-        pending = norm > _NEWTON_TOL  # converged runs stay where they are
-        alpha[~pending] = 0.0
-        accepted = ~pending
-        for _ls in range(30):
-            a_el = np.where(kept, alpha[run], 0.0)
-            x_try = np.clip(x + a_el[1::2] * dx, x_lo, x_hi)
-            mu_try = mu + a_el[0::2] * dmu
-            ev_try = kkt.eval(x_try)
-            r_try = kkt.residual(ev_try, mu_try, hop_on, free)
-            n_try = np.zeros(n_run)
-            np.maximum.at(n_try, run[kept], np.abs(r_try[kept]))
-            ok = (n_try <= (1.0 - 1e-4 * alpha) * norm) | (n_try <= _NEWTON_TOL)
-            accepted |= ok
-            if accepted.all():
-                break
-            alpha = np.where(accepted, alpha, 0.5 * alpha)
-        else:
-            # no decrease even for tiny steps: rounding floor (accept) or a wrong set (stall)
-            return ("ok" if norm.max() <= 1e2 * _NEWTON_TOL else "stall"), x, mu
-        x, mu, res, ev, norm = x_try, mu_try, r_try, ev_try, n_try
-        hit = pending & (alpha == alpha_b)
-        fixed_any = False
-        for q in np.flatnonzero(hit):
-            members = np.flatnonzero(free & (run_uav == q))
-            j_hit = int(members[np.argmin(t_b[members])])
-            up_hit = dx[j_hit] > 0
-            short_hop = (hop_on[j_hit] and ev[1][j_hit] < r) or (hop_on[j_hit + 1] and ev[1][j_hit + 1] < r)
-            if not up_hit or alpha_b[q] == 0.0 or short_hop:
-                bound[j_hit] = 1 if up_hit else -1
-                x[j_hit] = x_hi[j_hit] if up_hit else x_lo[j_hit]
-                fixed_any = True
-        if fixed_any:
-            return "bound", x, mu
-        short = np.where(pending & (alpha < 1.0 / 64.0), short + 1, 0)
-        if short.max() >= _NEWTON_STALLS:
-            return "stall", x, mu
-    return ("ok" if norm.max() <= 1e2 * _NEWTON_TOL else "stall"), x, mu
-
-
-def _normalize_active_set(
-    hop_on: NDArray[np.bool_], bound: NDArray[np.int8], fixed: NDArray[np.bool_], rates: NDArray[np.float64],
-    r: float,
-) -> None:
-    """Make a guessed active set structurally solvable (in place).
-
-    A free UAV touching no active hop has stationarity ``1 = 0`` (it wants its floor); an active hop
-    with no free UAV has no unknown to meet it (its UAVs at their floors are freed, else the hop is
-    dropped);
-    a run of the interleaved chain that starts and ends with an active hop has one equation more
-    than unknowns (its slacker end hop is dropped, or, if both ends are short, a UAV at its floor
-    next to the run freed).
-    """
-    n = bound.shape[0]
-    for _ in range(2 * n + 2):
-        changed = False
-        free = bound == 0
-        near = hop_on[:-1] | hop_on[1:]
-        lone = free & ~near
-        if np.any(lone):
-            bound[lone] = -1
-            changed = True
-            free = bound == 0
-        has_free = np.zeros(n + 1, dtype=bool)
-        has_free[:-1] |= free
-        has_free[1:] |= free
-        for k in np.flatnonzero(hop_on & ~has_free):
-            # both floor UAVs of a short hop are freed: which of them should carry it is Newton's call
-            cand = [j for j in (k - 1, k) if 0 <= j < n and bound[j] == -1 and not fixed[j]]
-            if cand and rates[k] < r:
-                bound[cand] = 0
-            else:
-                hop_on[k] = False
-            changed = True
-        if changed:
-            continue
-        # runs of the interleaved sequence (hop k at 2k, UAV j at 2j+1) made of kept elements
-        kept = np.zeros(2 * n + 3, dtype=bool)
-        kept[1:-1:2] = hop_on
-        kept[2:-1:2] = bound == 0
-        edge = np.diff(kept.astype(np.int8))
-        first, last = np.flatnonzero(edge == 1), np.flatnonzero(edge == -1) - 1  # interleaved places
-        bad = (first % 2 == 0) & (last % 2 == 0)
-        for i0, i1 in zip(first[bad], last[bad]):
-            # drop the slacker end hop if it is met; if both are short, free a UAV sitting at its
-            # floor just outside the run next to the tighter end (it adds the missing unknown)
-            k0, k1 = int(i0) // 2, int(i1) // 2
-            ends = sorted(((rates[k0], k0, k0 - 1), (rates[k1], k1, k1)))
-            if ends[-1][0] < r:
-                for _rate, _k, j in ends:
-                    if 0 <= j < n and bound[j] == -1 and not fixed[j]:
-                        bound[j] = 0
-                        break
-                else:
-                    hop_on[ends[-1][1]] = False
-            else:
-                hop_on[ends[-1][1]] = False
-            changed = True
-        if not changed:
-            return
-
-
-def _exact_finish(
-    chain: _Chain, r: float, p_w: NDArray[np.float64], mu: NDArray[np.float64],
-    hop_on: NDArray[np.bool_], bound: NDArray[np.int8],
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_], NDArray[np.int8]] | None:
-    """Exact stage-2 optimum from a guessed active set, or ``None`` (no certificate: fall back).
-
-    Primal-dual active-set loop around :func:`_newton_active_set`: after each solve, hops below the
-    target join, active hops with a negative multiplier and bounded UAVs whose bound multiplier is
-    negative leave, at most one change per stretch of the chain (changes within two interleaved
-    places of an accepted one wait: neighbours' decisions interact). A set seen before means a
-    cycle: give up. The answer is accepted only through :func:`_kkt_certified`.
-    """
-    n = chain.n
-    lo, cap = chain.lo_w, chain.cap_w
-    x_lo, x_hi = np.log(lo), np.log(cap)
-    fixed = lo >= cap
-    kkt = _KktEval(chain, r)
-    hop_on, bound = hop_on.copy(), bound.astype(np.int8).copy()
-    bound[fixed] = 1
-    x = np.clip(np.log(np.clip(p_w, lo, cap)), x_lo, x_hi)
-    mu = np.where(np.isfinite(mu), mu, 0.0)
-    seen: set[bytes] = set()
-    visits: dict[bytes, int] = {}
-    guessed = True  # the set came from a guess or a multiplier update (not from a bound hit)
-    for _outer in range(6 * n + 20):
-        x = np.where(bound == 1, x_hi, np.where(bound == -1, x_lo, x))
-        ev = kkt.eval(x)
-        _normalize_active_set(hop_on, bound, fixed, ev[1], r)
-        x = np.where(bound == 1, x_hi, np.where(bound == -1, x_lo, x))
-        # a set the update rule has produced before means the loop cycles; a bound hit is progress
-        # along the iterate's own path, unless the same set keeps coming back (no progress)
-        key = hop_on.tobytes() + bound.tobytes()
-        visits[key] = visits.get(key, 0) + 1
-        if (guessed and key in seen) or visits[key] > 3:
-            return None
-        if guessed:
-            seen.add(key)
-        # an active hop needs a positive multiplier for the Newton matrix to be regular at the start
-        d_hop = _hop_max(ev[2], ev[3])
-        mu = np.where(hop_on, np.where(mu > 0, mu, 0.5 / np.maximum(d_hop, 1e-300)), 0.0)
-        status, x, mu = _newton_active_set(kkt, x, mu, hop_on, bound, x_lo, x_hi)
-        if status == "bound":
-            # the set changed (a UAV reached a bound): make it solvable again and go on
-            guessed = False
-            continue
-        if status == "fail":
-            return None
-        guessed = True
-        x = np.where(bound == 1, x_hi, np.where(bound == -1, x_lo, x))
-        _p, rates, d_b, d_f, _e_b, _e_f = kkt.eval(x)
-        grad = 1.0 - mu[:-1] * d_b - mu[1:] * d_f
-        d_hop = _hop_max(d_b, d_f)
-        # violation scores (dimensionless) at interleaved positions: hop k at 2k, UAV j at 2j+1
-        score = np.empty(2 * n + 1)
-        add = ~hop_on & (rates < r * (1.0 - _ADD_RTOL))
-        drop = hop_on & (mu * d_hop < -_SIGN_TOL)
-        score[0::2] = np.where(add, (r - rates) / r, np.where(drop, -mu * d_hop, 0.0))
-        release = ~fixed & (((bound == 1) & (grad > _SIGN_TOL)) | ((bound == -1) & (grad < -_SIGN_TOL)))
-        score[1::2] = np.where(release, np.abs(grad), 0.0)
-        if not score.any():
-            if status != "ok":
-                return None
-            p = np.where(bound == 1, cap, np.where(bound == -1, lo, np.clip(np.exp(x), lo, cap)))
-            mu_out = np.maximum(mu, 0.0)
-            return (p, mu_out, hop_on, bound) if _kkt_certified(chain, p, mu_out, r) else None
-        taken = np.zeros(2 * n + 5, dtype=bool)  # padded by 2 on each side
-        for i in np.flatnonzero(score)[np.argsort(-score[score > 0])]:
-            if taken[i: i + 5].any():
-                continue
-            taken[i + 2] = True
-            if i % 2 == 0:
-                k = i // 2
-                hop_on[k] = bool(add[k])
-                if not hop_on[k]:
-                    mu[k] = 0.0
-            else:
-                bound[i // 2] = 0
-    return None
-
-
-def _hop_max(d_b: NDArray[np.float64], d_f: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Per hop, the larger of its two UAV derivatives (0 where the hop's end is the BS or UE)."""
-    d_hop = np.zeros(d_b.shape[0] + 1)
-    d_hop[:-1] = d_b
-    d_hop[1:] = np.maximum(d_hop[1:], d_f)
-    return d_hop
-
-
-def _active_set_guess(
-    chain: _Chain, p_w: NDArray[np.float64], mu: NDArray[np.float64], r: float,
-) -> tuple[NDArray[np.bool_], NDArray[np.int8]]:
-    """Active set read off an SQP iterate: tight hops, and UAVs within 1e-6 neper of a bound."""
-    rates = chain.rates(p_w)
-    hop_on = (rates <= r * (1.0 + 1e-6)) | ((mu > 0) & (rates <= r * (1.0 + 1e-3)))
-    x = np.log(p_w)
-    bound = np.zeros(chain.n, dtype=np.int8)
-    bound[x >= np.log(chain.cap_w) - 1e-6] = 1
-    bound[(x <= np.log(chain.lo_w) + 1e-6) & (bound == 0)] = -1
-    return hop_on, bound
-
-
-# ----------------------------------------------------------------------------------------------
-# Public allocator
-# ----------------------------------------------------------------------------------------------
-
-
 @dataclass
 class PowerAllocator:
     """Max-min and min-power allocation for an N-UAV chain, OSQP problems set up once and reused.
@@ -1034,6 +711,9 @@ class PowerAllocator:
     warm_start:
         Keep and reuse the previous tick's powers, multipliers and OSQP iterates. ``False`` makes
         every call a cold start (used by the tests to show what warm starting saves).
+    ipm_max_iterations:
+        Iteration cap of the stage-2 interior-point method; ``0`` skips it, so stage 2 runs its
+        OSQP fallback steps alone (the tests use this to check that path).
 
     Every method takes the same per-tick inputs:
 
@@ -1050,6 +730,7 @@ class PowerAllocator:
     max_scp_iterations: int = 60
     warm_start: bool = True
     rtol: float = 1.0e-9
+    ipm_max_iterations: int = 60
     _states: dict[int, _State] = field(default_factory=dict, init=False, repr=False)
     _clock: int = field(default=0, init=False, repr=False)
 
@@ -1062,6 +743,8 @@ class PowerAllocator:
             raise InputError("rtol", self.rtol, "a relative tolerance in (0, 1)")
         if not (math.isfinite(self.rho_prox) and self.rho_prox > 0):
             raise InputError("rho_prox", self.rho_prox, "a finite weight > 0")
+        if int(self.ipm_max_iterations) != self.ipm_max_iterations or self.ipm_max_iterations < 0:
+            raise InputError("ipm_max_iterations", self.ipm_max_iterations, "an integer >= 0")
         self._state(int(self.n_uav))
 
     # -- state ---------------------------------------------------------------------------------
@@ -1172,9 +855,9 @@ class PowerAllocator:
     ) -> PowerResult:
         """Stage 2: least total power with every hop at ``>= r_target_bps``.
 
-        Warm (a previous stage-2 state for this N and ``p_start_w=None``): KKT-certified Newton
-        finish on last tick's active set, no OSQP; otherwise, or if that does not certify, OSQP SQP
-        steps with the exact finish tried along the way.
+        The chain interior-point method (:func:`controller.chain_ipm.least_power_ipm`), accepted
+        with a KKT certificate (duality gap <= 1e-10 of the total); if it does not certify, OSQP SQP
+        steps from ``p_start_w``, the previous tick's allocation or the caps.
 
         Parameters
         ----------
@@ -1183,8 +866,8 @@ class PowerAllocator:
             :class:`~controller.errors.InputError`. The result satisfies
             ``min_rate_bps >= r_target_bps (1 - FEAS_RTOL)``.
         p_start_w:
-            Optional ``(N,)`` starting powers (e.g. a stage-1 result) for the SQP steps; default the
-            previous tick's stage-2 state (powers, multipliers, active set), or the caps on a cold start.
+            Optional ``(N,)`` starting powers (e.g. a stage-1 result) for the OSQP fallback; default
+            the previous tick's stage-2 allocation and multipliers, or the caps on a cold start.
         """
         chain = self._chain(c_fwd_per_w, c_bwd_per_w, p_bs_w, p_ue_w, p_low_w, p_cap_w)
         start = None if p_start_w is None else np.asarray(p_start_w, dtype=float).reshape(-1)
@@ -1203,35 +886,33 @@ class PowerAllocator:
         if r_target > r_cap:
             raise InputError("r_target_bps", r_target, f"a rate <= the max-min rate {r_cap:.9g} bit/s")
         n = chain.n
+        p_ref = float(cap.max())
+        ipm_iterations = 0
+        if self.ipm_max_iterations > 0:
+            # Primary path: the chain interior-point method, accepted only with a KKT certificate.
+            ipm = least_power_ipm(chain.c_fwd, chain.c_bwd, chain.p_bs_w, chain.p_ue_w, lo, cap,
+                                  chain.bandwidth_hz, r_target, max_iterations=self.ipm_max_iterations)
+            ipm_iterations = ipm.iterations
+            if _kkt_certified(chain, ipm.p_w, ipm.mu_w_per_bps, r_target):
+                if self.warm_start:
+                    st.last_p2, st.last_mu = ipm.p_w.copy(), ipm.mu_w_per_bps * r_target / p_ref
+                return _result(chain, ipm.p_w, r_star, scp0, admm0, ok0, "min_power", ipm_iterations=ipm_iterations)
+        # Fallback: OSQP SQP steps (from the given start, last tick's allocation, or the caps).
         if st.minpow is None:
             st.minpow = _MinPowerQP(n)
         qp = st.minpow
-        p_ref = float(cap.max())
-        warm = start is None and self.warm_start and st.last_p2 is not None
-        if warm:
-            # Warm path: Newton on last tick's active set from last tick's powers and multipliers,
-            # accepted only with a KKT certificate (then no OSQP step runs at all).
-            if st.last_active is not None:
-                mu_w, hop_on, bound = st.last_active
-            else:
-                mu_w = (st.last_mu if st.last_mu is not None else np.zeros(n + 1)) * p_ref / r_target
-                hop_on, bound = _active_set_guess(chain, np.clip(st.last_p2, lo, cap), mu_w, r_target)
-            exact = _exact_finish(chain, r_target, st.last_p2, mu_w, hop_on, bound)
-            if exact is not None:
-                return self._min_power_done(chain, st, exact, r_target, p_ref, r_star, scp0, admm0, ok0)
         if start is None:
-            start = st.last_p2 if warm else cap
+            start = st.last_p2 if (self.warm_start and st.last_p2 is not None) else cap
         p = _feasible_start(chain, np.clip(start, lo, cap), r_target)
         x_lo, x_hi = np.log(lo), np.log(cap)
         x = np.log(p)
         scp, admm = scp0, admm0
         converged = False
-        last_guess = b""
         # hop multipliers of the last tick give the first step its constraint curvature
         mu = st.last_mu.copy() if (self.warm_start and st.last_mu is not None) else np.zeros(n + 1)
         rates = chain.rates(p)
         total = float(p.sum())
-        qp.set_eps(_EPS_LOOSE)
+        qp.set_eps(_EPS_LOOSE_2)
         for _ in range(self.max_scp_iterations):
             scp += 1
             d_b, d_f, dd_b, dd_f = _rate_derivatives(p, chain.c_fwd, chain.c_bwd, chain.bandwidth_hz)
@@ -1282,48 +963,22 @@ class PowerAllocator:
                 break
             step = float(np.max(np.abs(x_try - x)))
             x, p, rates, total = x_try, p_try, r_try, t_try
-            # exact finish on the active set the SQP iterates show (QP multipliers -> W per bit/s), from
-            # the 2nd step on and once that set has settled (two steps agree): an earlier guess sends
-            # the active-set loop through many bound hits that the next SQP step would make at once
-            mu_w = mu * p_ref / r_target
-            guess = _active_set_guess(chain, p, mu_w, r_target)
-            key = guess[0].tobytes() + guess[1].tobytes()
-            if key == last_guess:
-                exact = _exact_finish(chain, r_target, p, mu_w, *guess)
-                if exact is not None:
-                    return self._min_power_done(chain, st, exact, r_target, p_ref, r_star, scp, admm, ok0)
-            last_guess = key
             if step <= 1e-10 or predicted <= _STAGE2_RTOL:
                 converged = True
                 break
             # resolve the decrease still on offer: OSQP tolerance a fraction of it
-            qp.set_eps(min(_EPS_LOOSE, max(_EPS_TIGHT_2, 0.01 * predicted)))
-        mu_w = mu * p_ref / r_target
-        exact = _exact_finish(chain, r_target, p, mu_w, *_active_set_guess(chain, p, mu_w, r_target))
-        if exact is not None:
-            return self._min_power_done(chain, st, exact, r_target, p_ref, r_star, scp, admm, ok0)
+            qp.set_eps(min(_EPS_LOOSE_2, max(_EPS_TIGHT_2, 0.01 * predicted)))
         p = _shrink_towards_low(chain, p, r_target)
         if self.warm_start:
-            st.last_p2, st.last_mu, st.last_active = p.copy(), mu, None
-        return _result(chain, p, r_star, scp, admm, ok0 and converged, "min_power")
-
-    def _min_power_done(
-        self, chain: _Chain, st: _State,
-        exact: tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_], NDArray[np.int8]],
-        r_target: float, p_ref: float, r_star: float, scp: int, admm: int, ok0: bool,
-    ) -> PowerResult:
-        """Result of a KKT-certified stage-2 point; keeps it (and its active set) for the next tick."""
-        p, mu_w, hop_on, bound = exact
-        if self.warm_start:
-            st.last_p2, st.last_mu = p.copy(), mu_w * r_target / p_ref
-            st.last_active = (mu_w.copy(), hop_on.copy(), bound.copy())
-        return _result(chain, p, r_star, scp, admm, ok0, "min_power")
+            st.last_p2, st.last_mu = p.copy(), mu
+        return _result(chain, p, r_star, scp, admm, ok0 and converged, "min_power", ipm_iterations=ipm_iterations)
 
     def has_min_power_warm_start(self, n_uav: int) -> bool:
         """Whether a stage-2 state of an earlier call exists for chain length ``n_uav``.
 
-        With one, :meth:`min_power` called with ``p_start_w=None`` restarts from it (last allocation,
-        multipliers and active set); without one a caller should pass a start (the stage-1 powers).
+        With one, :meth:`min_power` called with ``p_start_w=None`` starts its OSQP fallback from it
+        (last allocation and multipliers); without one a caller should pass a start (the stage-1
+        powers). The interior-point path needs no start.
         """
         st = self._states.get(int(n_uav))
         return bool(self.warm_start and st is not None and st.last_p2 is not None)

@@ -1,5 +1,6 @@
-"""Power allocation (controller.power): OSQP max-min vs the TDMA closed form, the min-power stage vs
-an independent SLSQP solve, caps, warm starting and input checks."""
+"""Power allocation (controller.power): OSQP max-min vs the TDMA closed form, the min-power stage
+(interior point, and its OSQP fallback) vs an independent SLSQP solve, caps, warm starting and
+input checks."""
 
 from __future__ import annotations
 
@@ -131,14 +132,13 @@ def test_cold_max_min_is_solved_by_osqp_steps() -> None:
 
 
 @pytest.mark.parametrize("seed,kind", [(0, "random"), (1, "tight"), (2, "fixed"), (3, "random")])
-def test_warm_min_power_along_a_moving_chain_matches_slsqp(seed: int, kind: str) -> None:
-    # the planner's use: the geometry moves a little every tick and stage 2 restarts from the last
-    # tick's allocation and multipliers (exact Newton finish on the last active set, KKT-certified)
+def test_min_power_along_a_moving_chain_matches_slsqp(seed: int, kind: str) -> None:
+    # the planner's use: the geometry moves a little every tick; the interior-point method solves
+    # each tick on its own, certified, without any OSQP fallback step
     rng = np.random.default_rng(500 + seed)
     n = 8
     inst = instance(rng, n, kind)
     alloc = PowerAllocator(n, B_HZ)
-    warm_ticks = 0
     for _tick in range(8):
         inst = dict(inst, c_fwd_per_w=inst["c_fwd_per_w"] * np.exp(0.05 * rng.standard_normal(n + 1)),
                     c_bwd_per_w=inst["c_bwd_per_w"] * np.exp(0.05 * rng.standard_normal(n + 1)),
@@ -151,9 +151,33 @@ def test_warm_min_power_along_a_moving_chain_matches_slsqp(seed: int, kind: str)
         assert res.min_rate_bps >= r_target * (1 - FEAS_RTOL)
         ref = slsqp_min_power(inst, r_target)
         assert abs(res.total_power_w - ref) <= 1e-6 * ref
-        warm_ticks += res.scp_iterations == 0 and res.osqp_iterations == 0
-    # most ticks need no OSQP step at all: last tick's active set still holds
-    assert warm_ticks >= 4
+        assert res.ipm_iterations > 0 and res.scp_iterations == 0 and res.osqp_iterations == 0
+
+
+@pytest.mark.parametrize("seed,n,kind", [(s, n, k) for s in range(3) for n, k in ((1, "random"), (3, "tight"),
+                                                                                   (5, "fixed"), (8, "random"))])
+def test_osqp_fallback_of_min_power_matches_slsqp(seed: int, n: int, kind: str) -> None:
+    # with the interior-point method switched off, stage 2 is the OSQP SQP steps alone
+    rng = np.random.default_rng(2000 + seed)
+    inst = instance(rng, n, kind)
+    res = PowerAllocator(n, B_HZ, ipm_max_iterations=0).allocate(**inst, min_power_stage=True)
+    r_target = max_min_closed_form(**inst, bandwidth_hz=B_HZ).min_rate_bps * (1 - MIN_POWER_RATE_SLACK)
+    assert res.converged and res.ipm_iterations == 0 and res.osqp_iterations > 0
+    assert np.all(res.p_w <= inst["p_cap_w"]) and np.all(res.p_w >= np.minimum(inst["p_low_w"], inst["p_cap_w"]))
+    assert res.min_rate_bps >= r_target * (1 - FEAS_RTOL)
+    ref = slsqp_min_power(inst, r_target)
+    assert abs(res.total_power_w - ref) <= 1e-4 * ref
+
+
+def test_interior_point_that_does_not_certify_falls_back_to_osqp() -> None:
+    # two interior-point iterations cannot reach the 1e-10 certificate: the OSQP steps take over
+    rng = np.random.default_rng(41)
+    inst = instance(rng, 8)
+    res = PowerAllocator(8, B_HZ, ipm_max_iterations=2).allocate(**inst, min_power_stage=True)
+    r_target = max_min_closed_form(**inst, bandwidth_hz=B_HZ).min_rate_bps * (1 - MIN_POWER_RATE_SLACK)
+    assert res.ipm_iterations == 2 and res.osqp_iterations > 0
+    assert res.min_rate_bps >= r_target * (1 - FEAS_RTOL)
+    assert abs(res.total_power_w - slsqp_min_power(inst, r_target)) <= 1e-4 * res.total_power_w
 
 
 def test_min_power_standalone_target_and_infeasible_target() -> None:
@@ -173,16 +197,13 @@ def test_warm_start_saves_osqp_iterations() -> None:
     inst = instance(rng, 16)
     moved = dict(inst, c_fwd_per_w=inst["c_fwd_per_w"] * (1 + 0.01 * rng.standard_normal(17)),
                  c_bwd_per_w=inst["c_bwd_per_w"] * (1 + 0.01 * rng.standard_normal(17)))
-    warm = PowerAllocator(16, B_HZ)
-    warm.allocate(**inst)
-    again = warm.allocate(**moved)
-    cold = PowerAllocator(16, B_HZ).allocate(**moved)
-    never = PowerAllocator(16, B_HZ, warm_start=False)
-    never.allocate(**inst)
-    cold2 = never.allocate(**moved)
-    # stage 2 restarts from last tick's allocation and multipliers: fewer sequential steps
+    # the stage-2 OSQP fallback restarts from last tick's allocation and multipliers: fewer steps
+    warm = PowerAllocator(16, B_HZ, ipm_max_iterations=0)
+    warm.min_power(**inst, r_target_bps=0.9 * max_min_closed_form(**inst, bandwidth_hz=B_HZ).min_rate_bps)
+    r_moved = 0.9 * max_min_closed_form(**moved, bandwidth_hz=B_HZ).min_rate_bps
+    again = warm.min_power(**moved, r_target_bps=r_moved)
+    cold = PowerAllocator(16, B_HZ, ipm_max_iterations=0).min_power(**moved, r_target_bps=r_moved)
     assert again.scp_iterations < cold.scp_iterations
-    assert again.scp_iterations < cold2.scp_iterations
     assert again.total_power_w == pytest.approx(cold.total_power_w, rel=1e-4)
     # stage 1 (the planner's per-iteration call): warm OSQP and SCP start, far fewer ADMM iterations
     fresh = PowerAllocator(16, B_HZ)
@@ -252,3 +273,5 @@ def test_bad_inputs_are_input_errors() -> None:
         alloc.max_min(**dict(inst, p_cap_w=np.array([0.1, np.nan, 0.1, 0.1])))
     with pytest.raises(InputError, match="n_uav"):
         PowerAllocator(0, B_HZ)
+    with pytest.raises(InputError, match="ipm_max_iterations"):
+        PowerAllocator(4, B_HZ, ipm_max_iterations=-1)
