@@ -157,10 +157,11 @@ def least_power_ipm(
     # z[0] = slacks s, z[1] = multipliers lam, rows [hops, lower bounds, upper bounds]. The bound
     # rows are linear and start exact (s = y - y_lo, 1 - y), so every step keeps y inside the box.
     z = np.empty((2, m))
-    # A fixed cold start: y half-way up every box, hop slacks at least 1e-2, multipliers 1. The
-    # previous tick's solution was measured as a warm start and saves nothing (benchmark chains,
-    # 8..512 UAVs): the active set it carries is exactly what changes between ticks.
-    y = 0.5 * (y_lo + 1.0)
+    # A fixed cold start: y nine tenths up every box (stage-2 solutions lie next to the caps: 8.5
+    # iterations on average on the 8-UAV benchmark chain against 10.0 from half-way), hop slacks at
+    # least 1e-2, multipliers 1. The previous tick's solution was measured as a warm start and saves
+    # nothing (benchmark chains, 8..512 UAVs): the active set it carries is exactly what changes.
+    y = y_lo + 0.9 * (1.0 - y_lo)
     g_hop = hop_values(y)
     z[0, hop] = np.maximum(g_hop, 1e-2)
     z[0, lo_rows], z[0, up_rows] = y - y_lo, 1.0 - y
