@@ -148,101 +148,132 @@ def least_power_ipm(
     m = m_hop + 2 * n
     hop, lo_rows, up_rows = slice(0, m_hop), slice(m_hop, m_hop + n), slice(m_hop + n, m)
 
-    def hop_values(y: NDArray[np.float64]) -> NDArray[np.float64]:
-        g = const.copy()
-        g[:-1] += k_rate * np.log1p(c_b * y)
-        g[1:] += k_rate * np.log1p(c_f * y)
-        return g
+    # One buffer per quantity, with fixed views of its hop and bound rows, and few temporaries: at
+    # small N an iteration's cost is numpy's per-call overhead (about 10% saved at N = 8 and 512).
+    z = np.empty((2, m))  # z[0] = slacks s, z[1] = multipliers lam
+    dz = np.empty((2, m))
+    ratio = np.empty((2, m))
+    d = np.empty(m)  # lam / s
+    v = np.empty(m)
+    s, lam = z[0], z[1]
+    ds, dlam = dz[0], dz[1]
+    s_hop, s_lo, s_up = s[hop], s[lo_rows], s[up_rows]
+    lam_hop, lam_lo, lam_up = lam[hop], lam[lo_rows], lam[up_rows]
+    ds_hop, ds_lo, ds_up = ds[hop], ds[lo_rows], ds[up_rows]
+    d_hop, d_lo, d_up = d[hop], d[lo_rows], d[up_rows]
+    d_b, d_f = d_hop[:-1], d_hop[1:]
+    v_hop, v_lo, v_up = v[hop], v[lo_rows], v[up_rows]
+    v_b, v_f = v_hop[:-1], v_hop[1:]
+    lam_b, lam_f = lam_hop[:-1], lam_hop[1:]
+    g_hop = np.empty(m_hop)
 
-    # z[0] = slacks s, z[1] = multipliers lam, rows [hops, lower bounds, upper bounds]. The bound
-    # rows are linear and start exact (s = y - y_lo, 1 - y), so every step keeps y inside the box.
-    z = np.empty((2, m))
+    def set_point(y_new: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Hop constraints ``a_k / r - 1`` at ``y_new`` (into ``g_hop``) and the per-term SIRs."""
+        u_b, u_f = c_b * y_new, c_f * y_new
+        g_hop[:] = const
+        g_hop[:-1] += k_rate * np.log1p(u_b)
+        g_hop[1:] += k_rate * np.log1p(u_f)
+        return u_b, u_f
+
     # A fixed cold start: y nine tenths up every box (stage-2 solutions lie next to the caps: 8.5
     # iterations on average on the 8-UAV benchmark chain against 10.0 from half-way), hop slacks at
-    # least 1e-2, multipliers 1. The previous tick's solution was measured as a warm start and saves
-    # nothing (benchmark chains, 8..512 UAVs): the active set it carries is exactly what changes.
+    # least 1e-2, multipliers 1. The bound rows are linear and start exact (s = y - y_lo, 1 - y), so
+    # every step keeps y inside the box. The previous tick's solution was measured as a warm start
+    # and saves nothing (benchmark chains, 8..512 UAVs): the active set it carries is exactly what
+    # changes.
     y = y_lo + 0.9 * (1.0 - y_lo)
-    g_hop = hop_values(y)
-    z[0, hop] = np.maximum(g_hop, 1e-2)
-    z[0, lo_rows], z[0, up_rows] = y - y_lo, 1.0 - y
-    z[1] = 1.0
-    s, lam = z[0], z[1]
-    s_hop, lam_hop = s[hop], lam[hop]
-    dz = np.empty((2, m))
-    ds, dlam = dz[0], dz[1]
-    ds_hop = ds[hop]
-    ratio = np.empty((2, m))
+    u_b, u_f = set_point(y)
+    np.maximum(g_hop, 1e-2, out=s_hop)
+    s_lo[:] = y - y_lo
+    s_up[:] = 1.0 - y
+    lam.fill(1.0)
+
+    factors: tuple[NDArray[np.float64], ...] = ()
+
+    def factor(diag: NDArray[np.float64], off: NDArray[np.float64]) -> bool:
+        """Factor the tridiagonal Newton matrix; False if LAPACK finds it singular."""
+        nonlocal factors
+        if n > 2:
+            factors = _dgttrf(off, diag, off)
+            return factors[-1] == 0
+        # scipy's dgttrf wrapper rejects N = 2 (its du2 has N - 2 = 0 entries): dense 1x1 / 2x2
+        factors = (np.diag(diag) + np.diag(off, 1) + np.diag(off, -1),)
+        return True
+
+    def solve(b: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Solve with the last factorization."""
+        if n > 2:
+            return _dgttrs(*factors[:5], b)[0]
+        return np.linalg.solve(factors[0], b)
+
+    def direction(r_c: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Fill ``dz`` for the complementarity target ``s lam -> s lam - r_c``; returns dy."""
+        np.divide(r_c, s, out=v)
+        np.add(v_hop, d_hop * r_p, out=v_hop)
+        rhs = v_b * j_b
+        rhs += v_f * j_f
+        rhs += v_lo
+        rhs -= v_up
+        rhs += r_d
+        np.negative(rhs, out=rhs)
+        dy = solve(rhs)
+        np.multiply(j_b, dy, out=ds_hop[:-1])
+        ds_hop[-1] = 0.0
+        ds_hop[1:] += j_f * dy
+        np.add(ds_hop, r_p, out=ds_hop)
+        ds_lo[:] = dy
+        np.negative(dy, out=ds_up)
+        np.multiply(lam, ds, out=dlam)
+        np.add(dlam, r_c, out=dlam)
+        np.divide(dlam, s, out=dlam)
+        np.negative(dlam, out=dlam)
+        return dy
+
+    def step_lengths() -> NDArray[np.float64]:
+        """Largest primal and dual steps in (0, 1] that keep ``s`` and ``lam`` >= 0."""
+        ratio.fill(-1.0)  # a full step where nothing decreases
+        np.divide(z, dz, out=ratio, where=dz < 0.0)  # -(step to zero) where something does
+        return -ratio.max(axis=1)
 
     iterations = 0
     converged = False
     while True:
-        inv_b = 1.0 / (1.0 + c_b * y)
-        inv_f = 1.0 / (1.0 + c_f * y)
+        inv_b = 1.0 / (1.0 + u_b)
+        inv_f = 1.0 / (1.0 + u_f)
         j_b = kc_b * inv_b  # d g_j / d y_j (hop j)
         j_f = kc_f * inv_f  # d g_{j+1} / d y_j (hop j+1)
-        grad = w - lam_hop[:-1] * j_b - lam_hop[1:] * j_f  # gradient of the hop Lagrangian in y
-        r_d = grad - lam[lo_rows] + lam[up_rows]
+        lj_b = lam_b * j_b
+        lj_f = lam_f * j_f
+        grad = w - lj_b  # gradient of the hop Lagrangian in y
+        grad -= lj_f
+        r_d = grad - lam_lo
+        r_d += lam_up
         r_p = g_hop - s_hop
         comp = float(s @ lam)
         objective = float(w @ y)
-        infeasibility = max(float(np.abs(r_d).max()), float(np.abs(r_p).max()))
         # Stop on the duality-gap bound the caller certifies: the hop Lagrangian is convex on the
         # box, so its minimum is at least its value minus the linear bound below, and the optimum
         # is at least that minimum (weak duality). The bound mixes complementarity and stationarity
         # the way the objective weighs them (a UAV far below its cap must be stationary to more
         # digits than one at its cap).
-        gap_bound = float(lam_hop @ g_hop) + float(
-            np.maximum(grad, 0.0) @ (y - y_lo) + np.maximum(-grad, 0.0) @ (1.0 - y))
+        gap_bound = float(lam_hop @ g_hop) + float(np.abs(grad) @ np.where(grad > 0.0, s_lo, s_up))
         if gap_bound <= _GAP_RTOL * objective and float(g_hop.min()) >= -_PRIMAL_TOL:
             converged = True
             break
         if iterations >= max_iterations or not (math.isfinite(comp) and math.isfinite(objective)):
             break
         iterations += 1
-        d = lam / s
-        d_hop = d[hop]
-        diag = (lam_hop[:-1] * c_b * inv_b + d_hop[:-1] * j_b) * j_b
-        diag += (lam_hop[1:] * c_f * inv_f + d_hop[1:] * j_f) * j_f
-        diag += d[lo_rows] + d[up_rows]
+        infeasibility = max(float(np.abs(r_d).max()), float(np.abs(r_p).max()))
+        np.divide(lam, s, out=d)
+        # H + J^T D J: the Lagrangian curvature (lam * c * inv * j = lam_j * j / k per term) plus the
+        # hop rows' D j^2, then the bound rows' D
+        diag = (lj_b * (1.0 / k_rate) + d_b * j_b) * j_b
+        diag += (lj_f * (1.0 / k_rate) + d_f * j_f) * j_f
+        diag += d_lo
+        diag += d_up
         off = d_hop[1:-1] * j_f[:-1] * j_b[1:]
-        if n > 2:
-            dl, dd, du, du2, ipiv, info = _dgttrf(off, diag, off)
-            if info != 0:
-                break
-            solve = lambda b: _dgttrs(dl, dd, du, du2, ipiv, b)[0]  # noqa: E731
-        else:  # scipy's dgttrf wrapper rejects N = 2 (its du2 has N - 2 = 0 entries): dense 1x1 / 2x2
-            mat = np.diag(diag) + np.diag(off, 1) + np.diag(off, -1)
-            solve = lambda b: np.linalg.solve(mat, b)  # noqa: E731
-
-        def direction(r_c: NDArray[np.float64]) -> NDArray[np.float64]:
-            """Fill ``dz`` for the complementarity target ``s lam -> s lam - r_c``; returns dy."""
-            v = r_c / s
-            v[hop] += d_hop * r_p
-            v_hop = v[hop]
-            rhs = v_hop[:-1] * j_b
-            rhs += v_hop[1:] * j_f
-            rhs += v[lo_rows]
-            rhs -= v[up_rows]
-            rhs += r_d
-            dy = solve(-rhs)
-            np.multiply(j_b, dy, out=ds_hop[:-1])
-            ds_hop[-1] = 0.0
-            ds_hop[1:] += j_f * dy
-            np.add(ds_hop, r_p, out=ds_hop)
-            ds[lo_rows] = dy
-            ds[up_rows] = -dy
-            np.multiply(lam, ds, out=dlam)
-            np.add(dlam, r_c, out=dlam)
-            np.divide(dlam, s, out=dlam)
-            np.negative(dlam, out=dlam)
-            return dy
-
-        def step_lengths() -> NDArray[np.float64]:
-            """Largest primal and dual steps in (0, 1] that keep ``s`` and ``lam`` >= 0."""
-            ratio.fill(-1.0)  # a full step where nothing decreases
-            np.divide(z, dz, out=ratio, where=dz < 0.0)  # -(step to zero) where something does
-            return -ratio.max(axis=1)
-
+        if not factor(diag, off):
+            break
         r_c = s * lam
         direction(r_c)
         a = step_lengths()
@@ -259,8 +290,8 @@ def least_power_ipm(
             break
         y = y + a[0] * dy
         z += a[:, None] * dz
-        g_hop = hop_values(y)
+        u_b, u_f = set_point(y)
 
     p_w = np.where(fixed, lo_w, np.clip(y * cap_w, lo_w, cap_w))
-    mu = lam[hop] / r_target_bps * float(cap_w.mean())
+    mu = lam_hop / r_target_bps * float(cap_w.mean())
     return IpmResult(p_w=p_w, mu_w_per_bps=mu, iterations=iterations, converged=converged)
