@@ -8,15 +8,18 @@ Run ``python benchmarks/planner.py`` (not part of the tests). One JSON line per 
 for N = 8, 64, 512 on the line topology and 8, 64 on the mesh. ``ms_per_iteration`` is the
 product's :meth:`Planner.step` as a mission runs it (exact gradient, tridiagonal or subset
 eigensolver, k-d tree neighbour search, backtracking; OSQP max-min power stage 1; the
-least-total-power stage 2, which the missions enable; max flow): the median over consecutive
-steps along the planner's own run, so the power stages' warm starts see real moves
+least-total-power stage 2 by the chain interior-point method, which the missions enable; max
+flow): the median over consecutive steps along the planner's own run, so the power stages' warm
+starts see real moves
 (``max_ms_per_iteration`` is the slowest step, usually the first ones, where the UAVs move most).
 ``ms_per_iteration_without_min_power_stage`` is the same with ``planner.min_power_stage = false``.
 The baseline is the same iteration (stage 2 included) with the gradient by central finite
 differences (``2 * 3N`` objective evaluations) and every eigenpair from a full dense
 ``numpy.linalg.eigh``, timed in the same run on one typical step. ``stage1_mismatches`` counts
 iterations whose OSQP max-min value missed the closed form (must be 0); ``load_avg_1min`` is the
-machine's load when the line was printed (timings on a shared machine are noisy).
+machine's load when the line was printed (timings on a shared machine are noisy: on the 2-core
+virtual machine this was written on, the same code ran at speeds a factor of about 2 apart from
+one quarter of an hour to the next at the same load, so compare a line with its own baseline).
 
 ``python benchmarks/planner.py --hold [SEED ...]`` prints the final max flow on the paper mission
 and SI layouts redrawn with the given seeds for each choice of the powers the trajectory step
