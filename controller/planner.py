@@ -340,6 +340,9 @@ class Planner:
             second = solver.min_power(*args, target, None if solver.has_min_power_warm_start(caps.shape[0]) else p1)
             iterations += second.osqp_iterations
             ipm_iterations = second.ipm_iterations
+            if second.scp_iterations > 0:
+                events.append(f"power: the min-power interior point did not certify in {second.ipm_iterations} "
+                              f"iterations; {second.scp_iterations} OSQP fallback steps ran")
             if second.min_rate_bps >= target * (1.0 - power.FEAS_RTOL):
                 p = second.p_w
             else:

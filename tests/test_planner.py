@@ -157,10 +157,25 @@ def test_osqp_stage1_matches_the_closed_form_along_a_whole_run(i_th_dbm: float, 
         closed = float(state.chain_rates_bps.min())
         assert abs(r.max_min_rate_bps - closed) <= 1e-6 * closed
         assert np.all(r.maxmin_power_w <= r.p_cap_w) and np.all(r.uav_power_w <= r.p_cap_w)
+    if min_power_stage:
+        # stage 2: the interior point certifies every iteration, no OSQP fallback step
+        assert all(r.power_ipm_iterations > 0 for r in results)
+        assert not any("OSQP fallback" in e for r in results for e in r.events)
     if i_th_dbm <= -50.0:
         # binding caps move as the UAVs move relative to the SIs: the warm start (last iteration's
         # powers clipped to the new caps) is then not yet optimal and the OSQP steps do the work
         assert sum(r.power_osqp_iterations > 0 for r in results[1:]) >= len(results) // 3
+
+
+def test_a_min_power_fallback_is_reported_as_an_event() -> None:
+    # one interior-point iteration cannot certify: the OSQP fallback runs and the iteration says so
+    m = paper()
+    pl = Planner(m)
+    pl._power.ipm_max_iterations = 1
+    res = pl.evaluate(m.uav_initial_m)
+    assert res.power_ipm_iterations == 1
+    assert any("OSQP fallback" in e for e in res.events)
+    assert np.all(res.uav_power_w <= res.p_cap_w)
 
 
 def test_held_powers_follow_the_choice() -> None:
