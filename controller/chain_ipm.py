@@ -30,10 +30,13 @@ then the lower and upper bounds) and multipliers ``lam``, eliminating ``ds`` and
 where ``H = -sum_k lam_k grad^2 g_k`` is diagonal (each hop rate is separable in its two powers)
 and ``J`` has two entries per hop row (UAVs k and k+1) and one per bound row, so ``J^T D J`` is
 tridiagonal: one LAPACK ``dgttrf`` factorization and two ``dgttrs`` solves (predictor, corrector)
-per iteration. Variables are scaled to ``y = P / cap`` (every UAV's range is ``[lo/cap, 1]``), the
-hop constraints to ``a_k / r - 1``, the objective weights to mean 1. A UAV whose bounds coincide
-(``lo == cap``: the interference cap below the mission's minimum power) is fixed: its rate terms
-become hop constants and its variable is decoupled.
+per iteration. Variables are scaled to ``y = P / cap`` (every UAV's range is ``[lo/cap, 1]``), hop
+k's constraint to ``(a_k - r) / max(r, a_k(caps))`` (O(1) on the bottleneck and on a link 10^7
+times faster alike: scaling every hop by ``r`` alone let the fast hops' residuals swamp the
+iteration, and only about 1 in 6 chains whose SIRs span 11 decades converged), the objective
+weights to mean 1. A UAV whose bounds coincide (``lo == cap``: the interference cap below the
+mission's minimum power) is fixed: its rate terms become hop constants and its variable is
+decoupled.
 
 Stopping test and safeguards. The iteration stops on the same duality-gap bound the caller
 certifies (``controller.power._kkt_certified``: complementarity plus a linear bound on the
@@ -43,8 +46,12 @@ complementarity that shrinks faster than the residuals drives slacks to rounding
 near 1e20) before the point is feasible, and the directions turn to noise. A step shorter than
 1e-8 of its direction ends the iteration where it stands.
 
-The returned point is strictly inside the bounds; the caller still certifies it independently
-before using it.
+The returned point is inside the bounds; a lower bound the iteration holds active is met exactly
+(``y`` cannot come closer to ``y_lo`` than its own rounding, which for a UAV at 1e-12 W can be 1e-5
+of its power). The caller still certifies the point independently before using it. On 1000 chains
+far outside the benchmark's (SIR coefficients over 11 decades, caps over 9, some UAVs fixed) 963
+certify; the rest take ``controller.power``'s OSQP fallback, which returned a feasible allocation
+within the caps on every one (``python benchmarks/stage2_wide.py --chains 1000``).
 """
 
 from __future__ import annotations
@@ -70,6 +77,8 @@ _STALL_STEP = 1.0e-8
 #: The centring target never falls below this fraction of the largest residual (per row, in units of
 #: the objective).
 _CENTRE_FLOOR = 1.0e-4
+#: A lower bound whose slack is below this fraction of the UAV's range is returned exactly.
+_SNAP = 1.0e-9
 
 
 @dataclass(frozen=True)
@@ -125,25 +134,38 @@ def least_power_ipm(
         Iteration cap.
     """
     n = cap_w.shape[0]
-    k_rate = 0.5 * bandwidth_hz / _LN2 / r_target_bps  # hop rate in units of r per unit log1p
     c_b = c_bwd_per_w[:-1] * cap_w  # UAV j's receiving term on hop j, per unit y
     c_f = c_fwd_per_w[1:] * cap_w  # UAV j's sending term on hop j+1, per unit y
-    const = np.full(n + 1, -1.0)  # hop constants: a_k / r - 1 = k (log1p + log1p) + const
-    const[0] += k_rate * math.log1p(p_bs_w * float(c_fwd_per_w[0]))
-    const[-1] += k_rate * math.log1p(p_ue_w * float(c_bwd_per_w[-1]))
     w = cap_w / float(cap_w.mean())
     y_lo = lo_w / cap_w
     fixed = lo_w >= cap_w
     if fixed.all():  # nothing to choose
         return IpmResult(p_w=lo_w.copy(), mu_w_per_bps=np.zeros(n + 1), iterations=0, converged=True)
+    # Hop k's constraint is (a_k - r) / scale_k >= 0 with scale_k = max(r, a_k(caps)): O(1) on
+    # every hop, whether it is the bottleneck or a short link 10^7 times faster than the target.
+    log_bs = math.log1p(p_bs_w * float(c_fwd_per_w[0]))
+    log_ue = math.log1p(p_ue_w * float(c_bwd_per_w[-1]))
+    k_bits = 0.5 * bandwidth_hz / _LN2  # bit/s per unit log1p
+    at_caps = np.empty(n + 1)
+    at_caps[:-1] = np.log1p(c_b)
+    at_caps[-1] = log_ue
+    at_caps[1:] += np.log1p(c_f)
+    at_caps[0] += log_bs
+    scale_bps = np.maximum(r_target_bps, k_bits * at_caps)
+    k_hop = k_bits / scale_bps  # per hop: constraint units per unit log1p
+    scale_over_r = scale_bps / r_target_bps
+    const = -r_target_bps / scale_bps  # hop constants: g_k = k_hop (log1p + log1p) + const
+    const[0] += k_hop[0] * log_bs
+    const[-1] += k_hop[-1] * log_ue
     if fixed.any():
         # A fixed UAV's terms become hop constants; its variable is decoupled (no rate terms, no
         # cost, an artificial box [0, 1]) and converges to the box centre; its power is lo = cap.
-        const[:-1] += np.where(fixed, k_rate * np.log1p(c_b), 0.0)
-        const[1:] += np.where(fixed, k_rate * np.log1p(c_f), 0.0)
+        const[:-1] += np.where(fixed, k_hop[:-1] * np.log1p(c_b), 0.0)
+        const[1:] += np.where(fixed, k_hop[1:] * np.log1p(c_f), 0.0)
         c_b, c_f = np.where(fixed, 0.0, c_b), np.where(fixed, 0.0, c_f)
         w, y_lo = np.where(fixed, 0.0, w), np.where(fixed, 0.0, y_lo)
-    kc_b, kc_f = k_rate * c_b, k_rate * c_f
+    k_b, k_f = k_hop[:-1], k_hop[1:]  # per term
+    kc_b, kc_f = k_b * c_b, k_f * c_f
     m_hop = n + 1
     m = m_hop + 2 * n
     hop, lo_rows, up_rows = slice(0, m_hop), slice(m_hop, m_hop + n), slice(m_hop + n, m)
@@ -167,12 +189,18 @@ def least_power_ipm(
     lam_b, lam_f = lam_hop[:-1], lam_hop[1:]
     g_hop = np.empty(m_hop)
 
-    def set_point(y_new: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Hop constraints ``a_k / r - 1`` at ``y_new`` (into ``g_hop``) and the per-term SIRs."""
+    def hop_values_at(y_new: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
+        """Hop constraints at ``y_new`` (a new array) and the per-term SIRs ``c * y``."""
         u_b, u_f = c_b * y_new, c_f * y_new
-        g_hop[:] = const
-        g_hop[:-1] += k_rate * np.log1p(u_b)
-        g_hop[1:] += k_rate * np.log1p(u_f)
+        g = const.copy()
+        g[:-1] += k_b * np.log1p(u_b)
+        g[1:] += k_f * np.log1p(u_f)
+        return g, u_b, u_f
+
+    def set_point(y_new: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Move to ``y_new``: its hop constraints into ``g_hop``; returns the per-term SIRs."""
+        g, u_b, u_f = hop_values_at(y_new)
+        g_hop[:] = g
         return u_b, u_f
 
     # A fixed cold start: y nine tenths up every box (stage-2 solutions lie next to the caps: 8.5
@@ -257,7 +285,8 @@ def least_power_ipm(
         # the way the objective weighs them (a UAV far below its cap must be stationary to more
         # digits than one at its cap).
         gap_bound = float(lam_hop @ g_hop) + float(np.abs(grad) @ np.where(grad > 0.0, s_lo, s_up))
-        if gap_bound <= _GAP_RTOL * objective and float(g_hop.min()) >= -_PRIMAL_TOL:
+        # feasibility in units of the target rate r on every hop, whatever its scale
+        if gap_bound <= _GAP_RTOL * objective and float((g_hop * scale_over_r).min()) >= -_PRIMAL_TOL:
             converged = True
             break
         if iterations >= max_iterations or not (math.isfinite(comp) and math.isfinite(objective)):
@@ -267,8 +296,8 @@ def least_power_ipm(
         np.divide(lam, s, out=d)
         # H + J^T D J: the Lagrangian curvature (lam * c * inv * j = lam_j * j / k per term) plus the
         # hop rows' D j^2, then the bound rows' D
-        diag = (lj_b * (1.0 / k_rate) + d_b * j_b) * j_b
-        diag += (lj_f * (1.0 / k_rate) + d_f * j_f) * j_f
+        diag = (lj_b / k_b + d_b * j_b) * j_b
+        diag += (lj_f / k_f + d_f * j_f) * j_f
         diag += d_lo
         diag += d_up
         off = d_hop[1:-1] * j_f[:-1] * j_b[1:]
@@ -293,5 +322,14 @@ def least_power_ipm(
         u_b, u_f = set_point(y)
 
     p_w = np.where(fixed, lo_w, np.clip(y * cap_w, lo_w, cap_w))
-    mu = lam_hop / r_target_bps * float(cap_w.mean())
+    # A lower bound the iteration holds active (slack at rounding level, multiplier above it) is
+    # met exactly where that keeps every hop feasible: y can sit no closer to y_lo than its own
+    # rounding, which for a tiny power can be 1e-8 of it, while the certificate measures the
+    # stationarity error relative to the total power.
+    at_lo = (s_lo <= _SNAP * (1.0 - y_lo)) & (lam_lo > s_lo) & ~fixed
+    if at_lo.any():
+        snapped = np.where(at_lo, lo_w, p_w)
+        if float((hop_values_at(snapped / cap_w)[0] * scale_over_r).min()) >= -_PRIMAL_TOL:
+            p_w = snapped
+    mu = lam_hop / scale_bps * float(cap_w.mean())
     return IpmResult(p_w=p_w, mu_w_per_bps=mu, iterations=iterations, converged=converged)

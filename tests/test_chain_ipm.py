@@ -8,7 +8,13 @@ import pytest
 from test_power import B_HZ, instance, slsqp_min_power
 
 from controller.chain_ipm import least_power_ipm
-from controller.power import FEAS_RTOL, MIN_POWER_RATE_SLACK, chain_hop_rates_bps, max_min_closed_form
+from controller.power import (
+    FEAS_RTOL,
+    MIN_POWER_RATE_SLACK,
+    PowerAllocator,
+    chain_hop_rates_bps,
+    max_min_closed_form,
+)
 
 
 def solve(inst: dict, r_target: float):
@@ -27,17 +33,16 @@ def check_kkt(inst: dict, res, lo: np.ndarray, r_target: float) -> None:
     assert np.all(mu >= 0)
     # complementary slackness: a hop with slack carries no multiplier
     assert np.all(mu * (rates - r_target) <= 1e-9 * p.sum())
-    # stationarity of sum P - sum mu_k (a_k - r): the gradient may only be nonzero at a bound, with
-    # the sign that bound allows (positive at the floor, negative at the cap)
+    # stationarity of sum P - sum mu_k (a_k - r) on the box: the gradient may be nonzero only where
+    # the bound it pushes against is (nearly) met, so that grad+ (P - lo) + grad- (cap - P) -- how
+    # much lower the Lagrangian could go on the box, a bound on the distance to the optimum -- is
+    # negligible against the total power
     k = 0.5 * B_HZ / np.log(2.0)
     d_b = k * c_b[:-1] / (1 + p * c_b[:-1])
     d_f = k * c_f[1:] / (1 + p * c_f[1:])
     grad = 1.0 - mu[:-1] * d_b - mu[1:] * d_f
-    interior = (p > lo * (1 + 1e-6)) & (p < cap * (1 - 1e-6))
-    assert np.all(np.abs(grad[interior]) <= 1e-6)
-    at_floor = p <= lo * (1 + 1e-6)
-    at_cap = p >= cap * (1 - 1e-6)
-    assert np.all(grad[at_floor & ~at_cap] >= -1e-6) and np.all(grad[at_cap & ~at_floor] <= 1e-6)
+    off_bound = np.maximum(grad, 0.0) * (p - lo) + np.maximum(-grad, 0.0) * (cap - p)
+    assert off_bound.sum() <= 1e-9 * p.sum()
 
 
 @pytest.mark.parametrize("seed,n,kind", [(s, n, k) for s in range(5) for n, k in ((1, "random"), (2, "tight"),
@@ -84,3 +89,36 @@ def test_fixed_uavs_keep_their_power_and_all_fixed_is_trivial() -> None:
     res_all, _ = solve(everything, r_target)
     assert res_all.converged and res_all.iterations == 0
     np.testing.assert_array_equal(res_all.p_w, inst["p_cap_w"])
+
+
+def wide_range_chain(rng: np.random.Generator) -> tuple[dict, float]:
+    """A chain far outside the benchmark's: SIR coefficients over 11 decades (dead and near links in
+    one chain), caps over 9, some UAVs fixed (cap below the minimum power), a random target."""
+    n = int(rng.integers(1, 40))
+    c_f, c_b = 10.0 ** rng.uniform(-2.0, 9.0, (2, n + 1))
+    cap = 10.0 ** rng.uniform(-9.0, 0.0, n)
+    low = np.minimum(10.0 ** rng.uniform(-12.0, -3.0, n), cap)
+    low = np.where(rng.random(n) < 0.1, cap, low)
+    inst = dict(c_fwd_per_w=c_f, c_bwd_per_w=c_b, p_bs_w=float(10.0 ** rng.uniform(-3.0, 0.0)),
+                p_ue_w=float(10.0 ** rng.uniform(-3.0, 0.0)), p_low_w=low, p_cap_w=cap)
+    r_star = max_min_closed_form(**inst, bandwidth_hz=B_HZ).min_rate_bps
+    return inst, r_star * (1.0 - 10.0 ** rng.uniform(-6.0, -0.1))
+
+
+def test_interior_point_survives_chains_over_many_decades() -> None:
+    # per-hop constraint scaling: a hop 10^7 times faster than the target must not swamp the
+    # bottleneck (before it, about 1 in 6 of these converged); what does not certify falls back
+    rng = np.random.default_rng(6000)
+    certified = 0
+    trials = 60
+    for _ in range(trials):
+        inst, r_target = wide_range_chain(rng)
+        res, lo = solve(inst, r_target)
+        if res.converged:
+            certified += 1
+            check_kkt(inst, res, lo, r_target)
+        alloc = PowerAllocator(inst["p_cap_w"].shape[0], B_HZ).min_power(**inst, r_target_bps=r_target)
+        assert alloc.converged
+        assert alloc.min_rate_bps >= r_target * (1 - FEAS_RTOL)
+        assert np.all(alloc.p_w <= inst["p_cap_w"]) and np.all(alloc.p_w >= lo)
+    assert certified >= 0.9 * trials
