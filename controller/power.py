@@ -77,8 +77,9 @@ planner iteration at N = 512 and 2.1 ms at N = 8 that way, against 2.6 ms and 0.
 duality-gap bound of at most 1e-10 of the total power); the problem is convex, so a certified point
 is the global optimum to that gap.
 
-OSQP remains the fallback when the interior point does not certify (never on the benchmark and
-test chains; the tests force it with ``ipm_max_iterations``): sequential quadratic programming in
+OSQP remains the fallback when the interior point does not certify (never along the benchmark runs;
+on 37 of 1000 chains whose SIRs span 11 decades, ``benchmarks/stage2_wide.py``; the tests also force
+it with ``ipm_max_iterations``): sequential quadratic programming in
 ``x = ln P``, with the hop constraints replaced by their (lower) tangents in ``x``, so every step
 that meets the linearized rows keeps every hop at ``r_target`` exactly -- iterates never become
 infeasible. OSQP's inexact solution is made to meet the linearized rows exactly by a monotone
