@@ -95,7 +95,8 @@ class IpmResult:
     iterations:
         Interior-point iterations taken.
     converged:
-        Whether the stopping test was met (duality gap <= 1e-11 of the total, residuals tiny).
+        Whether the stopping test was met (duality-gap bound <= 5e-11 of the total power, no hop
+        short of the target by more than 1e-11 of it).
     """
 
     p_w: NDArray[np.float64]
