@@ -15,9 +15,11 @@ starts see real moves
 ``ms_per_iteration_without_min_power_stage`` is the same with ``planner.min_power_stage = false``.
 The baseline is the same iteration (stage 2 included) with the gradient by central finite
 differences (``2 * 3N`` objective evaluations) and every eigenpair from a full dense
-``numpy.linalg.eigh``, timed in the same run on one typical step. ``stage1_mismatches`` counts
-iterations whose OSQP max-min value missed the closed form (must be 0); ``load_avg_1min`` is the
-machine's load when the line was printed (timings on a shared machine are noisy: on the 2-core
+``numpy.linalg.eigh``, timed in the same run on one typical step.
+``stage2_ipm_iterations_mean`` is the mean number of interior-point iterations of stage 2 over the
+product's steps. ``stage1_mismatches`` counts iterations whose OSQP max-min value missed the
+closed form (must be 0); ``load_avg_1min`` is the machine's load when the line was printed
+(timings on a shared machine are noisy: on the 2-core
 virtual machine this was written on, the same code ran at speeds a factor of about 2 apart from
 one quarter of an hour to the next at the same load, so compare a line with its own baseline).
 
@@ -137,22 +139,26 @@ def time_step(planner: Planner, uav: NDArray[np.float64], p: NDArray[np.float64]
     return 1e3 * statistics.median(times)
 
 
-def time_run(planner: Planner, uav: NDArray[np.float64], steps: int, budget_s: float) -> tuple[float, float]:
+def time_run(planner: Planner, uav: NDArray[np.float64], steps: int, budget_s: float
+             ) -> tuple[float, float, float]:
     """Median and max wall time (ms) of consecutive ``Planner.step`` calls along the planner's own run.
 
     Each step starts where the previous one ended (holding the caps, as :meth:`Planner.run` does),
-    so the power stages' warm starts see a real move, not the same state again.
+    so the power stages' warm starts see a real move, not the same state again. The third value is
+    the mean number of stage-2 interior-point iterations over those steps.
     """
     res = planner.step(uav)  # per-N structures, OSQP setup, first (cold) power allocation
     times: list[float] = []
+    ipm: list[int] = []
     start = time.perf_counter()
     for _ in range(steps):
         t0 = time.perf_counter()
         res = planner.step(res.uav_positions_m, planner.held_powers(res))
         times.append(time.perf_counter() - t0)
+        ipm.append(res.power_ipm_iterations)
         if time.perf_counter() - start > budget_s:
             break
-    return 1e3 * statistics.median(times), 1e3 * max(times)
+    return 1e3 * statistics.median(times), 1e3 * max(times), statistics.mean(ipm)
 
 
 def run_case(topology: str, n_uav: int, emit: Callable[[dict[str, Any]], None]) -> None:
@@ -160,9 +166,9 @@ def run_case(topology: str, n_uav: int, emit: Callable[[dict[str, Any]], None]) 
     steps = {8: 80, 64: 40, 512: 15}.get(n_uav, 20)
     # the product iteration as a mission runs it: trajectory step, OSQP stage 1, stage 2, max flow
     product = Planner(m)
-    t, t_max = time_run(product, m.uav_initial_m, steps, budget_s=60.0)
+    t, t_max, ipm_mean = time_run(product, m.uav_initial_m, steps, budget_s=60.0)
     no_stage2 = Planner(m.replace(planner=dataclasses.replace(m.planner, min_power_stage=False)))
-    t1, t1_max = time_run(no_stage2, m.uav_initial_m, steps, budget_s=60.0)
+    t1, t1_max, _ = time_run(no_stage2, m.uav_initial_m, steps, budget_s=60.0)
     # the baseline repeats one typical step (one iteration in) from the same state: at N = 512 a
     # single one takes minutes
     first = Planner(m).step(m.uav_initial_m)
@@ -174,7 +180,8 @@ def run_case(topology: str, n_uav: int, emit: Callable[[dict[str, Any]], None]) 
           "max_ms_per_iteration": round(t_max, 3),
           "ms_per_iteration_without_min_power_stage": round(t1, 3),
           "max_ms_per_iteration_without_min_power_stage": round(t1_max, 3),
-          "min_power_stage": True, "stage1_mismatches": product.stage1_mismatches + no_stage2.stage1_mismatches,
+          "min_power_stage": True, "stage2_ipm_iterations_mean": round(ipm_mean, 1),
+          "stage1_mismatches": product.stage1_mismatches + no_stage2.stage1_mismatches,
           "n_si": m.interference.count, "load_avg_1min": round(os.getloadavg()[0], 2)})
 
 

@@ -33,7 +33,8 @@ tridiagonal: one LAPACK ``dgttrf`` factorization and two ``dgttrs`` solves (pred
 per iteration. Variables are scaled to ``y = P / cap`` (every UAV's range is ``[lo/cap, 1]``), hop
 k's constraint to ``(a_k - r) / max(r, a_k(caps))`` (O(1) on the bottleneck and on a link 10^7
 times faster alike: scaling every hop by ``r`` alone let the fast hops' residuals swamp the
-iteration, and only about 1 in 6 chains whose SIRs span 11 decades converged), the objective
+iteration, and with that version, ``controller/chain_ipm.py`` of commit 4e1f61a,
+``benchmarks/stage2_wide.py --chains 1000`` certifies 179 chains instead of 963), the objective
 weights to mean 1. A UAV whose bounds coincide (``lo == cap``: the interference cap below the
 mission's minimum power) is fixed: its rate terms become hop constants and its variable is
 decoupled.
@@ -204,8 +205,9 @@ def least_power_ipm(
         g_hop[:] = g
         return u_b, u_f
 
-    # A fixed cold start: y nine tenths up every box (stage-2 solutions lie next to the caps: 8.5
-    # iterations on average on the 8-UAV benchmark chain against 10.0 from half-way), hop slacks at
+    # A fixed cold start: y nine tenths up every box (stage-2 solutions lie next to the caps; chosen
+    # by measurement: 8.5 iterations on average along the 8-UAV benchmark run against 10.0 from
+    # half-way, ``stage2_ipm_iterations_mean`` of ``benchmarks/planner.py``), hop slacks at
     # least 1e-2, multipliers 1. The bound rows are linear and start exact (s = y - y_lo, 1 - y), so
     # every step keeps y inside the box. The previous tick's solution was measured as a warm start
     # and saves nothing (benchmark chains, 8..512 UAVs): the active set it carries is exactly what
