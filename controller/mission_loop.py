@@ -209,15 +209,29 @@ _CONSOLE_EVENTS = {"phase", "refused", "vehicle_lost", "vehicle_back", "rejoined
                    "reattach_failed", "abort", "interrupted", "observer_error"}
 
 
+#: A refusal repeated with the same reason is printed again only every this many attempts (the
+#: flight log keeps every one): ArduCopter refuses arming and GUIDED until its EKF has a position
+#: estimate, and the loop asks again each ack timeout, which would fill the console after a boot.
+REFUSAL_REPEAT_EVERY = 10
+
+
 class ProgressPrinter(MissionObserver):
     """One progress line per iteration (max flow, lambda_2, worst margin, vehicles alive) on a stream."""
 
     def __init__(self, stream: IO[str] | None = None) -> None:
         self.stream = stream if stream is not None else sys.stderr
+        self._last_refusal: dict[Any, Any] = {}  # (sysid, command) -> reason last printed
 
     def on_event(self, event: dict[str, Any]) -> None:
         if event.get("kind") not in _CONSOLE_EVENTS:
             return
+        if event["kind"] == "refused":
+            key = (event.get("sysid"), event.get("command"))
+            attempt = int(event.get("attempt", 1))
+            repeat = self._last_refusal.get(key) == event.get("reason") and attempt > 1
+            if repeat and attempt % REFUSAL_REPEAT_EVERY != 0:
+                return
+            self._last_refusal[key] = event.get("reason")
         detail = ", ".join(f"{k}={v}" for k, v in event.items() if k not in ("kind", "mission_time_s"))
         print(f"[{event.get('mission_time_s', 0.0):8.1f} s] {event['kind']}: {detail}", file=self.stream,
               flush=True)

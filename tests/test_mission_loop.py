@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import io
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +25,13 @@ from controller.flight_log import FlightLog, read_flight_log
 from controller.links.base import LinkError, MissionAbort, make_backend
 from controller.links.embedded import swarm_links
 from controller.mission import load_mission
-from controller.mission_loop import FlightLogObserver, MissionLoop, MissionObserver, evaluate_configuration
+from controller.mission_loop import (
+    FlightLogObserver,
+    MissionLoop,
+    MissionObserver,
+    ProgressPrinter,
+    evaluate_configuration,
+)
 from controller.units import dbm_to_w
 from sitl_mock import MockSwarm
 
@@ -250,3 +258,29 @@ def test_flight_log_reader_tolerates_a_truncated_last_line(tmp_path):
     path.write_text('{"kind": "start"}\nnot json\n{"kind": "end"}\n')
     with pytest.raises(Exception, match="line 2"):
         read_flight_log(path)
+
+
+def test_console_prints_a_repeated_refusal_once_per_ten_attempts() -> None:
+    # ArduCopter refuses arming until its EKF is ready and the loop asks again every ack timeout:
+    # the console shows the first refusal, every tenth repeat and any new reason or vehicle (the
+    # flight log keeps them all)
+    out = io.StringIO()
+    printer = ProgressPrinter(out)
+
+    def refused(sysid: int, attempt: int, reason: str) -> None:
+        printer.on_event({"kind": "refused", "mission_time_s": float(attempt), "sysid": sysid,
+                          "command": "arming", "result": "MAV_RESULT_FAILED", "reason": reason,
+                          "attempt": attempt})
+
+    for attempt in range(1, 26):
+        refused(1, attempt, "Arm: Need Position Estimate")
+    refused(1, 26, "Arm: Battery low")
+    refused(2, 3, "Arm: Need Position Estimate")
+    printer.on_event({"kind": "phase", "mission_time_s": 27.0, "phase": "takeoff"})
+    lines = out.getvalue().splitlines()
+    printed = [int(re.search(r"attempt=(\d+)", ln).group(1)) for ln in lines
+               if "sysid=1" in ln and "Position" in ln]
+    assert printed == [1, 10, 20]
+    assert sum("Battery low" in ln for ln in lines) == 1
+    assert sum("sysid=2" in ln for ln in lines) == 1
+    assert lines[-1].endswith("phase: phase=takeoff")
