@@ -12,7 +12,8 @@ least-total-power stage 2 by the chain interior-point method, which the missions
 flow): the median over consecutive steps along the planner's own run, so the power stages' warm
 starts see real moves
 (``max_ms_per_iteration`` is the slowest step, usually the first ones, where the UAVs move most).
-``ms_per_iteration_without_min_power_stage`` is the same with ``planner.min_power_stage = false``.
+``ms_per_iteration_without_min_power_stage`` is the same with ``planner.min_power_stage = false``
+(on the mesh the two differ only by noise: the mesh transmits the caps and runs no stage 2).
 The baseline is the same iteration (stage 2 included) with the gradient by central finite
 differences (``2 * 3N`` objective evaluations) and every eigenpair from a full dense
 ``numpy.linalg.eigh``, timed in the same run on one typical step.

@@ -54,7 +54,10 @@ One iteration (:meth:`Planner.step`)
    if ``planner.min_power_stage``, ``PowerAllocator.min_power`` picks the least-total-power
    allocation keeping every hop at ``R* (1 - power.MIN_POWER_RATE_SLACK)``, restarting from the
    previous iteration's stage-2 solution. If that stage misses its target, the stage-1
-   allocation is kept and an event says so.
+   allocation is kept and an event says so. On the mesh topology every UAV transmits at its cap:
+   each link rate is non-decreasing in every power under TDMA, so the caps maximize the mesh max
+   flow, while both stages protect only the chain hops (on the paper mission their allocations
+   gave up to 52% less mesh flow than the caps). Stage 1 still runs there for its cross-check.
 4. **Max flow** BS -> UE (:mod:`controller.maxflow`) at the new positions and transmitted powers.
 
 Stopping (:meth:`Planner.run`): the paper stops when ``|R(t-1) - R(t-2)| <= epsilon``, starting from
@@ -333,7 +336,12 @@ class Planner:
         p = p1
         iterations = first.osqp_iterations
         ipm_iterations = 0
-        if self.config.min_power_stage:
+        if self.graph.topology == "mesh":
+            # Every link rate is non-decreasing in every power (TDMA), so the caps maximize the mesh
+            # max flow; the stages above protect only the chain hops, and their allocations measured
+            # up to 52% below the caps' mesh flow on the paper mission. The mesh transmits the caps.
+            p = caps
+        elif self.config.min_power_stage:
             target = r_star * (1.0 - power.MIN_POWER_RATE_SLACK)
             # interior point, KKT-certified; should it not certify, the OSQP fallback starts from the
             # previous iteration's stage-2 powers and multipliers if there are any, else the stage-1 powers

@@ -12,7 +12,7 @@ import pytest
 from controller import power
 from controller.errors import InputError
 from controller.mission import InterferenceConfig, Mission, SafetyBox, load_mission
-from controller.planner import IterationResult, Planner
+from controller.planner import IterationResult, Planner, max_flow_bps
 from controller.safety import clip_setpoint, project, separate
 
 PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper.toml"
@@ -227,6 +227,22 @@ def test_mesh_flow_is_at_least_the_chain_flow() -> None:
     assert mesh_res.max_flow_bps >= line_res.max_flow_bps * (1 - 1e-9)
     res = Planner(mesh).step(m.uav_initial_m)
     assert res.max_flow_bps > 0 and np.isfinite(res.lambda2)
+
+
+def test_the_mesh_transmits_the_caps_and_keeps_their_max_flow() -> None:
+    # under TDMA every link rate rises with every power, so the caps maximize the mesh max flow;
+    # the chain-hop power stages must not be what the mesh transmits (they lost up to half of it)
+    m = load_mission(PAPER)
+    mesh = m.replace(graph=dataclasses.replace(m.graph, topology="mesh"))
+    pl = Planner(mesh)
+    res = pl.step(m.uav_initial_m)
+    for _ in range(5):
+        res = pl.step(res.uav_positions_m, pl.held_powers(res))
+        np.testing.assert_array_equal(res.uav_power_w, res.p_cap_w)
+        at_caps = max_flow_bps(pl.model.evaluate(res.uav_positions_m, res.p_cap_w))
+        assert res.max_flow_bps == pytest.approx(at_caps, rel=1e-12)
+        # any lower allocation, e.g. the chain's least-power one, has at most that flow
+        assert max_flow_bps(pl.model.evaluate(res.uav_positions_m, res.maxmin_power_w)) <= at_caps * (1 + 1e-12)
 
 
 @pytest.mark.parametrize("objective", ["lambda2", "softmin"])
