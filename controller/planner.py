@@ -56,8 +56,8 @@ One iteration (:meth:`Planner.step`)
    previous iteration's stage-2 solution. If that stage misses its target, the stage-1
    allocation is kept and an event says so. On the mesh topology every UAV transmits at its cap:
    each link rate is non-decreasing in every power under TDMA, so the caps maximize the mesh max
-   flow, while both stages protect only the chain hops (on the paper mission their allocations
-   gave up to 52% less mesh flow than the caps). Stage 1 still runs there for its cross-check.
+   flow, while both stages protect only the chain hops, and the links they let go carry mesh
+   flow. Stage 1 still runs there for its cross-check.
 4. **Max flow** BS -> UE (:mod:`controller.maxflow`) at the new positions and transmitted powers.
 
 Stopping (:meth:`Planner.run`): the paper stops when ``|R(t-1) - R(t-2)| <= epsilon``, starting from
@@ -338,8 +338,8 @@ class Planner:
         ipm_iterations = 0
         if self.graph.topology == "mesh":
             # Every link rate is non-decreasing in every power (TDMA), so the caps maximize the mesh
-            # max flow; the stages above protect only the chain hops, and their allocations measured
-            # up to 52% below the caps' mesh flow on the paper mission. The mesh transmits the caps.
+            # max flow; the stages above protect only the chain hops, and lowering the other links
+            # can cost the mesh much of its flow (tests/test_planner.py). The mesh transmits the caps.
             p = caps
         elif self.config.min_power_stage:
             target = r_star * (1.0 - power.MIN_POWER_RATE_SLACK)
