@@ -11,8 +11,8 @@ convex (each ``a_k`` is concave) and its structure is a chain: hop k involves on
 Why an interior-point method. The planner drives the chain toward equal hop rates and stage 2 runs
 at ``r = R* (1 - 1e-4)``, so the feasible set is a thin sliver next to the caps and the problem is
 nearly a linear program on a chain: its optimum sits next to a vertex, and which vertex (which UAVs
-sit at a bound, which hops are tight) changes from tick to tick as the UAVs move -- on the stretched
-benchmark chains hundreds of the 1025 bounds and hops of N = 512 change between two iterations.
+sit at a bound, which hops are tight) changes from tick to tick as the UAVs move, on the stretched
+benchmark chains many bounds and hops at once between two iterations.
 Active-set methods (the exact Newton finish ``controller.power`` used before this module) pay for
 every change; ADMM (OSQP) resolves such near-degenerate problems only slowly to high accuracy. An
 interior-point method does not care which constraints end up active: Mehrotra's

@@ -53,7 +53,8 @@ it. The loose end matters for speed: with polishing (an exact solve on the activ
 identified) a 1e-3 ADMM solve usually gives the exact step, and it needs a fraction of the ADMM
 iterations of a 1e-5 one (``python benchmarks/planner.py``, the N = 512 line's
 ``ms_per_iteration_without_min_power_stage``: 14 ms here against 66-75 ms at commit 40b52ec with
-1e-5, run in the same quarter hour; the same certified values). A warm start that is already certified optimal needs no QP at all.
+1e-5, run in the same quarter hour; the same certified values). A warm start that is already
+certified optimal needs no QP at all.
 
 Stage 2, least total power among the max-min allocations (not in the paper)::
 
@@ -66,18 +67,18 @@ caps: the feasible set has no interior there (Slater's condition fails, the mult
 
 The problem is convex in ``P``, and it is solved by a primal-dual interior-point method on the
 chain (:mod:`controller.chain_ipm`: Mehrotra predictor-corrector, one tridiagonal LAPACK
-factorization per iteration, 10-15 iterations from a cold start). This departs on purpose from the
-issue's "again by OSQP steps", by measurement: the planner levels the hop rates, so at ``R* (1 -
-1e-4)`` the feasible set is a sliver next to the caps and the problem is nearly an LP whose active
-set (which UAVs sit at a bound, which hops are tight) changes from tick to tick -- hundreds of the
-1025 elements at N = 512. OSQP's ADMM resolves that only to about 1e-5..1e-7, and the exact
-active-set Newton finish this stage used before (commit 40b52ec) paid for every change. Whole
-planner iterations, ``python benchmarks/planner.py`` on both commits in the same quarter hour:
-N = 512 280-293 ms then, 19-20 ms now; N = 64 27-29 against 6.4-6.8 ms; N = 8 3.2-3.4 against
-2.7-2.8 ms, and the slowest N = 8 step 54 against 3.9 ms. The interior-point answer is used only with a KKT certificate
-(:func:`_kkt_certified`: primal and dual feasibility, and complementarity plus stationarity as a
-duality-gap bound of at most 1e-10 of the total power); the problem is convex, so a certified point
-is the global optimum to that gap.
+factorization per iteration, 8-15 iterations from a cold start). This departs on purpose from the
+issue's "again by OSQP steps", by measurement: the planner levels the hop rates, so at
+``R* (1 - 1e-4)`` the feasible set is a sliver next to the caps and the problem is nearly an LP
+whose active set (which UAVs sit at a bound, which hops are tight) changes from tick to tick, many
+elements at once. OSQP's ADMM resolves that only to about 1e-5..1e-7, and the exact active-set
+Newton finish this stage used before (commit 40b52ec) paid for every change. Whole planner
+iterations, ``python benchmarks/planner.py`` on both commits in the same quarter hour: N = 512
+280-293 ms then, 19-20 ms now; N = 64 27-29 against 6.4-6.8 ms; N = 8 3.2-3.4 against 2.7-2.8 ms,
+and the slowest N = 8 step 54 against 3.9 ms. The interior-point answer is used only with a KKT
+certificate (:func:`_kkt_certified`: primal and dual feasibility, and complementarity plus
+stationarity as a duality-gap bound of at most 1e-10 of the total power); the problem is convex,
+so a certified point is the global optimum to that gap.
 
 OSQP remains the fallback when the interior point does not certify (never along the benchmark runs;
 on 37 of 1000 chains whose SIRs span 11 decades, ``benchmarks/stage2_wide.py``; the tests also force
