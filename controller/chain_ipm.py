@@ -29,12 +29,14 @@ then the lower and upper bounds) and multipliers ``lam``, eliminating ``ds`` and
 
 where ``H = -sum_k lam_k grad^2 g_k`` is diagonal (each hop rate is separable in its two powers)
 and ``J`` has two entries per hop row (UAVs k and k+1) and one per bound row, so ``J^T D J`` is
-tridiagonal: one LAPACK ``dgttrf`` factorization and two ``dgttrs`` solves (predictor, corrector)
-per iteration. Variables are scaled to ``y = P / cap`` (every UAV's range is ``[lo/cap, 1]``), hop
+tridiagonal. The matrix is symmetric positive definite (``H >= 0`` since every hop rate is concave
+and ``lam > 0``; the bound rows add ``lam/s > 0`` to every diagonal entry), so one ``L D L^T``
+factorization without pivoting is stable: O(N) per iteration, one factorization and two solves
+(predictor, corrector). Variables are scaled to ``y = P / cap`` (every UAV's range is ``[lo/cap, 1]``), hop
 k's constraint to ``(a_k - r) / max(r, a_k(caps))`` (O(1) on the bottleneck and on a link 10^7
 times faster alike: scaling every hop by ``r`` alone let the fast hops' residuals swamp the
 iteration, and with that version, ``controller/chain_ipm.py`` of commit 4e1f61a,
-``benchmarks/stage2_wide.py --chains 1000`` certifies 179 chains instead of 963), the objective
+``benchmarks/stage2_wide.py --chains 1000`` certifies 179 chains instead of 963; 964 with the compiled kernel below, one chain at rounding level), the objective
 weights to mean 1. A UAV whose bounds coincide (``lo == cap``: the interference cap below the
 mission's minimum power) is fixed: its rate terms become hop constants and its variable is
 decoupled.
@@ -50,9 +52,22 @@ near 1e20) before the point is feasible, and the directions turn to noise. A ste
 The returned point is inside the bounds; a lower bound the iteration holds active is met exactly
 (``y`` cannot come closer to ``y_lo`` than its own rounding, which for a UAV at 1e-12 W can be 1e-5
 of its power). The caller still certifies the point independently before using it. On 1000 chains
-far outside the benchmark's (SIR coefficients over 11 decades, caps over 9, some UAVs fixed) 963
+far outside the benchmark's (SIR coefficients over 11 decades, caps over 9, some UAVs fixed) 964
 certify; the rest take ``controller.power``'s OSQP fallback, which returned a feasible allocation
 within the caps on every one (``python benchmarks/stage2_wide.py --chains 1000``).
+
+Compiled. The iteration is a numba kernel (``@njit``, explicit signature, cached on disk) written
+as plain loops over the chain. The same algorithm in vectorized numpy (this module up to commit
+847f154) spent its time in numpy's per-call overhead, about 70 array operations per iteration on
+arrays of 8 to 25 elements at N = 8, which made stage 2 the larger half of a planner iteration
+there (``python benchmarks/planner.py`` at that commit: 2.3-3.1 ms per iteration with stage 2,
+0.6-1.2 ms without). The kernel takes the same iterations (``python benchmarks/stage2_wide.py
+--chains 1000``: 17.4 on average, 964 chains certified, against 17.4 and 963 for the numpy version
+at commit 847f154; ``stage2_ipm_iterations_mean`` of ``benchmarks/planner.py`` unchanged) and
+``tests/test_chain_ipm.py`` checks it against its own Python code run uncompiled. The kernel is compiled (or loaded from
+numba's cache beside this file) when this module is imported, so no control tick ever pays for compilation: a cold compile takes seconds,
+and a mission loop stalled that long would starve its vehicles of GCS heartbeats. Set
+``NUMBA_DISABLE_JIT=1`` to run the very same code as Python, for a debugger.
 """
 
 from __future__ import annotations
@@ -60,9 +75,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
-from numpy.typing import NDArray
-from scipy.linalg.lapack import dgttrf as _dgttrf, dgttrs as _dgttrs
+from numba import types as _nt
+from numpy.typing import ArrayLike, NDArray
 
 __all__ = ["IpmResult", "least_power_ipm"]
 
@@ -107,12 +123,12 @@ class IpmResult:
 
 
 def least_power_ipm(
-    c_fwd_per_w: NDArray[np.float64],
-    c_bwd_per_w: NDArray[np.float64],
+    c_fwd_per_w: ArrayLike,
+    c_bwd_per_w: ArrayLike,
     p_bs_w: float,
     p_ue_w: float,
-    lo_w: NDArray[np.float64],
-    cap_w: NDArray[np.float64],
+    lo_w: ArrayLike,
+    cap_w: ArrayLike,
     bandwidth_hz: float,
     r_target_bps: float,
     max_iterations: int = 60,
@@ -135,204 +151,289 @@ def least_power_ipm(
     max_iterations:
         Iteration cap.
     """
+    # one dtype and layout for the compiled kernel (its signature is fixed: no compile at run time)
+    p_w, mu, iterations, converged = _least_power(
+        np.ascontiguousarray(c_fwd_per_w, dtype=np.float64), np.ascontiguousarray(c_bwd_per_w, dtype=np.float64),
+        float(p_bs_w), float(p_ue_w), np.ascontiguousarray(lo_w, dtype=np.float64),
+        np.ascontiguousarray(cap_w, dtype=np.float64), float(bandwidth_hz), float(r_target_bps),
+        int(max_iterations))
+    return IpmResult(p_w=p_w, mu_w_per_bps=mu, iterations=int(iterations), converged=bool(converged))
+
+
+# ----------------------------------------------------------------------------------------------
+# The compiled kernel: plain loops over the chain, no temporaries inside the iteration
+# ----------------------------------------------------------------------------------------------
+
+_vec = _nt.float64[::1]
+
+
+@numba.njit(_nt.void(_vec, _vec, _vec, _vec, _vec, _vec), cache=True)
+def _hop_constraints(y: NDArray[np.float64], c_b: NDArray[np.float64], c_f: NDArray[np.float64],
+                     k_hop: NDArray[np.float64], const: NDArray[np.float64], g: NDArray[np.float64]) -> None:
+    """Scaled hop constraints ``g_k = k_hop[k] (log1p(c_b[k] y_k) + log1p(c_f[k-1] y_{k-1})) + const[k]``."""
+    n = y.shape[0]
+    for k in range(n + 1):
+        g[k] = const[k]
+    for j in range(n):
+        g[j] += k_hop[j] * math.log1p(c_b[j] * y[j])  # UAV j receiving on hop j
+        g[j + 1] += k_hop[j + 1] * math.log1p(c_f[j] * y[j])  # UAV j sending on hop j+1
+
+
+@numba.njit(_nt.UniTuple(_nt.float64, 2)(_vec, _vec, _vec, _vec), cache=True)
+def _step_lengths(s: NDArray[np.float64], ds: NDArray[np.float64], lam: NDArray[np.float64],
+                  dlam: NDArray[np.float64]) -> tuple[float, float]:
+    """Largest primal and dual steps that keep ``s`` and ``lam`` >= 0 (at most 1 where a row grows)."""
+    neg_p = -math.inf  # -(step to zero), the largest over the rows; -1 for a row that does not fall
+    neg_d = -math.inf
+    for i in range(s.shape[0]):
+        r = s[i] / ds[i] if ds[i] < 0.0 else -1.0
+        if r > neg_p:
+            neg_p = r
+        r = lam[i] / dlam[i] if dlam[i] < 0.0 else -1.0
+        if r > neg_d:
+            neg_d = r
+    return -neg_p, -neg_d
+
+
+@numba.njit(_nt.void(*([_vec] * 15)), cache=True)
+def _direction(r_c: NDArray[np.float64], s: NDArray[np.float64], lam: NDArray[np.float64],
+               d: NDArray[np.float64], r_p: NDArray[np.float64], r_d: NDArray[np.float64],
+               j_b: NDArray[np.float64], j_f: NDArray[np.float64], pivot: NDArray[np.float64],
+               lower: NDArray[np.float64], rhs: NDArray[np.float64], dy: NDArray[np.float64],
+               ds: NDArray[np.float64], dlam: NDArray[np.float64], v: NDArray[np.float64]) -> None:
+    """The Newton direction ``(dy, ds, dlam)`` for the complementarity target ``s lam -> s lam - r_c``.
+
+    Rows: hops ``0..N``, then the lower bounds, then the upper bounds. ``pivot`` and ``lower`` hold
+    the ``L D L^T`` factors of the reduced tridiagonal matrix.
+    """
+    n = dy.shape[0]
+    m = s.shape[0]
+    for i in range(m):
+        v[i] = r_c[i] / s[i]
+    for k in range(n + 1):
+        v[k] += d[k] * r_p[k]
+    for j in range(n):
+        rhs[j] = -(v[j] * j_b[j] + v[j + 1] * j_f[j] + v[n + 1 + j] - v[2 * n + 1 + j] + r_d[j])
+    for j in range(1, n):  # L z = rhs
+        rhs[j] -= lower[j - 1] * rhs[j - 1]
+    dy[n - 1] = rhs[n - 1] / pivot[n - 1]  # D L^T dy = z
+    for j in range(n - 2, -1, -1):
+        dy[j] = rhs[j] / pivot[j] - lower[j] * dy[j + 1]
+    for k in range(n + 1):
+        ds[k] = r_p[k]
+    for j in range(n):
+        ds[j] += j_b[j] * dy[j]
+        ds[j + 1] += j_f[j] * dy[j]
+        ds[n + 1 + j] = dy[j]
+        ds[2 * n + 1 + j] = -dy[j]
+    for i in range(m):
+        dlam[i] = -(lam[i] * ds[i] + r_c[i]) / s[i]
+
+
+@numba.njit(_nt.Tuple((_vec, _vec, _nt.int64, _nt.boolean))(
+    _vec, _vec, _nt.float64, _nt.float64, _vec, _vec, _nt.float64, _nt.float64, _nt.int64), cache=True)
+def _least_power(c_fwd: NDArray[np.float64], c_bwd: NDArray[np.float64], p_bs_w: float, p_ue_w: float,
+                 lo_w: NDArray[np.float64], cap_w: NDArray[np.float64], bandwidth_hz: float,
+                 r_target_bps: float, max_iterations: int
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64], int, bool]:
+    """:func:`least_power_ipm`'s iteration; returns ``(p_w, mu_w_per_bps, iterations, converged)``."""
     n = cap_w.shape[0]
-    c_b = c_bwd_per_w[:-1] * cap_w  # UAV j's receiving term on hop j, per unit y
-    c_f = c_fwd_per_w[1:] * cap_w  # UAV j's sending term on hop j+1, per unit y
-    w = cap_w / float(cap_w.mean())
-    y_lo = lo_w / cap_w
-    fixed = lo_w >= cap_w
-    if fixed.all():  # nothing to choose
-        return IpmResult(p_w=lo_w.copy(), mu_w_per_bps=np.zeros(n + 1), iterations=0, converged=True)
-    # Hop k's constraint is (a_k - r) / scale_k >= 0 with scale_k = max(r, a_k(caps)): O(1) on
-    # every hop, whether it is the bottleneck or a short link 10^7 times faster than the target.
-    log_bs = math.log1p(p_bs_w * float(c_fwd_per_w[0]))
-    log_ue = math.log1p(p_ue_w * float(c_bwd_per_w[-1]))
-    k_bits = 0.5 * bandwidth_hz / _LN2  # bit/s per unit log1p
-    at_caps = np.empty(n + 1)
-    at_caps[:-1] = np.log1p(c_b)
-    at_caps[-1] = log_ue
-    at_caps[1:] += np.log1p(c_f)
-    at_caps[0] += log_bs
-    scale_bps = np.maximum(r_target_bps, k_bits * at_caps)
-    k_hop = k_bits / scale_bps  # per hop: constraint units per unit log1p
-    scale_over_r = scale_bps / r_target_bps
-    const = -r_target_bps / scale_bps  # hop constants: g_k = k_hop (log1p + log1p) + const
-    const[0] += k_hop[0] * log_bs
-    const[-1] += k_hop[-1] * log_ue
-    if fixed.any():
-        # A fixed UAV's terms become hop constants; its variable is decoupled (no rate terms, no
-        # cost, an artificial box [0, 1]) and converges to the box centre; its power is lo = cap.
-        const[:-1] += np.where(fixed, k_hop[:-1] * np.log1p(c_b), 0.0)
-        const[1:] += np.where(fixed, k_hop[1:] * np.log1p(c_f), 0.0)
-        c_b, c_f = np.where(fixed, 0.0, c_b), np.where(fixed, 0.0, c_f)
-        w, y_lo = np.where(fixed, 0.0, w), np.where(fixed, 0.0, y_lo)
-    k_b, k_f = k_hop[:-1], k_hop[1:]  # per term
-    kc_b, kc_f = k_b * c_b, k_f * c_f
     m_hop = n + 1
     m = m_hop + 2 * n
-    hop, lo_rows, up_rows = slice(0, m_hop), slice(m_hop, m_hop + n), slice(m_hop + n, m)
+    up0 = m_hop + n  # first upper-bound row
+    cap_mean = 0.0
+    for j in range(n):
+        cap_mean += cap_w[j]
+    cap_mean /= n
+    c_b = np.empty(n)  # UAV j's receiving term on hop j, per unit y
+    c_f = np.empty(n)  # UAV j's sending term on hop j+1, per unit y
+    w = np.empty(n)
+    y_lo = np.empty(n)
+    fixed = np.empty(n, dtype=np.bool_)
+    n_fixed = 0
+    for j in range(n):
+        c_b[j] = c_bwd[j] * cap_w[j]
+        c_f[j] = c_fwd[j + 1] * cap_w[j]
+        w[j] = cap_w[j] / cap_mean
+        y_lo[j] = lo_w[j] / cap_w[j]
+        fixed[j] = lo_w[j] >= cap_w[j]
+        n_fixed += fixed[j]
+    if n_fixed == n:  # nothing to choose
+        return lo_w.copy(), np.zeros(m_hop), 0, True
+    # Hop k's constraint is (a_k - r) / scale_k >= 0 with scale_k = max(r, a_k(caps)): O(1) on
+    # every hop, whether it is the bottleneck or a short link 10^7 times faster than the target.
+    log_bs = math.log1p(p_bs_w * c_fwd[0])
+    log_ue = math.log1p(p_ue_w * c_bwd[n])
+    k_bits = 0.5 * bandwidth_hz / _LN2  # bit/s per unit log1p
+    scale_bps = np.empty(m_hop)
+    k_hop = np.empty(m_hop)  # per hop: constraint units per unit log1p
+    scale_over_r = np.empty(m_hop)
+    const = np.empty(m_hop)  # hop constants: g_k = k_hop (log1p + log1p) + const
+    for k in range(m_hop):
+        at_caps = (math.log1p(c_b[k]) if k < n else log_ue) + (math.log1p(c_f[k - 1]) if k >= 1 else log_bs)
+        scale_bps[k] = max(r_target_bps, k_bits * at_caps)
+        k_hop[k] = k_bits / scale_bps[k]
+        scale_over_r[k] = scale_bps[k] / r_target_bps
+        const[k] = -r_target_bps / scale_bps[k]
+    const[0] += k_hop[0] * log_bs
+    const[n] += k_hop[n] * log_ue
+    for j in range(n):
+        if fixed[j]:
+            # A fixed UAV's terms become hop constants; its variable is decoupled (no rate terms,
+            # no cost, an artificial box [0, 1]) and converges to the box centre; its power is lo.
+            const[j] += k_hop[j] * math.log1p(c_b[j])
+            const[j + 1] += k_hop[j + 1] * math.log1p(c_f[j])
+            c_b[j] = 0.0
+            c_f[j] = 0.0
+            w[j] = 0.0
+            y_lo[j] = 0.0
+    kc_b = np.empty(n)
+    kc_f = np.empty(n)
+    for j in range(n):
+        kc_b[j] = k_hop[j] * c_b[j]
+        kc_f[j] = k_hop[j + 1] * c_f[j]
 
-    # One buffer per quantity, with fixed views of its hop and bound rows, and few temporaries: at
-    # small N an iteration's cost is numpy's per-call overhead (about 10% saved at N = 8 and 512).
-    z = np.empty((2, m))  # z[0] = slacks s, z[1] = multipliers lam
-    dz = np.empty((2, m))
-    ratio = np.empty((2, m))
+    # A fixed cold start: y nine tenths up every box (stage-2 solutions lie next to the caps;
+    # chosen by measurement: 8.5 iterations on average along the 8-UAV benchmark run against 10.0
+    # from half-way, ``stage2_ipm_iterations_mean`` of ``benchmarks/planner.py``), hop slacks at
+    # least 1e-2, multipliers 1. The bound rows are linear and start exact (s = y - y_lo, 1 - y),
+    # so every step keeps y inside the box. The previous tick's solution was measured as a warm
+    # start and saves nothing (benchmark chains, 8..512 UAVs): the active set it carries is exactly
+    # what changes.
+    y = np.empty(n)
+    s = np.empty(m)  # slacks: hops, lower bounds, upper bounds
+    lam = np.ones(m)  # multipliers, same rows
+    g = np.empty(m_hop)
+    for j in range(n):
+        y[j] = y_lo[j] + 0.9 * (1.0 - y_lo[j])
+    _hop_constraints(y, c_b, c_f, k_hop, const, g)
+    for k in range(m_hop):
+        s[k] = max(g[k], 1e-2)
+    for j in range(n):
+        s[m_hop + j] = y[j] - y_lo[j]
+        s[up0 + j] = 1.0 - y[j]
+
+    j_b = np.empty(n)  # d g_j / d y_j (hop j)
+    j_f = np.empty(n)  # d g_{j+1} / d y_j (hop j+1)
+    lj_b = np.empty(n)
+    lj_f = np.empty(n)
+    r_d = np.empty(n)
+    r_p = np.empty(m_hop)
     d = np.empty(m)  # lam / s
+    pivot = np.empty(n)
+    lower = np.empty(max(n - 1, 1))
+    rhs = np.empty(n)
+    dy = np.empty(n)
+    ds = np.empty(m)
+    dlam = np.empty(m)
     v = np.empty(m)
-    s, lam = z[0], z[1]
-    ds, dlam = dz[0], dz[1]
-    s_hop, s_lo, s_up = s[hop], s[lo_rows], s[up_rows]
-    lam_hop, lam_lo, lam_up = lam[hop], lam[lo_rows], lam[up_rows]
-    ds_hop, ds_lo, ds_up = ds[hop], ds[lo_rows], ds[up_rows]
-    d_hop, d_lo, d_up = d[hop], d[lo_rows], d[up_rows]
-    d_b, d_f = d_hop[:-1], d_hop[1:]
-    v_hop, v_lo, v_up = v[hop], v[lo_rows], v[up_rows]
-    v_b, v_f = v_hop[:-1], v_hop[1:]
-    lam_b, lam_f = lam_hop[:-1], lam_hop[1:]
-    g_hop = np.empty(m_hop)
-
-    def hop_values_at(y_new: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
-        """Hop constraints at ``y_new`` (a new array) and the per-term SIRs ``c * y``."""
-        u_b, u_f = c_b * y_new, c_f * y_new
-        g = const.copy()
-        g[:-1] += k_b * np.log1p(u_b)
-        g[1:] += k_f * np.log1p(u_f)
-        return g, u_b, u_f
-
-    def set_point(y_new: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Move to ``y_new``: its hop constraints into ``g_hop``; returns the per-term SIRs."""
-        g, u_b, u_f = hop_values_at(y_new)
-        g_hop[:] = g
-        return u_b, u_f
-
-    # A fixed cold start: y nine tenths up every box (stage-2 solutions lie next to the caps; chosen
-    # by measurement: 8.5 iterations on average along the 8-UAV benchmark run against 10.0 from
-    # half-way, ``stage2_ipm_iterations_mean`` of ``benchmarks/planner.py``), hop slacks at
-    # least 1e-2, multipliers 1. The bound rows are linear and start exact (s = y - y_lo, 1 - y), so
-    # every step keeps y inside the box. The previous tick's solution was measured as a warm start
-    # and saves nothing (benchmark chains, 8..512 UAVs): the active set it carries is exactly what
-    # changes.
-    y = y_lo + 0.9 * (1.0 - y_lo)
-    u_b, u_f = set_point(y)
-    np.maximum(g_hop, 1e-2, out=s_hop)
-    s_lo[:] = y - y_lo
-    s_up[:] = 1.0 - y
-    lam.fill(1.0)
-
-    factors: tuple[NDArray[np.float64], ...] = ()
-
-    def factor(diag: NDArray[np.float64], off: NDArray[np.float64]) -> bool:
-        """Factor the tridiagonal Newton matrix; False if LAPACK finds it singular."""
-        nonlocal factors
-        if n > 2:
-            factors = _dgttrf(off, diag, off)
-            return factors[-1] == 0
-        # scipy's dgttrf wrapper rejects N = 2 (its du2 has N - 2 = 0 entries): dense 1x1 / 2x2
-        factors = (np.diag(diag) + np.diag(off, 1) + np.diag(off, -1),)
-        return True
-
-    def solve(b: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Solve with the last factorization."""
-        if n > 2:
-            return _dgttrs(*factors[:5], b)[0]
-        return np.linalg.solve(factors[0], b)
-
-    def direction(r_c: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Fill ``dz`` for the complementarity target ``s lam -> s lam - r_c``; returns dy."""
-        np.divide(r_c, s, out=v)
-        np.add(v_hop, d_hop * r_p, out=v_hop)
-        rhs = v_b * j_b
-        rhs += v_f * j_f
-        rhs += v_lo
-        rhs -= v_up
-        rhs += r_d
-        np.negative(rhs, out=rhs)
-        dy = solve(rhs)
-        np.multiply(j_b, dy, out=ds_hop[:-1])
-        ds_hop[-1] = 0.0
-        ds_hop[1:] += j_f * dy
-        np.add(ds_hop, r_p, out=ds_hop)
-        ds_lo[:] = dy
-        np.negative(dy, out=ds_up)
-        np.multiply(lam, ds, out=dlam)
-        np.add(dlam, r_c, out=dlam)
-        np.divide(dlam, s, out=dlam)
-        np.negative(dlam, out=dlam)
-        return dy
-
-    def step_lengths() -> NDArray[np.float64]:
-        """Largest primal and dual steps in (0, 1] that keep ``s`` and ``lam`` >= 0."""
-        ratio.fill(-1.0)  # a full step where nothing decreases
-        np.divide(z, dz, out=ratio, where=dz < 0.0)  # -(step to zero) where something does
-        return -ratio.max(axis=1)
+    r_c = np.empty(m)
 
     iterations = 0
     converged = False
     while True:
-        inv_b = 1.0 / (1.0 + u_b)
-        inv_f = 1.0 / (1.0 + u_f)
-        j_b = kc_b * inv_b  # d g_j / d y_j (hop j)
-        j_f = kc_f * inv_f  # d g_{j+1} / d y_j (hop j+1)
-        lj_b = lam_b * j_b
-        lj_f = lam_f * j_f
-        grad = w - lj_b  # gradient of the hop Lagrangian in y
-        grad -= lj_f
-        r_d = grad - lam_lo
-        r_d += lam_up
-        r_p = g_hop - s_hop
-        comp = float(s @ lam)
-        objective = float(w @ y)
+        objective = 0.0
         # Stop on the duality-gap bound the caller certifies: the hop Lagrangian is convex on the
         # box, so its minimum is at least its value minus the linear bound below, and the optimum
         # is at least that minimum (weak duality). The bound mixes complementarity and stationarity
         # the way the objective weighs them (a UAV far below its cap must be stationary to more
         # digits than one at its cap).
-        gap_bound = float(lam_hop @ g_hop) + float(np.abs(grad) @ np.where(grad > 0.0, s_lo, s_up))
-        # feasibility in units of the target rate r on every hop, whatever its scale
-        if gap_bound <= _GAP_RTOL * objective and float((g_hop * scale_over_r).min()) >= -_PRIMAL_TOL:
+        gap_bound = 0.0
+        infeasibility = 0.0
+        for j in range(n):
+            j_b[j] = kc_b[j] / (1.0 + c_b[j] * y[j])
+            j_f[j] = kc_f[j] / (1.0 + c_f[j] * y[j])
+            lj_b[j] = lam[j] * j_b[j]
+            lj_f[j] = lam[j + 1] * j_f[j]
+            grad = w[j] - lj_b[j] - lj_f[j]  # gradient of the hop Lagrangian in y
+            r_d[j] = grad - lam[m_hop + j] + lam[up0 + j]
+            infeasibility = max(infeasibility, abs(r_d[j]))
+            objective += w[j] * y[j]
+            gap_bound += grad * s[m_hop + j] if grad > 0.0 else -grad * s[up0 + j]
+        worst_hop = math.inf  # feasibility in units of the target rate r on every hop, whatever its scale
+        for k in range(m_hop):
+            r_p[k] = g[k] - s[k]
+            infeasibility = max(infeasibility, abs(r_p[k]))
+            gap_bound += lam[k] * g[k]
+            worst_hop = min(worst_hop, g[k] * scale_over_r[k])
+        comp = 0.0
+        for i in range(m):
+            comp += s[i] * lam[i]
+        if gap_bound <= _GAP_RTOL * objective and worst_hop >= -_PRIMAL_TOL:
             converged = True
             break
         if iterations >= max_iterations or not (math.isfinite(comp) and math.isfinite(objective)):
             break
         iterations += 1
-        infeasibility = max(float(np.abs(r_d).max()), float(np.abs(r_p).max()))
-        np.divide(lam, s, out=d)
-        # H + J^T D J: the Lagrangian curvature (lam * c * inv * j = lam_j * j / k per term) plus the
-        # hop rows' D j^2, then the bound rows' D
-        diag = (lj_b / k_b + d_b * j_b) * j_b
-        diag += (lj_f / k_f + d_f * j_f) * j_f
-        diag += d_lo
-        diag += d_up
-        off = d_hop[1:-1] * j_f[:-1] * j_b[1:]
-        if not factor(diag, off):
+        for i in range(m):
+            d[i] = lam[i] / s[i]
+        # L D L^T of H + J^T D J: the Lagrangian curvature (lam * c * inv * j = lam_j * j / k per
+        # term) plus the hop rows' D j^2, then the bound rows' D; off-diagonal D_hop j_f j_b
+        singular = False
+        for j in range(n):
+            diag = ((lj_b[j] / k_hop[j] + d[j] * j_b[j]) * j_b[j]
+                    + (lj_f[j] / k_hop[j + 1] + d[j + 1] * j_f[j]) * j_f[j]
+                    + d[m_hop + j] + d[up0 + j])
+            if j > 0:
+                diag -= lower[j - 1] * (d[j] * j_f[j - 1] * j_b[j])
+            if not (diag > 0.0 and math.isfinite(diag)):  # lost definiteness to rounding
+                singular = True
+                break
+            pivot[j] = diag
+            if j < n - 1:
+                lower[j] = d[j + 1] * j_f[j] * j_b[j + 1] / diag
+        if singular:
             break
-        r_c = s * lam
-        direction(r_c)
-        a = step_lengths()
-        comp_aff = float((s + a[0] * ds) @ (lam + a[1] * dlam))
+        for i in range(m):
+            r_c[i] = s[i] * lam[i]
+        _direction(r_c, s, lam, d, r_p, r_d, j_b, j_f, pivot, lower, rhs, dy, ds, dlam, v)
+        a_p, a_d = _step_lengths(s, ds, lam, dlam)
+        comp_aff = 0.0
+        for i in range(m):
+            comp_aff += (s[i] + a_p * ds[i]) * (lam[i] + a_d * dlam[i])
         sigma = min(1.0, (comp_aff / comp) ** 3)
-        r_c += ds * dlam
         # centring target sigma nu, but not below the remaining infeasibility: complementarity that
         # falls faster than the residuals leaves slacks near rounding before the point is feasible
-        r_c -= max(sigma * comp / m, _CENTRE_FLOOR * infeasibility * objective / m)
-        dy = direction(r_c)
-        a = np.minimum(1.0, _TAU * step_lengths())
-        if float(a.min()) < _STALL_STEP:
+        centre = max(sigma * comp / m, _CENTRE_FLOOR * infeasibility * objective / m)
+        for i in range(m):
+            r_c[i] += ds[i] * dlam[i] - centre
+        _direction(r_c, s, lam, d, r_p, r_d, j_b, j_f, pivot, lower, rhs, dy, ds, dlam, v)
+        a_p, a_d = _step_lengths(s, ds, lam, dlam)
+        a_p = min(1.0, _TAU * a_p)
+        a_d = min(1.0, _TAU * a_d)
+        if min(a_p, a_d) < _STALL_STEP:
             # the direction is numerical noise (slacks near 1e-16 make lam/s huge): keep this iterate
             break
-        y = y + a[0] * dy
-        z += a[:, None] * dz
-        u_b, u_f = set_point(y)
+        for j in range(n):
+            y[j] += a_p * dy[j]
+        for i in range(m):
+            s[i] += a_p * ds[i]
+            lam[i] += a_d * dlam[i]
+        _hop_constraints(y, c_b, c_f, k_hop, const, g)
 
-    p_w = np.where(fixed, lo_w, np.clip(y * cap_w, lo_w, cap_w))
     # A lower bound the iteration holds active (slack at rounding level, multiplier above it) is
     # met exactly where that keeps every hop feasible: y can sit no closer to y_lo than its own
     # rounding, which for a tiny power can be 1e-8 of it, while the certificate measures the
     # stationarity error relative to the total power.
-    at_lo = (s_lo <= _SNAP * (1.0 - y_lo)) & (lam_lo > s_lo) & ~fixed
-    if at_lo.any():
-        snapped = np.where(at_lo, lo_w, p_w)
-        if float((hop_values_at(snapped / cap_w)[0] * scale_over_r).min()) >= -_PRIMAL_TOL:
+    p_w = np.empty(n)
+    snapped = np.empty(n)
+    any_at_lo = False
+    for j in range(n):
+        p_w[j] = lo_w[j] if fixed[j] else min(max(y[j] * cap_w[j], lo_w[j]), cap_w[j])
+        snapped[j] = p_w[j]
+        if not fixed[j] and s[m_hop + j] <= _SNAP * (1.0 - y_lo[j]) and lam[m_hop + j] > s[m_hop + j]:
+            snapped[j] = lo_w[j]
+            any_at_lo = True
+    if any_at_lo:
+        for j in range(n):
+            y[j] = snapped[j] / cap_w[j]
+        _hop_constraints(y, c_b, c_f, k_hop, const, g)
+        worst_hop = math.inf
+        for k in range(m_hop):
+            worst_hop = min(worst_hop, g[k] * scale_over_r[k])
+        if worst_hop >= -_PRIMAL_TOL:
             p_w = snapped
-    mu = lam_hop / scale_bps * float(cap_w.mean())
-    return IpmResult(p_w=p_w, mu_w_per_bps=mu, iterations=iterations, converged=converged)
+    mu = np.empty(m_hop)
+    for k in range(m_hop):
+        mu[k] = lam[k] / scale_bps[k] * cap_mean
+    return p_w, mu, iterations, converged

@@ -66,8 +66,8 @@ caps: the feasible set has no interior there (Slater's condition fails, the mult
 1e-4 of the rate is far below any difference the planner acts on.
 
 The problem is convex in ``P``, and it is solved by a primal-dual interior-point method on the
-chain (:mod:`controller.chain_ipm`: Mehrotra predictor-corrector, one tridiagonal LAPACK
-factorization per iteration, 8-15 iterations from a cold start). This departs on purpose from the
+chain (:mod:`controller.chain_ipm`: Mehrotra predictor-corrector, one tridiagonal factorization
+per iteration, 8-15 iterations from a cold start, a compiled numba kernel). This departs on purpose from the
 issue's "again by OSQP steps", by measurement: the planner levels the hop rates, so at
 ``R* (1 - 1e-4)`` the feasible set is a sliver next to the caps and the problem is nearly an LP
 whose active set (which UAVs sit at a bound, which hops are tight) changes from tick to tick, many

@@ -122,3 +122,25 @@ def test_interior_point_survives_chains_over_many_decades() -> None:
         assert alloc.min_rate_bps >= r_target * (1 - FEAS_RTOL)
         assert np.all(alloc.p_w <= inst["p_cap_w"]) and np.all(alloc.p_w >= lo)
     assert certified >= 0.9 * trials
+
+
+def test_the_compiled_kernel_is_its_python_code(monkeypatch: pytest.MonkeyPatch) -> None:
+    """numba compiles the kernel without changing what it computes: the same chains run through the
+    kernel's own Python source (every helper uncompiled too) take the same iterations to the same
+    powers and multipliers."""
+    import controller.chain_ipm as ci
+
+    rng = np.random.default_rng(11)
+    cases = [instance(np.random.default_rng(3000 + s), n, k) for s in range(2)
+             for n, k in ((1, "random"), (2, "tight"), (5, "fixed"), (8, "random"))]
+    cases = [(inst, max_min_closed_form(**inst, bandwidth_hz=B_HZ).min_rate_bps * (1 - MIN_POWER_RATE_SLACK))
+             for inst in cases]
+    cases += [wide_range_chain(rng) for _ in range(4)]
+    compiled = [solve(inst, r) for inst, r in cases]
+    for name in ("_hop_constraints", "_step_lengths", "_direction", "_least_power"):
+        monkeypatch.setattr(ci, name, getattr(ci, name).py_func)
+    for (inst, r), (fast, lo) in zip(cases, compiled):
+        slow, _ = solve(inst, r)
+        assert slow.iterations == fast.iterations and slow.converged == fast.converged
+        np.testing.assert_allclose(fast.p_w, slow.p_w, rtol=1e-9, atol=0.0)
+        np.testing.assert_allclose(fast.mu_w_per_bps, slow.mu_w_per_bps, rtol=1e-6, atol=1e-12 * fast.mu_w_per_bps.max())
