@@ -299,30 +299,32 @@ def _validate_chain(
     bandwidth_hz: float,
 ) -> _Chain:
     """Check one tick's inputs (shapes, finiteness, signs) and apply the cap-wins lower bound."""
+    # One min and one max per array: a NaN fails every comparison, so `min > 0 and max < inf`
+    # rejects NaN, infinities and non-positive values at once (this runs twice per control tick).
     cap = np.asarray(p_cap_w, dtype=float).reshape(-1)
     n = cap.shape[0]
     if n < 1:
         raise InputError("p_cap_w", cap, "one cap per UAV (N >= 1)")
-    if not np.all(np.isfinite(cap)) or np.any(cap <= 0):
+    if not (cap.min() > 0.0 and cap.max() < math.inf):
         raise InputError("p_cap_w", cap, "finite caps > 0 W")
     c_fwd = np.asarray(c_fwd_per_w, dtype=float).reshape(-1)
     c_bwd = np.asarray(c_bwd_per_w, dtype=float).reshape(-1)
     for name, c in (("c_fwd_per_w", c_fwd), ("c_bwd_per_w", c_bwd)):
         if c.shape[0] != n + 1:
             raise InputError(name, f"{c.shape[0]} hops", f"N+1 = {n + 1} hops (one per hop of the chain)")
-        if not np.all(np.isfinite(c)) or np.any(c < 0):
+        if not (c.min() >= 0.0 and c.max() < math.inf):
             raise InputError(name, c, "finite SIR coefficients >= 0 (1/W)")
     for name, v in (("p_bs_w", p_bs_w), ("p_ue_w", p_ue_w)):
         if not (math.isfinite(v) and v >= 0):
             raise InputError(name, v, "a finite power >= 0 W")
     if not (math.isfinite(bandwidth_hz) and bandwidth_hz > 0):
         raise InputError("bandwidth_hz", bandwidth_hz, "a finite bandwidth > 0 Hz")
-    low = np.broadcast_to(np.asarray(p_low_w, dtype=float), (n,)) if np.ndim(p_low_w) == 0 else np.asarray(
-        p_low_w, dtype=float
-    ).reshape(-1)
-    if low.shape[0] != n:
-        raise InputError("p_low_w", f"{low.shape[0]} bounds", f"a scalar or N = {n} bounds")
-    if not np.all(np.isfinite(low)) or np.any(low <= 0):
+    low = np.asarray(p_low_w, dtype=float)
+    if low.ndim != 0:
+        low = low.reshape(-1)
+        if low.shape[0] != n:
+            raise InputError("p_low_w", f"{low.shape[0]} bounds", f"a scalar or N = {n} bounds")
+    if not (low.min() > 0.0 and low.max() < math.inf):
         raise InputError("p_low_w", low, "finite lower bounds > 0 W")
     # The interference cap is the hard constraint: where it sits below p_low it wins.
     lo = np.minimum(low, cap)
@@ -676,14 +678,13 @@ def _kkt_certified(chain: _Chain, p_w: NDArray[np.float64], mu: NDArray[np.float
     floor with ``grad < 0`` (a bound multiplier of the wrong sign) makes that bound large.
     """
     lo, cap = chain.lo_w, chain.cap_w
-    if not (np.all(np.isfinite(p_w)) and np.all(np.isfinite(mu))):
+    # each test is written so that a NaN fails it (every comparison with NaN is False)
+    if not ((p_w - lo).min() >= 0.0 and (cap - p_w).min() >= 0.0):
         return False
-    if np.any(p_w < lo) or np.any(p_w > cap):
+    if not (mu.min() >= 0.0 and mu.max() < math.inf):
         return False
     rates = chain.rates(p_w)
-    if rates.min() < r_target * (1.0 - FEAS_RTOL):
-        return False
-    if np.any(mu < 0.0):
+    if not rates.min() >= r_target * (1.0 - FEAS_RTOL):
         return False
     d_b, d_f, _, _ = _rate_derivatives(p_w, chain.c_fwd, chain.c_bwd, chain.bandwidth_hz)
     grad = 1.0 - mu[:-1] * d_b - mu[1:] * d_f  # d L / d P_i
