@@ -18,7 +18,8 @@ The baseline is the same iteration (stage 2 included) with the gradient by centr
 differences (``2 * 3N`` objective evaluations) and every eigenpair from a full dense
 ``numpy.linalg.eigh``, timed in the same run on one typical step.
 ``stage2_ipm_iterations_mean`` is the mean number of interior-point iterations of stage 2 over the
-product's steps. ``stage1_mismatches`` counts iterations whose OSQP max-min value missed the
+product's steps, ``osqp_iterations_mean`` the mean number of OSQP ADMM iterations per step (stage
+1's, plus stage 2's only where its OSQP fallback ran). ``stage1_mismatches`` counts iterations whose OSQP max-min value missed the
 closed form (must be 0); ``load_avg_1min`` is the machine's load when the line was printed
 (timings on a shared machine are noisy: on the 2-core
 virtual machine this was written on, the same code ran at speeds a factor of about 2 apart from
@@ -141,25 +142,28 @@ def time_step(planner: Planner, uav: NDArray[np.float64], p: NDArray[np.float64]
 
 
 def time_run(planner: Planner, uav: NDArray[np.float64], steps: int, budget_s: float
-             ) -> tuple[float, float, float]:
+             ) -> tuple[float, float, float, float]:
     """Median and max wall time (ms) of consecutive ``Planner.step`` calls along the planner's own run.
 
     Each step starts where the previous one ended (holding the caps, as :meth:`Planner.run` does),
-    so the power stages' warm starts see a real move, not the same state again. The third value is
-    the mean number of stage-2 interior-point iterations over those steps.
+    so the power stages' warm starts see a real move, not the same state again. The third and
+    fourth values are the mean numbers of stage-2 interior-point iterations and of OSQP ADMM
+    iterations (stage 1, plus stage 2's fallback where it ran) over those steps.
     """
     res = planner.step(uav)  # per-N structures, OSQP setup, first (cold) power allocation
     times: list[float] = []
     ipm: list[int] = []
+    admm: list[int] = []
     start = time.perf_counter()
     for _ in range(steps):
         t0 = time.perf_counter()
         res = planner.step(res.uav_positions_m, planner.held_powers(res))
         times.append(time.perf_counter() - t0)
         ipm.append(res.power_ipm_iterations)
+        admm.append(res.power_osqp_iterations)
         if time.perf_counter() - start > budget_s:
             break
-    return 1e3 * statistics.median(times), 1e3 * max(times), statistics.mean(ipm)
+    return 1e3 * statistics.median(times), 1e3 * max(times), statistics.mean(ipm), statistics.mean(admm)
 
 
 def run_case(topology: str, n_uav: int, emit: Callable[[dict[str, Any]], None]) -> None:
@@ -167,9 +171,9 @@ def run_case(topology: str, n_uav: int, emit: Callable[[dict[str, Any]], None]) 
     steps = {8: 80, 64: 40, 512: 15}.get(n_uav, 20)
     # the product iteration as a mission runs it: trajectory step, OSQP stage 1, stage 2, max flow
     product = Planner(m)
-    t, t_max, ipm_mean = time_run(product, m.uav_initial_m, steps, budget_s=60.0)
+    t, t_max, ipm_mean, admm_mean = time_run(product, m.uav_initial_m, steps, budget_s=60.0)
     no_stage2 = Planner(m.replace(planner=dataclasses.replace(m.planner, min_power_stage=False)))
-    t1, t1_max, _ = time_run(no_stage2, m.uav_initial_m, steps, budget_s=60.0)
+    t1, t1_max, _, _ = time_run(no_stage2, m.uav_initial_m, steps, budget_s=60.0)
     # the baseline repeats one typical step (one iteration in) from the same state: at N = 512 a
     # single one takes minutes
     first = Planner(m).step(m.uav_initial_m)
@@ -182,6 +186,7 @@ def run_case(topology: str, n_uav: int, emit: Callable[[dict[str, Any]], None]) 
           "ms_per_iteration_without_min_power_stage": round(t1, 3),
           "max_ms_per_iteration_without_min_power_stage": round(t1_max, 3),
           "min_power_stage": True, "stage2_ipm_iterations_mean": round(ipm_mean, 1),
+          "osqp_iterations_mean": round(admm_mean, 1),
           "stage1_mismatches": product.stage1_mismatches + no_stage2.stage1_mismatches,
           "n_si": m.interference.count, "load_avg_1min": round(os.getloadavg()[0], 2)})
 

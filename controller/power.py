@@ -47,14 +47,19 @@ with ``g_i`` its weaker hop coefficient, so it is scale-free across link budgets
 The loop stops on a certificate, not on a stall: the P-tangents of the concave rates lie *above*
 them and no rate falls when a power rises, so ``eta_ub = min_k [a_k(P) + grad a_k(P) . (cap - P)]``
 bounds the optimum from above at every iterate. Iteration ends when ``eta_ub - min_k a_k(P)`` is
-at most ``rtol`` (1e-9) of the min rate; OSQP's tolerance is set each step to a hundredth of that
-gap, between 1e-3 and 1e-10, since an improvement smaller than the tolerance would be invisible to
-it. The loose end matters for speed: with polishing (an exact solve on the active set OSQP has
-identified) a 1e-3 ADMM solve usually gives the exact step, and it needs a fraction of the ADMM
-iterations of a 1e-5 one (``python benchmarks/planner.py``, the N = 512 line's
-``ms_per_iteration_without_min_power_stage``: 14 ms here against 66-75 ms at commit 40b52ec with
-1e-5, run in the same quarter hour; the same certified values). A warm start that is already
-certified optimal needs no QP at all.
+at most ``rtol`` (1e-9) of the min rate. OSQP runs loose (tolerance 1e-2) and polished: polishing
+solves the QP exactly on the active set ADMM has identified, and a loose ADMM solve identifies it
+well enough on these problems, in a fraction of the iterations (an unpolished step is checked on
+the true rates like any other, and the certificate decides when to stop). Only a step whose true
+min rate fell tightens the tolerance (tenfold per such step, down to 1e-10) for the steps after it in the same
+call. Measured along the benchmark runs (``python benchmarks/planner.py``,
+``osqp_iterations_mean``; deterministic) against the rule this replaced (a tolerance of a hundredth
+of the remaining gap, 1e-3 down to 1e-10, whose tight end paid for digits the polish gives
+anyway), commit 829996c: 60 ADMM iterations per planner iteration instead of 477 at N = 512, 91
+instead of 928 at N = 64, 12 instead of 24 at N = 8, the same certified values and no stage-1
+mismatch; at N = 512 the iteration without stage 2 took 8.9-9.9 ms instead of 14.1-16.9 ms, both
+run twice in the same quarter hour. A warm start that is already certified optimal needs no
+QP at all.
 
 Stage 2, least total power among the max-min allocations (not in the paper)::
 
@@ -73,8 +78,8 @@ issue's "again by OSQP steps", by measurement: the planner levels the hop rates,
 whose active set (which UAVs sit at a bound, which hops are tight) changes from tick to tick, many
 elements at once. OSQP's ADMM resolves that only to about 1e-5..1e-7, and the exact active-set
 Newton finish this stage used before (commit 40b52ec) paid for every change. Whole planner
-iterations, ``python benchmarks/planner.py`` on both commits in the same quarter hour: N = 512
-280-293 ms then, 19-20 ms now; N = 64 27-29 against 6.4-6.8 ms; N = 8 3.2-3.4 against 2.7-2.8 ms,
+iterations, ``python benchmarks/planner.py`` on 40b52ec and on 847f154 (the interior point, before
+its compiled kernel) in the same quarter hour: N = 512 280-293 ms against 19-20 ms; N = 64 27-29 against 6.4-6.8 ms; N = 8 3.2-3.4 against 2.7-2.8 ms,
 and the slowest N = 8 step 54 against 3.9 ms. The interior-point answer is used only with a KKT
 certificate (:func:`_kkt_certified`: primal and dual feasibility, and complementarity plus
 stationarity as a duality-gap bound of at most 1e-10 of the total power); the problem is convex,
@@ -153,9 +158,9 @@ _OSQP_SETTINGS = dict(
     warm_starting=True,
     check_termination=5,
 )
-#: Stage-1 OSQP tolerance range: loose while far from the optimum, tightened to a fraction of the
-#: certified optimality gap as it closes (improvements below OSQP's tolerance would be invisible).
-_EPS_LOOSE = 1.0e-3
+#: Stage-1 OSQP tolerance: loose (the polish gives the exact step), tightened tenfold per step whose
+#: true min rate fell, down to the floor.
+_EPS_LOOSE = 1.0e-2
 _EPS_TIGHT = 1.0e-10
 #: Stage 2 stops when a step promises less than this relative decrease of the total power; its
 #: OSQP tolerance follows the promised decrease down to the floor ``_EPS_TIGHT_2``.
@@ -490,6 +495,7 @@ class _MaxMinQP(_QP):
         self, g_bwd: NDArray[np.float64], g_fwd: NDArray[np.float64], u_hop: NDArray[np.float64],
         l_box: NDArray[np.float64], u_box: NDArray[np.float64], prox: NDArray[np.float64],
     ) -> tuple[NDArray[np.float64], int, bool]:
+        """One MM step: ``(dx, ADMM iterations, usable)``."""
         n = self.n
         w = _row_scale(g_bwd, g_fwd)
         block = self._ax[: 3 * n].reshape(n, 3)
@@ -804,6 +810,7 @@ class PowerAllocator:
         scp = admm = 0
         converged = False
         rho = self.rho_prox
+        eps = _EPS_LOOSE
         while True:
             d_b, d_f, _, _ = _rate_derivatives(p, chain.c_fwd, chain.c_bwd, chain.bandwidth_hz)
             # Certified upper bound on the optimum: a concave rate lies below its tangent in P and
@@ -818,8 +825,7 @@ class PowerAllocator:
                 break
             scp += 1
             r_scale = max(m, 1e-300)
-            # OSQP must resolve improvements of the size still open: tolerance a fraction of the gap
-            qp.set_eps(min(_EPS_LOOSE, max(_EPS_TIGHT, 0.01 * gap / r_scale)))
+            qp.set_eps(eps)
             # d a / d x = P d a / d P: bounded by B/(2 ln 2) per term, so the rows are O(1) in eta units
             g_b, g_f = p * d_b / r_scale, p * d_f / r_scale
             # proximal weight on the squared linearized rate change rho (g_i dx_i)^2 through the UAV's
@@ -837,8 +843,10 @@ class PowerAllocator:
             rates_new = chain.rates(p_new)
             m_new = float(rates_new.min())
             if m_new < m * (1.0 - 1e-12):
-                # only solver inaccuracy can lose rate under the minorizer: shorten the step
+                # only solver inaccuracy can lose rate under the minorizer: shorten the step and
+                # resolve it more finely
                 rho *= 10.0
+                eps = max(_EPS_TIGHT, 0.1 * eps)
                 continue
             x, p, rates, m = x_new, p_new, rates_new, m_new
         if self.warm_start:
