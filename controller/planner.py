@@ -75,7 +75,6 @@ survivors in chain order); per-N structures (topology, exponents, fading draws) 
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -410,10 +409,11 @@ class Planner:
     def gradient(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64]) -> ObjectiveValue:
         """The objective with its exact ``(N, 3)`` gradient (mission ENU, per m) restricted to the mode's plane."""
         here = self.objective(np.asarray(uav_m, dtype=float).reshape(-1, 3), p_w, gradient=True)
+        if self._frozen_axis is None:
+            return here
         g = np.array(here.gradient_m, dtype=float)
-        if self._frozen_axis is not None:
-            g[:, self._frozen_axis] = 0.0
-        return dataclasses.replace(here, gradient_m=g)
+        g[:, self._frozen_axis] = 0.0
+        return ObjectiveValue(here.value, here.lambda2, here.state, g)
 
     def trajectory_step(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64]
                         ) -> tuple[NDArray[np.float64], float, int, list[str], ObjectiveValue]:

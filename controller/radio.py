@@ -339,11 +339,21 @@ class RadioModel:
 
     def nodes(self, uav_m: NDArray[np.float64]) -> NDArray[np.float64]:
         """``(N+2, 3)`` BS, UAVs (chain order), UE positions, mission ENU m."""
-        return np.vstack([self.bs_m[None, :], np.asarray(uav_m, dtype=float).reshape(-1, 3), self.ue_m[None, :]])
+        uav = np.asarray(uav_m, dtype=float).reshape(-1, 3)
+        out = np.empty((uav.shape[0] + 2, 3))  # filled in place: cheaper than vstack at small N
+        out[0] = self.bs_m
+        out[1:-1] = uav
+        out[-1] = self.ue_m
+        return out
 
     def node_powers(self, p_w: NDArray[np.float64]) -> NDArray[np.float64]:
         """``(N+2,)`` BS, UAV and UE transmit powers, W."""
-        return np.concatenate([[self.bs_power_w], np.asarray(p_w, dtype=float).reshape(-1), [self.ue_power_w]])
+        p = np.asarray(p_w, dtype=float).reshape(-1)
+        out = np.empty(p.shape[0] + 2)
+        out[0] = self.bs_power_w
+        out[1:-1] = p
+        out[-1] = self.ue_power_w
+        return out
 
     # ------------------------------------------------------------------ evaluation
     def _pairs(self, s: _Structure, nodes: NDArray[np.float64]) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64]]:

@@ -32,13 +32,20 @@ __all__ = ["clip_to_box", "separate", "project", "clip_setpoint"]
 _SEPARATION_SLACK = 1.0 + 1e-6
 
 
+@functools.lru_cache(maxsize=8)
+def _corners(lo_m: tuple[float, float, float], hi_m: tuple[float, float, float]
+             ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The box corners as read-only arrays (built once per box: this runs several times a tick)."""
+    lo, hi = np.array(lo_m), np.array(hi_m)
+    lo.flags.writeable = hi.flags.writeable = False
+    return lo, hi
+
+
 def clip_to_box(positions_m: NDArray[np.float64], box: SafetyBox) -> NDArray[np.float64]:
     """Clip ``(N, 3)`` positions (mission ENU, m) to the geofence box and altitude bounds (a copy)."""
-    p = np.array(positions_m, dtype=float, copy=True).reshape(-1, 3)
-    lo = np.array([box.geofence_min_m[0], box.geofence_min_m[1], box.altitude_min_m])
-    hi = np.array([box.geofence_max_m[0], box.geofence_max_m[1], box.altitude_max_m])
-    np.clip(p, lo, hi, out=p)
-    return p
+    lo, hi = _corners((box.geofence_min_m[0], box.geofence_min_m[1], box.altitude_min_m),
+                      (box.geofence_max_m[0], box.geofence_max_m[1], box.altitude_max_m))
+    return np.clip(np.asarray(positions_m, dtype=float).reshape(-1, 3), lo, hi)
 
 
 @functools.lru_cache(maxsize=8)
@@ -52,8 +59,8 @@ def _violating_pairs(p: NDArray[np.float64], sep: float) -> NDArray[np.intp]:
         return np.zeros((0, 2), dtype=np.intp)
     if p.shape[0] <= 32:
         iu, ju = _upper_pairs(p.shape[0])
-        d = np.linalg.norm(p[iu] - p[ju], axis=1)
-        keep = d < sep
+        diff = p[iu] - p[ju]
+        keep = np.einsum("ij,ij->i", diff, diff) < sep * sep
         return np.column_stack([iu[keep], ju[keep]])
     pairs = cKDTree(p).query_pairs(sep, output_type="ndarray")
     if pairs.size == 0:
