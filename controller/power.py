@@ -387,9 +387,10 @@ class PowerResult:
 
 def _result(
     chain: _Chain, p_w: NDArray[np.float64], r_star: float, scp: int, admm: int, ok: bool, stage: str,
-    gap_bps: float = float("nan"), ipm_iterations: int = 0,
+    gap_bps: float = float("nan"), ipm_iterations: int = 0, rates_bps: NDArray[np.float64] | None = None,
 ) -> PowerResult:
-    rates = chain.rates(p_w)
+    """The :class:`PowerResult` of ``p_w``; ``rates_bps`` are its hop rates if already known."""
+    rates = chain.rates(p_w) if rates_bps is None else rates_bps
     k = int(np.argmin(rates))
     return PowerResult(
         p_w=p_w.copy(),
@@ -425,7 +426,7 @@ def max_min_closed_form(
     """
     chain = _validate_chain(c_fwd_per_w, c_bwd_per_w, p_bs_w, p_ue_w, p_low_w, p_cap_w, bandwidth_hz)
     rates = chain.rates(chain.cap_w)
-    return _result(chain, chain.cap_w, float(rates.min()), 0, 0, True, "max_min", gap_bps=0.0)
+    return _result(chain, chain.cap_w, float(rates.min()), 0, 0, True, "max_min", gap_bps=0.0, rates_bps=rates)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -851,7 +852,7 @@ class PowerAllocator:
             x, p, rates, m = x_new, p_new, rates_new, m_new
         if self.warm_start:
             st.last_x = x
-        return _result(chain, p, m, scp, admm, converged, "max_min", gap_bps=gap)
+        return _result(chain, p, m, scp, admm, converged, "max_min", gap_bps=gap, rates_bps=rates)
 
     # -- stage 2 -------------------------------------------------------------------------------
 
