@@ -110,9 +110,9 @@ class BaselinePlanner(Planner):
             value = softmin(st.chain_rates_bps, self.config.softmin_temperature_bps)[0]
         return ObjectiveValue(value, lam, st, None)
 
-    def gradient(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64]) -> ObjectiveValue:
+    def gradient(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64], state: Any = None) -> ObjectiveValue:
         x = np.asarray(uav_m, dtype=float).reshape(-1, 3)
-        here = self.objective(x, p_w, gradient=False)
+        here = self.objective(x, p_w, gradient=False, state=state)
         g = np.zeros_like(x)
         axes = [a for a in range(3) if a != self._frozen_axis]
         for i in range(x.shape[0]):
@@ -145,7 +145,8 @@ def time_run(planner: Planner, uav: NDArray[np.float64], steps: int, budget_s: f
              ) -> tuple[float, float, float, float]:
     """Median and max wall time (ms) of consecutive ``Planner.step`` calls along the planner's own run.
 
-    Each step starts where the previous one ended (holding the caps, as :meth:`Planner.run` does),
+    Each step starts where the previous one ended, with no powers passed (the mission loop's call:
+    the step holds the caps it computes at those positions, what :meth:`Planner.run` passes),
     so the power stages' warm starts see a real move, not the same state again. The third and
     fourth values are the mean numbers of stage-2 interior-point iterations and of OSQP ADMM
     iterations (stage 1, plus stage 2's fallback where it ran) over those steps.
@@ -157,7 +158,7 @@ def time_run(planner: Planner, uav: NDArray[np.float64], steps: int, budget_s: f
     start = time.perf_counter()
     for _ in range(steps):
         t0 = time.perf_counter()
-        res = planner.step(res.uav_positions_m, planner.held_powers(res))
+        res = planner.step(res.uav_positions_m)  # as the mission loop calls it: caps from the positions
         times.append(time.perf_counter() - t0)
         ipm.append(res.power_ipm_iterations)
         admm.append(res.power_osqp_iterations)

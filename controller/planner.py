@@ -406,18 +406,25 @@ class Planner:
         events: list[str] = []
         return self._result(iteration, st, uav, self._allocate(st, events), 0.0, 0, events)
 
-    def gradient(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64]) -> ObjectiveValue:
-        """The objective with its exact ``(N, 3)`` gradient (mission ENU, per m) restricted to the mode's plane."""
-        here = self.objective(np.asarray(uav_m, dtype=float).reshape(-1, 3), p_w, gradient=True)
+    def gradient(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64],
+                 state: LinkState | None = None) -> ObjectiveValue:
+        """The objective with its exact ``(N, 3)`` gradient (mission ENU, per m) restricted to the mode's plane.
+
+        ``state`` is the link state at exactly ``uav_m`` and ``p_w`` if already known.
+        """
+        here = self.objective(np.asarray(uav_m, dtype=float).reshape(-1, 3), p_w, gradient=True, state=state)
         if self._frozen_axis is None:
             return here
         g = np.array(here.gradient_m, dtype=float)
         g[:, self._frozen_axis] = 0.0
         return ObjectiveValue(here.value, here.lambda2, here.state, g)
 
-    def trajectory_step(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64]
+    def trajectory_step(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64],
+                        state: LinkState | None = None
                         ) -> tuple[NDArray[np.float64], float, int, list[str], ObjectiveValue]:
         """The normalized, capped, projected and backtracked gradient step (mission ENU m).
+
+        ``state`` is the link state at exactly ``uav_m`` and ``p_w`` if already known.
 
         Returns
         -------
@@ -427,7 +434,7 @@ class Planner:
         uav = np.asarray(uav_m, dtype=float).reshape(-1, 3)
         p = np.asarray(p_w, dtype=float).reshape(-1)
         events: list[str] = []
-        here = self.gradient(uav, p)
+        here = self.gradient(uav, p, state)
         value, g = here.value, here.gradient_m
         gmax = float(np.sqrt(np.max(np.einsum("ij,ij->i", g, g)))) if g.size else 0.0
         if not math.isfinite(gmax) or gmax == 0.0:
@@ -465,13 +472,18 @@ class Planner:
         uav = np.asarray(uav_m, dtype=float).reshape(-1, 3)
         if uav.shape[0] == 0:
             raise ValueError("no UAV positions: the planner needs at least one relay")
+        start: LinkState | None = None
         if p_w is None:
-            p = self.model.power_caps_w(self.model.evaluate(uav, np.full(uav.shape[0], self.model.p_max_w)))
+            # the caps depend on the positions alone; under TDMA only SIRs and rates change with
+            # the powers, so the state at the caps follows from this one without a second evaluation
+            at_max = self.model.evaluate(uav, np.full(uav.shape[0], self.model.p_max_w))
+            p = self.model.power_caps_w(at_max)
+            start = self.model.with_powers(at_max, p)
         else:
             p = np.asarray(p_w, dtype=float).reshape(-1)
         if p.shape[0] != uav.shape[0]:
             raise ValueError(f"{uav.shape[0]} UAV positions but {p.shape[0]} powers")
-        new_uav, moved, backtracks, events, there = self.trajectory_step(uav, p)
+        new_uav, moved, backtracks, events, there = self.trajectory_step(uav, p, start)
         alloc = self._allocate(there.state, events)
         self._iteration += 1
         at_caps = there if np.array_equal(alloc.p_cap_w, p) else None

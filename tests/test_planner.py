@@ -188,6 +188,21 @@ def test_held_powers_follow_the_choice() -> None:
         Planner(m, hold_powers="stage3")
 
 
+@pytest.mark.parametrize("objective", ["lambda2", "softmin"])
+def test_a_step_without_powers_holds_the_caps_at_the_measured_positions(objective: str) -> None:
+    """The mission loop calls step(measured) with no powers: the same iteration as passing the caps."""
+    m = paper(objective=objective)
+    first = Planner(m).step(m.uav_initial_m)
+    measured = first.uav_positions_m + 0.3  # off the planned positions, as a flown vehicle is
+    implicit = Planner(m).step(measured)
+    explicit_planner = Planner(m)
+    caps = explicit_planner.evaluate(measured).p_cap_w
+    explicit = explicit_planner.step(measured, caps)
+    np.testing.assert_array_equal(implicit.uav_positions_m, explicit.uav_positions_m)
+    np.testing.assert_array_equal(implicit.uav_power_w, explicit.uav_power_w)
+    assert implicit.max_flow_bps == explicit.max_flow_bps and implicit.objective == explicit.objective
+
+
 def test_run_raises_the_flow_and_stops_by_the_rule() -> None:
     m = paper(max_iterations=200)
     pl = Planner(m)

@@ -128,6 +128,9 @@ async def fly(mission: Any, *, backend: str = "pymavlink", log: Any = None, viz_
     from controller.links.embedded import embedded_swarm
     from controller import viz
     from controller.mission_loop import FlightLogObserver, MissionLoop, ProgressPrinter
+    # Before any link opens: importing the planner compiles the stage-2 kernel (controller.chain_ipm;
+    # seconds on a fresh install, then loaded from numba's cache), which must not stall a connected loop.
+    import controller.planner  # noqa: F401
 
     if signing_key is None and mission.signing.key_file is not None:
         from controller.signing_key import load_signing_key
