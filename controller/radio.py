@@ -28,6 +28,11 @@ the paper scenario is about 1e-10 W, so the truncation changes an SIR denominato
 that an SIR never becomes infinite. Neighbours are found with ``scipy.spatial.cKDTree`` (a dense
 pair scan below 64 nodes, where building a tree costs more than it saves), so N = 512 is not O(N^2).
 
+This module states the model and owns its configuration; the per-link arithmetic of
+:meth:`RadioModel.evaluate`, :meth:`RadioModel.with_powers` and :meth:`RadioModel.rate_vjp` runs as
+compiled loops in :mod:`controller.link_kernels` (numpy's per-call overhead on arrays of a few
+elements dominated the vectorized version at small N; see that module).
+
 Node indexing follows docs/ARCHITECTURE.md: ``0 = BS, 1..N = UAVs in chain order, N+1 = UE``.
 Undirected edges are listed with the chain hops ``(k, k+1), k = 0..N`` first (the only edges of the
 line topology; the mesh appends every other pair), so the chain's hop rates are ``rates[:N+1]``
@@ -46,6 +51,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 from scipy.special import expit
 
+from controller import link_kernels
 from controller.mission import Mission
 
 __all__ = [
@@ -253,7 +259,8 @@ class _Structure:
     alpha_hop: NDArray[np.float64]
     g2_hop: NDArray[np.float64]
     g2_si: NDArray[np.float64]
-    dense_pairs: tuple[NDArray[np.intp], NDArray[np.intp]] | None = field(default=None)
+    #: find safety pairs by a full scan (few nodes) instead of a k-d tree
+    dense_scan: bool = field(default=False)
 
 
 class RadioModel:
@@ -291,11 +298,14 @@ class RadioModel:
         self.y0 = float(st.y0)
         self.r_int_m = float(st.r_int_m)
         self.cutoff_m = safety_cutoff_m(self.chi_w, self.zeta, self.kappa, self.y0, self.r_int_m)
+        self._ln_y0 = math.log(self.y0)
+        self._half_b_over_ln2 = 0.5 * self.bandwidth_hz / _LN2
         self.bs_m = np.asarray(mission.bs_m, dtype=float)
         self.ue_m = np.asarray(mission.ue_m, dtype=float)
         self.ue_aerial = bool(mission.ue_aerial)
-        self.si_m = np.asarray(mission.interference.si_m, dtype=float).reshape(-1, 3)
-        self.si_power_w = np.asarray(mission.interference.si_power_w, dtype=float)
+        # contiguous float64: the compiled kernels take exactly that
+        self.si_m = np.ascontiguousarray(np.asarray(mission.interference.si_m, dtype=float).reshape(-1, 3))
+        self.si_power_w = np.ascontiguousarray(mission.interference.si_power_w, dtype=float)
         self.i_th_w = np.asarray(mission.interference.i_th_w, dtype=float)
         self.fading = r.fading if fading is None else fading
         if self.fading not in ("none", "rayleigh"):
@@ -331,11 +341,8 @@ class RadioModel:
         else:
             g2_hop = np.ones(2 * topo.n_edges)
             g2_si = np.ones((n, m))
-        dense = None
-        if n <= DENSE_PAIR_LIMIT:
-            iu, ju = np.triu_indices(n, k=1)
-            dense = (iu.astype(np.intp), ju.astype(np.intp))
-        return _Structure(topology=topo, alpha_hop=alpha_hop, g2_hop=g2_hop, g2_si=g2_si, dense_pairs=dense)
+        return _Structure(topology=topo, alpha_hop=alpha_hop, g2_hop=g2_hop, g2_si=g2_si,
+                          dense_scan=n <= DENSE_PAIR_LIMIT)
 
     def nodes(self, uav_m: NDArray[np.float64]) -> NDArray[np.float64]:
         """``(N+2, 3)`` BS, UAVs (chain order), UE positions, mission ENU m."""
@@ -361,12 +368,8 @@ class RadioModel:
         if self.cutoff_m <= 0.0:
             empty = np.zeros(0, dtype=np.intp)
             return empty, empty, np.zeros(0)
-        if s.dense_pairs is not None:
-            iu, ju = s.dense_pairs
-            diff = nodes[iu] - nodes[ju]
-            d = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-            keep = d < self.cutoff_m
-            return iu[keep], ju[keep], d[keep]
+        if s.dense_scan:
+            return link_kernels.dense_pairs(nodes, self.cutoff_m)
         pairs = cKDTree(nodes).query_pairs(self.cutoff_m, output_type="ndarray")
         pi = pairs[:, 0].astype(np.intp)
         pj = pairs[:, 1].astype(np.intp)
@@ -376,42 +379,22 @@ class RadioModel:
         return pi[keep], pj[keep], d[keep]
 
     def evaluate(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64]) -> LinkState:
-        """All link quantities at UAV positions ``uav_m`` (``(N, 3)``, mission ENU m) and powers ``p_w`` (W)."""
+        """All link quantities at UAV positions ``uav_m`` (``(N, 3)``, mission ENU m) and powers ``p_w`` (W).
+
+        The arithmetic (module docstring) runs in :func:`controller.link_kernels.link_state`.
+        """
         uav = np.asarray(uav_m, dtype=float).reshape(-1, 3)
-        n_uav = uav.shape[0]
-        s = self.structure(n_uav)
-        topo = s.topology
+        s = self.structure(uav.shape[0])
         nodes = self.nodes(uav)
         p_node = self.node_powers(p_w)
-        n = topo.n_nodes
-
-        # SI interference at every primary node (the SIs are ground nodes: A2G).
-        si_diff = nodes[:, None, :] - self.si_m[None, :, :]
-        si_d = np.sqrt(np.einsum("nmk,nmk->nm", si_diff, si_diff))
-        si_h2 = s.g2_si * self.gain_scale * np.power(si_d, -self.alpha_a2g)
-        interference = si_h2 @ self.si_power_w
-
-        # Safety sum over neighbours within the cutoff.
         pi, pj, pd = self._pairs(s, nodes)
-        u_pair = self.chi_w * smooth_step(pd / self.r_int_m, self.zeta, self.kappa, self.y0)
-        safety = np.bincount(pi, u_pair, minlength=n) + np.bincount(pj, u_pair, minlength=n)
-
-        tx, rx = topo.tx, topo.rx
-        diff = nodes[rx] - nodes[tx]
-        d = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-        h2 = s.g2_hop * self.gain_scale * np.power(d, -s.alpha_hop)
-        u_hop = np.where(d < self.cutoff_m,
-                         self.chi_w * smooth_step(d / self.r_int_m, self.zeta, self.kappa, self.y0), 0.0)
-        # The transmitter is excluded from its own receiver's safety sum (Q_ij = N \ {i, j}).
-        own = np.maximum(safety[rx] - u_hop, 0.0)
-        den = interference[rx] + own + SAFETY_TOL_W
-        coef = h2 / den
-        sir = p_node[tx] * coef
-        e = topo.n_edges
-        log_terms = np.log1p(sir)
-        rates = (0.5 * self.bandwidth_hz / _LN2) * (log_terms[:e] + log_terms[e:])
+        (si_diff, si_d, si_h2, interference, safety, d, h2, u_hop, den, coef, sir,
+         rates) = link_kernels.link_state(
+            nodes, p_node, s.topology.tx, s.topology.rx, s.alpha_hop, s.g2_hop, self.gain_scale,
+            self.si_m, self.si_power_w, s.g2_si, self.alpha_a2g, pi, pj, pd, self.chi_w, self.zeta,
+            self.kappa, self._ln_y0, self.r_int_m, self.cutoff_m, SAFETY_TOL_W, self._half_b_over_ln2)
         return LinkState(
-            topology=topo, nodes_m=nodes, p_node_w=p_node, d_m=d, h2=h2, u_hop=u_hop, den_w=den,
+            topology=s.topology, nodes_m=nodes, p_node_w=p_node, d_m=d, h2=h2, u_hop=u_hop, den_w=den,
             coef=coef, sir=sir, rates_bps=rates, interference_rx_w=interference, safety_sum_w=safety,
             pair_i=pi, pair_j=pj, pair_d_m=pd, si_diff_m=si_diff, si_d_m=si_d, si_h2=si_h2,
         )
@@ -419,10 +402,9 @@ class RadioModel:
     def with_powers(self, state: LinkState, p_w: NDArray[np.float64]) -> LinkState:
         """The same positions at new UAV powers ``p_w`` (W): only SIRs and rates change (TDMA)."""
         p_node = self.node_powers(p_w)
-        sir = p_node[state.topology.tx] * state.coef
-        e = state.topology.n_edges
-        log_terms = np.log1p(sir)
-        rates = (0.5 * self.bandwidth_hz / _LN2) * (log_terms[:e] + log_terms[e:])
+        sir = np.empty_like(state.coef)
+        rates = np.empty(state.topology.n_edges)
+        link_kernels.hop_rates(p_node, state.topology.tx, state.coef, self._half_b_over_ln2, sir, rates)
         return dataclasses.replace(state, p_node_w=p_node, sir=sir, rates_bps=rates)
 
     # ------------------------------------------------------------------ power-side quantities
@@ -454,57 +436,17 @@ class RadioModel:
           ``d a_pq / d x_i = 0`` for ``i`` not in ``{p, q}``).
 
         The sums over ``k`` use the neighbour pairs of ``state`` (both orientations) and then remove
-        the transmitter's own term, so the cost is O(hops + pairs + N M).
+        the transmitter's own term, so the cost is O(hops + pairs + N M); the loops run in
+        :func:`controller.link_kernels.rate_vjp`.
         """
         topo = state.topology
-        n = topo.n_nodes
-        tx, rx = topo.tx, topo.rx
-        e = topo.n_edges
-        g_hop = np.concatenate([g_edge, g_edge])
-        w = g_hop * (0.5 * self.bandwidth_hz / _LN2) * state.sir / (1.0 + state.sir)
-        cw = w / state.den_w
-        nodes = state.nodes_m
+        g = np.ascontiguousarray(g_edge, dtype=float).reshape(-1)
+        if g.shape[0] != topo.n_edges:
+            raise ValueError(f"{g.shape[0]} edge weights for {topo.n_edges} edges")
         s = self.structure(topo.n_uav)
-        # Every contribution is a (node, 3-vector) pair; they are gathered and summed by one
-        # bincount per axis at the end (much faster than np.add.at on small arrays).
-        idx: list[NDArray[np.intp]] = []
-        vals: list[NDArray[np.float64]] = []
-
-        # Gain: d ln |h|^2 / d r_rx = -alpha (r_rx - r_tx) / d^2, opposite sign at the transmitter.
-        diff = nodes[rx] - nodes[tx]
-        vec = (w * s.alpha_hop / (state.d_m * state.d_m))[:, None] * diff
-        idx += [rx, tx]
-        vals += [-vec, vec]
-
-        # SI interference at the receiver: dI_j/dr_j = -alpha sum_m P_m |h_mj|^2 (r_j - r_m) / d^2.
-        c_node = np.bincount(rx, cw, minlength=n)
-        if self.si_m.shape[0]:
-            coeff = (self.si_power_w[None, :] * state.si_h2 * (-self.alpha_a2g)) / (state.si_d_m ** 2)
-            d_int = np.einsum("nm,nmk->nk", coeff, state.si_diff_m)
-            idx.append(np.arange(n))
-            vals.append(-c_node[:, None] * d_int)
-
-        # Safety sum: every pair (j, k) within the cutoff, j as receiver and k as receiver.
-        if state.pair_i.size:
-            pi, pj = state.pair_i, state.pair_j
-            slope = self.chi_w * smooth_step_slope(state.pair_d_m / self.r_int_m, self.zeta, self.kappa, self.y0)
-            # d[chi u(d_ij / r)] / d r_i = chi u' / (r d) (r_i - r_j)
-            evec = (slope / (self.r_int_m * state.pair_d_m))[:, None] * (nodes[pi] - nodes[pj])
-            # receiver pi: d S_pi / d r_pi = +evec and d S_pi / d r_pj = -evec;
-            # receiver pj: d S_pj / d r_pj = -evec and d S_pj / d r_pi = +evec
-            f = (c_node[pi] + c_node[pj])[:, None] * evec
-            idx += [pi, pj]
-            vals += [-f, f]
-            # remove the transmitter's own term from the receiver's sum
-            hs = np.flatnonzero(state.u_hop > 0.0)
-            if hs.size:
-                slope_h = self.chi_w * smooth_step_slope(state.d_m[hs] / self.r_int_m, self.zeta, self.kappa, self.y0)
-                evec_h = (cw[hs] * slope_h / (self.r_int_m * state.d_m[hs]))[:, None] * diff[hs]
-                idx += [rx[hs], tx[hs]]
-                vals += [evec_h, -evec_h]
-        all_idx = np.concatenate(idx)
-        all_vals = np.concatenate(vals)
-        grad = np.empty((n, 3))
-        for axis in range(3):
-            grad[:, axis] = np.bincount(all_idx, all_vals[:, axis], minlength=n)
+        grad = link_kernels.rate_vjp(
+            g, state.nodes_m, topo.tx, topo.rx, s.alpha_hop, state.sir, state.den_w, state.d_m,
+            state.u_hop, self.si_power_w, state.si_h2, state.si_d_m, state.si_diff_m, self.alpha_a2g,
+            state.pair_i, state.pair_j, state.pair_d_m, self.chi_w, self.zeta, self.kappa, self._ln_y0,
+            self.r_int_m, self._half_b_over_ln2)
         return grad[1:-1]

@@ -178,3 +178,56 @@ def test_rayleigh_fading_is_seeded_reciprocal_and_unit_mean() -> None:
     assert np.var(draws) == pytest.approx(1.0, abs=0.1)
     plain = RadioModel(m).evaluate(m.uav_initial_m, p)
     assert np.all(plain.h2 > 0) and not np.allclose(plain.h2, sa.h2)
+
+
+def _close_swarm(n_uav: int, seed: int) -> np.ndarray:
+    """``n_uav`` UAVs packed tightly enough along the paper corridor that many pairs feel the safety term."""
+    rng = np.random.default_rng(seed)
+    x = np.linspace(10.0, 190.0, n_uav) + rng.normal(0.0, 3.0, n_uav)
+    return np.column_stack([x, rng.uniform(-4.0, 4.0, n_uav), rng.uniform(18.0, 30.0, n_uav)])
+
+
+@pytest.mark.parametrize("topology, fading, n_uav", [("line", "none", 8), ("mesh", "rayleigh", 8),
+                                                     ("line", "rayleigh", 70)])
+def test_the_compiled_link_kernels_are_their_python_code(monkeypatch: pytest.MonkeyPatch, topology: str,
+                                                         fading: str, n_uav: int) -> None:
+    """numba compiles the radio kernels without changing what they compute: evaluation, new powers
+    and the rate VJP through the kernels' own Python source (helpers uncompiled too) agree to
+    round-off, on the dense-scan (8 UAVs) and the k-d tree (70 UAVs) neighbour paths."""
+    import controller.link_kernels as lk
+
+    m = load_mission(PAPER)
+    uav = _close_swarm(n_uav, seed=n_uav)
+    m = m.replace(uav_initial_m=uav, uav_sysids=tuple(range(1, n_uav + 1)))
+    model = RadioModel(m, fading=fading, fading_seed=5, topology=topology)
+    rng = np.random.default_rng(1)
+    p = rng.uniform(0.01, 0.1, n_uav)
+
+    def run() -> tuple[Any, Any, np.ndarray]:
+        state = model.evaluate(uav, p)
+        repowered = model.with_powers(state, 0.5 * p)
+        g = rng.standard_normal(state.topology.n_edges)
+        return state, repowered, model.rate_vjp(state, g)
+
+    rng = np.random.default_rng(1)
+    fast = run()
+    assert fast[0].pair_i.size > n_uav // 2  # the safety term is really exercised
+    for name in ("sigmoid", "dense_pairs", "hop_rates", "link_state", "rate_vjp"):
+        monkeypatch.setattr(lk, name, getattr(lk, name).py_func)
+    rng = np.random.default_rng(1)
+    slow = run()
+    for field_name in ("d_m", "h2", "u_hop", "den_w", "coef", "sir", "rates_bps", "interference_rx_w",
+                       "safety_sum_w", "pair_d_m", "si_d_m", "si_h2"):
+        np.testing.assert_allclose(getattr(fast[0], field_name), getattr(slow[0], field_name), rtol=1e-12,
+                                   err_msg=field_name)
+    np.testing.assert_array_equal(fast[0].pair_i, slow[0].pair_i)
+    np.testing.assert_allclose(fast[1].rates_bps, slow[1].rates_bps, rtol=1e-12)
+    np.testing.assert_allclose(fast[2], slow[2], rtol=1e-10, atol=1e-12 * np.abs(slow[2]).max())
+
+
+def test_rate_vjp_rejects_edge_weights_of_the_wrong_length() -> None:
+    m = load_mission(PAPER)
+    model = RadioModel(m)
+    state = model.evaluate(m.uav_initial_m, np.full(8, 0.1))
+    with pytest.raises(ValueError, match="8 edge weights for 9 edges"):
+        model.rate_vjp(state, np.ones(8))

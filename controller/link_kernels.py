@@ -1,0 +1,209 @@
+"""Compiled loops behind :class:`controller.radio.RadioModel`: link evaluation and its exact VJP.
+
+One job: the arithmetic of :meth:`RadioModel.evaluate <controller.radio.RadioModel.evaluate>`,
+:meth:`~controller.radio.RadioModel.with_powers` and
+:meth:`~controller.radio.RadioModel.rate_vjp` as numba kernels over plain loops. The equations,
+the node and hop indexing and the safety-term truncation are those of :mod:`controller.radio`
+(its module docstring and ``rate_vjp``'s docstring state them); this module adds no model.
+Positions are mission ENU metres, powers W, rates bit/s, throughout.
+
+Why compiled. The same arithmetic in vectorized numpy (``controller/radio.py`` up to commit
+ef91bdb) is about 40 array operations per evaluation and 35 per VJP, on arrays of 9 to 20
+elements at N = 8: numpy's per-call overhead, not the arithmetic, was the cost, and a planner
+iteration evaluates the radio model about three times (the gradient point and the backtracking
+trials). ``tests/test_radio.py`` checks these kernels against their own Python code run
+uncompiled, and every model test (finite differences of the gradient, the safety sum against a
+dense sum) runs through them.
+
+Like :mod:`controller.chain_ipm`, every kernel has an explicit signature and is cached on disk
+beside this file, so it is compiled (or loaded) when this module is imported and no control tick
+pays for compilation. ``error_model="numpy"``: a zero distance gives ``inf`` as numpy does rather
+than raising. Set ``NUMBA_DISABLE_JIT=1`` to run the very same code as Python.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numba import types as _nt
+from numpy.typing import NDArray
+
+__all__ = ["sigmoid", "dense_pairs", "hop_rates", "link_state", "rate_vjp"]
+
+_f = _nt.float64
+_i = _nt.int64
+_vec = _nt.float64[::1]
+_ivec = _nt.intp[::1]
+_mat = _nt.float64[:, ::1]
+_cube = _nt.float64[:, :, ::1]
+_OPTS = {"cache": True, "error_model": "numpy"}
+
+
+@numba.njit(_f(_f), **_OPTS)
+def sigmoid(t: float) -> float:
+    """``1 / (1 + exp(-t))`` without overflow for either sign of ``t`` (as ``scipy.special.expit``)."""
+    if t >= 0.0:
+        return 1.0 / (1.0 + math.exp(-t))
+    e = math.exp(t)
+    return e / (1.0 + e)
+
+
+@numba.njit(_nt.Tuple((_ivec, _ivec, _vec))(_mat, _f), **_OPTS)
+def dense_pairs(nodes_m: NDArray[np.float64], cutoff_m: float
+                ) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64]]:
+    """Unordered node pairs ``i < j`` closer than ``cutoff_m`` and their distances, by a full scan."""
+    n = nodes_m.shape[0]
+    cap = n * (n - 1) // 2
+    pi = np.empty(cap, dtype=np.intp)
+    pj = np.empty(cap, dtype=np.intp)
+    pd = np.empty(cap)
+    k = 0
+    for i in range(n):
+        for j in range(i + 1, n):
+            dx = nodes_m[i, 0] - nodes_m[j, 0]
+            dy = nodes_m[i, 1] - nodes_m[j, 1]
+            dz = nodes_m[i, 2] - nodes_m[j, 2]
+            d = math.sqrt(dx * dx + dy * dy + dz * dz)
+            if d < cutoff_m:
+                pi[k] = i
+                pj[k] = j
+                pd[k] = d
+                k += 1
+    return pi[:k].copy(), pj[:k].copy(), pd[:k].copy()
+
+
+@numba.njit(_nt.void(_vec, _ivec, _vec, _f, _vec, _vec), **_OPTS)
+def hop_rates(p_node_w: NDArray[np.float64], tx: NDArray[np.intp], coef: NDArray[np.float64],
+              half_b_over_ln2: float, sir_out: NDArray[np.float64], rates_out: NDArray[np.float64]) -> None:
+    """``SIR_h = P_tx(h) c_h`` per directed hop and ``a_e = B/(2 ln 2) (ln(1+SIR_e) + ln(1+SIR_{E+e}))``."""
+    n_edges = rates_out.shape[0]
+    for h in range(tx.shape[0]):
+        sir_out[h] = p_node_w[tx[h]] * coef[h]
+    for e in range(n_edges):
+        rates_out[e] = half_b_over_ln2 * (math.log1p(sir_out[e]) + math.log1p(sir_out[n_edges + e]))
+
+
+@numba.njit(_nt.Tuple((_cube, _mat, _mat, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec))(
+    _mat, _vec, _ivec, _ivec, _vec, _vec, _f, _mat, _vec, _mat, _f,
+    _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f, _f, _f), **_OPTS)
+def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, si_power_w, g2_si,  # type: ignore[no-untyped-def]
+               alpha_a2g, pair_i, pair_j, pair_d_m, chi_w, zeta, kappa, ln_y0, r_int_m, cutoff_m,
+               floor_w, half_b_over_ln2):
+    """Every link quantity of one configuration (``RadioModel.evaluate``'s arithmetic).
+
+    Returns ``(si_diff_m, si_d_m, si_h2, interference_rx_w, safety_sum_w, d_m, h2, u_hop, den_w,
+    coef, sir, rates_bps)``, the :class:`~controller.radio.LinkState` fields of the same names.
+    ``floor_w`` is added to every SIR denominator (``radio.SAFETY_TOL_W``).
+    """
+    n = nodes_m.shape[0]
+    m = si_m.shape[0]
+    n_hops = tx.shape[0]
+    # SI interference at every primary node (the SIs are ground nodes: A2G)
+    si_diff = np.empty((n, m, 3))
+    si_d = np.empty((n, m))
+    si_h2 = np.empty((n, m))
+    interference = np.zeros(n)
+    for a in range(n):
+        for s in range(m):
+            dx = nodes_m[a, 0] - si_m[s, 0]
+            dy = nodes_m[a, 1] - si_m[s, 1]
+            dz = nodes_m[a, 2] - si_m[s, 2]
+            si_diff[a, s, 0] = dx
+            si_diff[a, s, 1] = dy
+            si_diff[a, s, 2] = dz
+            d = math.sqrt(dx * dx + dy * dy + dz * dz)
+            si_d[a, s] = d
+            g = g2_si[a, s] * gain_scale * d ** (-alpha_a2g)
+            si_h2[a, s] = g
+            interference[a] += g * si_power_w[s]
+    # safety sum over the neighbour pairs within the cutoff
+    safety = np.zeros(n)
+    for k in range(pair_i.shape[0]):
+        u = chi_w * zeta * sigmoid(-kappa * (pair_d_m[k] / r_int_m) - ln_y0)
+        safety[pair_i[k]] += u
+        safety[pair_j[k]] += u
+    d_hop = np.empty(n_hops)
+    h2 = np.empty(n_hops)
+    u_hop = np.empty(n_hops)
+    den = np.empty(n_hops)
+    coef = np.empty(n_hops)
+    for h in range(n_hops):
+        i, j = tx[h], rx[h]
+        dx = nodes_m[j, 0] - nodes_m[i, 0]
+        dy = nodes_m[j, 1] - nodes_m[i, 1]
+        dz = nodes_m[j, 2] - nodes_m[i, 2]
+        d = math.sqrt(dx * dx + dy * dy + dz * dz)
+        d_hop[h] = d
+        h2[h] = g2_hop[h] * gain_scale * d ** (-alpha_hop[h])
+        u_hop[h] = chi_w * zeta * sigmoid(-kappa * (d / r_int_m) - ln_y0) if d < cutoff_m else 0.0
+        # the transmitter is excluded from its own receiver's safety sum (Q_ij = N \ {i, j})
+        den[h] = interference[j] + max(safety[j] - u_hop[h], 0.0) + floor_w
+        coef[h] = h2[h] / den[h]
+    sir = np.empty(n_hops)
+    rates = np.empty(n_hops // 2)
+    hop_rates(p_node_w, tx, coef, half_b_over_ln2, sir, rates)
+    return si_diff, si_d, si_h2, interference, safety, d_hop, h2, u_hop, den, coef, sir, rates
+
+
+@numba.njit(_mat(_vec, _mat, _ivec, _ivec, _vec, _vec, _vec, _vec, _vec, _vec, _mat, _mat, _cube, _f,
+                 _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f), **_OPTS)
+def rate_vjp(g_edge, nodes_m, tx, rx, alpha_hop, sir, den_w, d_m, u_hop, si_power_w, si_h2, si_d_m,  # type: ignore[no-untyped-def]
+             si_diff_m, alpha_a2g, pair_i, pair_j, pair_d_m, chi_w, zeta, kappa, ln_y0, r_int_m,
+             half_b_over_ln2):
+    """``(n, 3)`` ``sum_e g_e d a_e / d r_node`` for every node (``RadioModel.rate_vjp``'s arithmetic).
+
+    The three position dependences (gain, SI interference at the receiver, safety sum with the
+    transmitter's own term removed) are those of ``RadioModel.rate_vjp``'s docstring.
+    """
+    n = nodes_m.shape[0]
+    n_hops = tx.shape[0]
+    n_edges = n_hops // 2
+    grad = np.zeros((n, 3))
+    cw = np.empty(n_hops)
+    c_node = np.zeros(n)  # sum over hops into node j of w_h / den_h
+    for h in range(n_hops):
+        i, j = tx[h], rx[h]
+        w = g_edge[h % n_edges] * half_b_over_ln2 * sir[h] / (1.0 + sir[h])
+        cw[h] = w / den_w[h]
+        c_node[j] += cw[h]
+        # gain: d ln|h|^2 / d r_rx = -alpha (r_rx - r_tx) / d^2, opposite sign at the transmitter
+        s = w * alpha_hop[h] / (d_m[h] * d_m[h])
+        for ax in range(3):
+            v = s * (nodes_m[j, ax] - nodes_m[i, ax])
+            grad[j, ax] -= v
+            grad[i, ax] += v
+    # SI interference at the receiver: dI_j / dr_j = -alpha sum_m P_m |h_mj|^2 (r_j - r_m) / d^2
+    for a in range(n):
+        if c_node[a] == 0.0:
+            continue
+        for s_ in range(si_power_w.shape[0]):
+            c = -c_node[a] * si_power_w[s_] * si_h2[a, s_] * (-alpha_a2g) / (si_d_m[a, s_] * si_d_m[a, s_])
+            for ax in range(3):
+                grad[a, ax] += c * si_diff_m[a, s_, ax]
+    if pair_i.shape[0] == 0:
+        return grad
+    # safety sum: every pair (p, q) within the cutoff, with p and with q as the receiver
+    for k in range(pair_i.shape[0]):
+        p, q = pair_i[k], pair_j[k]
+        t = -kappa * (pair_d_m[k] / r_int_m) - ln_y0
+        slope = -kappa * zeta * chi_w * sigmoid(t) * sigmoid(-t)
+        # d[chi u(d_pq / r)] / d r_p = chi u' / (r d) (r_p - r_q); receiver p sees +, receiver q -
+        f = (c_node[p] + c_node[q]) * slope / (r_int_m * pair_d_m[k])
+        for ax in range(3):
+            v = f * (nodes_m[p, ax] - nodes_m[q, ax])
+            grad[p, ax] -= v
+            grad[q, ax] += v
+    # remove the transmitter's own term from its receiver's sum
+    for h in range(n_hops):
+        if u_hop[h] > 0.0:
+            i, j = tx[h], rx[h]
+            t = -kappa * (d_m[h] / r_int_m) - ln_y0
+            slope = -kappa * zeta * chi_w * sigmoid(t) * sigmoid(-t)
+            f = cw[h] * slope / (r_int_m * d_m[h])
+            for ax in range(3):
+                v = f * (nodes_m[j, ax] - nodes_m[i, ax])
+                grad[j, ax] += v
+                grad[i, ax] -= v
+    return grad
