@@ -181,6 +181,43 @@ def test_wrong_system_id_on_a_link(backend, mission):
     asyncio.run(main())
 
 
+def test_mavsdk_close_waits_for_a_system_query_in_flight(mission, monkeypatch):
+    """MAVSDK aborts the process when it is destroyed while a System it handed out is alive; a
+    discovery query still running on a thread when ``close`` runs is exactly that. ``close`` must
+    let it finish first (made slow here so that it is surely in flight)."""
+    import mavsdk.mavsdk as mm
+
+    in_flight = [0]
+    at_destroy: list[int] = []
+    get_systems, destroy = mm.Mavsdk.get_systems, mm.Mavsdk.destroy
+
+    def slow_get_systems(self):
+        in_flight[0] += 1
+        try:
+            time.sleep(0.3)
+            return get_systems(self)
+        finally:
+            in_flight[0] -= 1
+
+    def recording_destroy(self):
+        at_destroy.append(in_flight[0])
+        while in_flight[0]:  # never really destroy under the query, even when the test fails
+            time.sleep(0.01)
+        return destroy(self)
+
+    monkeypatch.setattr(mm.Mavsdk, "get_systems", slow_get_systems)
+    monkeypatch.setattr(mm.Mavsdk, "destroy", recording_destroy)
+
+    async def main():
+        b = _backend("mavsdk", mission)
+        await b.connect([VehicleLink(f"udpout:127.0.0.1:{_free_udp_port()}", 4)])  # nobody answers
+        await _wait(lambda: in_flight[0] > 0, 5.0, "a discovery query")
+        await b.close()
+
+    asyncio.run(main())
+    assert at_destroy == [0]
+
+
 def test_mavsdk_refuses_a_signing_key(mission):
     with pytest.raises(LinkError, match="cannot sign"):
         make_backend("mavsdk", mission.origin, signing_key=bytes(32))

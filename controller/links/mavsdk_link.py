@@ -119,6 +119,7 @@ class MavsdkBackend(LinkBackend):
         self._closed = False
         self._executor: concurrent.futures.ThreadPoolExecutor | None = None
         self._inflight: set[concurrent.futures.Future] = set()
+        self._system_queries: set[asyncio.Task] = set()
 
     # ------------------------------------------------------------------ lifecycle
     async def connect(self, links: Sequence[VehicleLink]) -> None:
@@ -176,7 +177,9 @@ class MavsdkBackend(LinkBackend):
         pending = list(self._inflight)
         if pending:
             await asyncio.to_thread(concurrent.futures.wait, pending, 2.0 * self._call_timeout_s)
-        if self._mav is not None and not self._inflight:
+        if self._system_queries:
+            await asyncio.wait(list(self._system_queries), timeout=self._call_timeout_s)
+        if self._mav is not None and not self._inflight and not self._system_queries:
             self._mav.destroy()
         if self._executor is not None:
             self._executor.shutdown(wait=False, cancel_futures=True)
@@ -184,7 +187,7 @@ class MavsdkBackend(LinkBackend):
     async def _discover(self) -> None:
         """Attach plugins and subscriptions to each expected system as MAVSDK finds it."""
         while True:
-            for system in await self._mav.get_systems():
+            for system in await self._systems():
                 sysid = await system.get_system_id()
                 v = self._vehicles.get(sysid)
                 if v is None or v.system is not None or not await system.has_autopilot():
@@ -193,6 +196,27 @@ class MavsdkBackend(LinkBackend):
             if all(v.system is not None for v in self._vehicles.values()):
                 return
             await asyncio.sleep(0.05)
+
+    async def _systems(self) -> list[Any]:
+        """The systems MAVSDK has discovered, by a query :meth:`close` waits for.
+
+        The asyncio wrapper's ``get_systems`` runs its C call on the loop's default executor, and
+        cancelling the caller does not stop that call. Destroying MAVSDK while one is in flight
+        hands out a ``System`` after the teardown has released the others, and MAVSDK then aborts
+        the whole process ("1 System(s) still referenced"): seen as a native abort of the test
+        suite, reproduced (two aborts in 3 x 80 connect-fail-close cycles under load, each with a
+        query in flight at destroy, counted by instrumenting the wrapper), gone with this.
+        So the query runs as its own task, shielded from the caller's cancellation.
+        """
+        task = asyncio.ensure_future(self._mav.get_systems())
+        self._system_queries.add(task)
+        task.add_done_callback(self._system_query_done)
+        return await asyncio.shield(task)
+
+    def _system_query_done(self, task: "asyncio.Task[Any]") -> None:
+        self._system_queries.discard(task)
+        if not task.cancelled():
+            task.exception()  # retrieved: a caller cancelled meanwhile no longer awaits it
 
     def _attach(self, v: _Vehicle, system: Any) -> None:
         from mavsdk.asyncio.plugins.action import ActionAsync
@@ -331,7 +355,7 @@ class MavsdkBackend(LinkBackend):
         while v.system is None or not math.isfinite(v.last_heartbeat_s):
             if time.monotonic() >= deadline:
                 seen = []
-                for system in await self._mav.get_systems():
+                for system in await self._systems():
                     sid = await system.get_system_id()
                     if sid not in self._vehicles and await system.has_autopilot():
                         seen.append(sid)
