@@ -8,10 +8,10 @@ the node and hop indexing and the safety-term truncation are those of :mod:`cont
 Positions are mission ENU metres, powers W, rates bit/s, throughout.
 
 Why compiled. The same arithmetic in vectorized numpy (``controller/radio.py`` up to commit
-ef91bdb) is about 40 array operations per evaluation and 35 per VJP, on arrays of 9 to 20
+ef91bdb) is several dozen array operations per evaluation and per VJP, on arrays of 9 to 20
 elements at N = 8: numpy's per-call overhead, not the arithmetic, was the cost, and a planner
-iteration evaluates the radio model about three times (the gradient point and the backtracking
-trials). ``tests/test_radio.py`` checks these kernels against their own Python code run
+iteration evaluates the radio model once at the gradient point and once per backtracking trial.
+``python benchmarks/planner.py`` at ef91bdb and after it gives the difference per iteration. ``tests/test_radio.py`` checks these kernels against their own Python code run
 uncompiled, and every model test (finite differences of the gradient, the safety sum against a
 dense sum) runs through them.
 

@@ -203,10 +203,10 @@ class MavsdkBackend(LinkBackend):
         The asyncio wrapper's ``get_systems`` runs its C call on the loop's default executor, and
         cancelling the caller does not stop that call. Destroying MAVSDK while one is in flight
         hands out a ``System`` after the teardown has released the others, and MAVSDK then aborts
-        the whole process ("1 System(s) still referenced"): seen as a native abort of the test
-        suite, reproduced (two aborts in 3 x 80 connect-fail-close cycles under load, each with a
-        query in flight at destroy, counted by instrumenting the wrapper), gone with this.
-        So the query runs as its own task, shielded from the caller's cancellation.
+        the whole process ("1 System(s) still referenced"; seen once as a native abort of the
+        test suite). So the query runs as its own task, shielded from the caller's cancellation;
+        ``tests/test_links.py::test_mavsdk_close_waits_for_a_system_query_in_flight`` holds a
+        query in flight and checks that ``close`` destroys MAVSDK only after it.
         """
         task = asyncio.ensure_future(self._mav.get_systems())
         self._system_queries.add(task)
