@@ -50,10 +50,9 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from controller.flight.mission_loop import TELEMETRY_RATE_HZ, MissionLoop  # noqa: E402
 from controller.links.base import make_backend  # noqa: E402
-from controller.mission import Mission, VehicleLink, parse_mission  # noqa: E402
-from controller.mission_loop import TELEMETRY_RATE_HZ, MissionLoop  # noqa: E402
-
+from controller.model.mission import Mission, VehicleLink, parse_mission  # noqa: E402
 
 #: UAV spacing of the scaled missions: the paper's (200 m / 9 hops); much closer, the safety term
 #: chi u(d / r_int) dominates every SIR and the flow collapses.

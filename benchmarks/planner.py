@@ -63,9 +63,9 @@ from numpy.typing import NDArray  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from controller.mission import Mission, parse_mission  # noqa: E402
-from controller.planner import Planner  # noqa: E402
-from controller.spectral import ObjectiveValue, fiedler_dense, node_weights, softmin  # noqa: E402
+from controller.model.mission import Mission, parse_mission  # noqa: E402
+from controller.model.spectral import ObjectiveValue, fiedler_dense, node_weights, softmin  # noqa: E402
+from controller.optim.planner import Planner  # noqa: E402
 
 FD_STEP_M = 1e-4
 
@@ -198,7 +198,7 @@ def compare(paper_path: Path, seeds: list[int], emit: Callable[[dict[str, Any]],
     One JSON line per layout seed (the mission's SI layout redrawn with that seed), then a summary
     line with the means. Runs ``Planner.run`` to its stopping rule or ``planner.max_iterations``.
     """
-    from controller.mission import InterferenceConfig, load_mission, si_layout
+    from controller.model.mission import InterferenceConfig, load_mission, si_layout
 
     base = load_mission(paper_path)
     variants = {
@@ -237,8 +237,8 @@ def hold_compare(paper_path: Path, seeds: list[int], emit: Callable[[dict[str, A
     that seed), then the means: ``caps`` (the componentwise-largest max-min optimum), ``max_min``
     (the OSQP stage-1 result), ``min_power`` (the transmitted stage-2 result).
     """
-    from controller.mission import InterferenceConfig, load_mission, si_layout
-    from controller.planner import HOLD_POWERS
+    from controller.model.mission import InterferenceConfig, load_mission, si_layout
+    from controller.optim.planner import HOLD_POWERS
 
     base = load_mission(paper_path)
     inter = base.interference

@@ -2,15 +2,15 @@
 
 One job: draw ``--chains`` random chains from ``tests/test_chain_ipm.py``'s ``wide_range_chain``
 (SIR coefficients over 11 decades, caps over 9, some UAVs fixed, a random target below the
-max-min rate), solve each with :func:`controller.chain_ipm.least_power_ipm` and through
-:meth:`controller.power.PowerAllocator.min_power` (interior point, OSQP fallback when it does not
+max-min rate), solve each with :func:`controller.optim.chain_ipm.least_power_ipm` and through
+:meth:`controller.optim.power.PowerAllocator.min_power` (interior point, OSQP fallback when it does not
 certify), and print one JSON line::
 
     {"chains": n, "ipm_certified": k, "ipm_iterations_mean": ..., "ipm_iterations_max": ...,
      "fallbacks": f, "allocator_feasible_within_caps": n_ok, "allocator_converged": n_conv}
 
 ``python benchmarks/stage2_wide.py --chains 1000 --seed 0`` gives the figures in the
-``controller.chain_ipm`` docstring. Not part of the tests (the test runs 60 chains).
+``controller.optim.chain_ipm`` docstring. Not part of the tests (the test runs 60 chains).
 """
 
 from __future__ import annotations
@@ -28,8 +28,8 @@ sys.path.insert(0, str(REPO / "tests"))
 
 from test_chain_ipm import B_HZ, wide_range_chain  # noqa: E402
 
-from controller.chain_ipm import least_power_ipm  # noqa: E402
-from controller.power import FEAS_RTOL, PowerAllocator, _kkt_certified, _validate_chain  # noqa: E402
+from controller.optim.chain_ipm import least_power_ipm  # noqa: E402
+from controller.optim.power import FEAS_RTOL, PowerAllocator, _kkt_certified, _validate_chain  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

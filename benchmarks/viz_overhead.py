@@ -1,7 +1,7 @@
 """How much the rerun visual log slows the planner loop: iterations per second with and without it.
 
 Runs Algorithm 1 on the paper mission (``missions/paper.toml``) to convergence, alternately without
-a logger and with a :class:`controller.viz.RerunLogger` fed by ``planner.run(progress=...)``, in the
+a logger and with a :class:`controller.record.viz.RerunLogger` fed by ``planner.run(progress=...)``, in the
 same process, ``--repeats`` times each, and prints one JSON line per logging setting:
 
     {"case": "rrd_file", "iterations": k, "ips_without": a, "ips_with": b, "slowdown_percent": s,
@@ -31,9 +31,9 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from controller.mission import load_mission
-from controller.planner import Planner
-from controller.viz import RerunLogger
+from controller.model.mission import load_mission
+from controller.optim.planner import Planner
+from controller.record.viz import RerunLogger
 
 ROOT = Path(__file__).resolve().parents[1]
 

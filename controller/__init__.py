@@ -1,11 +1,15 @@
 """skyrelay ground control: interference-aware UAV relay swarms.
 
-The package is split by topic (see ``docs/ARCHITECTURE.md``):
+The package is split by layer, each importing only the layers below it (``docs/ARCHITECTURE.md``
+draws the graph; ``tests/test_layers.py`` enforces it):
 
-- :mod:`controller.units`    dBm/W and dB/linear conversions (the only place they live).
-- :mod:`controller.errors`   the one-line user-input error type and its exit code.
-- :mod:`controller.mission`  the TOML mission file: schema, validation, the :class:`Mission` object.
-- :mod:`controller.frames`   mission ENU <-> WGS84 <-> MAVLink local NED / global frames.
+- :mod:`controller.core`      units, frames, the user-input error type;
+- :mod:`controller.model`     the mission file and the paper's radio, spectral and max-flow model;
+- :mod:`controller.optim`     power allocation, the trajectory step, the safety box, the planner;
+- :mod:`controller.links`     MAVLink backends (pymavlink, MAVSDK), signing and framing;
+- :mod:`controller.record`    flight log, rerun recording, result JSON;
+- :mod:`controller.flight`    the mission loop that flies the plan on the links;
+- :mod:`controller.figures`   the paper's figures; :mod:`controller.commands` the CLI subcommands.
 
 Positions inside the package are always in the mission frame: ENU metres whose origin is the
 geodetic point given in the mission (``[mission.origin]``).

@@ -8,7 +8,7 @@ Subcommands (each lives in its own module with ``add_arguments(parser)`` and ``r
 - ``skyrelay figures``              reproduce the paper's figures.
 
 Bad input of any kind ends in one line on stderr naming the field, the value and what was expected,
-and exit code 2 (:data:`controller.errors.EXIT_BAD_INPUT`); never a traceback.
+and exit code 2 (:data:`controller.core.errors.EXIT_BAD_INPUT`); never a traceback.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import importlib
 import sys
 from typing import NoReturn, Sequence
 
-from controller.errors import EXIT_BAD_INPUT, InputError
+from controller.core.errors import EXIT_BAD_INPUT, InputError
 
 #: subcommand -> (module, one-line help). Modules are imported only when their command runs,
 #: so ``skyrelay mock`` does not pay for scipy and ``skyrelay sim`` does not load MAVSDK.

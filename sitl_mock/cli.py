@@ -3,7 +3,7 @@
 Vehicle ``i`` (system id ``i + 1``, or the mission's ``uavs.sysids``) listens on
 ``127.0.0.1:(base_port + i)`` and answers whoever last sent it a valid packet; ``--gcs`` also
 streams every vehicle's traffic to one address, as SITL's ``--out``. Every bad argument is one
-:class:`~controller.errors.InputError` line and exit code 2. The signing key is never printed.
+:class:`~controller.core.errors.InputError` line and exit code 2. The signing key is never printed.
 Top-level imports are light: the swarm (numpy, pymavlink) loads only when the command runs.
 """
 
@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from controller.errors import InputError
+from controller.core.errors import InputError
 
 __all__ = ["add_arguments", "run", "parse_home", "parse_hostport"]
 
@@ -96,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
 
     mission = None
     if args.mission is not None:
-        from controller.mission import load_mission
+        from controller.model.mission import load_mission
 
         mission = load_mission(args.mission)
         if args.home is not None:
@@ -120,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
             raise InputError("--gcs", args.gcs, "a resolvable HOST:PORT") from None
     key = None
     if args.signing_key is not None or (mission is not None and mission.signing.key_file is not None):
-        from controller.signing_key import load_signing_key
+        from controller.links.keys import load_signing_key
 
         # the option wins; else the mission's key, so `mock --mission M` and `run M` share one key
         key = (load_signing_key(args.signing_key, "--signing-key") if args.signing_key is not None

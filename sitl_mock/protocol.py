@@ -5,7 +5,7 @@ MAVLink 2): one ``MAVLink`` instance encodes everything the vehicle sends (sysid
 signed when a key is set) and a second one parses datagrams. Each datagram is parsed on its own, so a
 truncated frame can never swallow the next datagram, and every parser exception (bad CRC, bad
 length, garbage) is caught and the parse resynchronises on the next byte: a bad frame costs nothing
-but itself. With signing on, frames are checked by :class:`~sitl_mock.signing.SignatureChecker`.
+but itself. With signing on, frames are checked by :class:`~controller.links.signature.SignatureChecker`.
 
 Handled as ArduCopter handles them: HEARTBEAT (GCS presence for the failsafe), SET_MODE,
 COMMAND_LONG / COMMAND_INT (arm/disarm, DO_SET_MODE, NAV_TAKEOFF, NAV_LAND, NAV_RETURN_TO_LAUNCH,
@@ -16,7 +16,7 @@ SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT, TIMESYNC and the read side of the m
 (the mission holds only home, as on a fresh ArduCopter).
 
 Positions: the vehicle's local NED frame is NED about its own home (ArduPilot's EKF origin is where
-the vehicle got its first fix); global frames go through the mission's :class:`~controller.frames.GeoOrigin`.
+the vehicle got its first fix); global frames go through the mission's :class:`~controller.core.frames.GeoOrigin`.
 """
 
 from __future__ import annotations
@@ -33,9 +33,9 @@ import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-from controller.frames import GeoOrigin  # noqa: E402
+from controller.core.frames import GeoOrigin  # noqa: E402
+from controller.links.signature import SignatureChecker  # noqa: E402
 from sitl_mock.params import ParamStore  # noqa: E402
-from sitl_mock.signing import SignatureChecker  # noqa: E402
 from sitl_mock.vehicle import (  # noqa: E402
     ACCEPTED,
     CTRL_LAND,
@@ -240,7 +240,7 @@ class VehicleLink:
     home_lla:
         ``(lat_deg, lon_deg, alt_m AMSL)`` of the vehicle's home (its EKF origin).
     origin:
-        The mission's :class:`~controller.frames.GeoOrigin` (used for every geodetic conversion).
+        The mission's :class:`~controller.core.frames.GeoOrigin` (used for every geodetic conversion).
     clock:
         The swarm's :class:`Clock` (simulated seconds since boot, Unix time at boot).
     signing_key:

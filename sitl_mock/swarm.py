@@ -10,7 +10,7 @@ injected faults (loss, latency, duplication, kill) to traffic in both directions
 A vehicle replies to the address that last sent it an accepted packet (a frame that parsed, was
 addressed to it or broadcast, and passed signing when a key is set) and, if a GCS address is set,
 also streams there, as SITL's ``--out``. Geodetic positions are computed for all vehicles at once
-per physics step through the mission's :class:`~controller.frames.GeoOrigin`.
+per physics step through the mission's :class:`~controller.core.frames.GeoOrigin`.
 
 Homes: with a mission, vehicle ``i`` starts on the ground (``z = 0`` of the mission ENU frame)
 under ``mission.uav_initial_m[i]``'s x, y, and the mission origin is the geodetic origin. Without one,
@@ -33,7 +33,7 @@ from typing import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.frames import GeoOrigin
+from controller.core.frames import GeoOrigin
 from sitl_mock.params import ParamStore
 from sitl_mock.protocol import STREAM_MSG_IDS, Clock, StreamTable, VehicleLink
 from sitl_mock.vehicle import PHYSICS_DT_S, Fleet, Vehicle
@@ -108,7 +108,7 @@ class MockSwarm:
     home:
         (lat_deg, lon_deg, alt_m AMSL) geodetic origin when there is no mission.
     mission:
-        A :class:`controller.mission.Mission`: origin, initial positions and system ids.
+        A :class:`controller.model.mission.Mission`: origin, initial positions and system ids.
     gcs:
         Optional (host, port) every vehicle also streams to.
     ekf_warmup_s:

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.units import dbm_to_w
+from controller.core.units import dbm_to_w
 from sitl_mock.params import ParamStore
 
 __all__ = [

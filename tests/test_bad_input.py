@@ -95,7 +95,7 @@ def mission_file(tmp_path: Path, old: str | None = None, new: str = "", text: st
 
 
 def test_base_mission_is_valid(tmp_path: Path) -> None:
-    from controller.mission import load_mission
+    from controller.model.mission import load_mission
 
     m = load_mission(mission_file(tmp_path))
     assert m.n_uav == 2 and m.uav_sysids == (1, 2)

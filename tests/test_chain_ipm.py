@@ -1,4 +1,4 @@
-"""The stage-2 interior-point method (controller.chain_ipm) against an independent SLSQP solve and
+"""The stage-2 interior-point method (controller.optim.chain_ipm) against an independent SLSQP solve and
 the KKT conditions, on random chains and on the near-degenerate chains the planner produces."""
 
 from __future__ import annotations
@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from test_power import B_HZ, instance, slsqp_min_power
 
-from controller.chain_ipm import least_power_ipm
-from controller.power import (
+from controller.optim.chain_ipm import least_power_ipm
+from controller.optim.power import (
     FEAS_RTOL,
     MIN_POWER_RATE_SLACK,
     PowerAllocator,
@@ -128,7 +128,7 @@ def test_the_compiled_kernel_is_its_python_code(monkeypatch: pytest.MonkeyPatch)
     """numba compiles the kernel without changing what it computes: the same chains run through the
     kernel's own Python source (every helper uncompiled too) take the same iterations to the same
     powers and multipliers."""
-    import controller.chain_ipm as ci
+    import controller.optim.chain_ipm as ci
 
     rng = np.random.default_rng(11)
     cases = [instance(np.random.default_rng(3000 + s), n, k) for s in range(2)

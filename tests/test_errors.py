@@ -1,8 +1,8 @@
-"""The one-line bad-input error (controller/errors.py)."""
+"""The one-line bad-input error (controller/core/errors.py)."""
 
 from __future__ import annotations
 
-from controller.errors import InputError
+from controller.core.errors import InputError
 
 
 def test_error_line_keeps_the_end_of_a_long_value() -> None:

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 from controller.__main__ import main
-from controller.errors import InputError
+from controller.core.errors import InputError
 from controller.figures import FIGURES, build_figures, fig3_threshold
 from controller.figures.common import FigureConfig, knee_dbm
 from controller.figures.sweep import chain_initial_m, make_variant, read_layout
-from controller.mission import Mission, load_mission, si_layout
+from controller.model.mission import Mission, load_mission, si_layout
 
 PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper.toml"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -1,4 +1,4 @@
-"""Mission ENU <-> WGS84 <-> MAVLink frame conversions (controller/frames.py)."""
+"""Mission ENU <-> WGS84 <-> MAVLink frame conversions (controller/core/frames.py)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controller.frames import GeoOrigin, enu_to_ned, ned_to_enu
+from controller.core.frames import GeoOrigin, enu_to_ned, ned_to_enu
 
 ORIGIN = GeoOrigin(lat_deg=35.7275, lon_deg=-78.6960, alt_m=100.0)
 WGS84_A_M = 6378137.0

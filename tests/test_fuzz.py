@@ -32,10 +32,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as M
 
-from controller.frames import GeoOrigin
+from controller.core.frames import GeoOrigin
 from controller.links.base import make_backend
-from controller.mission import VehicleLink
-from sitl_mock.signing import signing_timestamp_now
+from controller.links.signature import signing_timestamp_now
+from controller.model.mission import VehicleLink
 from sitl_mock.swarm import MockSwarm
 
 KEY = hashlib.sha256(b"skyrelay fuzz key").digest()

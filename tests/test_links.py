@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from controller.flight.embedded import swarm_links
 from controller.links.base import LinkError, make_backend, split_serial
-from controller.links.embedded import swarm_links
 from controller.links.mavsdk_link import mavsdk_url
-from controller.mission import VehicleLink, load_mission
+from controller.model.mission import VehicleLink, load_mission
 from sitl_mock import MockSwarm
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -1,4 +1,4 @@
-"""BS->UE max flow (controller.maxflow): the mesh solver against brute-force cut enumeration, flow
+"""BS->UE max flow (controller.model.maxflow): the mesh solver against brute-force cut enumeration, flow
 feasibility, the line topology, the min-cut subgradient and input checks."""
 
 from __future__ import annotations
@@ -8,9 +8,9 @@ import itertools
 import numpy as np
 import pytest
 
-from controller.errors import InputError
-from controller.maxflow import cut_capacity_bps, line_max_flow, mesh_max_flow, min_cut_edges
-from controller.power import PowerAllocator
+from controller.core.errors import InputError
+from controller.model.maxflow import cut_capacity_bps, line_max_flow, mesh_max_flow, min_cut_edges
+from controller.optim.power import PowerAllocator
 
 B_HZ = 10.0e3
 

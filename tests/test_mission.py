@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.errors import InputError
-from controller.mission import load_mission
+from controller.core.errors import InputError
+from controller.model.mission import load_mission
 
 PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper.toml"
 

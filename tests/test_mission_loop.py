@@ -21,18 +21,14 @@ from typing import Any
 import numpy as np
 import pytest
 
-from controller.flight_log import FlightLog, read_flight_log
+from controller.core.units import dbm_to_w
+from controller.flight.embedded import swarm_links
+from controller.flight.mission_loop import MissionLoop
+from controller.flight.observers import FlightLogObserver, MissionObserver, ProgressPrinter
 from controller.links.base import LinkError, MissionAbort, make_backend
-from controller.links.embedded import swarm_links
-from controller.mission import load_mission
-from controller.mission_loop import (
-    FlightLogObserver,
-    MissionLoop,
-    MissionObserver,
-    ProgressPrinter,
-    evaluate_configuration,
-)
-from controller.units import dbm_to_w
+from controller.model.mission import load_mission
+from controller.record.flight_log import FlightLog, read_flight_log
+from controller.record.report import evaluate_configuration
 from sitl_mock import MockSwarm
 
 ROOT = Path(__file__).resolve().parents[1]

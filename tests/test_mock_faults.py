@@ -20,7 +20,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.generator.mavcrc import x25crc
 
-from sitl_mock.client import M, Client, wait_until
+from sitl_mock.client import Client, M, wait_until
 from sitl_mock.swarm import MockSwarm, find_free_port_range
 
 SPEEDUP = 10.0
@@ -290,7 +290,7 @@ def test_cli_port_in_use_is_input_error() -> None:
 def test_mission_homes_on_the_ground_below_initial_positions() -> None:
     from pathlib import Path
 
-    from controller.mission import load_mission
+    from controller.model.mission import load_mission
 
     mission = load_mission(Path(__file__).resolve().parents[1] / "missions" / "paper.toml")
     sw = MockSwarm(mission=mission, base_port=None)

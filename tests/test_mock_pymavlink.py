@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pytest
 
-from sitl_mock.client import M, Client, wait_until
+from sitl_mock.client import Client, M, wait_until
 from sitl_mock.swarm import MockSwarm
 
 N = 8

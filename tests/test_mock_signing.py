@@ -8,8 +8,8 @@ mutated frames. Also the key-file reader shared with the controller.
 
 from __future__ import annotations
 
-import os
 import hashlib
+import os
 import socket
 import subprocess
 import sys
@@ -20,10 +20,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controller.errors import InputError
-from controller.signing_key import load_signing_key
-from sitl_mock.client import M, Client, wait_until
-from sitl_mock.signing import ACCEPT_UNSIGNED_MSG_IDS
+from controller.core.errors import InputError
+from controller.links.keys import load_signing_key
+from controller.links.signature import ACCEPT_UNSIGNED_MSG_IDS
+from sitl_mock.client import Client, M, wait_until
 from sitl_mock.swarm import MockSwarm
 
 KEY = hashlib.sha256(b"skyrelay test key").digest()

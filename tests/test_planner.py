@@ -1,4 +1,4 @@
-"""Algorithm 1 (controller.planner) and the safety box (controller.safety)."""
+"""Algorithm 1 (controller.optim.planner) and the safety box (controller.optim.safety)."""
 
 from __future__ import annotations
 
@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller import power
-from controller.errors import InputError
-from controller.mission import InterferenceConfig, Mission, SafetyBox, load_mission
-from controller.planner import IterationResult, Planner, max_flow_bps
-from controller.safety import clip_setpoint, project, separate
+from controller.core.errors import InputError
+from controller.model.mission import InterferenceConfig, Mission, SafetyBox, load_mission
+from controller.optim import power
+from controller.optim.planner import IterationResult, Planner, max_flow_bps
+from controller.optim.safety import clip_setpoint, project, separate
 
 PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper.toml"
 FROZEN = {"xy": 2, "xz": 1, "yz": 0}

@@ -1,4 +1,4 @@
-"""Power allocation (controller.power): OSQP max-min vs the TDMA closed form, the min-power stage
+"""Power allocation (controller.optim.power): OSQP max-min vs the TDMA closed form, the min-power stage
 (interior point, and its OSQP fallback) vs an independent SLSQP solve, caps, warm starting and
 input checks."""
 
@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from controller.errors import InputError
-from controller.power import (
+from controller.core.errors import InputError
+from controller.optim.power import (
     FEAS_RTOL,
     MIN_POWER_RATE_SLACK,
     PowerAllocator,
@@ -83,7 +83,7 @@ def slsqp_min_power(inst: dict, r_target: float) -> float:
         return k_b * (np.log1p(p_all[:-1] * c_f) + np.log1p(p_all[1:] * c_b))
 
     def jac(u: np.ndarray) -> np.ndarray:
-        # d a_k / d u_j = P_j d a_k / d P_j, written out independently of controller.power
+        # d a_k / d u_j = P_j d a_k / d P_j, written out independently of controller.optim.power
         p = powers(u)
         out = np.zeros((n + 1, n))
         j = np.arange(n)

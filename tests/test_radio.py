@@ -11,8 +11,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from controller.mission import Mission, load_mission, parse_mission
-from controller.radio import (
+from controller.core.units import dbm_to_w, w_to_dbm
+from controller.model.mission import Mission, load_mission, parse_mission
+from controller.model.radio import (
     SAFETY_TOL_W,
     RadioModel,
     channel_gain,
@@ -20,7 +21,6 @@ from controller.radio import (
     safety_cutoff_m,
     smooth_step,
 )
-from controller.units import dbm_to_w, w_to_dbm
 
 PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper.toml"
 
@@ -194,7 +194,7 @@ def test_the_compiled_link_kernels_are_their_python_code(monkeypatch: pytest.Mon
     """numba compiles the radio kernels without changing what they compute: evaluation, new powers
     and the rate VJP through the kernels' own Python source (helpers uncompiled too) agree to
     round-off, on the dense-scan (8 UAVs) and the k-d tree (70 UAVs) neighbour paths."""
-    import controller.link_kernels as lk
+    import controller.model.link_kernels as lk
 
     m = load_mission(PAPER)
     uav = _close_swarm(n_uav, seed=n_uav)

@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 
 from controller.__main__ import main
-from controller.flight_log import read_flight_log
+from controller.record.flight_log import read_flight_log
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = ROOT / "missions" / "paper.toml"

@@ -27,14 +27,14 @@ from typing import Any, Awaitable, Callable
 
 import numpy as np
 import pytest
-
-from controller.flight_log import read_flight_log
-from controller.frames import GeoOrigin
-from controller.links.base import LinkError, make_backend
-from controller.mission import VehicleLink
-from sitl_mock.signing import signing_timestamp_now
-from sitl_mock.swarm import MockSwarm
 from test_bad_input import BASE  # the same small valid mission (tests/ is on the path under pytest)
+
+from controller.core.frames import GeoOrigin
+from controller.links.base import LinkError, make_backend
+from controller.links.signature import signing_timestamp_now
+from controller.model.mission import VehicleLink
+from controller.record.flight_log import read_flight_log
+from sitl_mock.swarm import MockSwarm
 
 REPO = Path(__file__).resolve().parents[1]
 PASSPHRASE = "correct horse battery staple 6"
@@ -109,7 +109,7 @@ def test_controller_flies_a_keyed_swarm_and_never_reveals_the_key(tmp_path: Path
 def test_keyed_swarm_only_hears_signed_packets_from_the_controller(tmp_path: Path) -> None:
     """In-process: every packet the controller sent was accepted by the keyed mock, none rejected."""
     from controller.commands.run import fly
-    from controller.mission import load_mission
+    from controller.model.mission import load_mission
 
     swarm = MockSwarm(count=2, base_port=None, speedup=20.0, ekf_warmup_s=0.5, signing_key=KEY,
                       mission=load_mission(_write_mission(tmp_path, key_in_mission=False)))
@@ -128,7 +128,7 @@ def test_keyed_swarm_only_hears_signed_packets_from_the_controller(tmp_path: Pat
 
 
 def test_wrong_key_is_a_clear_error_naming_the_vehicle(tmp_path: Path) -> None:
-    from controller.mission import load_mission
+    from controller.model.mission import load_mission
 
     swarm = MockSwarm(count=2, base_port=None, speedup=20.0, ekf_warmup_s=0.5, signing_key=WRONG_KEY,
                       mission=load_mission(_write_mission(tmp_path, key_in_mission=False)))

@@ -10,7 +10,7 @@ Checks: no traceback on the controller's stderr and it was still flying when kil
 memory stays flat once flying (see :data:`RSS_GROWTH_BOUND_MB`); every vehicle is accounted for (in
 the last iteration's chain, or reported lost in the events after its last re-attachment); and the
 JSON-lines flight log survives the ``kill -9``: every line before the last parses and
-:func:`controller.flight_log.read_flight_log` reads it back up to the last finished iteration.
+:func:`controller.record.flight_log.read_flight_log` reads it back up to the last finished iteration.
 
 The mission's vehicle timings are wall seconds (the controller does not know the external
 swarm's speedup), chosen so one control period is 2 simulated seconds at the swarm's speedup.
@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.flight_log import read_flight_log
-from controller.mission import load_mission
+from controller.model.mission import load_mission
+from controller.record.flight_log import read_flight_log
 from sitl_mock.swarm import MockSwarm
 
 REPO = Path(__file__).resolve().parents[1]

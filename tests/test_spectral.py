@@ -9,9 +9,9 @@ from typing import Callable
 import numpy as np
 import pytest
 
-from controller.mission import Mission, load_mission
-from controller.radio import RadioModel
-from controller.spectral import (
+from controller.model.mission import Mission, load_mission
+from controller.model.radio import RadioModel
+from controller.model.spectral import (
     fiedler,
     fiedler_dense,
     lambda2_edge_sensitivity,

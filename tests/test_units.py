@@ -1,4 +1,4 @@
-"""dBm/W and dB/linear conversions (controller/units.py)."""
+"""dBm/W and dB/linear conversions (controller/core/units.py)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
-from controller.units import db_to_linear, dbm_to_w, linear_to_db, w_to_dbm
+from controller.core.units import db_to_linear, dbm_to_w, linear_to_db, w_to_dbm
 
 
 def test_known_values() -> None:

@@ -9,12 +9,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from controller.errors import InputError
-from controller.mission import Mission, load_mission
-from controller.planner import IterationResult, Planner
-from controller.units import w_to_dbm
-from controller.viz import (RerunLogger, RerunMissionObserver, add_arguments, hop_colors, logger_from_args,
-                            read_rrd)
+from controller.core.errors import InputError
+from controller.core.units import w_to_dbm
+from controller.model.mission import Mission, load_mission
+from controller.optim.planner import IterationResult, Planner
+from controller.record.viz import (
+    RerunLogger,
+    RerunMissionObserver,
+    add_arguments,
+    hop_colors,
+    logger_from_args,
+    read_rrd,
+)
 
 PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper.toml"
 

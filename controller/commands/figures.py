@@ -13,7 +13,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from controller.errors import InputError
+from controller.core.errors import InputError
 
 _REPO_MISSION = Path(__file__).resolve().parents[2] / "missions" / "paper.toml"
 
@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     from controller.figures import build_figures
     from controller.figures.common import FigureConfig
     from controller.figures.sweep import read_layout
-    from controller.mission import load_mission
+    from controller.model.mission import load_mission
 
     mission_path: Path = args.mission or (_REPO_MISSION if _REPO_MISSION.exists() else Path("missions/paper.toml"))
     mission = load_mission(mission_path)

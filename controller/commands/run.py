@@ -1,13 +1,13 @@
 """``skyrelay run MISSION.toml``: fly a relay mission over MAVLink, closing the loop on telemetry.
 
-One job: turn the command line into a :class:`controller.mission_loop.MissionLoop` run and its
+One job: turn the command line into a :class:`controller.flight.mission_loop.MissionLoop` run and its
 outputs. With no ``[vehicles] links`` in the mission it first starts the embedded mock swarm
 (``sitl_mock``, one mock ArduCopter per UAV on local UDP ports) and flies that; with links it flies
 the vehicles behind them (mock, ArduPilot SITL or real).
 
 Options: ``--out FILE`` (result JSON; stdout without it), ``--log FILE`` (JSON-lines flight log,
 written and flushed record by record; default ``flight.jsonl``), ``--backend pymavlink|mavsdk``,
-``--rrd FILE`` / ``--spawn`` (rerun visual log through :mod:`controller.viz`), ``--max-iterations N``
+``--rrd FILE`` / ``--spawn`` (rerun visual log through :mod:`controller.record.viz`), ``--max-iterations N``
 (override ``planner.max_iterations``), ``--signing-key FILE`` (MAVLink 2 signing key, else the
 mission's ``signing.key_file``; the key is never logged).
 
@@ -42,13 +42,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--signing-key", metavar="FILE", default=None,
                         help="MAVLink 2 signing key file (64 hex characters or a passphrase); "
                              "overrides signing.key_file of the mission")
-    from controller import viz  # light: rerun itself is imported only when a logger is opened
+    from controller.record import viz  # light: rerun itself is imported only when a logger is opened
 
     viz.add_arguments(parser)
 
 
 def _check_out(path: str | None) -> Path | None:
-    from controller.errors import InputError
+    from controller.core.errors import InputError
 
     if path is None:
         return None
@@ -62,11 +62,11 @@ def run(args: argparse.Namespace) -> int:
     """Fly the mission; progress lines on stderr, the result JSON to ``--out`` or stdout."""
     import asyncio
 
-    from controller.commands.sim import write_result
-    from controller.errors import InputError
-    from controller.flight_log import FlightLog, to_jsonable
+    from controller.core.errors import InputError
     from controller.links.base import LinkError, MissionAbort
-    from controller.mission import load_mission
+    from controller.model.mission import load_mission
+    from controller.record.flight_log import FlightLog, to_jsonable
+    from controller.record.report import write_result
 
     mission = load_mission(args.mission)
     if args.max_iterations is not None and args.max_iterations < 1:
@@ -74,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
     _check_out(args.out)  # before flying: a bad --out must not cost a whole mission
     signing_key = None
     if args.signing_key is not None:
-        from controller.signing_key import load_signing_key
+        from controller.links.keys import load_signing_key
 
         signing_key = load_signing_key(args.signing_key, field="--signing-key")
     if args.backend == "mavsdk" and (signing_key is not None or mission.signing.key_file is not None):
@@ -108,7 +108,7 @@ def _flow(x: Any) -> str:
 
 
 def _viz_logger(args: argparse.Namespace, mission: Any) -> Any:
-    from controller import viz
+    from controller.record import viz
 
     return viz.logger_from_args(args, mission)
 
@@ -124,16 +124,17 @@ async def fly(mission: Any, *, backend: str = "pymavlink", log: Any = None, viz_
     import asyncio
     import signal
 
-    from controller.links.base import make_backend
-    from controller.links.embedded import embedded_swarm
-    from controller import viz
-    from controller.mission_loop import FlightLogObserver, MissionLoop, ProgressPrinter
-    # Before any link opens: importing the planner compiles the stage-2 kernel (controller.chain_ipm;
+    # Before any link opens: importing the planner compiles the stage-2 kernel (controller.optim.chain_ipm;
     # seconds on a fresh install, then loaded from numba's cache), which must not stall a connected loop.
-    import controller.planner  # noqa: F401
+    import controller.optim.planner  # noqa: F401
+    from controller.flight.embedded import embedded_swarm
+    from controller.flight.mission_loop import MissionLoop
+    from controller.flight.observers import FlightLogObserver, ProgressPrinter
+    from controller.links.base import make_backend
+    from controller.record import viz
 
     if signing_key is None and mission.signing.key_file is not None:
-        from controller.signing_key import load_signing_key
+        from controller.links.keys import load_signing_key
 
         signing_key = load_signing_key(mission.signing.key_file, field="signing.key_file")
     task = asyncio.current_task()

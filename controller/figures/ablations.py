@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
+from controller.core.units import w_to_dbm
 from controller.figures.common import READING_TITLES, FigureConfig, pyplot, save_figure, spread, write_csv
 from controller.figures.sweep import RunOutcome, RunSpec, group_by, make_variant
-from controller.units import w_to_dbm
 
 NAME = "ablations"
 #: (objective, min_power_stage) settings compared; the first is the mission default.

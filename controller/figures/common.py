@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from controller.figures.sweep import SiLayout
-from controller.mission import Mission
+from controller.model.mission import Mission
 
 __all__ = ["FigureConfig", "READINGS", "READING_TITLES", "MODES", "spread", "write_csv", "pyplot",
            "fmt_dbm", "knee_dbm", "band", "style_axes", "save_figure"]

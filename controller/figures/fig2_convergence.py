@@ -15,8 +15,18 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.figures.common import (MODE_COLORS, MODES, READING_TITLES, FigureConfig, band, pyplot, save_figure,
-                                       spread, style_axes, write_csv)
+from controller.figures.common import (
+    MODE_COLORS,
+    MODES,
+    READING_TITLES,
+    FigureConfig,
+    band,
+    pyplot,
+    save_figure,
+    spread,
+    style_axes,
+    write_csv,
+)
 from controller.figures.sweep import RunOutcome, RunSpec, group_by, make_variant
 
 NAME = "fig2"

@@ -30,8 +30,20 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.figures.common import (KNEE_DROP, MODE_COLORS, MODES, READING_TITLES, FigureConfig, band,
-                                       knee_dbm, pyplot, save_figure, spread, style_axes, write_csv)
+from controller.figures.common import (
+    KNEE_DROP,
+    MODE_COLORS,
+    MODES,
+    READING_TITLES,
+    FigureConfig,
+    band,
+    knee_dbm,
+    pyplot,
+    save_figure,
+    spread,
+    style_axes,
+    write_csv,
+)
 from controller.figures.sweep import RunOutcome, RunSpec, group_by, make_variant
 
 NAME = "fig3"

@@ -17,8 +17,17 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.figures.common import (READING_TITLES, FigureConfig, band, fmt_dbm, pyplot, save_figure, spread,
-                                       style_axes, write_csv)
+from controller.figures.common import (
+    READING_TITLES,
+    FigureConfig,
+    band,
+    fmt_dbm,
+    pyplot,
+    save_figure,
+    spread,
+    style_axes,
+    write_csv,
+)
 from controller.figures.sweep import RunOutcome, RunSpec, group_by, make_variant
 
 NAME = "fig4"

@@ -7,7 +7,7 @@ existing Dask distributed scheduler when an address is given (its workers must h
 installed, as a ``LocalCluster`` started from this environment does).
 
 Mission variants for the sweeps are built here from the base mission with
-:func:`make_variant`: the SI layout seed (``controller.mission.si_layout`` with the layout box of
+:func:`make_variant`: the SI layout seed (``controller.model.mission.si_layout`` with the layout box of
 the mission file), the planner's mode and objective, the interference cap, the reading of the
 reference loss eta, the UE altitude, the iteration cap and the min-power stage. Positions are in
 the mission ENU frame, metres.
@@ -29,8 +29,8 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.errors import InputError
-from controller.mission import PLANE_MODES, Mission, si_layout
+from controller.core.errors import InputError
+from controller.model.mission import PLANE_MODES, Mission, si_layout
 
 __all__ = ["SiLayout", "RunSpec", "RunOutcome", "read_layout", "make_variant", "run_spec", "run_specs",
            "default_workers"]
@@ -177,7 +177,7 @@ class RunOutcome:
 
 def run_spec(spec: RunSpec) -> RunOutcome:
     """Run the planner to convergence on one mission variant (what a worker executes)."""
-    from controller.planner import Planner
+    from controller.optim.planner import Planner
 
     t0 = time.perf_counter()
     results = Planner(spec.mission).run()

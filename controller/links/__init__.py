@@ -4,8 +4,16 @@ See :mod:`controller.links.base` for the interface; ``pymavlink`` is the default
 ``mavsdk`` the alternative (MAVSDK 4.x native binding).
 """
 
-from controller.links.base import (BACKENDS, Identity, LinkBackend, LinkError, LinkEvent, MissionAbort,
-                                   Telemetry, make_backend)
+from controller.links.base import (
+                                   BACKENDS,
+                                   Identity,
+                                   LinkBackend,
+                                   LinkError,
+                                   LinkEvent,
+                                   MissionAbort,
+                                   Telemetry,
+                                   make_backend,
+)
 
 __all__ = ["BACKENDS", "Identity", "LinkBackend", "LinkError", "LinkEvent", "MissionAbort", "Telemetry",
            "make_backend"]

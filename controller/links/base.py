@@ -1,13 +1,13 @@
 """The small interface every MAVLink link backend implements, and the types it speaks.
 
-The mission loop (:mod:`controller.mission_loop`) talks to vehicles only through
+The mission loop (:mod:`controller.flight.mission_loop`) talks to vehicles only through
 :class:`LinkBackend`: per-vehicle operations addressed by MAVLink system id, all ``async``, each
 with an explicit timeout and a bounded number of retries, so that one slow or lost vehicle times
 out alone while the others are served concurrently (callers use :func:`asyncio.gather`).
 
 Positions crossing this interface are in the mission frame: ENU metres about
 ``mission.origin``. Backends convert to MAVLink's global frames only through
-:class:`controller.frames.GeoOrigin`.
+:class:`controller.core.frames.GeoOrigin`.
 
 Two implementations exist: :mod:`controller.links.pymavlink_link` (the default) and
 :mod:`controller.links.mavsdk_link`. :func:`make_backend` picks one by name.
@@ -26,8 +26,8 @@ from typing import Any, Awaitable, Callable, Mapping, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.frames import DEG_E7, GeoOrigin
-from controller.mission import VehicleLink
+from controller.core.frames import DEG_E7, GeoOrigin
+from controller.model.mission import VehicleLink
 
 __all__ = [
     "LinkError",

@@ -28,7 +28,7 @@ MAVSDK does not implement MAVLink 2 message signing: given a key this backend re
 MAVSDK's blocking C calls (arm, parameters, ...) run on the backend's own thread pool, large
 enough that every vehicle can have a call in flight, so one slow vehicle never queues the others
 (see :meth:`MavsdkBackend._blocking`); subscriptions arrive through the ``*Async`` wrappers.
-Positions are mission ENU metres, converted by :class:`controller.frames.GeoOrigin`.
+Positions are mission ENU metres, converted by :class:`controller.core.frames.GeoOrigin`.
 """
 
 from __future__ import annotations
@@ -41,9 +41,9 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Sequence
 
-from controller.frames import GeoOrigin
+from controller.core.frames import GeoOrigin
 from controller.links.base import COPTER_MODES, Identity, LinkBackend, LinkError, StatusTextLog, split_serial
-from controller.mission import VehicleLink
+from controller.model.mission import VehicleLink
 
 __all__ = ["MavsdkBackend", "mavsdk_url"]
 

@@ -16,7 +16,7 @@ every outgoing packet signed with the configured link id and only correctly sign
 packets accepted, plus the few ArduPilot accepts unsigned).
 
 Positions are mission ENU metres; the conversion to and from MAVLink GLOBAL_INT is
-:class:`controller.frames.GeoOrigin`'s.
+:class:`controller.core.frames.GeoOrigin`'s.
 """
 
 from __future__ import annotations
@@ -32,10 +32,9 @@ from typing import Any, Awaitable, Callable, Sequence
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-from controller.frames import DEG_E7, GeoOrigin  # noqa: E402
-from controller.links.base import (COPTER_MODES, Identity, LinkBackend, LinkError,  # noqa: E402
-                                   StatusTextLog, split_serial)
-from controller.mission import VehicleLink  # noqa: E402
+from controller.core.frames import DEG_E7, GeoOrigin  # noqa: E402
+from controller.links.base import COPTER_MODES, Identity, LinkBackend, LinkError, StatusTextLog, split_serial  # noqa: E402
+from controller.model.mission import VehicleLink  # noqa: E402
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
     os.environ["MAVLINK20"] = "1"

@@ -16,7 +16,7 @@ Signing (with a key), by :func:`install_signing`:
 pymavlink 2.4's own check stores a packet's timestamp as its stream's newest *before* comparing
 the signature, so one forged packet with a far-future timestamp, or merely a corrupted one whose
 timestamp bytes are garbage, makes every genuine packet of that stream look like a replay. The
-check used here is :class:`sitl_mock.signing.SignatureChecker`, which verifies the signature first,
+check used here is :class:`controller.links.signature.SignatureChecker`, which verifies the signature first,
 as the MAVLink C library and ArduPilot do: one implementation guards both ends.
 
 Per-datagram parsing (UDP), by :func:`parse_per_datagram`: pymavlink parses a UDP link as one byte
@@ -36,7 +36,7 @@ from typing import Any
 
 from pymavlink import mavutil
 
-from sitl_mock.signing import ACCEPT_UNSIGNED_MSG_IDS, SignatureChecker
+from controller.links.signature import ACCEPT_UNSIGNED_MSG_IDS, SignatureChecker
 
 __all__ = ["harden_connection", "install_signing", "parse_per_datagram", "SigningStats",
            "ACCEPT_UNSIGNED_MSG_IDS"]
@@ -78,7 +78,7 @@ def install_signing(mav: Any, secret_key: bytes, link_id: int) -> SigningStats:
     mav:
         The connection's ``MAVLink`` object (``mavutil.mavlink_connection(...).mav``).
     secret_key:
-        The 32-byte shared secret (see :func:`controller.signing_key.load_signing_key`).
+        The 32-byte shared secret (see :func:`controller.links.keys.load_signing_key`).
     link_id:
         The MAVLink 2 signing link id stamped on outgoing packets (0..255).
 

@@ -13,7 +13,7 @@ import hashlib
 import string
 from pathlib import Path
 
-from controller.errors import InputError
+from controller.core.errors import InputError
 
 __all__ = ["load_signing_key", "parse_signing_key", "SIGNING_KEY_BYTES"]
 
@@ -26,7 +26,7 @@ def parse_signing_key(text: str) -> bytes:
 
     Raises ``ValueError`` for empty text and for text of 32 or more hex digits that are not
     exactly 64 (a truncated or padded key); :func:`load_signing_key` turns that into an
-    :class:`~controller.errors.InputError` naming the file.
+    :class:`~controller.core.errors.InputError` naming the file.
     """
     stripped = text.strip()
     if not stripped:

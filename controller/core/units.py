@@ -7,10 +7,12 @@ can trust that a name ending in ``_w`` holds watts and one ending in ``_dbm`` ho
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["dbm_to_w", "w_to_dbm", "db_to_linear", "linear_to_db"]
+__all__ = ["dbm_to_w", "w_to_dbm", "db_to_linear", "linear_to_db", "format_rate"]
 
 
 def dbm_to_w(p_dbm: ArrayLike) -> NDArray[np.float64] | float:
@@ -37,3 +39,15 @@ def linear_to_db(x: ArrayLike) -> NDArray[np.float64] | float:
     with np.errstate(divide="ignore"):
         out = 10.0 * np.log10(np.asarray(x, dtype=float))
     return float(out) if out.ndim == 0 else out
+
+
+def format_rate(r_bps: float) -> str:
+    """A rate in bit/s as a short human string (``bit/s``, ``kbit/s`` or ``Mbit/s``) for consoles and labels."""
+    if not math.isfinite(r_bps):
+        return str(r_bps)
+    if abs(r_bps) >= 1e6:
+        return f"{r_bps / 1e6:.3f} Mbit/s"
+    if abs(r_bps) >= 1e3:
+        return f"{r_bps / 1e3:.2f} kbit/s"
+    return f"{r_bps:.1f} bit/s"
+

@@ -10,7 +10,7 @@ One iteration (:meth:`Planner.step`)
 1. **Trajectory step.** The objective is ``lambda_2`` of the node-weighted Laplacian
    (``planner.objective = "lambda2"``, the paper) or a smooth minimum of the chain hop rates
    (``"softmin"``, beyond the paper: ``-T log sum_k exp(-a_k / T)`` with
-   ``T = planner.softmin_temperature_bps``), both with exact gradients (:mod:`controller.spectral`).
+   ``T = planner.softmin_temperature_bps``), both with exact gradients (:mod:`controller.model.spectral`).
    In a plane mode (``xy``, ``xz``, ``yz``) the third coordinate's gradient is zeroed.
    **Held powers.** Under TDMA the max-min optimum is not unique (UAVs off the bottleneck may sit
    anywhere below their caps), so which optimum the step holds fixed is a choice
@@ -39,11 +39,11 @@ One iteration (:meth:`Planner.step`)
    single ``dt`` is both safe and useful. Instead the direction is the gradient scaled so the
    fastest UAV moves ``L`` metres (``delta = L g / max_i |g_i|``: every UAV moves at most ``L``,
    the ascent direction is kept), starting with ``L = planner.max_step_m``. The candidate is
-   projected onto the safety box (:func:`controller.safety.project`: altitude, geofence,
+   projected onto the safety box (:func:`controller.optim.safety.project`: altitude, geofence,
    separation, also from the BS and UE; in a plane mode the separation push stays in the plane)
    and accepted if the objective at the held powers does not decrease; otherwise ``L`` is halved,
    at most :data:`MAX_BACKTRACKS` times, after which the UAVs stay where they are.
-3. **Power** (:mod:`controller.power`) at the new positions. Stage 1, the max-min allocation under
+3. **Power** (:mod:`controller.optim.power`) at the new positions. Stage 1, the max-min allocation under
    ``P_i <= p_cap_w[i] = min(P_max, min_m I_th_m / |h_im|^2)`` (``eqn:unin_pow_opt_2`` / ``_3``),
    by ``PowerAllocator.max_min`` (OSQP sequential convex steps), warm-started from the previous
    iteration's stage-1 powers clipped to the new caps. Its value is cross-checked against the TDMA
@@ -58,7 +58,7 @@ One iteration (:meth:`Planner.step`)
    each link rate is non-decreasing in every power under TDMA, so the caps maximize the mesh max
    flow, while both stages protect only the chain hops, and the links they let go carry mesh
    flow. Stage 1 still runs there for its cross-check.
-4. **Max flow** BS -> UE (:mod:`controller.maxflow`) at the new positions and transmitted powers.
+4. **Max flow** BS -> UE (:mod:`controller.model.maxflow`) at the new positions and transmitted powers.
 
 Stopping (:meth:`Planner.run`): the paper stops when ``|R(t-1) - R(t-2)| <= epsilon``, starting from
 the dummies ``R(-1) = -inf, R(0) = 0``. Here ``R(0)`` is the initial placement's real flow (with its
@@ -70,7 +70,7 @@ rejected outright (nothing moved, so every later iteration would repeat it) whic
 
 The UAV count may change between calls (a vehicle lost mid-mission: the mission loop passes the
 survivors in chain order); per-N structures (topology, exponents, fading draws) are cached by
-:class:`controller.radio.RadioModel` and rebuilt on the first call with a new N.
+:class:`controller.model.radio.RadioModel` and rebuilt on the first call with a new N.
 """
 
 from __future__ import annotations
@@ -82,13 +82,14 @@ from typing import Any, Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from controller import maxflow, power
-from controller.errors import InputError
-from controller.mission import Mission
-from controller.radio import LinkState, RadioModel
-from controller.safety import project
-from controller.spectral import ObjectiveValue, lambda2_objective, softmin_objective
-from controller.units import w_to_dbm
+from controller.core.errors import InputError
+from controller.core.units import w_to_dbm
+from controller.model import maxflow
+from controller.model.mission import Mission
+from controller.model.radio import LinkState, RadioModel
+from controller.model.spectral import ObjectiveValue, lambda2_objective, softmin_objective
+from controller.optim import power
+from controller.optim.safety import project
 
 __all__ = ["MAX_BACKTRACKS", "STAGE1_RTOL", "HOLD_POWERS", "IterationResult", "Planner", "max_flow_bps",
            "json_float", "json_array"]

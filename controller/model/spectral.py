@@ -1,6 +1,6 @@
 """Spectral graph math of the relay network (paper Sec. IV-A): Laplacians, lambda_2, exact gradients.
 
-One job: from the edge rates ``a_e`` of :mod:`controller.radio`, build the node-weighted Laplacian,
+One job: from the edge rates ``a_e`` of :mod:`controller.model.radio`, build the node-weighted Laplacian,
 compute its algebraic connectivity ``lambda_2`` and Fiedler vector, and the exact derivative of
 ``lambda_2`` (and of the second planner objective, a smooth minimum of the hop rates) with respect
 to every UAV coordinate (mission ENU metres).
@@ -47,8 +47,8 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import NDArray
 
-from controller.mission import GraphConfig
-from controller.radio import LinkState, RadioModel, Topology
+from controller.model.mission import GraphConfig
+from controller.model.radio import LinkState, RadioModel, Topology
 
 __all__ = [
     "VARIANTS",

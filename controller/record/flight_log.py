@@ -21,7 +21,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from controller.errors import InputError
+from controller.core.errors import InputError
 
 __all__ = ["FlightLog", "read_flight_log", "to_jsonable"]
 

@@ -33,7 +33,7 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 from scipy.sparse.csgraph import maximum_flow
 
-from controller.errors import InputError
+from controller.core.errors import InputError
 
 __all__ = ["LineFlow", "MeshFlow", "line_max_flow", "mesh_max_flow", "min_cut_edges", "cut_capacity_bps"]
 

@@ -1,6 +1,6 @@
 """Least total transmit power on the relay chain by a primal-dual interior-point method.
 
-One job: solve stage 2 of the power allocation (``controller.power``, "Stage 2")::
+One job: solve stage 2 of the power allocation (``controller.optim.power``, "Stage 2")::
 
     minimize sum_i P_i   s.t.  a_k(P) >= r  for every hop k = 0..N,   lo <= P <= cap,
 
@@ -13,7 +13,7 @@ at ``r = R* (1 - 1e-4)``, so the feasible set is a thin sliver next to the caps 
 nearly a linear program on a chain: its optimum sits next to a vertex, and which vertex (which UAVs
 sit at a bound, which hops are tight) changes from tick to tick as the UAVs move, on the stretched
 benchmark chains many bounds and hops at once between two iterations.
-Active-set methods (the exact Newton finish ``controller.power`` used before this module) pay for
+Active-set methods (the exact Newton finish ``controller.optim.power`` used before this module) pay for
 every change; ADMM (OSQP) resolves such near-degenerate problems only slowly to high accuracy. An
 interior-point method does not care which constraints end up active: Mehrotra's
 predictor-corrector needs 10-15 iterations on average from a fixed cold start (at most 52 over
@@ -35,14 +35,14 @@ factorization without pivoting is stable: O(N) per iteration, one factorization 
 (predictor, corrector). Variables are scaled to ``y = P / cap`` (every UAV's range is ``[lo/cap, 1]``), hop
 k's constraint to ``(a_k - r) / max(r, a_k(caps))`` (O(1) on the bottleneck and on a link 10^7
 times faster alike: scaling every hop by ``r`` alone let the fast hops' residuals swamp the
-iteration, and with that version, ``controller/chain_ipm.py`` of commit 4e1f61a,
+iteration, and with that version, ``controller/optim/chain_ipm.py`` of commit 4e1f61a,
 ``benchmarks/stage2_wide.py --chains 1000`` certifies 179 chains instead of 963; 964 with the compiled kernel below, one chain at rounding level), the objective
 weights to mean 1. A UAV whose bounds coincide (``lo == cap``: the interference cap below the
 mission's minimum power) is fixed: its rate terms become hop constants and its variable is
 decoupled.
 
 Stopping test and safeguards. The iteration stops on the same duality-gap bound the caller
-certifies (``controller.power._kkt_certified``: complementarity plus a linear bound on the
+certifies (``controller.optim.power._kkt_certified``: complementarity plus a linear bound on the
 stationarity error over the box), at 5e-11 of the total power, with no hop short of the target by
 more than 1e-11 of it. The centring target never falls below 1e-4 of the remaining infeasibility:
 complementarity that shrinks faster than the residuals drives slacks to rounding level (``lam/s``
@@ -53,7 +53,7 @@ The returned point is inside the bounds; a lower bound the iteration holds activ
 (``y`` cannot come closer to ``y_lo`` than its own rounding, which for a UAV at 1e-12 W can be 1e-5
 of its power). The caller still certifies the point independently before using it. On 1000 chains
 far outside the benchmark's (SIR coefficients over 11 decades, caps over 9, some UAVs fixed) 964
-certify; the rest take ``controller.power``'s OSQP fallback, which returned a feasible allocation
+certify; the rest take ``controller.optim.power``'s OSQP fallback, which returned a feasible allocation
 within the caps on every one (``python benchmarks/stage2_wide.py --chains 1000``).
 
 Compiled. The iteration is a numba kernel (``@njit``, explicit signature, cached on disk) written

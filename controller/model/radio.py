@@ -2,7 +2,7 @@
 
 One job: given the UAV positions (mission ENU metres, chain order) and the UAV powers (W), compute
 every quantity of the primary network's link model, and the exact vector-Jacobian product of the
-link rates with respect to the UAV positions (used by :mod:`controller.spectral` for the exact
+link rates with respect to the UAV positions (used by :mod:`controller.model.spectral` for the exact
 Fiedler and softmin gradients).
 
 Model (all in SI units, W and m):
@@ -30,7 +30,7 @@ pair scan below 64 nodes, where building a tree costs more than it saves), so N 
 
 This module states the model and owns its configuration; the per-link arithmetic of
 :meth:`RadioModel.evaluate`, :meth:`RadioModel.with_powers` and :meth:`RadioModel.rate_vjp` runs as
-compiled loops in :mod:`controller.link_kernels` (numpy's per-call overhead on arrays of a few
+compiled loops in :mod:`controller.model.link_kernels` (numpy's per-call overhead on arrays of a few
 elements dominated the vectorized version at small N; see that module).
 
 Node indexing follows docs/ARCHITECTURE.md: ``0 = BS, 1..N = UAVs in chain order, N+1 = UE``.
@@ -51,8 +51,8 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 from scipy.special import expit
 
-from controller import link_kernels
-from controller.mission import Mission
+from controller.model import link_kernels
+from controller.model.mission import Mission
 
 __all__ = [
     "SAFETY_TOL_W",
@@ -381,7 +381,7 @@ class RadioModel:
     def evaluate(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64]) -> LinkState:
         """All link quantities at UAV positions ``uav_m`` (``(N, 3)``, mission ENU m) and powers ``p_w`` (W).
 
-        The arithmetic (module docstring) runs in :func:`controller.link_kernels.link_state`.
+        The arithmetic (module docstring) runs in :func:`controller.model.link_kernels.link_state`.
         """
         uav = np.asarray(uav_m, dtype=float).reshape(-1, 3)
         s = self.structure(uav.shape[0])
@@ -437,7 +437,7 @@ class RadioModel:
 
         The sums over ``k`` use the neighbour pairs of ``state`` (both orientations) and then remove
         the transmitter's own term, so the cost is O(hops + pairs + N M); the loops run in
-        :func:`controller.link_kernels.rate_vjp`.
+        :func:`controller.model.link_kernels.rate_vjp`.
         """
         topo = state.topology
         g = np.ascontiguousarray(g_edge, dtype=float).reshape(-1)

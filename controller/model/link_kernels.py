@@ -1,13 +1,13 @@
-"""Compiled loops behind :class:`controller.radio.RadioModel`: link evaluation and its exact VJP.
+"""Compiled loops behind :class:`controller.model.radio.RadioModel`: link evaluation and its exact VJP.
 
-One job: the arithmetic of :meth:`RadioModel.evaluate <controller.radio.RadioModel.evaluate>`,
-:meth:`~controller.radio.RadioModel.with_powers` and
-:meth:`~controller.radio.RadioModel.rate_vjp` as numba kernels over plain loops. The equations,
-the node and hop indexing and the safety-term truncation are those of :mod:`controller.radio`
+One job: the arithmetic of :meth:`RadioModel.evaluate <controller.model.radio.RadioModel.evaluate>`,
+:meth:`~controller.model.radio.RadioModel.with_powers` and
+:meth:`~controller.model.radio.RadioModel.rate_vjp` as numba kernels over plain loops. The equations,
+the node and hop indexing and the safety-term truncation are those of :mod:`controller.model.radio`
 (its module docstring and ``rate_vjp``'s docstring state them); this module adds no model.
 Positions are mission ENU metres, powers W, rates bit/s, throughout.
 
-Why compiled. The same arithmetic in vectorized numpy (``controller/radio.py`` up to commit
+Why compiled. The same arithmetic in vectorized numpy (``controller/model/radio.py`` up to commit
 ef91bdb) is several dozen array operations per evaluation and per VJP, on arrays of 9 to 20
 elements at N = 8: numpy's per-call overhead, not the arithmetic, was the cost, and a planner
 iteration evaluates the radio model once at the gradient point and once per backtracking trial.
@@ -15,7 +15,7 @@ iteration evaluates the radio model once at the gradient point and once per back
 uncompiled, and every model test (finite differences of the gradient, the safety sum against a
 dense sum) runs through them.
 
-Like :mod:`controller.chain_ipm`, every kernel has an explicit signature and is cached on disk
+Like :mod:`controller.optim.chain_ipm`, every kernel has an explicit signature and is cached on disk
 beside this file, so it is compiled (or loaded) when this module is imported and no control tick
 pays for compilation. ``error_model="numpy"``: a zero distance gives ``inf`` as numpy does rather
 than raising. Set ``NUMBA_DISABLE_JIT=1`` to run the very same code as Python.
@@ -94,7 +94,7 @@ def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, s
     """Every link quantity of one configuration (``RadioModel.evaluate``'s arithmetic).
 
     Returns ``(si_diff_m, si_d_m, si_h2, interference_rx_w, safety_sum_w, d_m, h2, u_hop, den_w,
-    coef, sir, rates_bps)``, the :class:`~controller.radio.LinkState` fields of the same names.
+    coef, sir, rates_bps)``, the :class:`~controller.model.radio.LinkState` fields of the same names.
     ``floor_w`` is added to every SIR denominator (``radio.SAFETY_TOL_W``).
     """
     n = nodes_m.shape[0]

@@ -47,9 +47,9 @@ from typing import Any, Protocol, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.errors import InputError
-from controller.mission import Mission
-from controller.units import w_to_dbm
+from controller.core.errors import InputError
+from controller.core.units import format_rate, w_to_dbm
+from controller.model.mission import Mission
 
 __all__ = ["RerunLogger", "RerunMissionObserver", "IterationLike", "RrdContents", "add_arguments",
            "logger_from_args", "hop_colors", "read_rrd"]
@@ -63,7 +63,7 @@ _BS_RGB, _UE_RGB, _SI_RGB, _UAV_RGB = (40, 90, 230), (20, 170, 60), (220, 40, 40
 
 
 class IterationLike(Protocol):
-    """What the logger reads from a planner iteration (``controller.planner.IterationResult``)."""
+    """What the logger reads from a planner iteration (``controller.optim.planner.IterationResult``)."""
 
     iteration: int
     uav_positions_m: NDArray[np.float64]
@@ -195,14 +195,6 @@ def _descriptor(archetype: str, component: str) -> Any:
 
         _DESCRIPTORS[key] = getattr(getattr(rr, archetype), f"descriptor_{component}")()
     return _DESCRIPTORS[key]
-
-
-def _format_rate(r_bps: float) -> str:
-    if r_bps >= 1e6:
-        return f"{r_bps / 1e6:.2f} Mbit/s"
-    if r_bps >= 1e3:
-        return f"{r_bps / 1e3:.1f} kbit/s"
-    return f"{r_bps:.0f} bit/s"
 
 
 @dataclass
@@ -481,7 +473,7 @@ class RerunLogger:
         radii = np.full(int(hops.sum()), 0.4)
         radii[starts + bott] = 1.0
         flat_rates = rates.reshape(-1) if rates is not None else np.concatenate([r.hop_rates_bps for r in rows])
-        labels = [_format_rate(x) for x in flat_rates]
+        labels = [format_rate(x) for x in flat_rates]
         for k in starts + bott:
             labels[k] = "bottleneck " + labels[k]
         rec.send_columns("world/links", indexes=idx,
@@ -507,7 +499,7 @@ class RerunLogger:
 
 
 class RerunMissionObserver:
-    """A :class:`controller.mission_loop.MissionObserver` that logs a flown mission to rerun.
+    """A :class:`controller.flight.mission_loop.MissionObserver` that logs a flown mission to rerun.
 
     It passes each iteration's chain of system ids (so a
     lost vehicle drops out of the right entity) and the measured positions (the UAV entities

@@ -2,7 +2,7 @@
 
 The format is documented in ``docs/MISSION_FORMAT.md``; ``missions/paper.toml`` is the paper's
 Table I scenario. Every value is checked on load, and the first bad one is reported as an
-:class:`~controller.errors.InputError` naming the file, the dotted key, the value and what was
+:class:`~controller.core.errors.InputError` naming the file, the dotted key, the value and what was
 expected (``paper.toml: radio.alpha_a2g = -2.3: expected a number > 0``). Unknown keys are errors
 too, so a typo never silently falls back to a default.
 
@@ -26,9 +26,9 @@ from typing import Any, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.errors import InputError
-from controller.frames import GeoOrigin
-from controller.units import dbm_to_w
+from controller.core.errors import InputError
+from controller.core.frames import GeoOrigin
+from controller.core.units import dbm_to_w
 
 __all__ = [
     "Mission",

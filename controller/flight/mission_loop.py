@@ -12,7 +12,7 @@ Sequence (:meth:`MissionLoop.run`):
    STATUSTEXT reason shown), take off all vehicles concurrently, fly to ``mission.uav_initial_m``;
 4. per iteration: read positions from telemetry (never from the plan), run
    ``planner.step(measured_m, current_p_w)``, clip each target with
-   :func:`controller.safety.clip_setpoint` (clips logged as events), send the setpoints, write the
+   :func:`controller.optim.safety.clip_setpoint` (clips logged as events), send the setpoints, write the
    power parameter where it changed by more than ``power_deadband_db`` (confirmed by read-back),
    and wait until every vehicle is within ``arrival_tolerance_m`` of its setpoint or the control
    period has passed;
@@ -47,26 +47,21 @@ from __future__ import annotations
 import asyncio
 import math
 import re
-import sys
 import time
-from dataclasses import dataclass, field
-from typing import IO, Any, Awaitable, Callable, Sequence, TypeVar
+from typing import Any, Awaitable, Callable, Sequence, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.links.base import LinkBackend, LinkError, LinkEvent, MissionAbort, MAV_AUTOPILOT_ARDUPILOTMEGA
-from controller.mission import Mission, VehicleLink
-from controller.units import dbm_to_w, w_to_dbm
+from controller.core.units import dbm_to_w, w_to_dbm
+from controller.flight.observers import IterationRecord, MissionObserver
+from controller.links.base import MAV_AUTOPILOT_ARDUPILOTMEGA, LinkBackend, LinkError, LinkEvent, MissionAbort
+from controller.model.mission import Mission, VehicleLink
+from controller.record.report import evaluate_configuration
 
 __all__ = [
     "MissionLoop",
-    "MissionObserver",
-    "IterationRecord",
-    "ProgressPrinter",
-    "FlightLogObserver",
     "VehicleLost",
-    "evaluate_configuration",
 ]
 
 T = TypeVar("T")
@@ -96,206 +91,6 @@ class VehicleLost(Exception):
 
 
 # ----------------------------------------------------------------------------------------------
-# Records and observers
-# ----------------------------------------------------------------------------------------------
-
-
-@dataclass
-class IterationRecord:
-    """One control iteration as flown. Positions mission ENU m (chain order of ``sysids``)."""
-
-    iteration: int
-    mission_time_s: float
-    sysids: tuple[int, ...]
-    measured_m: NDArray[np.float64]
-    target_m: NDArray[np.float64]
-    setpoint_m: NDArray[np.float64]
-    power_dbm: NDArray[np.float64]
-    readback_power_dbm: NDArray[np.float64]
-    max_flow_bps: float
-    lambda2: float
-    worst_margin_db: float
-    alive: int
-    n_vehicles: int
-    arrived: bool
-    controller_cpu_s: float
-    controller_wall_s: float
-    planner_cpu_s: float = 0.0
-    events: list[dict[str, Any]] = field(default_factory=list)
-
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "iteration": self.iteration,
-            "mission_time_s": self.mission_time_s,
-            "sysids": list(self.sysids),
-            "measured_m": self.measured_m,
-            "target_m": self.target_m,
-            "setpoint_m": self.setpoint_m,
-            "power_dbm": self.power_dbm,
-            "readback_power_dbm": self.readback_power_dbm,
-            "max_flow_bps": self.max_flow_bps,
-            "lambda2": self.lambda2,
-            "worst_margin_db": self.worst_margin_db,
-            "alive": self.alive,
-            "n_vehicles": self.n_vehicles,
-            "arrived": self.arrived,
-            "controller_cpu_s": self.controller_cpu_s,
-            "controller_wall_s": self.controller_wall_s,
-            "planner_cpu_s": self.planner_cpu_s,
-            "events": self.events,
-        }
-
-
-class MissionObserver:
-    """Receives a mission as it flies. Each hook does nothing by default; override what you need.
-
-    Hooks run on the event loop between control steps and must return quickly.
-    """
-
-    def on_start(self, mission: Mission, sysids: Sequence[int], backend: str) -> None:
-        """The mission starts flying ``sysids`` (chain order) over ``backend``."""
-
-    def on_event(self, event: dict[str, Any]) -> None:
-        """A retry, clip, loss, re-plan, phase change, ... (``event["kind"]`` says which)."""
-
-    def on_iteration(self, record: IterationRecord, result: Any) -> None:
-        """One iteration flown; ``result`` is the planner's ``IterationResult``."""
-
-    def on_finish(self, result: dict[str, Any]) -> None:
-        """The result JSON of the mission."""
-
-    def close(self) -> None:
-        """Release files and viewers; called by whoever created the observer, also after an error."""
-
-
-class FlightLogObserver(MissionObserver):
-    """Writes the mission to a :class:`controller.flight_log.FlightLog`, one flushed line per record."""
-
-    def __init__(self, log: Any) -> None:
-        self.log = log
-
-    def on_start(self, mission: Mission, sysids: Sequence[int], backend: str) -> None:
-        self.log.write("start", mission=mission.name, source=mission.source, backend=backend,
-                       sysids=list(sysids), n_uav=mission.n_uav)
-
-    def on_event(self, event: dict[str, Any]) -> None:
-        fields = dict(event)
-        # the record's own "kind" is "event"; the event's kind goes in "event"
-        fields["event"] = fields.pop("kind")
-        self.log.write("event", **fields)
-
-    def on_iteration(self, record: IterationRecord, result: Any) -> None:
-        self.log.write("iteration", **record.to_json())
-
-    def on_finish(self, result: dict[str, Any]) -> None:
-        self.log.write("result", **result)
-
-    def close(self) -> None:
-        self.log.close()
-
-
-def _format_rate(r_bps: float) -> str:
-    if not math.isfinite(r_bps):
-        return str(r_bps)
-    if abs(r_bps) >= 1e6:
-        return f"{r_bps / 1e6:.3f} Mbit/s"
-    if abs(r_bps) >= 1e3:
-        return f"{r_bps / 1e3:.2f} kbit/s"
-    return f"{r_bps:.1f} bit/s"
-
-
-#: Event kinds worth a line of their own on the console (the rest go to the flight log only).
-_CONSOLE_EVENTS = {"phase", "refused", "vehicle_lost", "vehicle_back", "rejoined", "replan",
-                   "reattach_failed", "abort", "interrupted", "observer_error"}
-
-
-#: A refusal repeated with the same reason is printed again only every this many attempts (the
-#: flight log keeps every one): ArduCopter refuses arming and GUIDED until its EKF has a position
-#: estimate, and the loop asks again each ack timeout, which would fill the console after a boot.
-REFUSAL_REPEAT_EVERY = 10
-
-
-class ProgressPrinter(MissionObserver):
-    """One progress line per iteration (max flow, lambda_2, worst margin, vehicles alive) on a stream."""
-
-    def __init__(self, stream: IO[str] | None = None) -> None:
-        self.stream = stream if stream is not None else sys.stderr
-        self._last_refusal: dict[Any, Any] = {}  # (sysid, command) -> reason last printed
-
-    def on_event(self, event: dict[str, Any]) -> None:
-        if event.get("kind") not in _CONSOLE_EVENTS:
-            return
-        if event["kind"] == "refused":
-            key = (event.get("sysid"), event.get("command"))
-            attempt = int(event.get("attempt", 1))
-            repeat = self._last_refusal.get(key) == event.get("reason") and attempt > 1
-            if repeat and attempt % REFUSAL_REPEAT_EVERY != 0:
-                return
-            self._last_refusal[key] = event.get("reason")
-        detail = ", ".join(f"{k}={v}" for k, v in event.items() if k not in ("kind", "mission_time_s"))
-        print(f"[{event.get('mission_time_s', 0.0):8.1f} s] {event['kind']}: {detail}", file=self.stream,
-              flush=True)
-
-    def on_iteration(self, record: IterationRecord, result: Any) -> None:
-        margin = f"{record.worst_margin_db:+.2f} dB" if math.isfinite(record.worst_margin_db) else "no cap"
-        print(f"iter {record.iteration:3d}  max flow {_format_rate(record.max_flow_bps):>14}  "
-              f"lambda2 {record.lambda2:.4g}  worst margin {margin}  "
-              f"alive {record.alive}/{record.n_vehicles}  "
-              f"{'arrived' if record.arrived else 'period'}", file=self.stream, flush=True)
-
-
-# ----------------------------------------------------------------------------------------------
-# Evaluation of a flown configuration
-# ----------------------------------------------------------------------------------------------
-
-
-def evaluate_configuration(mission: Mission, uav_m: NDArray[np.float64], p_w: NDArray[np.float64]
-                           ) -> dict[str, Any]:
-    """Max flow, hop rates, interference and cap margins of UAVs at ``uav_m`` with powers ``p_w``.
-
-    Parameters
-    ----------
-    mission:
-        The mission (radio, BS/UE/SI positions in mission ENU m, caps).
-    uav_m:
-        ``(N, 3)`` UAV positions, mission ENU m, chain order (any ``N``: a re-planned chain too).
-    p_w:
-        ``(N,)`` UAV transmit powers, W.
-
-    Returns
-    -------
-    ``max_flow_bps``, ``hop_rates_bps`` (chain hops), ``si_interference_dbm`` (per SI, the worst
-    UAV), ``worst_margin_db`` (min over capped SIs of ``I_th - interference``, dB; ``inf`` with no
-    cap), ``caps_hold`` and ``min_separation_m``.
-    """
-    from controller.planner import max_flow_bps
-    from controller.radio import RadioModel
-
-    uav = np.asarray(uav_m, dtype=float).reshape(-1, 3)
-    p = np.asarray(p_w, dtype=float).reshape(-1)
-    model = RadioModel(mission)
-    state = model.evaluate(uav, p)
-    flow = max_flow_bps(state)
-    interference_w = model.uav_interference_w(state)
-    worst_w = interference_w.max(axis=0) if interference_w.size else np.zeros(interference_w.shape[1])
-    i_th_w = np.asarray(mission.interference.i_th_w, dtype=float)
-    capped = np.isfinite(i_th_w)
-    margin_db = (np.asarray(w_to_dbm(i_th_w[capped])) - np.asarray(w_to_dbm(worst_w[capped]))
-                 if capped.any() else np.array([]))
-    diff = uav[:, None, :] - uav[None, :, :]
-    d = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
-    np.fill_diagonal(d, np.inf)
-    return {
-        "max_flow_bps": flow,
-        "hop_rates_bps": np.asarray(state.chain_rates_bps, dtype=float),
-        "si_interference_dbm": np.atleast_1d(w_to_dbm(worst_w)),
-        "worst_margin_db": float(margin_db.min()) if margin_db.size else math.inf,
-        "caps_hold": bool(np.all(worst_w[capped] <= i_th_w[capped] * (1.0 + 1e-9))),
-        "min_separation_m": float(d.min()) if uav.shape[0] > 1 else math.inf,
-    }
-
-
-# ----------------------------------------------------------------------------------------------
 # The loop
 # ----------------------------------------------------------------------------------------------
 
@@ -316,7 +111,7 @@ class MissionLoop:
     observers:
         Receive start, events, iterations and the result.
     planner:
-        The planner to use; ``controller.planner.Planner(mission)`` by default.
+        The planner to use; ``controller.optim.planner.Planner(mission)`` by default.
     max_iterations:
         Iteration cap; ``mission.planner.max_iterations`` by default.
     """
@@ -334,7 +129,7 @@ class MissionLoop:
         self.observers = list(observers)
         self._broken_observers: set[int] = set()
         if planner is None:
-            from controller.planner import Planner
+            from controller.optim.planner import Planner
 
             planner = Planner(mission)
         self.planner = planner
@@ -691,7 +486,7 @@ class MissionLoop:
         cpu_plan = time.thread_time()
         result = self.planner.step(measured)
         planner_cpu_s = time.thread_time() - cpu_plan
-        from controller.safety import clip_setpoint
+        from controller.optim.safety import clip_setpoint
 
         period = cfg.control_period_s
         setpoints, clips = clip_setpoint(measured, result.uav_positions_m, box, period)
@@ -877,7 +672,7 @@ class MissionLoop:
         from the measured final positions and the read-back powers; ``planned_max_flow_bps`` is
         the planner's own figure for its last targets.
         """
-        from controller.commands.sim import result_json as sim_result_json
+        from controller.record.report import result_json as sim_result_json
 
         out = sim_result_json(self.mission, self.planner_results, converged=converged)
         last = self.iterations[-1] if self.iterations else None

@@ -1,7 +1,7 @@
 """Keep the relays inside the mission's safety box (altitude, geofence, separation, speed).
 
 One job: make UAV positions (mission ENU metres, ``(N, 3)``, chain order) admissible for the
-:class:`~controller.mission.SafetyBox`:
+:class:`~controller.model.mission.SafetyBox`:
 
 - :func:`project` moves planner candidates onto the box: altitude bounds, the xy geofence box,
   and the minimum separation between UAVs (and from fixed nodes such as the BS and UE) by
@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from controller.mission import SafetyBox
+from controller.model.mission import SafetyBox
 
 __all__ = ["clip_to_box", "separate", "project", "clip_setpoint"]
 

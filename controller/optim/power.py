@@ -71,7 +71,7 @@ caps: the feasible set has no interior there (Slater's condition fails, the mult
 1e-4 of the rate is far below any difference the planner acts on.
 
 The problem is convex in ``P``, and it is solved by a primal-dual interior-point method on the
-chain (:mod:`controller.chain_ipm`: Mehrotra predictor-corrector, one tridiagonal factorization
+chain (:mod:`controller.optim.chain_ipm`: Mehrotra predictor-corrector, one tridiagonal factorization
 per iteration, 8-15 iterations from a cold start, a compiled numba kernel). This departs on purpose from the
 issue's "again by OSQP steps", by measurement: the planner levels the hop rates, so at
 ``R* (1 - 1e-4)`` the feasible set is a sliver next to the caps and the problem is nearly an LP
@@ -124,8 +124,8 @@ import osqp
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from controller.chain_ipm import least_power_ipm
-from controller.errors import InputError
+from controller.core.errors import InputError
+from controller.optim.chain_ipm import least_power_ipm
 
 __all__ = [
     "MIN_POWER_RATE_SLACK",
@@ -368,7 +368,7 @@ class PowerResult:
         ``[max_min_rate_bps, max_min_rate_bps + max_min_gap_bps]`` (``nan`` when stage 1 did not run
         in this call, 0 for the closed form).
     ipm_iterations:
-        Interior-point iterations of stage 2 (:mod:`controller.chain_ipm`); 0 for stage 1 alone.
+        Interior-point iterations of stage 2 (:mod:`controller.optim.chain_ipm`); 0 for stage 1 alone.
     """
 
     p_w: NDArray[np.float64]
@@ -869,7 +869,7 @@ class PowerAllocator:
     ) -> PowerResult:
         """Stage 2: least total power with every hop at ``>= r_target_bps``.
 
-        The chain interior-point method (:func:`controller.chain_ipm.least_power_ipm`), accepted
+        The chain interior-point method (:func:`controller.optim.chain_ipm.least_power_ipm`), accepted
         with a KKT certificate (duality gap <= 1e-10 of the total); if it does not certify, OSQP SQP
         steps from ``p_start_w``, the previous tick's allocation or the caps.
 
@@ -877,7 +877,7 @@ class PowerAllocator:
         ----------
         r_target_bps:
             Rate every hop must keep; at most the max-min value (the all-caps min hop rate), else
-            :class:`~controller.errors.InputError`. The result satisfies
+            :class:`~controller.core.errors.InputError`. The result satisfies
             ``min_rate_bps >= r_target_bps (1 - FEAS_RTOL)``.
         p_start_w:
             Optional ``(N,)`` starting powers (e.g. a stage-1 result) for the OSQP fallback; default

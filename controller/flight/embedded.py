@@ -10,7 +10,7 @@ consecutive range otherwise (a second run, or a test, may hold the default ports
 
 Time scale: the mock runs its clock ``mock_speedup`` times faster than the wall, so the mission's
 vehicle-time durations are divided by the speedup to get wall waits (see
-:mod:`controller.mission_loop`). A mission therefore flies the same trajectory, faster.
+:mod:`controller.flight.mission_loop`). A mission therefore flies the same trajectory, faster.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from __future__ import annotations
 import contextlib
 from typing import AsyncIterator
 
-from controller.mission import Mission, VehicleLink
+from controller.model.mission import Mission, VehicleLink
 
 __all__ = ["embedded_swarm", "swarm_links"]
 

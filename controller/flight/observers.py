@@ -1,0 +1,162 @@
+"""What watches a flight: the per-iteration record and the observers of the mission loop.
+
+One job: :class:`IterationRecord` (one control iteration as flown) and the observer interface
+:class:`MissionObserver` with the two observers every run has: :class:`ProgressPrinter` (the
+console) and :class:`FlightLogObserver` (the JSON-lines flight log). The rerun observer lives with
+the recording code in :mod:`controller.record.viz`. An observer that raises is reported once by
+the loop and then ignored, never crashing the flight.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass, field
+from typing import IO, Any, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from controller.core.units import format_rate
+from controller.model.mission import Mission
+
+__all__ = ["IterationRecord", "MissionObserver", "ProgressPrinter", "FlightLogObserver", "REFUSAL_REPEAT_EVERY"]
+
+
+# ----------------------------------------------------------------------------------------------
+# Records and observers
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class IterationRecord:
+    """One control iteration as flown. Positions mission ENU m (chain order of ``sysids``)."""
+
+    iteration: int
+    mission_time_s: float
+    sysids: tuple[int, ...]
+    measured_m: NDArray[np.float64]
+    target_m: NDArray[np.float64]
+    setpoint_m: NDArray[np.float64]
+    power_dbm: NDArray[np.float64]
+    readback_power_dbm: NDArray[np.float64]
+    max_flow_bps: float
+    lambda2: float
+    worst_margin_db: float
+    alive: int
+    n_vehicles: int
+    arrived: bool
+    controller_cpu_s: float
+    controller_wall_s: float
+    planner_cpu_s: float = 0.0
+    events: list[dict[str, Any]] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "iteration": self.iteration,
+            "mission_time_s": self.mission_time_s,
+            "sysids": list(self.sysids),
+            "measured_m": self.measured_m,
+            "target_m": self.target_m,
+            "setpoint_m": self.setpoint_m,
+            "power_dbm": self.power_dbm,
+            "readback_power_dbm": self.readback_power_dbm,
+            "max_flow_bps": self.max_flow_bps,
+            "lambda2": self.lambda2,
+            "worst_margin_db": self.worst_margin_db,
+            "alive": self.alive,
+            "n_vehicles": self.n_vehicles,
+            "arrived": self.arrived,
+            "controller_cpu_s": self.controller_cpu_s,
+            "controller_wall_s": self.controller_wall_s,
+            "planner_cpu_s": self.planner_cpu_s,
+            "events": self.events,
+        }
+
+
+class MissionObserver:
+    """Receives a mission as it flies. Each hook does nothing by default; override what you need.
+
+    Hooks run on the event loop between control steps and must return quickly.
+    """
+
+    def on_start(self, mission: Mission, sysids: Sequence[int], backend: str) -> None:
+        """The mission starts flying ``sysids`` (chain order) over ``backend``."""
+
+    def on_event(self, event: dict[str, Any]) -> None:
+        """A retry, clip, loss, re-plan, phase change, ... (``event["kind"]`` says which)."""
+
+    def on_iteration(self, record: IterationRecord, result: Any) -> None:
+        """One iteration flown; ``result`` is the planner's ``IterationResult``."""
+
+    def on_finish(self, result: dict[str, Any]) -> None:
+        """The result JSON of the mission."""
+
+    def close(self) -> None:
+        """Release files and viewers; called by whoever created the observer, also after an error."""
+
+
+class FlightLogObserver(MissionObserver):
+    """Writes the mission to a :class:`controller.record.flight_log.FlightLog`, one flushed line per record."""
+
+    def __init__(self, log: Any) -> None:
+        self.log = log
+
+    def on_start(self, mission: Mission, sysids: Sequence[int], backend: str) -> None:
+        self.log.write("start", mission=mission.name, source=mission.source, backend=backend,
+                       sysids=list(sysids), n_uav=mission.n_uav)
+
+    def on_event(self, event: dict[str, Any]) -> None:
+        fields = dict(event)
+        # the record's own "kind" is "event"; the event's kind goes in "event"
+        fields["event"] = fields.pop("kind")
+        self.log.write("event", **fields)
+
+    def on_iteration(self, record: IterationRecord, result: Any) -> None:
+        self.log.write("iteration", **record.to_json())
+
+    def on_finish(self, result: dict[str, Any]) -> None:
+        self.log.write("result", **result)
+
+    def close(self) -> None:
+        self.log.close()
+
+
+#: Event kinds worth a line of their own on the console (the rest go to the flight log only).
+_CONSOLE_EVENTS = {"phase", "refused", "vehicle_lost", "vehicle_back", "rejoined", "replan",
+                   "reattach_failed", "abort", "interrupted", "observer_error"}
+
+
+#: A refusal repeated with the same reason is printed again only every this many attempts (the
+#: flight log keeps every one): ArduCopter refuses arming and GUIDED until its EKF has a position
+#: estimate, and the loop asks again each ack timeout, which would fill the console after a boot.
+REFUSAL_REPEAT_EVERY = 10
+
+
+class ProgressPrinter(MissionObserver):
+    """One progress line per iteration (max flow, lambda_2, worst margin, vehicles alive) on a stream."""
+
+    def __init__(self, stream: IO[str] | None = None) -> None:
+        self.stream = stream if stream is not None else sys.stderr
+        self._last_refusal: dict[Any, Any] = {}  # (sysid, command) -> reason last printed
+
+    def on_event(self, event: dict[str, Any]) -> None:
+        if event.get("kind") not in _CONSOLE_EVENTS:
+            return
+        if event["kind"] == "refused":
+            key = (event.get("sysid"), event.get("command"))
+            attempt = int(event.get("attempt", 1))
+            repeat = self._last_refusal.get(key) == event.get("reason") and attempt > 1
+            if repeat and attempt % REFUSAL_REPEAT_EVERY != 0:
+                return
+            self._last_refusal[key] = event.get("reason")
+        detail = ", ".join(f"{k}={v}" for k, v in event.items() if k not in ("kind", "mission_time_s"))
+        print(f"[{event.get('mission_time_s', 0.0):8.1f} s] {event['kind']}: {detail}", file=self.stream,
+              flush=True)
+
+    def on_iteration(self, record: IterationRecord, result: Any) -> None:
+        margin = f"{record.worst_margin_db:+.2f} dB" if math.isfinite(record.worst_margin_db) else "no cap"
+        print(f"iter {record.iteration:3d}  max flow {format_rate(record.max_flow_bps):>14}  "
+              f"lambda2 {record.lambda2:.4g}  worst margin {margin}  "
+              f"alive {record.alive}/{record.n_vehicles}  "
+              f"{'arrived' if record.arrived else 'period'}", file=self.stream, flush=True)
