@@ -187,6 +187,11 @@ def test_the_checker_sees_an_upward_import(tmp_path: Path) -> None:
     assert RANKS[package_of("controller.flight.mission_loop")] > RANKS[package_of("controller.model.radio")]
 
 
+def test_architecture_doc_shows_the_current_graph() -> None:
+    doc = (ROOT / "docs" / "ARCHITECTURE.md").read_text(encoding="utf-8")
+    assert render() in doc, "docs/ARCHITECTURE.md: paste the output of `python tests/test_layers.py`"
+
+
 def render() -> str:
     """The layer graph as text, one line per package, highest layer first."""
     edges = package_graph()
