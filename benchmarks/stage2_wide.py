@@ -29,7 +29,9 @@ sys.path.insert(0, str(REPO / "tests"))
 from test_chain_ipm import B_HZ, wide_range_chain  # noqa: E402
 
 from controller.optim.chain_ipm import least_power_ipm  # noqa: E402
-from controller.optim.power import FEAS_RTOL, PowerAllocator, _kkt_certified, _validate_chain  # noqa: E402
+from controller.optim.chain_rates import validate_chain  # noqa: E402
+from controller.optim.least_power import FEAS_RTOL, kkt_certified  # noqa: E402
+from controller.optim.power import PowerAllocator  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -42,11 +44,11 @@ def main(argv: list[str] | None = None) -> int:
     iterations: list[int] = []
     for _ in range(args.chains):
         inst, r_target = wide_range_chain(rng)
-        chain = _validate_chain(**inst, bandwidth_hz=B_HZ)
+        chain = validate_chain(**inst, bandwidth_hz=B_HZ)
         res = least_power_ipm(chain.c_fwd, chain.c_bwd, chain.p_bs_w, chain.p_ue_w, chain.lo_w, chain.cap_w,
                               B_HZ, r_target)
         iterations.append(res.iterations)
-        certified += _kkt_certified(chain, res.p_w, res.mu_w_per_bps, r_target)
+        certified += kkt_certified(chain, res.p_w, res.mu_w_per_bps, r_target)
         alloc = PowerAllocator(chain.n, B_HZ).min_power(**inst, r_target_bps=r_target)
         fallbacks += alloc.scp_iterations > 0
         converged += alloc.converged

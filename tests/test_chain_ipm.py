@@ -8,13 +8,10 @@ import pytest
 from test_power import B_HZ, instance, slsqp_min_power
 
 from controller.optim.chain_ipm import least_power_ipm
-from controller.optim.power import (
-    FEAS_RTOL,
-    MIN_POWER_RATE_SLACK,
-    PowerAllocator,
-    chain_hop_rates_bps,
-    max_min_closed_form,
-)
+from controller.optim.chain_rates import chain_hop_rates_bps
+from controller.optim.least_power import FEAS_RTOL
+from controller.optim.max_min import max_min_closed_form
+from controller.optim.power import MIN_POWER_RATE_SLACK, PowerAllocator
 
 
 def solve(inst: dict, r_target: float):
@@ -139,8 +136,9 @@ def test_the_compiled_kernel_is_its_python_code(monkeypatch: pytest.MonkeyPatch)
     compiled = [solve(inst, r) for inst, r in cases]
     for name in ("_hop_constraints", "_step_lengths", "_direction", "_least_power"):
         monkeypatch.setattr(ci, name, getattr(ci, name).py_func)
-    for (inst, r), (fast, lo) in zip(cases, compiled):
+    for (inst, r), (fast, _) in zip(cases, compiled, strict=True):
         slow, _ = solve(inst, r)
         assert slow.iterations == fast.iterations and slow.converged == fast.converged
         np.testing.assert_allclose(fast.p_w, slow.p_w, rtol=1e-9, atol=0.0)
-        np.testing.assert_allclose(fast.mu_w_per_bps, slow.mu_w_per_bps, rtol=1e-6, atol=1e-12 * fast.mu_w_per_bps.max())
+        np.testing.assert_allclose(fast.mu_w_per_bps, slow.mu_w_per_bps, rtol=1e-6,
+                                   atol=1e-12 * fast.mu_w_per_bps.max())

@@ -12,6 +12,7 @@ import pytest
 from controller.core.errors import InputError
 from controller.model.mission import InterferenceConfig, Mission, SafetyBox, load_mission
 from controller.optim import power
+from controller.optim.max_min import max_min_closed_form
 from controller.optim.planner import IterationResult, Planner, max_flow_bps
 from controller.optim.safety import clip_setpoint, project, separate
 
@@ -127,7 +128,7 @@ def test_power_stage_is_max_min_then_min_total_power() -> None:
     pl = Planner(m)
     res = pl.evaluate(m.uav_initial_m)
     state = pl.model.evaluate(m.uav_initial_m, res.p_cap_w)
-    exact = power.max_min_closed_form(state.chain_coef_fwd, state.chain_coef_bwd, m.radio.bs_power_w,
+    exact = max_min_closed_form(state.chain_coef_fwd, state.chain_coef_bwd, m.radio.bs_power_w,
                                       m.radio.ue_power_w, m.radio.p_min_w, res.p_cap_w, m.radio.bandwidth_hz)
     # the transmitted powers keep the max-min flow (up to the min-power stage's rate slack) ...
     assert exact.min_rate_bps * (1 - power.MIN_POWER_RATE_SLACK - 1e-9) <= res.max_flow_bps <= exact.min_rate_bps
@@ -329,7 +330,7 @@ def test_clip_setpoint_limits_speed_and_box_and_says_so() -> None:
     text = "\n".join(events)
     assert "vehicle 0: move 50.00 m limited to 20.00 m" in text and "max_speed_m_s" in text
     assert "vehicle 2: altitude 130.00 m clipped to 120.00 m (safety.altitude_max_m)" in text
-    assert not any(e.startswith("vehicle 1") or e.startswith("vehicle 3") for e in events)
+    assert not any(e.startswith(("vehicle 1", "vehicle 3")) for e in events)
     # two targets closer than the minimum separation are pushed apart and reported
     out2, events2 = clip_setpoint(cur[:2], np.array([[50.0, 0.5, 20.0], [50.0, -0.5, 20.0]]), box, 10.0)
     assert np.linalg.norm(out2[0] - out2[1]) >= 2.0 - 1e-9

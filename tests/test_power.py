@@ -1,4 +1,4 @@
-"""Power allocation (controller.optim.power): OSQP max-min vs the TDMA closed form, the min-power stage
+"""Power allocation (controller.optim.power and its stages): OSQP max-min vs the TDMA closed form, the min-power stage
 (interior point, and its OSQP fallback) vs an independent SLSQP solve, caps, warm starting and
 input checks."""
 
@@ -9,14 +9,10 @@ import pytest
 from scipy.optimize import minimize
 
 from controller.core.errors import InputError
-from controller.optim.power import (
-    FEAS_RTOL,
-    MIN_POWER_RATE_SLACK,
-    PowerAllocator,
-    chain_hop_rates_bps,
-    max_min_closed_form,
-    power_caps_w,
-)
+from controller.optim.chain_rates import chain_hop_rates_bps, power_caps_w
+from controller.optim.least_power import FEAS_RTOL
+from controller.optim.max_min import max_min_closed_form
+from controller.optim.power import MIN_POWER_RATE_SLACK, PowerAllocator
 
 B_HZ = 10.0e3
 
@@ -93,7 +89,7 @@ def slsqp_min_power(inst: dict, r_target: float) -> float:
 
     out = minimize(lambda u: float(np.exp(u).sum()) / p_ref, np.log(cap[free]),
                    jac=lambda u: np.exp(u) / p_ref, method="SLSQP",
-                   bounds=list(zip(np.log(lo[free]), np.log(cap[free]))),
+                   bounds=list(zip(np.log(lo[free]), np.log(cap[free]), strict=True)),
                    constraints=[{"type": "ineq", "fun": lambda u: rates(powers(u)) / r_target - 1.0, "jac": jac}],
                    options={"ftol": 1e-14, "maxiter": 2000})
     assert out.success, out.message

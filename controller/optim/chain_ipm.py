@@ -42,7 +42,7 @@ mission's minimum power) is fixed: its rate terms become hop constants and its v
 decoupled.
 
 Stopping test and safeguards. The iteration stops on the same duality-gap bound the caller
-certifies (``controller.optim.power._kkt_certified``: complementarity plus a linear bound on the
+certifies (``controller.optim.least_power.kkt_certified``: complementarity plus a linear bound on the
 stationarity error over the box), at 5e-11 of the total power, with no hop short of the target by
 more than 1e-11 of it. The centring target never falls below 1e-4 of the remaining infeasibility:
 complementarity that shrinks faster than the residuals drives slacks to rounding level (``lam/s``

@@ -47,7 +47,7 @@ One iteration (:meth:`Planner.step`)
    ``P_i <= p_cap_w[i] = min(P_max, min_m I_th_m / |h_im|^2)`` (``eqn:unin_pow_opt_2`` / ``_3``),
    by ``PowerAllocator.max_min`` (OSQP sequential convex steps), warm-started from the previous
    iteration's stage-1 powers clipped to the new caps. Its value is cross-checked against the TDMA
-   closed form (every UAV at its cap, ``power.max_min_closed_form``): a relative miss above
+   closed form (every UAV at its cap, ``max_min.max_min_closed_form``): a relative miss above
    :data:`STAGE1_RTOL` is a solver failure, counted in :attr:`Planner.stage1_mismatches` and
    reported as an event, and the closed form is used for that iteration (the tests and
    ``benchmarks/planner.py`` require zero such events; there are none along the paper run). Then,
@@ -76,8 +76,9 @@ survivors in chain order); per-N structures (topology, exponents, fading draws) 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -89,10 +90,20 @@ from controller.model.mission import Mission
 from controller.model.radio import LinkState, RadioModel
 from controller.model.spectral import ObjectiveValue, lambda2_objective, softmin_objective
 from controller.optim import power
+from controller.optim.chain_rates import chain_hop_rates_bps
+from controller.optim.least_power import FEAS_RTOL
 from controller.optim.safety import project
 
-__all__ = ["MAX_BACKTRACKS", "STAGE1_RTOL", "HOLD_POWERS", "IterationResult", "Planner", "max_flow_bps",
-           "json_float", "json_array"]
+__all__ = [
+    "HOLD_POWERS",
+    "MAX_BACKTRACKS",
+    "STAGE1_RTOL",
+    "IterationResult",
+    "Planner",
+    "json_array",
+    "json_float",
+    "max_flow_bps",
+]
 
 #: Halvings of the step length before a trajectory step is rejected (5 m / 2^12 is about 1 mm).
 MAX_BACKTRACKS = 12
@@ -174,7 +185,7 @@ class IterationResult:
         ``min_m 10 log10(I_th_m / max_i interference_im)``; ``inf`` without caps or SIs.
     p_cap_w:
         ``(N,)`` per-UAV power caps ``min(P_max, min_m I_th_m / |h_im|^2)``, W; under TDMA also the
-        componentwise-largest max-min optimal allocation (power.max_min_closed_form).
+        componentwise-largest max-min optimal allocation (max_min.max_min_closed_form).
     maxmin_total_power_w:
         Total UAV power of the max-min allocation (``maxmin_power_w``) before the min-power stage, W.
     step_m:
@@ -300,17 +311,6 @@ class Planner:
                                      gradient=gradient, state=state)
         return lambda2_objective(self.model, uav_m, p_w, self.graph, gradient=gradient, state=state)
 
-    def allocate_power(self, state: LinkState, events: list[str]) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
-        """Max-min powers (then least total power) at the positions of ``state``; notes go to ``events``.
-
-        Returns
-        -------
-        p_w, p_cap_w, maxmin_total_w:
-            The allocation (W), the per-UAV caps (W) and the max-min allocation's total power (W).
-        """
-        alloc = self._allocate(state, events)
-        return alloc.p_w, alloc.p_cap_w, alloc.maxmin_total_w
-
     def _allocate(self, state: LinkState, events: list[str]) -> _Allocation:
         """Stage 1 by OSQP (cross-checked against the TDMA closed form), then stage 2 if enabled."""
         caps = self.model.power_caps_w(state)
@@ -323,8 +323,8 @@ class Planner:
         # Cross-check against the closed form (every UAV at its cap): under TDMA it is the optimum,
         # so a miss is a solver bug. It is counted (stage1_mismatches; the tests and the benchmark
         # require zero on the paper scenario), reported as an event and the better allocation kept.
-        r_closed = float(power.chain_hop_rates_bps(caps, state.chain_coef_fwd, state.chain_coef_bwd, bs_w, ue_w,
-                                                   self.model.bandwidth_hz).min())
+        r_closed = float(chain_hop_rates_bps(caps, state.chain_coef_fwd, state.chain_coef_bwd, bs_w, ue_w,
+                                             self.model.bandwidth_hz).min())
         rel_err = abs(r_closed - first.min_rate_bps) / r_closed if r_closed > 0 else 0.0
         p1, r_star = first.p_w, first.min_rate_bps
         if rel_err > STAGE1_RTOL:
@@ -351,7 +351,7 @@ class Planner:
             if second.scp_iterations > 0:
                 events.append(f"power: the min-power interior point did not certify in {second.ipm_iterations} "
                               f"iterations; {second.scp_iterations} OSQP fallback steps ran")
-            if second.min_rate_bps >= target * (1.0 - power.FEAS_RTOL):
+            if second.min_rate_bps >= target * (1.0 - FEAS_RTOL):
                 p = second.p_w
             else:
                 events.append(f"power: min-power stage ended at {second.min_rate_bps:.6g} bit/s below its "

@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 
 from controller.model.mission import SafetyBox
 
-__all__ = ["clip_to_box", "separate", "project", "clip_setpoint"]
+__all__ = ["clip_setpoint", "clip_to_box", "project", "separate"]
 
 #: Push-apart aims this far beyond the minimum separation so round-off never leaves a pair at
 #: ``min_separation_m - 1e-15``.
