@@ -20,8 +20,9 @@ import asyncio
 import collections
 import math
 import time
+from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Awaitable, Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -30,19 +31,19 @@ from controller.core.frames import DEG_E7, GeoOrigin
 from controller.model.mission import VehicleLink
 
 __all__ = [
-    "LinkError",
-    "MissionAbort",
-    "Identity",
-    "Telemetry",
-    "LinkEvent",
-    "StatusTextLog",
-    "EventSink",
-    "LinkBackend",
     "BACKENDS",
-    "make_backend",
     "COPTER_MODES",
     "MAV_AUTOPILOT_ARDUPILOTMEGA",
     "MAV_TYPE_NAMES",
+    "EventSink",
+    "Identity",
+    "LinkBackend",
+    "LinkError",
+    "LinkEvent",
+    "MissionAbort",
+    "StatusTextLog",
+    "Telemetry",
+    "make_backend",
     "split_serial",
 ]
 
@@ -253,7 +254,7 @@ class LinkBackend(abc.ABC):
         for attempt in range(attempts):
             try:
                 readback = float(await exchange(wanted))
-            except (asyncio.TimeoutError, LinkError) as exc:
+            except (TimeoutError, LinkError) as exc:
                 last_error = str(exc) or f"no PARAM_VALUE within {self.ack_timeout_s:g} s"
                 if attempt + 1 < attempts:
                     self.emit("retry", sysid, param=name, attempt=attempt + 1)
@@ -274,7 +275,7 @@ class LinkBackend(abc.ABC):
         for attempt in range(attempts):
             try:
                 return float(await read())
-            except (asyncio.TimeoutError, LinkError) as exc:
+            except (TimeoutError, LinkError) as exc:
                 last_error = str(exc) or f"no PARAM_VALUE within {self.ack_timeout_s:g} s"
                 if attempt + 1 < attempts:
                     self.emit("retry", sysid, param=name, attempt=attempt + 1)
@@ -383,8 +384,8 @@ class LinkBackend(abc.ABC):
         """Send each vehicle its setpoint (``(N, 3)`` mission ENU m, in ``sysids`` order).
 
         One vectorized geodetic conversion for all vehicles (``GeoOrigin.enu_to_geodetic``, the
-        array form of ``enu_to_global_int``, then degrees to degE7 as it rounds), because the
-        per-point conversion costs about 0.25 ms, 32 ms for 128 vehicles.
+        array form of ``enu_to_global_int``, then degrees to degE7 as it rounds): pymap3d's per-call
+        overhead is paid once per tick instead of once per vehicle.
         """
         lla = self.origin.enu_to_geodetic(np.asarray(enu_m, dtype=float).reshape(-1, 3))
         lat_e7 = np.round(lla[:, 0] * DEG_E7).astype(np.int64)

@@ -1,6 +1,6 @@
 """Least total transmit power on the relay chain by a primal-dual interior-point method.
 
-One job: solve stage 2 of the power allocation (``controller.optim.power``, "Stage 2")::
+One job: solve stage 2 of the power allocation (:mod:`controller.optim.least_power`)::
 
     minimize sum_i P_i   s.t.  a_k(P) >= r  for every hop k = 0..N,   lo <= P <= cap,
 
@@ -11,16 +11,12 @@ convex (each ``a_k`` is concave) and its structure is a chain: hop k involves on
 Why an interior-point method. The planner drives the chain toward equal hop rates and stage 2 runs
 at ``r = R* (1 - 1e-4)``, so the feasible set is a thin sliver next to the caps and the problem is
 nearly a linear program on a chain: its optimum sits next to a vertex, and which vertex (which UAVs
-sit at a bound, which hops are tight) changes from tick to tick as the UAVs move, on the stretched
-benchmark chains many bounds and hops at once between two iterations.
-Active-set methods (the exact Newton finish ``controller.optim.power`` used before this module) pay for
-every change; ADMM (OSQP) resolves such near-degenerate problems only slowly to high accuracy. An
-interior-point method does not care which constraints end up active: Mehrotra's
-predictor-corrector needs 10-15 iterations on average from a fixed cold start (at most 52 over
-445 problems: random chains of 1 to 64 UAVs with SIR coefficients over six decades, and every
-stage-2 problem along the benchmark runs of 8, 64 and 512 UAVs and the paper mission), each O(N).
-Warm starts from the previous tick were measured and save nothing here: the active set they carry
-is exactly what changes.
+sit at a bound, which hops are tight) changes from tick to tick as the UAVs move. Active-set
+methods pay for every change; ADMM (OSQP) resolves such near-degenerate problems only slowly to high
+accuracy. An interior-point method does not care which constraints end up active: Mehrotra's
+predictor-corrector from a fixed cold start, each iteration O(N) (``python benchmarks/planner.py``
+prints ``stage2_ipm_iterations_mean``). Warm starts from the previous tick save nothing here: the
+active set they carry is exactly what changes.
 
 The Newton system. With slacks ``s`` for all ``m = 3N + 1`` constraints ``g(y) - s = 0`` (hops,
 then the lower and upper bounds) and multipliers ``lam``, eliminating ``ds`` and ``dlam`` leaves
@@ -32,41 +28,34 @@ and ``J`` has two entries per hop row (UAVs k and k+1) and one per bound row, so
 tridiagonal. The matrix is symmetric positive definite (``H >= 0`` since every hop rate is concave
 and ``lam > 0``; the bound rows add ``lam/s > 0`` to every diagonal entry), so one ``L D L^T``
 factorization without pivoting is stable: O(N) per iteration, one factorization and two solves
-(predictor, corrector). Variables are scaled to ``y = P / cap`` (every UAV's range is ``[lo/cap, 1]``), hop
-k's constraint to ``(a_k - r) / max(r, a_k(caps))`` (O(1) on the bottleneck and on a link 10^7
-times faster alike: scaling every hop by ``r`` alone let the fast hops' residuals swamp the
-iteration, and with that version, ``controller/optim/chain_ipm.py`` of commit 4e1f61a,
-``benchmarks/stage2_wide.py --chains 1000`` certifies 179 chains instead of 963; 964 with the compiled kernel below, one chain at rounding level), the objective
-weights to mean 1. A UAV whose bounds coincide (``lo == cap``: the interference cap below the
-mission's minimum power) is fixed: its rate terms become hop constants and its variable is
-decoupled.
+(predictor, corrector). Variables are scaled to ``y = P / cap`` (every UAV's range is
+``[lo/cap, 1]``), hop k's constraint to ``(a_k - r) / max(r, a_k(caps))`` (O(1) on the bottleneck
+and on a link 10^7 times faster alike: scaling every hop by ``r`` alone lets the fast hops'
+residuals swamp the iteration), the objective weights to mean 1. A UAV whose bounds coincide
+(``lo == cap``: the interference cap below the mission's minimum power) is fixed: its rate terms
+become hop constants and its variable is decoupled.
 
 Stopping test and safeguards. The iteration stops on the same duality-gap bound the caller
-certifies (``controller.optim.least_power.kkt_certified``: complementarity plus a linear bound on the
-stationarity error over the box), at 5e-11 of the total power, with no hop short of the target by
-more than 1e-11 of it. The centring target never falls below 1e-4 of the remaining infeasibility:
-complementarity that shrinks faster than the residuals drives slacks to rounding level (``lam/s``
-near 1e20) before the point is feasible, and the directions turn to noise. A step shorter than
-1e-8 of its direction ends the iteration where it stands.
+certifies (:func:`controller.optim.least_power.kkt_certified`: complementarity plus a linear bound
+on the stationarity error over the box), at 5e-11 of the total power, with no hop short of the
+target by more than 1e-11 of it. The centring target never falls below 1e-4 of the remaining
+infeasibility: complementarity that shrinks faster than the residuals drives slacks to rounding
+level (``lam/s`` near 1e20) before the point is feasible, and the directions turn to noise. A step
+shorter than 1e-8 of its direction ends the iteration where it stands.
 
 The returned point is inside the bounds; a lower bound the iteration holds active is met exactly
 (``y`` cannot come closer to ``y_lo`` than its own rounding, which for a UAV at 1e-12 W can be 1e-5
-of its power). The caller still certifies the point independently before using it. On 1000 chains
-far outside the benchmark's (SIR coefficients over 11 decades, caps over 9, some UAVs fixed) 964
-certify; the rest take ``controller.optim.power``'s OSQP fallback, which returned a feasible allocation
-within the caps on every one (``python benchmarks/stage2_wide.py --chains 1000``).
+of its power). The caller still certifies the point independently before using it; on chains far
+outside the benchmark's (SIR coefficients over 11 decades, caps over 9, some UAVs fixed) a few do
+not certify and take the OSQP fallback (``python benchmarks/stage2_wide.py --chains 1000`` prints
+how many, and checks the fallback's allocations).
 
 Compiled. The iteration is a numba kernel (``@njit``, explicit signature, cached on disk) written
-as plain loops over the chain. The same algorithm in vectorized numpy (this module up to commit
-847f154) spent its time in numpy's per-call overhead, about 70 array operations per iteration on
-arrays of 8 to 25 elements at N = 8, which made stage 2 the larger half of a planner iteration
-there (``python benchmarks/planner.py`` at that commit: 2.3-3.1 ms per iteration with stage 2,
-0.6-1.2 ms without). The kernel takes the same iterations (``python benchmarks/stage2_wide.py
---chains 1000``: 17.4 on average, 964 chains certified, against 17.4 and 963 for the numpy version
-at commit 847f154; ``stage2_ipm_iterations_mean`` of ``benchmarks/planner.py`` unchanged) and
-``tests/test_chain_ipm.py`` checks it against its own Python code run uncompiled. The kernel is compiled (or loaded from
-numba's cache beside this file) when this module is imported, so no control tick ever pays for compilation: a cold compile takes seconds,
-and a mission loop stalled that long would starve its vehicles of GCS heartbeats. Set
+as plain loops over the chain: vectorized numpy spends its time in per-call overhead on arrays of
+a few dozen elements. ``tests/test_chain_ipm.py`` checks the kernel against its own Python code run
+uncompiled. The kernel is compiled (or loaded from numba's cache beside this file) when this module
+is imported, so no control tick ever pays for compilation: a cold compile takes seconds, and a
+mission loop stalled that long would starve its vehicles of GCS heartbeats. Set
 ``NUMBA_DISABLE_JIT=1`` to run the very same code as Python, for a debugger.
 """
 
