@@ -51,6 +51,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from controller.flight.mission_loop import TELEMETRY_RATE_HZ, MissionLoop  # noqa: E402
+from controller.flight.observers import IterationRecord, MissionObserver  # noqa: E402
 from controller.links.base import make_backend  # noqa: E402
 from controller.model.mission import Mission, VehicleLink, parse_mission  # noqa: E402
 
@@ -67,7 +68,7 @@ def bench_mission(n: int, speedup: float, min_power_stage: bool = True) -> Missi
     z = np.linspace(15.0, 25.0, n + 2)[1:-1]
     x = np.linspace(0.0, ue_x, n + 2)[1:-1]
     doc["uavs"]["count"] = n
-    doc["uavs"]["initial_m"] = [[float(a), 0.0, float(b)] for a, b in zip(x, z)]
+    doc["uavs"]["initial_m"] = [[float(a), 0.0, float(b)] for a, b in zip(x, z, strict=True)]
     doc["uavs"]["sysids"] = list(range(1, n + 1))
     doc["interference"]["layout"]["x_range_m"] = [0.0, ue_x]
     doc["safety"]["geofence_max_m"] = [ue_x + 100.0, 150.0]
@@ -124,26 +125,20 @@ def run_one(backend: str, n: int, iterations: int, speedup: float, min_power_sta
     proc.start()
     try:
         ports = parent.recv()
-        links = [VehicleLink(f"udpout:127.0.0.1:{p}", s) for p, s in zip(ports, mission.uav_sysids)]
+        links = [VehicleLink(f"udpout:127.0.0.1:{p}", s) for p, s in zip(ports, mission.uav_sysids, strict=True)]
         m = mission.replace(vehicles=dataclasses.replace(mission.vehicles, links=tuple(links)))
         b = make_backend(backend, m.origin, ack_timeout_s=m.vehicles.ack_timeout_s, retries=m.vehicles.retries,
                          gcs_heartbeat_period_s=1.0 / speedup)
         loop = MissionLoop(m, b, links, time_scale=speedup, max_iterations=iterations)
         cpu: list[float] = []
 
-        class _Cpu:
-            def on_start(self, *a: Any) -> None:
-                pass
-
+        class _Cpu(MissionObserver):
             def on_event(self, event: dict[str, Any]) -> None:
                 if event.get("kind") == "phase" and event.get("phase") == "iterate":
                     cpu.append(time.process_time())
 
-            def on_iteration(self, record: Any, result: Any) -> None:
+            def on_iteration(self, record: IterationRecord, result: Any) -> None:
                 cpu.append(time.process_time())
-
-            def on_finish(self, result: dict[str, Any]) -> None:
-                pass
 
         loop.observers.append(_Cpu())
         t0 = time.monotonic()

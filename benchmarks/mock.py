@@ -26,7 +26,7 @@ import time
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 M = mavlink
 #: message id -> requested rate, Hz
@@ -78,7 +78,8 @@ def bench(n: int, settle_s: float, window_s: float) -> dict[str, float]:
     """Run one size; returns the JSON record."""
     base = _free_base(n)
     proc = subprocess.Popen([sys.executable, "-c", _MOCK_CODE, str(n), str(base), str(settle_s), str(window_s)],
-                            stdout=subprocess.PIPE, text=True, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+                            stdout=subprocess.PIPE, text=True,
+                            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     assert proc.stdout is not None
     if proc.stdout.readline().strip() != "ready":
         raise RuntimeError("mock did not start")
@@ -97,9 +98,10 @@ def bench(n: int, settle_s: float, window_s: float) -> dict[str, float]:
     for i, s in enumerate(socks):
         s.sendto(mav.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3).pack(mav), dest[i])
         for mid, hz in REQUESTED_HZ.items():
-            msg = mav.command_long_encode(i % 255 + 1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid, 1e6 / hz, 0, 0, 0, 0, 0)
+            msg = mav.command_long_encode(i % 255 + 1, 1, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0, mid, 1e6 / hz,
+                                          0, 0, 0, 0, 0)
             s.sendto(msg.pack(mav), dest[i])
-    counts = {mid: 0 for mid in REQUESTED_HZ}
+    counts = dict.fromkeys(REQUESTED_HZ, 0)
     t_start, t_end = t_ready + settle_s, t_ready + settle_s + window_s
     last_hb = 0.0
     while True:
@@ -112,10 +114,10 @@ def bench(n: int, settle_s: float, window_s: float) -> dict[str, float]:
                 s.sendto(mav.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3).pack(mav), dest[i])
         counting = now >= t_start
         for key, _ in sel.select(0.05):
-            s = key.fileobj
+            sock = socks[key.data]  # registered with its index
             while True:
                 try:
-                    data = s.recv(2048)
+                    data = sock.recv(2048)
                 except BlockingIOError:
                     break
                 if counting and len(data) >= 10 and data[0] == 0xFD:
@@ -128,7 +130,8 @@ def bench(n: int, settle_s: float, window_s: float) -> dict[str, float]:
         s.close()
     cpu = json.loads(out)["cpu_fraction"]
     expected = sum(REQUESTED_HZ.values()) * n * window_s
-    return {"n_vehicles": n, "cpu_fraction": round(cpu, 4), "telemetry_hz_kept": round(sum(counts.values()) / expected, 4)}
+    return {"n_vehicles": n, "cpu_fraction": round(cpu, 4),
+            "telemetry_hz_kept": round(sum(counts.values()) / expected, 4)}
 
 
 def main(argv: list[str] | None = None) -> int:

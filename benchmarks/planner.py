@@ -19,8 +19,8 @@ differences (``2 * 3N`` objective evaluations) and every eigenpair from a full d
 ``numpy.linalg.eigh``, timed in the same run on one typical step.
 ``stage2_ipm_iterations_mean`` is the mean number of interior-point iterations of stage 2 over the
 product's steps, ``osqp_iterations_mean`` the mean number of OSQP ADMM iterations per step (stage
-1's, plus stage 2's only where its OSQP fallback ran). ``stage1_mismatches`` counts iterations whose OSQP max-min value missed the
-closed form (must be 0); ``load_avg_1min`` is the machine's load when the line was printed
+1's, plus stage 2's only where its OSQP fallback ran). ``stage1_mismatches`` counts iterations whose
+OSQP max-min value missed the closed form (must be 0); ``load_avg_1min`` is the machine's load when the line was printed
 (timings on a shared machine are noisy: on the 2-core
 virtual machine this was written on, the same code ran at speeds a factor of about 2 apart from
 one quarter of an hour to the next at the same load, so compare a line with its own baseline).
@@ -36,8 +36,8 @@ behind the default choices), then their means.
 Scenario per N: the paper's geometry stretched along x so the UAVs keep the paper's 22 m spacing
 (BS at the origin, 15 m; UE at ``22.2 (N + 1)`` m east, 25 m), ``7 ceil(N / 64)`` SIs at 20 m in a
 seeded uniform layout 100 m either side of the corridor, Table I radio values. The baseline runs
-fewer repeats at large N (one iteration there takes minutes). BLAS runs single-threaded in both paths (set before numpy is
-imported; an explicit ``OPENBLAS_NUM_THREADS`` in the environment wins).
+fewer repeats at large N (one iteration there takes minutes). BLAS runs single-threaded in both
+paths (set before numpy is imported; an explicit ``OPENBLAS_NUM_THREADS`` in the environment wins).
 """
 
 from __future__ import annotations
@@ -50,8 +50,9 @@ import os
 import statistics
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 # One BLAS thread for both paths: on the shared 2-core machine a multi-threaded OpenBLAS
 # oversubscribes and a 514 x 514 dense eigh went from 65 ms to 800 ms. Must precede numpy's import.
@@ -201,24 +202,26 @@ def compare(paper_path: Path, seeds: list[int], emit: Callable[[dict[str, Any]],
     from controller.model.mission import InterferenceConfig, load_mission, si_layout
 
     base = load_mission(paper_path)
-    variants = {
-        "lambda2_weighted": dict(objective="lambda2", laplacian="weighted", T=base.planner.softmin_temperature_bps),
-        "lambda2_normalized": dict(objective="lambda2", laplacian="normalized", T=base.planner.softmin_temperature_bps),
-        "softmin_T50": dict(objective="softmin", laplacian="weighted", T=50.0),
-        "softmin_T300": dict(objective="softmin", laplacian="weighted", T=300.0),
-        "softmin_T1000": dict(objective="softmin", laplacian="weighted", T=1000.0),
+    t_base = base.planner.softmin_temperature_bps
+    # name -> (objective, Laplacian, softmin temperature in bit/s)
+    variants: dict[str, tuple[str, str, float]] = {
+        "lambda2_weighted": ("lambda2", "weighted", t_base),
+        "lambda2_normalized": ("lambda2", "normalized", t_base),
+        "softmin_T50": ("softmin", "weighted", 50.0),
+        "softmin_T300": ("softmin", "weighted", 300.0),
+        "softmin_T1000": ("softmin", "weighted", 1000.0),
     }
-    totals: dict[str, float] = {k: 0.0 for k in ["initial", *variants]}
+    totals: dict[str, float] = dict.fromkeys(["initial", *variants], 0.0)
     inter = base.interference
     for seed in seeds:
         si = si_layout(inter.count, seed, [0.0, 200.0], [-100.0, 100.0], 20.0)
         layout = InterferenceConfig(si_m=si, si_power_dbm=inter.si_power_dbm, i_th_dbm=inter.i_th_dbm)
         row: dict[str, Any] = {"seed": seed}
-        for name, v in variants.items():
+        for name, (objective, laplacian, temperature_bps) in variants.items():
             m = base.replace(interference=layout,
-                             planner=dataclasses.replace(base.planner, objective=v["objective"],
-                                                         softmin_temperature_bps=v["T"]),
-                             graph=dataclasses.replace(base.graph, laplacian=v["laplacian"]))
+                             planner=dataclasses.replace(base.planner, objective=objective,
+                                                         softmin_temperature_bps=temperature_bps),
+                             graph=dataclasses.replace(base.graph, laplacian=laplacian))
             res = Planner(m).run()
             row["initial"] = round(res[0].max_flow_bps, 1)
             row[name] = round(res[-1].max_flow_bps, 1)
@@ -247,7 +250,7 @@ def hold_compare(paper_path: Path, seeds: list[int], emit: Callable[[dict[str, A
         si = si_layout(inter.count, seed, [0.0, 200.0], [-100.0, 100.0], 20.0)
         missions.append((seed, base.replace(interference=InterferenceConfig(
             si_m=si, si_power_dbm=inter.si_power_dbm, i_th_dbm=inter.i_th_dbm))))
-    totals = {h: 0.0 for h in HOLD_POWERS}
+    totals = dict.fromkeys(HOLD_POWERS, 0.0)
     for label, m in missions:
         row: dict[str, Any] = {"layout": label}
         for hold in HOLD_POWERS:
@@ -280,7 +283,8 @@ def main(argv: list[str] | None = None) -> int:
                      emit)
         return 0
     if args.compare is not None:
-        compare(Path(__file__).resolve().parents[1] / "missions" / "paper.toml", args.compare or list(range(1, 9)), emit)
+        paper = Path(__file__).resolve().parents[1] / "missions" / "paper.toml"
+        compare(paper, args.compare or list(range(1, 9)), emit)
         return 0
     for spec in args.cases:
         topology, n = spec.split(":")

@@ -28,8 +28,9 @@ import json
 import statistics
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from controller.model.mission import load_mission
 from controller.optim.planner import Planner

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["MockSwarm", "find_free_port_range", "DEFAULT_HOME"]
+__all__ = ["DEFAULT_HOME", "MockSwarm", "find_free_port_range"]
 
 
 def __getattr__(name: str) -> Any:

@@ -14,7 +14,7 @@ import math
 
 from controller.core.errors import InputError
 
-__all__ = ["add_arguments", "run", "parse_home", "parse_hostport"]
+__all__ = ["add_arguments", "parse_home", "parse_hostport", "run"]
 
 DEFAULT_BASE_PORT = 14560
 #: ArduCopter SITL needs about this long from boot to a position estimate, simulated seconds.
@@ -123,8 +123,10 @@ def run(args: argparse.Namespace) -> int:
         from controller.links.keys import load_signing_key
 
         # the option wins; else the mission's key, so `mock --mission M` and `run M` share one key
-        key = (load_signing_key(args.signing_key, "--signing-key") if args.signing_key is not None
-               else load_signing_key(mission.signing.key_file, "signing.key_file"))
+        if args.signing_key is not None:
+            key = load_signing_key(args.signing_key, "--signing-key")
+        elif mission is not None and mission.signing.key_file is not None:
+            key = load_signing_key(mission.signing.key_file, "signing.key_file")
 
     from sitl_mock.swarm import MockSwarm
 

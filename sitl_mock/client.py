@@ -8,18 +8,19 @@ from __future__ import annotations
 
 import os
 import time
-from typing import Callable
+from collections.abc import Callable
+from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from pymavlink import mavutil  # noqa: E402
-from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 M = mavlink
 
 
-def wait_until(pred: Callable[[], bool], timeout_s: float, poll_s: float = 0.02) -> bool:
-    """Poll ``pred`` until it holds or ``timeout_s`` (wall) passes; returns its last value."""
+def wait_until(pred: Callable[[], object], timeout_s: float, poll_s: float = 0.02) -> bool:
+    """Poll ``pred`` until it is true or ``timeout_s`` (wall) passes; returns whether it became true."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if pred():
@@ -48,7 +49,7 @@ class Client:
     def raw(self, data: bytes) -> None:
         self.conn.write(data)
 
-    def wait(self, mtype: str | list[str], pred: Callable = lambda m: True, timeout_s: float = 5.0):
+    def wait(self, mtype: str | list[str], pred: Callable = lambda m: True, timeout_s: float = 5.0) -> Any:
         """The first message of ``mtype`` (from this vehicle) satisfying ``pred``, or None."""
         deadline = time.monotonic() + timeout_s
         while True:
@@ -63,22 +64,22 @@ class Client:
         while self.conn.recv_match(blocking=False) is not None:
             pass
 
-    def command(self, cmd: int, *params: float, timeout_s: float = 3.0):
+    def command(self, cmd: int, *params: float, timeout_s: float = 3.0) -> Any:
         """Send COMMAND_LONG and return its COMMAND_ACK (or None)."""
         p = list(params) + [0.0] * (7 - len(params))
         self.drain()
         self.mav.command_long_send(self.sysid, 1, cmd, 0, *p)
         return self.wait("COMMAND_ACK", lambda m: m.command == cmd, timeout_s)
 
-    def set_interval(self, msg_id: int, hz: float):
+    def set_interval(self, msg_id: int, hz: float) -> Any:
         return self.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
 
-    def param_set(self, name: str, value: float, ptype: int = M.MAV_PARAM_TYPE_REAL32, timeout_s: float = 3.0):
+    def param_set(self, name: str, value: float, ptype: int = M.MAV_PARAM_TYPE_REAL32, timeout_s: float = 3.0) -> Any:
         self.drain()
         self.mav.param_set_send(self.sysid, 1, name.encode(), value, ptype)
         return self.wait("PARAM_VALUE", lambda m: m.param_id == name, timeout_s)
 
-    def param_read(self, name: str, timeout_s: float = 3.0):
+    def param_read(self, name: str, timeout_s: float = 3.0) -> Any:
         self.drain()
         self.mav.param_request_read_send(self.sysid, 1, name.encode(), -1)
         return self.wait("PARAM_VALUE", lambda m: m.param_id == name, timeout_s)

@@ -14,10 +14,10 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Callable, Iterator
 
-__all__ = ["ParamSpec", "ParamStore", "PARAM_SPECS", "INT8", "INT16", "INT32", "REAL32", "RLY_TX_PWR_RANGE_DBM"]
+__all__ = ["INT8", "INT16", "INT32", "PARAM_SPECS", "REAL32", "RLY_TX_PWR_RANGE_DBM", "ParamSpec", "ParamStore"]
 
 # MAV_PARAM_TYPE values
 INT8 = 2

@@ -24,19 +24,20 @@ from __future__ import annotations
 import logging
 import math
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 
-import numpy as np  # noqa: E402
-from numpy.typing import NDArray  # noqa: E402
-from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+import numpy as np
+from numpy.typing import NDArray
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from controller.core.frames import GeoOrigin  # noqa: E402
-from controller.links.signature import SignatureChecker  # noqa: E402
-from sitl_mock.params import ParamStore  # noqa: E402
-from sitl_mock.vehicle import (  # noqa: E402
+from controller.core.frames import GeoOrigin
+from controller.links.signature import SignatureChecker
+from sitl_mock.params import ParamStore
+from sitl_mock.vehicle import (
     ACCEPTED,
     CTRL_LAND,
     CTRL_VEL,
@@ -49,7 +50,7 @@ from sitl_mock.vehicle import (  # noqa: E402
     Vehicle,
 )
 
-__all__ = ["VehicleLink", "StreamTable", "Clock", "STREAM_MSG_IDS", "STREAM_GROUPS", "Faults", "mavlink"]
+__all__ = ["STREAM_GROUPS", "STREAM_MSG_IDS", "Clock", "Faults", "StreamTable", "VehicleLink", "mavlink"]
 
 M = mavlink
 log = logging.getLogger(__name__)
@@ -270,7 +271,8 @@ class VehicleLink:
             self.enc.signing.link_id = 0
             self.enc.signing.timestamp = self.checker.timestamp
         self.home_alt_m = float(self.home_lla[2])
-        self._encoders = {mid: getattr(self, f"_tx_{mavlink.mavlink_map[mid].msgname.lower()}") for mid in STREAM_MSG_IDS}
+        self._encoders = {mid: getattr(self, f"_tx_{mavlink.mavlink_map[mid].msgname.lower()}")
+                          for mid in STREAM_MSG_IDS}
         self.faults = Faults()
         self.out: list[bytes] = []
         self.param_cursor: int | None = None
@@ -286,7 +288,7 @@ class VehicleLink:
         self.log_rx = False
 
     # ------------------------------------------------------------------ encode
-    def send(self, msg) -> None:
+    def send(self, msg: Any) -> None:
         """Encode ``msg`` with this vehicle's MAVLink object and queue the bytes."""
         enc = self.enc
         self.out.append(msg.pack(enc))
@@ -319,7 +321,8 @@ class VehicleLink:
     # ------------------------------------------------------------------ telemetry encoders
     def base_mode(self) -> int:
         mode = self.v.mode
-        bm = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED | M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+        bm = (M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
+              | M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED)
         if mode in (3, 4, 5, 6, 17):
             bm |= M.MAV_MODE_FLAG_GUIDED_ENABLED
         if self.v.armed:
@@ -501,7 +504,7 @@ class VehicleLink:
             guard -= 1
             try:
                 msg = dec.parse_char(b"")
-            except Exception:
+            except Exception:  # noqa: BLE001 - counted in bad_frames
                 # resynchronise one byte further on
                 self.bad_frames += 1
                 dec.buf_index = min(dec.buf_index + 1, len(dec.buf))
@@ -527,14 +530,14 @@ class VehicleLink:
                 log.debug("vehicle %d: %s not handled", self.sysid, msg.get_type(), exc_info=True)
         return accepted
 
-    def _for_me(self, msg) -> bool:
+    def _for_me(self, msg: Any) -> bool:
         ts = getattr(msg, "target_system", 0)
         if ts not in (0, self.sysid):
             return False
         tc = getattr(msg, "target_component", 0)
         return tc in (0, 1)
 
-    def handle(self, msg) -> bool:
+    def handle(self, msg: Any) -> bool:
         """Act on one decoded, accepted message; False when it was not for this vehicle."""
         mid = msg.get_msgId()
         if self.log_rx:
@@ -592,10 +595,10 @@ class VehicleLink:
         return True
 
     # ------------------------------------------------------------------ commands
-    def _ack(self, command: int, result: int, msg) -> None:
+    def _ack(self, command: int, result: int, msg: Any) -> None:
         self.send(self.enc.command_ack_encode(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
 
-    def _command(self, cmd: int, p: tuple, frame: int | None, msg) -> None:
+    def _command(self, cmd: int, p: tuple, frame: int | None, msg: Any) -> None:
         rejected = self.faults.reject_commands.get(cmd)
         if rejected is not None:
             self._ack(cmd, rejected, msg)
@@ -687,7 +690,7 @@ class VehicleLink:
         self.streams.set(self.i, msg_id, interval_s, self.clock.sim_s)
         return ACCEPTED
 
-    def _data_stream(self, msg) -> None:
+    def _data_stream(self, msg: Any) -> None:
         if msg.target_system not in (0, self.sysid):
             return
         groups = STREAM_GROUPS if msg.req_stream_id == M.MAV_DATA_STREAM_ALL else {
@@ -706,7 +709,7 @@ class VehicleLink:
         self.send(self.enc.param_value_encode(self.params.wire_names[index], value, spec.ptype,
                                               self.params.count, reply_index))
 
-    def _param_read(self, msg) -> None:
+    def _param_read(self, msg: Any) -> None:
         if msg.param_index >= 0:
             if msg.param_index < self.params.count:
                 self._param_value(msg.param_index, msg.param_index)
@@ -715,7 +718,7 @@ class VehicleLink:
         if name in self.params:
             self._param_value(self.params.index_of[name], 65535)
 
-    def _param_set(self, msg) -> None:
+    def _param_set(self, msg: Any) -> None:
         name = _param_name(msg.param_id)
         if name not in self.params:
             return  # ArduPilot ignores unknown names: no PARAM_VALUE at all
@@ -734,7 +737,7 @@ class VehicleLink:
         self.param_cursor = None if end >= self.params.count else end
 
     # ------------------------------------------------------------------ missions (read side)
-    def _mission_item(self, msg) -> None:
+    def _mission_item(self, msg: Any) -> None:
         if msg.mission_type != M.MAV_MISSION_TYPE_MISSION or msg.seq != 0 or not self.v.ekf_ready:
             self.send(self.enc.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
                                                   M.MAV_MISSION_INVALID_SEQUENCE, msg.mission_type))
@@ -769,7 +772,7 @@ class VehicleLink:
         elif vel_ok and np.all(np.isfinite(vel_enu)):
             v.set_velocity(vel_enu, self.clock.sim_s, yaw_rad)
 
-    def _setpoint_local(self, msg) -> None:
+    def _setpoint_local(self, msg: Any) -> None:
         f, i = self.v.fleet, self.i
         frame = msg.coordinate_frame
         if frame not in _LOCAL_FRAMES:
@@ -782,13 +785,10 @@ class VehicleLink:
             ned[0], ned[1] = c * ned[0] - s * ned[1], s * ned[0] + c * ned[1]
             vel_ned[0], vel_ned[1] = c * vel_ned[0] - s * vel_ned[1], s * vel_ned[0] + c * vel_ned[1]
         enu_offset = np.array([ned[1], ned[0], -ned[2]])
-        if frame == M.MAV_FRAME_LOCAL_NED:
-            pos = f.home_m[i] + enu_offset
-        else:
-            pos = f.pos_m[i] + enu_offset
+        pos = (f.home_m[i] if frame == M.MAV_FRAME_LOCAL_NED else f.pos_m[i]) + enu_offset
         self._apply_setpoint(msg.type_mask, pos, np.array([vel_ned[1], vel_ned[0], -vel_ned[2]]), msg.yaw)
 
-    def _setpoint_global(self, msg) -> None:
+    def _setpoint_global(self, msg: Any) -> None:
         mask = msg.type_mask
         pos = None
         if not (mask & _POS_IGNORE):
@@ -800,7 +800,7 @@ class VehicleLink:
         self._apply_setpoint(mask, pos, np.array([msg.vy, msg.vx, -msg.vz], dtype=float), msg.yaw)
 
 
-def _param_name(raw) -> str:
+def _param_name(raw: str | bytes) -> str:
     if isinstance(raw, bytes):
         raw = raw.decode("ascii", "replace")
     return raw.split("\x00", 1)[0]

@@ -28,17 +28,18 @@ import selectors
 import socket
 import threading
 import time
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
 
 from controller.core.frames import GeoOrigin
+from controller.model.mission import Mission
 from sitl_mock.params import ParamStore
 from sitl_mock.protocol import STREAM_MSG_IDS, Clock, StreamTable, VehicleLink
 from sitl_mock.vehicle import PHYSICS_DT_S, Fleet, Vehicle
 
-__all__ = ["MockSwarm", "Clock", "DEFAULT_HOME", "find_free_port_range"]
+__all__ = ["DEFAULT_HOME", "Clock", "MockSwarm", "find_free_port_range"]
 
 log = logging.getLogger(__name__)
 
@@ -126,7 +127,8 @@ class MockSwarm:
     """
 
     def __init__(self, count: int | None = None, base_port: int | None = 14560, speedup: float = 1.0,
-                 home: Sequence[float] | None = None, mission=None, gcs: tuple[str, int] | None = None,
+                 home: Sequence[float] | None = None, mission: Mission | None = None,
+                 gcs: tuple[str, int] | None = None,
                  ekf_warmup_s: float = 40.0, signing_key: bytes | None = None, host: str = "127.0.0.1",
                  spacing_m: float = 3.0, seed: int = 0, sysids: Sequence[int] | None = None) -> None:
         if mission is not None:
@@ -175,7 +177,7 @@ class MockSwarm:
         self._rng = random.Random(seed)
         self._peers: list[tuple[str, int] | None] = [None] * n
         self._socks: list[socket.socket] = []
-        self._delayed: list[tuple[float, int, str, int, bytes, tuple[str, int] | None]] = []
+        self._delayed: list[tuple[float, int, str, int, bytes, tuple[str, int]]] = []
         self._counter = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -204,7 +206,7 @@ class MockSwarm:
         self._wake_r, self._wake_w = socket.socketpair()
         self._wake_r.setblocking(False)
 
-    def start(self) -> "MockSwarm":
+    def start(self) -> MockSwarm:
         """Bind and run the event loop in one background thread; returns self."""
         self.bind()
         self._stop.clear()
@@ -236,15 +238,15 @@ class MockSwarm:
         for s in self._socks:
             s.close()
         self._socks = []
-        for s in (self._wake_r, self._wake_w):
-            if s is not None:
-                s.close()
+        for wake in (self._wake_r, self._wake_w):
+            if wake is not None:
+                wake.close()
         self._wake_r = self._wake_w = None
 
-    def __enter__(self) -> "MockSwarm":
+    def __enter__(self) -> MockSwarm:
         return self.start()
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.stop()
 
     def request_stop(self) -> None:
@@ -394,7 +396,7 @@ class MockSwarm:
         if self.links[i].receive(data):
             self._peers[i] = addr
 
-    def _delay(self, due: float, direction: str, i: int, data: bytes, addr) -> None:
+    def _delay(self, due: float, direction: str, i: int, data: bytes, addr: tuple[str, int]) -> None:
         self._counter += 1
         heapq.heappush(self._delayed, (due, self._counter, direction, i, data, addr))
 
@@ -413,7 +415,7 @@ class MockSwarm:
         if not rows.size:
             return
         links, peers, gcs = self.links, self._peers, self.gcs
-        for i, c in zip(rows.tolist(), cols.tolist()):
+        for i, c in zip(rows.tolist(), cols.tolist(), strict=True):
             link = links[i]
             if (peers[i] is None and gcs is None) or link.faults.killed:
                 continue  # nobody listening: do not spend the encoding

@@ -26,15 +26,15 @@ from controller.core.units import dbm_to_w
 from sitl_mock.params import ParamStore
 
 __all__ = [
-    "Fleet",
-    "Vehicle",
-    "MODE_NUMBERS",
-    "MODE_NAMES",
-    "PHYSICS_DT_S",
+    "CTRL_LAND",
     "CTRL_OFF",
     "CTRL_POS",
     "CTRL_VEL",
-    "CTRL_LAND",
+    "MODE_NAMES",
+    "MODE_NUMBERS",
+    "PHYSICS_DT_S",
+    "Fleet",
+    "Vehicle",
 ]
 
 #: Flight model step, simulated seconds (50 Hz).

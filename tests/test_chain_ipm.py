@@ -3,18 +3,21 @@ the KKT conditions, on random chains and on the near-degenerate chains the plann
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 from test_power import B_HZ, instance, slsqp_min_power
 
-from controller.optim.chain_ipm import least_power_ipm
+from controller.optim.chain_ipm import IpmResult, least_power_ipm
 from controller.optim.chain_rates import chain_hop_rates_bps
 from controller.optim.least_power import FEAS_RTOL
 from controller.optim.max_min import max_min_closed_form
 from controller.optim.power import MIN_POWER_RATE_SLACK, PowerAllocator
 
 
-def solve(inst: dict, r_target: float):
+def solve(inst: dict[str, Any], r_target: float) -> tuple[IpmResult, NDArray[np.float64]]:
     lo = np.minimum(np.broadcast_to(inst["p_low_w"], inst["p_cap_w"].shape), inst["p_cap_w"])
     return least_power_ipm(inst["c_fwd_per_w"], inst["c_bwd_per_w"], inst["p_bs_w"], inst["p_ue_w"], lo,
                            inst["p_cap_w"], B_HZ, r_target), lo
@@ -88,7 +91,7 @@ def test_fixed_uavs_keep_their_power_and_all_fixed_is_trivial() -> None:
     np.testing.assert_array_equal(res_all.p_w, inst["p_cap_w"])
 
 
-def wide_range_chain(rng: np.random.Generator) -> tuple[dict, float]:
+def wide_range_chain(rng: np.random.Generator) -> tuple[dict[str, Any], float]:
     """A chain far outside the benchmark's: SIR coefficients over 11 decades (dead and near links in
     one chain), caps over 9, some UAVs fixed (cap below the minimum power), a random target."""
     n = int(rng.integers(1, 40))
@@ -128,10 +131,10 @@ def test_the_compiled_kernel_is_its_python_code(monkeypatch: pytest.MonkeyPatch)
     import controller.optim.chain_ipm as ci
 
     rng = np.random.default_rng(11)
-    cases = [instance(np.random.default_rng(3000 + s), n, k) for s in range(2)
-             for n, k in ((1, "random"), (2, "tight"), (5, "fixed"), (8, "random"))]
+    chains = [instance(np.random.default_rng(3000 + s), n, k) for s in range(2)
+              for n, k in ((1, "random"), (2, "tight"), (5, "fixed"), (8, "random"))]
     cases = [(inst, max_min_closed_form(**inst, bandwidth_hz=B_HZ).min_rate_bps * (1 - MIN_POWER_RATE_SLACK))
-             for inst in cases]
+             for inst in chains]
     cases += [wide_range_chain(rng) for _ in range(4)]
     compiled = [solve(inst, r) for inst, r in cases]
     for name in ("_hop_constraints", "_step_lengths", "_direction", "_least_power"):

@@ -24,7 +24,8 @@ import hashlib
 import os
 import socket
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -34,6 +35,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 
 from controller.core.frames import GeoOrigin
 from controller.links.base import make_backend
+from controller.links.pymavlink_link import PymavlinkBackend
 from controller.links.signature import signing_timestamp_now
 from controller.model.mission import VehicleLink
 from sitl_mock.swarm import MockSwarm
@@ -216,7 +218,7 @@ def test_mock_receive_path_over_udp(udp_swarm) -> None:
             assert time.monotonic() - t0 < 1.0, "the vehicle stopped answering"
             try:
                 msgs = parser.parse_buffer(sock.recv(4096)) or []
-            except (socket.timeout, M.MAVError):
+            except (TimeoutError, M.MAVError):
                 continue
             if any(m.get_type() == "PARAM_VALUE" for m in msgs):
                 break
@@ -247,8 +249,10 @@ class _Controller:
         self.vehicle_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.vehicle_sock.bind(("127.0.0.1", 0))
         self.vehicle_sock.settimeout(2.0)
-        self.backend = make_backend("pymavlink", ORIGIN, ack_timeout_s=0.2, retries=0, signing_key=KEY,
-                                    gcs_heartbeat_period_s=0.2)
+        backend = make_backend("pymavlink", ORIGIN, ack_timeout_s=0.2, retries=0, signing_key=KEY,
+                               gcs_heartbeat_period_s=0.2)
+        assert isinstance(backend, PymavlinkBackend)
+        self.backend = backend
         port = self.vehicle_sock.getsockname()[1]
         self.loop.run_until_complete(self.backend.connect([VehicleLink(f"udpout:127.0.0.1:{port}", 1)]))
         _, self.controller_addr = self.vehicle_sock.recvfrom(4096)  # its first GCS heartbeat
@@ -301,8 +305,9 @@ def test_controller_receive_path_direct(controller: _Controller) -> None:
         x = float(next(counter) % 1000)
         feed.queue.append(c.valid_position(x))
         _timed(lambda: c.backend._drain(c.link))
-        assert c.backend.position(1) is not None
-        assert abs(c.backend.position(1).position_m[0] - x) < 0.05, "a valid packet right after was lost"
+        got = c.backend.position(1)
+        assert got is not None
+        assert abs(got.position_m[0] - x) < 0.05, "a valid packet right after was lost"
 
     fuzz()
 

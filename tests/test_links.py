@@ -135,7 +135,7 @@ def test_params_through_loss_and_duplicates(backend, mission):
                 swarm.set_faults(i, drop_prob=0.3, duplicate_prob=0.3)
             values = [-20.0 + 3.5 * k for k in range(mission.n_uav)]
             got = await asyncio.gather(*(b.set_param(s, "RLY_TX_PWR_DBM", v, 1)
-                                         for s, v in zip(mission.uav_sysids, values)))
+                                         for s, v in zip(mission.uav_sysids, values, strict=True)))
             np.testing.assert_allclose(got, values, atol=1e-5)
             np.testing.assert_allclose([swarm.param(i, "RLY_TX_PWR_DBM") for i in range(mission.n_uav)],
                                        values, atol=1e-5)

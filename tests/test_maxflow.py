@@ -4,6 +4,7 @@ feasibility, the line topology, the min-cut subgradient and input checks."""
 from __future__ import annotations
 
 import itertools
+from typing import Any
 
 import numpy as np
 import pytest
@@ -53,7 +54,7 @@ def test_mesh_matches_brute_force_min_cut(seed: int) -> None:
     n = int(rng.integers(2, 11))  # N + 2 <= 10 nodes
     cap = random_mesh(rng, n, decades=float(rng.choice([1.0, 4.0, 9.0])))
     res = mesh_max_flow(cap)
-    best, sides = brute_min_cut(cap, 0, n - 1)
+    best, _ = brute_min_cut(cap, 0, n - 1)
     assert res.flow_bps == pytest.approx(best, rel=1e-9, abs=1e-9)
     assert res.gap_bps <= 1e-9 * max(best, 1.0)
     assert res.cut_bps == pytest.approx(best, rel=1e-9, abs=1e-9)
@@ -91,8 +92,9 @@ def test_huge_dynamic_range_is_refined_to_exact() -> None:
 def test_line_case_agrees_everywhere() -> None:
     rng = np.random.default_rng(5)
     n = 6
-    inst = dict(c_fwd_per_w=10.0 ** rng.uniform(3, 7, n + 1), c_bwd_per_w=10.0 ** rng.uniform(3, 7, n + 1),
-                p_bs_w=0.1, p_ue_w=0.1, p_low_w=1e-6, p_cap_w=10.0 ** rng.uniform(-3, -1, n))
+    inst: dict[str, Any] = dict(c_fwd_per_w=10.0 ** rng.uniform(3, 7, n + 1),
+                                c_bwd_per_w=10.0 ** rng.uniform(3, 7, n + 1),
+                                p_bs_w=0.1, p_ue_w=0.1, p_low_w=1e-6, p_cap_w=10.0 ** rng.uniform(-3, -1, n))
     power = PowerAllocator(n, B_HZ).max_min(**inst)
     hops = power.hop_rates_bps
     line = line_max_flow(hops)
@@ -119,7 +121,8 @@ def test_min_cut_edges_is_the_flow_derivative() -> None:
             continue  # the derivative exists only where the min cut is unique
         checked += 1
         values = sorted({round(float(cap[np.ix_(s, ~s)].sum()), 9) for s in
-                         (np.array([True] + list(b) + [False]) for b in itertools.product((False, True), repeat=n - 2))})
+                         (np.array([True, *b, False])
+                          for b in itertools.product((False, True), repeat=n - 2))})
         margin = values[1] - values[0]
         res = mesh_max_flow(cap)
         grad = min_cut_edges(res.source_side)

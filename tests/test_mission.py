@@ -77,5 +77,5 @@ def test_unreadable_and_malformed_files(tmp_path: Path) -> None:
         load_mission(tmp_path / "none.toml")
     bad = tmp_path / "syntax.toml"
     bad.write_text("[radio\nalpha = 1\n", encoding="utf-8")
-    with pytest.raises(InputError, match="TOML syntax.*expected valid TOML"):
+    with pytest.raises(InputError, match=r"TOML syntax.*expected valid TOML"):
         load_mission(bad)

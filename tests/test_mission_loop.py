@@ -102,7 +102,7 @@ def _check_flight(mission, result, truth, lost: tuple[int, ...] = ()):
     # flow rises (both measured: the flown placement at the start and at the end)
     assert result["max_flow_bps"] > 1.05 * result["initial_measured"]["max_flow_bps"]
     # every cap holds at the true positions with the vehicles' true powers
-    ev = evaluate_configuration(mission, truth["positions_m"][idx], dbm_to_w(truth["power_dbm"][idx]))
+    ev = evaluate_configuration(mission, truth["positions_m"][idx], np.asarray(dbm_to_w(truth["power_dbm"][idx])))
     assert ev["caps_hold"] and result["caps_hold"]
     assert ev["worst_margin_db"] >= 0.0
     # the UAVs end within 1 m of the planner's last targets
@@ -148,7 +148,7 @@ def test_mission_completes_with_ten_percent_loss(backend):
         for i in range(swarm.n):
             swarm.set_faults(i, drop_prob=0.1)
 
-    loop, result, truth = _fly(mission, backend, iterations=6, setup=lossy)
+    _, result, truth = _fly(mission, backend, iterations=6, setup=lossy)
     assert result["iterations_flown"] == 6
     _check_flight(mission, result, truth)
 
@@ -230,7 +230,7 @@ def test_vehicle_that_never_confirms_a_power_write_does_not_abort_the_swarm():
                 swarm.set_faults(2, ignore_messages={param_set})
         return _Hook(fn=fn)
 
-    loop, result, truth = _fly(mission, "pymavlink", iterations=5, hook=hook)
+    _, result, truth = _fly(mission, "pymavlink", iterations=5, hook=hook)
     assert result["iterations_flown"] == 5 and result["lost_sysids"] == []
     failed = [e for e in result["events"] if e["kind"] == "power_write_failed"]
     assert failed and {e["sysid"] for e in failed} == {3}
@@ -274,8 +274,8 @@ def test_console_prints_a_repeated_refusal_once_per_ten_attempts() -> None:
     refused(2, 3, "Arm: Need Position Estimate")
     printer.on_event({"kind": "phase", "mission_time_s": 27.0, "phase": "takeoff"})
     lines = out.getvalue().splitlines()
-    printed = [int(re.search(r"attempt=(\d+)", ln).group(1)) for ln in lines
-               if "sysid=1" in ln and "Position" in ln]
+    printed = [int(m.group(1)) for ln in lines
+               if "sysid=1" in ln and "Position" in ln and (m := re.search(r"attempt=(\d+)", ln))]
     assert printed == [1, 10, 20]
     assert sum("Battery low" in ln for ln in lines) == 1
     assert sum("sysid=2" in ln for ln in lines) == 1

@@ -76,7 +76,7 @@ def test_drop_latency_duplicate_reject(swarm: MockSwarm) -> None:
         c.drain()
         c.mav.command_long_send(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
                                 0, 0, 0, 0, 0, 0)
-        acks = []
+        acks: list[int] = []
         deadline = time.monotonic() + 1.0
         while time.monotonic() < deadline and len(acks) < 2:
             m = c.wait("COMMAND_ACK", timeout_s=0.2)
@@ -222,7 +222,7 @@ def test_gcs_address_receives_streams_without_sending() -> None:
     gcs.settimeout(2.0)
     sw = MockSwarm(count=2, base_port=None, speedup=SPEEDUP, gcs=gcs.getsockname()).start()
     try:
-        seen = set()
+        seen: set[int] = set()
         mav = M.MAVLink(None)
         deadline = time.monotonic() + 3
         while len(seen) < 2 and time.monotonic() < deadline:
@@ -240,6 +240,7 @@ def test_cli_runs_answers_and_stops_on_sigterm(tmp_path) -> None:
     proc = subprocess.Popen([sys.executable, "-m", "controller", "mock", "--count", "2", "--base-port", str(base),
                              "--speedup", "5", "--home", "47.397742,8.545594,488", "--ekf-warmup", "0"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
     try:
         assert "2 vehicle(s)" in proc.stdout.readline()
         c = Client(base + 1, 2)

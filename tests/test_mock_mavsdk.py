@@ -18,15 +18,15 @@ import pytest
 
 pytest.importorskip("mavsdk")
 
-from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
-from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
-from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync  # noqa: E402
-from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
-from mavsdk.asyncio.plugins.telemetry import TelemetryAsync  # noqa: E402
-from mavsdk.autopilot import Autopilot  # noqa: E402
-from mavsdk.plugins.mavlink_direct.mavlink_direct import MavlinkMessage  # noqa: E402
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
+from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
+from mavsdk.asyncio.plugins.param import ParamAsync
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+from mavsdk.autopilot import Autopilot
+from mavsdk.plugins.mavlink_direct.mavlink_direct import MavlinkMessage
 
-from sitl_mock.swarm import MockSwarm  # noqa: E402
+from sitl_mock.swarm import MockSwarm
 
 N = 8
 SPEEDUP = 5.0
@@ -91,7 +91,7 @@ async def _fly(swarm: MockSwarm) -> None:
 
         # arming is refused while the EKF warms up
         assert swarm.clock.sim_s < WARMUP_S - 2
-        with pytest.raises(Exception):
+        with pytest.raises(ActionError):
             await ActionAsync(by_id[1]).arm()
         assert not swarm.vehicles[0].armed
 

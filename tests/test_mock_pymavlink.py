@@ -100,7 +100,7 @@ def test_pymavlink_flies_eight_vehicles(swarm: MockSwarm, clients: list[Client])
     assert clients[0].wait("EKF_STATUS_REPORT", lambda m: m.flags & M.EKF_POS_HORIZ_ABS, timeout_s=10) is not None
     assert wait_until(lambda: all(v.ekf_ready for v in swarm.vehicles), 5)
 
-    for k, c in enumerate(clients):
+    for c in clients:
         # junk between valid commands: ignored, and the next command is answered at once
         for frame in _garbage_frames(c, other_sysid=(c.sysid % N) + 1):
             c.raw(frame)
@@ -239,7 +239,8 @@ def test_commands_and_streams(swarm: MockSwarm, clients: list[Client]) -> None:
         assert c.wait(name, timeout_s=2) is not None, name
     assert c.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_RC_CHANNELS).result == M.MAV_RESULT_FAILED
     home = c.wait("HOME_POSITION") if c.command(M.MAV_CMD_GET_HOME_POSITION).result == 0 else None
-    lat, lon, alt = swarm.origin.enu_to_geodetic(swarm.home_enu_m(0))
+    lat, _lon, alt = swarm.origin.enu_to_geodetic(swarm.home_enu_m(0))
+    assert home is not None
     assert home.latitude == round(lat * 1e7) and home.altitude == round(alt * 1000)
     # telemetry timestamps run in simulated time (speedup x the wall clock)
     c.set_interval(M.MAVLINK_MSG_ID_SYSTEM_TIME, 2)

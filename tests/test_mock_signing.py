@@ -55,7 +55,7 @@ def _received_anything(s: socket.socket, duration_s: float) -> bool:
         try:
             s.recv(4096)
             return True
-        except socket.timeout:
+        except TimeoutError:
             continue
     return False
 
@@ -127,7 +127,9 @@ def test_rejected_and_unsigned_radio_status_do_not_redirect_telemetry(swarm: Moc
         attacker.sendto(mav.radio_status_encode(200, 180, 90, 10, 12, 0, 0).pack(mav), ("127.0.0.1", port))
         bad = M.MAVLink(None, srcSystem=255, srcComponent=190)
         bad.signing.secret_key, bad.signing.sign_outgoing = WRONG_KEY, True
-        bad.signing.timestamp = swarm.links[1].checker.timestamp + 10_000
+        checker = swarm.links[1].checker
+        assert checker is not None
+        bad.signing.timestamp = checker.timestamp + 10_000
         attacker.sendto(bad.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3).pack(bad),
                         ("127.0.0.1", port))
         assert not _received_anything(attacker, 1.0)
@@ -145,6 +147,7 @@ def test_random_and_mutated_frames_never_raise_or_act(data: bytes, flip: int, va
     link = sw.links[0]
     signer = M.MAVLink(None, srcSystem=255, srcComponent=190)
     signer.signing.secret_key, signer.signing.sign_outgoing = KEY, True
+    assert link.checker is not None
     signer.signing.timestamp = link.checker.timestamp + 1
     frame = bytearray(signer.param_set_encode(1, 1, b"SCR_USER3", 9.0, M.MAV_PARAM_TYPE_REAL32).pack(signer))
     frame[flip % len(frame)] = value if frame[flip % len(frame)] != value else (value + 1) % 256
@@ -196,6 +199,7 @@ def test_cli_never_prints_the_key(tmp_path) -> None:
     proc = subprocess.Popen([sys.executable, "-m", "controller", "mock", "--count", "1", "--base-port", str(base),
                              "--signing-key", str(key_file)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
+    assert proc.stdout is not None
     try:
         line = proc.stdout.readline()
         assert "signing on" in line

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -20,7 +21,7 @@ PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper.toml"
 FROZEN = {"xy": 2, "xz": 1, "yz": 0}
 
 
-def paper(**planner: object) -> Mission:
+def paper(**planner: Any) -> Mission:
     m = load_mission(PAPER)
     return m.replace(planner=dataclasses.replace(m.planner, **planner)) if planner else m
 
@@ -47,6 +48,7 @@ def test_plane_modes_move_only_within_their_plane(mode: str) -> None:
     x = m.uav_initial_m
     caps = pl.evaluate(x).p_cap_w
     g = pl.gradient(x, caps).gradient_m
+    assert g is not None
     axis = FROZEN[mode]
     assert np.all(g[:, axis] == 0.0) and np.any(g != 0.0)
     res = pl.step(x)
@@ -64,6 +66,7 @@ def test_planner_gradient_matches_finite_differences_in_each_mode(mode: str, obj
     x[4] = x[3] + np.array([5.0, 4.0, 2.0])  # within 2 r_int
     p = rng.uniform(0.03, 0.1, 8)
     g = pl.gradient(x, p).gradient_m
+    assert g is not None
     h = 1e-3
     fd = np.zeros_like(x)
     for i in range(8):
@@ -157,6 +160,7 @@ def test_osqp_stage1_matches_the_closed_form_along_a_whole_run(i_th_dbm: float, 
         state = pl.model.evaluate(r.uav_positions_m, r.p_cap_w)
         closed = float(state.chain_rates_bps.min())
         assert abs(r.max_min_rate_bps - closed) <= 1e-6 * closed
+        assert r.maxmin_power_w is not None
         assert np.all(r.maxmin_power_w <= r.p_cap_w) and np.all(r.uav_power_w <= r.p_cap_w)
     if min_power_stage:
         # stage 2: the interior point certifies every iteration, no OSQP fallback step
@@ -258,6 +262,7 @@ def test_the_mesh_transmits_the_caps_and_keeps_their_max_flow() -> None:
         at_caps = max_flow_bps(pl.model.evaluate(res.uav_positions_m, res.p_cap_w))
         assert res.max_flow_bps == pytest.approx(at_caps, rel=1e-12)
         # any lower allocation, e.g. the chain's least-power one, has at most that flow
+        assert res.maxmin_power_w is not None
         assert max_flow_bps(pl.model.evaluate(res.uav_positions_m, res.maxmin_power_w)) <= at_caps * (1 + 1e-12)
 
 

@@ -4,8 +4,11 @@ input checks."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 from scipy.optimize import minimize
 
 from controller.core.errors import InputError
@@ -17,21 +20,22 @@ from controller.optim.power import MIN_POWER_RATE_SLACK, PowerAllocator
 B_HZ = 10.0e3
 
 
-def instance(rng: np.random.Generator, n: int, kind: str = "random") -> dict:
+def instance(rng: np.random.Generator, n: int, kind: str = "random") -> dict[str, Any]:
     """A chain of n UAVs: SIR coefficients over 6 decades, caps from SIs (some tight), p_low 1 uW."""
     c_fwd = 10.0 ** rng.uniform(2.0, 8.0, n + 1)
     c_bwd = 10.0 ** rng.uniform(2.0, 8.0, n + 1)
     gains = 10.0 ** rng.uniform(-9.0, -5.0, (n, 3))
     i_th = np.array([1e-6, 1e-7, np.inf])
     cap = power_caps_w(gains, i_th, 0.1)
-    low = 1e-6
+    low: float | NDArray[np.float64] = 1e-6
     if kind == "tight":
         # one SI right next to a UAV: its cap far below p_low (the cap wins)
         cap[rng.integers(n)] = 1e-8
     if kind == "fixed":
-        low = np.full(n, 1e-6)
+        fixed = np.full(n, 1e-6)
         i = rng.integers(n)
-        low[i] = cap[i]  # p_low == p_cap: that UAV's power is fixed
+        fixed[i] = cap[i]  # p_low == p_cap: that UAV's power is fixed
+        low = fixed
     return dict(c_fwd_per_w=c_fwd, c_bwd_per_w=c_bwd, p_bs_w=0.1, p_ue_w=0.1, p_low_w=low, p_cap_w=cap)
 
 
@@ -87,11 +91,13 @@ def slsqp_min_power(inst: dict, r_target: float) -> float:
         out[j + 1, j] = k_b * p * c_f[1:] / (1 + p * c_f[1:])
         return out[:, free] / r_target
 
-    out = minimize(lambda u: float(np.exp(u).sum()) / p_ref, np.log(cap[free]),
-                   jac=lambda u: np.exp(u) / p_ref, method="SLSQP",
-                   bounds=list(zip(np.log(lo[free]), np.log(cap[free]), strict=True)),
-                   constraints=[{"type": "ineq", "fun": lambda u: rates(powers(u)) / r_target - 1.0, "jac": jac}],
-                   options={"ftol": 1e-14, "maxiter": 2000})
+    # scipy-stubs types a constraint's fun as scalar-valued; SLSQP takes a vector-valued one
+    out = minimize(  # type: ignore[call-overload]
+        lambda u: float(np.exp(u).sum()) / p_ref, np.log(cap[free]),
+        jac=lambda u: np.exp(u) / p_ref, method="SLSQP",
+        bounds=list(zip(np.log(lo[free]), np.log(cap[free]), strict=True)),
+        constraints=[{"type": "ineq", "fun": lambda u: rates(powers(u)) / r_target - 1.0, "jac": jac}],
+        options={"ftol": 1e-14, "maxiter": 2000})
     assert out.success, out.message
     assert rates(powers(out.x)).min() >= r_target * (1 - 1e-7)
     return float(powers(out.x).sum())
@@ -120,8 +126,9 @@ def test_cold_max_min_is_solved_by_osqp_steps() -> None:
     # every hop touches a UAV with room below its cap, so the cold start (half-way in dB) is not
     # optimal and only the OSQP steps can close the gap
     n = 6
-    inst = dict(c_fwd_per_w=np.full(n + 1, 1e5), c_bwd_per_w=np.full(n + 1, 1e5), p_bs_w=0.1, p_ue_w=0.1,
-                p_low_w=1e-6, p_cap_w=np.full(n, 0.05))
+    inst: dict[str, Any] = dict(c_fwd_per_w=np.full(n + 1, 1e5), c_bwd_per_w=np.full(n + 1, 1e5),
+                                p_bs_w=0.1, p_ue_w=0.1,
+                                p_low_w=1e-6, p_cap_w=np.full(n, 0.05))
     res = PowerAllocator(n, B_HZ).max_min(**inst)
     assert res.scp_iterations >= 1 and res.osqp_iterations > 0
     assert res.min_rate_bps == pytest.approx(max_min_closed_form(**inst, bandwidth_hz=B_HZ).min_rate_bps, rel=1e-9)
@@ -222,8 +229,8 @@ def test_chain_length_change_resets_up() -> None:
 
 
 def test_cap_below_p_low_wins() -> None:
-    inst = dict(c_fwd_per_w=np.full(4, 1e6), c_bwd_per_w=np.full(4, 1e6), p_bs_w=0.1, p_ue_w=0.1,
-                p_low_w=1e-3, p_cap_w=np.array([0.1, 1e-5, 0.1]))
+    inst: dict[str, Any] = dict(c_fwd_per_w=np.full(4, 1e6), c_bwd_per_w=np.full(4, 1e6), p_bs_w=0.1, p_ue_w=0.1,
+                                p_low_w=1e-3, p_cap_w=np.array([0.1, 1e-5, 0.1]))
     res = PowerAllocator(3, B_HZ).allocate(**inst)
     assert res.p_w[1] <= 1e-5
     # UAV 2 (index 1) caps both hops it touches, so its cap is binding and it stays at it
@@ -237,8 +244,9 @@ def test_interference_thresholds_hold_at_every_si() -> None:
     gains = 10.0 ** rng.uniform(-8.0, -3.0, (n, m))
     i_th = np.array([1e-6, 1e-7, 1e-9, np.inf, 1e-8])
     cap = power_caps_w(gains, i_th, 0.1)
-    inst = dict(c_fwd_per_w=10.0 ** rng.uniform(3, 8, n + 1), c_bwd_per_w=10.0 ** rng.uniform(3, 8, n + 1),
-                p_bs_w=0.1, p_ue_w=0.1, p_low_w=1e-6, p_cap_w=cap)
+    inst: dict[str, Any] = dict(c_fwd_per_w=10.0 ** rng.uniform(3, 8, n + 1),
+                                c_bwd_per_w=10.0 ** rng.uniform(3, 8, n + 1),
+                                p_bs_w=0.1, p_ue_w=0.1, p_low_w=1e-6, p_cap_w=cap)
     for stage2 in (False, True):
         res = PowerAllocator(n, B_HZ).allocate(**inst, min_power_stage=stage2)
         interference = res.p_w[:, None] * gains

@@ -53,7 +53,7 @@ def hand_sir(m: Mission, nodes: np.ndarray, powers: np.ndarray, aerial: list[boo
     alpha_ij = m.radio.alpha_a2a if (aerial[i] and aerial[j]) else m.radio.alpha_a2g
     signal = powers[i] * gain(nodes[i], nodes[j], alpha_ij)
     interference = 0.0
-    for sm, pj in zip(m.interference.si_m, m.interference.si_power_w):
+    for sm, pj in zip(m.interference.si_m, m.interference.si_power_w, strict=True):
         interference += pj * gain(sm, nodes[j], m.radio.alpha_a2g)
     st = m.safety_term
     safety = 0.0

@@ -22,8 +22,9 @@ import os
 import socket
 import subprocess
 import sys
+from collections.abc import Awaitable, Callable
 from pathlib import Path
-from typing import Any, Awaitable, Callable
+from typing import Any
 
 import numpy as np
 import pytest
@@ -152,7 +153,8 @@ def test_wrong_key_is_a_clear_error_naming_the_vehicle(tmp_path: Path) -> None:
     assert not _leaks(proc.stderr.encode() + proc.stdout.encode())
     # nothing was flown, and the flight log says how it ended
     assert read_flight_log(tmp_path / "flight.jsonl")[-1]["status"] == "failed"
-    assert all(not link.faults.killed and link.checker.accepted == 0 for link in swarm.links)
+    assert all(not link.faults.killed and link.checker is not None and link.checker.accepted == 0
+               for link in swarm.links)
 
 
 # ------------------------------------------------------------------ the controller's receive path

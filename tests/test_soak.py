@@ -191,7 +191,7 @@ def test_soak_16_vehicles_lossy_restarts_then_kill_9(tmp_path: Path) -> None:
     # rejoined brings it back. An iteration record is written when the iteration ends, after the
     # events that happened during it, and lists the chain it flew: a vehicle lost during it is still
     # listed, but one lost before the previous record, and not rejoined since, must not be.
-    state = {sysid: "alive" for sysid in range(1, N + 1)}
+    state = dict.fromkeys(range(1, N + 1), "alive")
     at_previous_record = dict(state)
     rejoined_since: set[int] = set()
     last_chain = set(range(1, N + 1))

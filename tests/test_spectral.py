@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import pytest
@@ -69,7 +69,8 @@ def central_difference(f: Callable[[np.ndarray], float], x: np.ndarray) -> np.nd
     return g
 
 
-def relative_error(exact: np.ndarray, fd: np.ndarray) -> float:
+def relative_error(exact: np.ndarray | None, fd: np.ndarray) -> float:
+    assert exact is not None
     return float(np.max(np.abs(exact - fd)) / np.max(np.abs(fd)))
 
 
@@ -85,7 +86,7 @@ def test_lambda2_matches_dense_eigh(topology: str, n_uav: int, variant: str) -> 
     fast = fiedler(state.rates_bps, state.topology, w, variant)
     ref = fiedler_dense(state.rates_bps, state.topology, w, variant)
     scale = np.linalg.norm(laplacian_dense(state.rates_bps, state.topology, w, variant), 2)
-    assert fast.lambda2 == pytest.approx(ref.lambda2, rel=1e-8, abs=1e-12 * scale)
+    assert fast.lambda2 == pytest.approx(ref.lambda2, rel=1e-8, abs=1e-12 * float(scale))
     assert abs(float(fast.vector @ ref.vector)) == pytest.approx(1.0, abs=1e-6)
     # the smallest eigenvalue is 0 with eigenvector W^1/2 1 (weighted) or W^1/2 D^1/2 1 (normalized)
     vals = np.linalg.eigvalsh(laplacian_dense(state.rates_bps, state.topology, w, variant))

@@ -5,17 +5,18 @@ from __future__ import annotations
 import argparse
 import dataclasses
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import pytest
 
 from controller.core.errors import InputError
 from controller.core.units import w_to_dbm
+from controller.flight.observers import IterationRecord, RerunMissionObserver
 from controller.model.mission import Mission, load_mission
 from controller.optim.planner import IterationResult, Planner
 from controller.record.viz import (
     RerunLogger,
-    RerunMissionObserver,
     add_arguments,
     hop_colors,
     logger_from_args,
@@ -127,9 +128,9 @@ def test_mission_observer_follows_a_lost_vehicle(mission: Mission, tmp_path: Pat
     path = tmp_path / "run.rrd"
     obs = RerunMissionObserver(RerunLogger(mission, rrd_path=path))
     obs.on_start(mission, mission.uav_sysids, "mock")
-    obs.on_iteration(Record(first, tuple(mission.uav_sysids), 2.0), first)
+    obs.on_iteration(cast(IterationRecord, Record(first, tuple(mission.uav_sysids), 2.0)), first)
     obs.on_event({"kind": "vehicle_lost", "sysid": mission.uav_sysids[3], "mission_time_s": 3.0})
-    obs.on_iteration(Record(second, survivors, 4.0), second)
+    obs.on_iteration(cast(IterationRecord, Record(second, survivors, 4.0)), second)
     obs.close()
     contents = read_rrd(path)
     lost = mission.uav_sysids[3]

@@ -23,7 +23,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-__all__ = ["add_arguments", "run", "EXIT_LINK_FAILURE", "EXIT_INTERRUPTED"]
+__all__ = ["EXIT_INTERRUPTED", "EXIT_LINK_FAILURE", "add_arguments", "run"]
 
 EXIT_LINK_FAILURE = 1
 EXIT_INTERRUPTED = 130
@@ -129,15 +129,15 @@ async def fly(mission: Any, *, backend: str = "pymavlink", log: Any = None, viz_
     import controller.optim.planner  # noqa: F401
     from controller.flight.embedded import embedded_swarm
     from controller.flight.mission_loop import MissionLoop
-    from controller.flight.observers import FlightLogObserver, ProgressPrinter
+    from controller.flight.observers import FlightLogObserver, MissionObserver, ProgressPrinter, RerunMissionObserver
     from controller.links.base import make_backend
-    from controller.record import viz
 
     if signing_key is None and mission.signing.key_file is not None:
         from controller.links.keys import load_signing_key
 
         signing_key = load_signing_key(mission.signing.key_file, field="signing.key_file")
     task = asyncio.current_task()
+    assert task is not None  # called from a coroutine run by asyncio.run
     loop = asyncio.get_running_loop()
     installed = []
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -146,13 +146,13 @@ async def fly(mission: Any, *, backend: str = "pymavlink", log: Any = None, viz_
             installed.append(sig)
         except (NotImplementedError, RuntimeError, ValueError):
             pass  # not the main thread (tests) or no signal support: Ctrl-C still raises
-    observers = []
+    observers: list[MissionObserver] = []
     if progress:
         observers.append(ProgressPrinter())
     if log is not None:
         observers.append(FlightLogObserver(log))
     if viz_logger is not None:
-        observers.append(viz.RerunMissionObserver(viz_logger))
+        observers.append(RerunMissionObserver(viz_logger))
     try:
         async with embedded_swarm(mission, signing_key=signing_key) as (links, time_scale):
             link_backend = make_backend(

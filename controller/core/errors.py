@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["InputError", "EXIT_BAD_INPUT", "describe_value"]
+__all__ = ["EXIT_BAD_INPUT", "InputError", "describe_value"]
 
 #: Exit code for bad input, as argparse uses for usage errors.
 EXIT_BAD_INPUT = 2

@@ -12,7 +12,7 @@ import math
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["dbm_to_w", "w_to_dbm", "db_to_linear", "linear_to_db", "format_rate"]
+__all__ = ["db_to_linear", "dbm_to_w", "format_rate", "linear_to_db", "w_to_dbm"]
 
 
 def dbm_to_w(p_dbm: ArrayLike) -> NDArray[np.float64] | float:

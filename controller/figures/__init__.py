@@ -18,10 +18,10 @@ Every figure is drawn for both readings of the paper's reference loss eta
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
-from typing import Sequence
 
 from controller.figures import ablations, claims, fig2_convergence, fig3_threshold, fig4_altitude, fig5_trajectories
 from controller.figures.common import FigureConfig, write_csv

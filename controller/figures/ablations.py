@@ -62,10 +62,10 @@ def render(cfg: FigureConfig, outcomes: list[RunOutcome], out_dir: Path) -> list
             pow_m.append(float(w_to_dbm(p["mean"])))
             marg_m.append(mg["mean"])
         x = np.arange(len(cfg.readings)) + (j - (len(SETTINGS) - 1) / 2) * width
-        for ax, vals in zip(axes, (flow_m, pow_m, marg_m)):
+        for ax, vals in zip(axes, (flow_m, pow_m, marg_m), strict=True):
             ax.bar(x, vals, width=width, label=_setting_name(obj, stage))
     titles = ("mean final max flow (kbit/s)", "mean total UAV power (dBm)", "mean worst interference margin (dB)")
-    for ax, title in zip(axes, titles):
+    for ax, title in zip(axes, titles, strict=True):
         ax.set_xticks(np.arange(len(cfg.readings)))
         ax.set_xticklabels([READING_TITLES[r].split(" (")[0] for r in cfg.readings], fontsize=8)
         ax.set_title(title, fontsize=10)

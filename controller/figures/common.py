@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -20,8 +21,20 @@ from numpy.typing import ArrayLike, NDArray
 from controller.figures.sweep import SiLayout
 from controller.model.mission import Mission
 
-__all__ = ["FigureConfig", "READINGS", "READING_TITLES", "MODES", "spread", "write_csv", "pyplot",
-           "fmt_dbm", "knee_dbm", "band", "style_axes", "save_figure"]
+__all__ = [
+    "MODES",
+    "READINGS",
+    "READING_TITLES",
+    "FigureConfig",
+    "band",
+    "fmt_dbm",
+    "knee_dbm",
+    "pyplot",
+    "save_figure",
+    "spread",
+    "style_axes",
+    "write_csv",
+]
 
 #: The two readings of the paper's reference loss eta compared in Fig. 3 (RadioConfig.reference_loss).
 READINGS = ("free_space", "none")
@@ -61,7 +74,7 @@ class FigureConfig:
 
     @classmethod
     def build(cls, mission: Mission, layout: SiLayout, *, quick: bool, seeds: int | None,
-              max_iterations: int | None = None) -> "FigureConfig":
+              max_iterations: int | None = None) -> FigureConfig:
         """The full configuration, or the coarse one of ``--quick`` (under 2 minutes on 2 cores)."""
         if quick:
             k = seeds if seeds is not None else 2
@@ -88,7 +101,8 @@ def spread(values: ArrayLike) -> dict[str, float]:
             "n": int(v.size)}
 
 
-def knee_dbm(i_th_dbm: Sequence[float], mean_flow_bps: Sequence[float], drop: float = KNEE_DROP) -> float:
+def knee_dbm(i_th_dbm: Sequence[float] | NDArray[np.float64], mean_flow_bps: Sequence[float],
+             drop: float = KNEE_DROP) -> float:
     """The knee I_max of a flow-vs-cap curve: below it the flow has fallen, at and above it it has not.
 
     The lowest cap from which the mean flow stays within ``drop`` (relative) of its value at the

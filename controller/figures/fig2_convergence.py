@@ -12,6 +12,7 @@ mean_bps, std_bps, min_bps, max_bps, n_seeds``).
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -50,10 +51,10 @@ def render(cfg: FigureConfig, outcomes: list[RunOutcome], out_dir: Path) -> list
     """Write the CSV and the PNG (one panel per reading)."""
     plt = pyplot()
     groups = group_by(outcomes, "reading", "mode")
-    rows = []
+    rows: list[list[Any]] = []
     fig, axes = plt.subplots(1, len(cfg.readings), figsize=(6.0 * len(cfg.readings), 4.2), squeeze=False,
                              sharey=False)
-    for ax, reading in zip(axes[0], cfg.readings):
+    for ax, reading in zip(axes[0], cfg.readings, strict=True):
         for mode in MODES:
             runs = groups[(reading, mode)]
             first = runs[0].extra.get("first_iteration", 0)
@@ -61,7 +62,7 @@ def render(cfg: FigureConfig, outcomes: list[RunOutcome], out_dir: Path) -> list
             its = first + np.arange(flows.shape[1])
             stats = [spread(flows[:, j]) for j in range(flows.shape[1])]
             rows.extend([reading, mode, int(it), s["mean"], s["std"], s["min"], s["max"], s["n"]]
-                        for it, s in zip(its, stats))
+                        for it, s in zip(its, stats, strict=True))
             band(ax, its, [{k: v / 1e3 for k, v in s.items()} for s in stats], color=MODE_COLORS[mode],
                  label=mode.upper() if mode == "3d" else f"2D {mode}", marker=None)
         style_axes(ax, READING_TITLES[reading], "iteration", "max flow R (kbit/s)")

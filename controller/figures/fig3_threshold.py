@@ -27,6 +27,7 @@ one, to show how much the number depends on it).
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -92,14 +93,16 @@ def render(cfg: FigureConfig, outcomes: list[RunOutcome], out_dir: Path) -> list
     groups = group_by(outcomes, "reading", "mode", "i_th_dbm")
     caps = np.array(sorted(cfg.fig3_i_th_dbm))
     extended = bool(_extra_caps(cfg))
-    rows, knees, ext_rows = [], [], []
+    rows: list[list[Any]] = []
+    knees: list[list[Any]] = []
+    ext_rows: list[list[Any]] = []
     n_panels = len(cfg.readings) + (1 if extended else 0)
     fig, axes = plt.subplots(1, n_panels, figsize=(6.0 * n_panels, 4.2), squeeze=False)
-    for ax, reading in zip(axes[0], cfg.readings):
+    for ax, reading in zip(axes[0], cfg.readings, strict=True):
         for mode in MODES:
             stats = _curve(groups, reading, mode, caps)
             rows.extend([reading, mode, th, s["mean"], s["std"], s["min"], s["max"], s["n"]]
-                        for th, s in zip(caps, stats))
+                        for th, s in zip(caps, stats, strict=True))
             mean = [s["mean"] for s in stats]
             knee = knee_dbm(caps, mean)
             knees.append([reading, mode, "paper", knee, knee_dbm(caps, mean, drop=0.05), mean[-1], mean[0],
@@ -114,10 +117,10 @@ def render(cfg: FigureConfig, outcomes: list[RunOutcome], out_dir: Path) -> list
     if extended:
         ax = axes[0][-1]
         wide = np.array(sorted(set(cfg.fig3_i_th_dbm) | set(cfg.fig3_extended_i_th_dbm)))
-        for reading, color in zip(cfg.readings, ("tab:purple", "black")):
+        for reading, color in zip(cfg.readings, ("tab:purple", "black"), strict=False):
             stats = _curve(groups, reading, "3d", wide)
             ext_rows.extend([reading, th, s["mean"], s["std"], s["min"], s["max"], s["n"]]
-                            for th, s in zip(wide, stats))
+                            for th, s in zip(wide, stats, strict=True))
             mean = [s["mean"] for s in stats]
             knee = knee_dbm(wide, mean)
             knees.append([reading, "3d", "extended", knee, knee_dbm(wide, mean, drop=0.05), mean[-1], mean[0],

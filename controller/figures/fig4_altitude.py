@@ -14,6 +14,7 @@ peak_altitude_m, peak_mean_bps``).
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -51,12 +52,14 @@ def render(cfg: FigureConfig, outcomes: list[RunOutcome], out_dir: Path) -> list
     plt = pyplot()
     groups = group_by(outcomes, "reading", "i_th_dbm", "ue_altitude_m")
     hs = np.array(sorted(cfg.fig4_altitudes_m))
-    rows, peaks = [], []
+    rows: list[list[Any]] = []
+    peaks: list[list[Any]] = []
     fig, axes = plt.subplots(1, len(cfg.readings), figsize=(6.0 * len(cfg.readings), 4.2), squeeze=False)
-    for ax, reading in zip(axes[0], cfg.readings):
-        for th, color, style in zip(cfg.fig4_i_th_dbm, _COLORS, _STYLES):
+    for ax, reading in zip(axes[0], cfg.readings, strict=True):
+        for th, color, style in zip(cfg.fig4_i_th_dbm, _COLORS, _STYLES, strict=False):
             stats = [spread([o.final_flow_bps for o in groups[(reading, th, h)]]) for h in hs]
-            rows.extend([reading, th, h, s["mean"], s["std"], s["min"], s["max"], s["n"]] for h, s in zip(hs, stats))
+            rows.extend([reading, th, h, s["mean"], s["std"], s["min"], s["max"], s["n"]]
+                        for h, s in zip(hs, stats, strict=True))
             mean = np.array([s["mean"] for s in stats])
             k = int(np.argmax(mean))
             peaks.append([reading, th, hs[k], mean[k]])

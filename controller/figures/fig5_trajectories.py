@@ -46,7 +46,7 @@ def render(cfg: FigureConfig, outcomes: list[RunOutcome], out_dir: Path) -> list
         rows.append([reading, "", "bs", "", "", *m.bs_m])
         ax.scatter(si[:, 0], si[:, 1], si[:, 2], color="tab:red", marker="x", s=30, label="SI")
         rows.extend([reading, "", "si", k, "", *p] for k, p in enumerate(si))
-        for h, color in zip(cfg.fig5_altitudes_m, _COLORS):
+        for h, color in zip(cfg.fig5_altitudes_m, _COLORS, strict=False):
             run = groups[(reading, h)][0]
             traj = run.trajectory_m
             if traj is None:

@@ -21,10 +21,11 @@ import os
 import sys
 import time
 import tomllib
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,8 +33,16 @@ from numpy.typing import NDArray
 from controller.core.errors import InputError
 from controller.model.mission import PLANE_MODES, Mission, si_layout
 
-__all__ = ["SiLayout", "RunSpec", "RunOutcome", "read_layout", "make_variant", "run_spec", "run_specs",
-           "default_workers"]
+__all__ = [
+    "RunOutcome",
+    "RunSpec",
+    "SiLayout",
+    "default_workers",
+    "make_variant",
+    "read_layout",
+    "run_spec",
+    "run_specs",
+]
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ vehicle-time durations are divided by the speedup to get wall waits (see
 from __future__ import annotations
 
 import contextlib
-from typing import AsyncIterator
+from collections.abc import AsyncIterator
 
 from controller.model.mission import Mission, VehicleLink
 
@@ -26,7 +26,7 @@ __all__ = ["embedded_swarm", "swarm_links"]
 def swarm_links(swarm: object, sysids: tuple[int, ...], host: str = "127.0.0.1") -> list[VehicleLink]:
     """The links that reach a bound :class:`sitl_mock.MockSwarm`'s vehicles (chain order)."""
     ports = swarm.ports  # type: ignore[attr-defined]
-    return [VehicleLink(url=f"udpout:{host}:{port}", sysid=sysid) for port, sysid in zip(ports, sysids)]
+    return [VehicleLink(url=f"udpout:{host}:{port}", sysid=sysid) for port, sysid in zip(ports, sysids, strict=True)]
 
 
 @contextlib.asynccontextmanager

@@ -48,7 +48,8 @@ import asyncio
 import math
 import re
 import time
-from typing import Any, Awaitable, Callable, Sequence, TypeVar
+from collections.abc import Awaitable, Callable, Sequence
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -77,7 +78,8 @@ _RESEND_PERIOD_S = 0.5
 #: Arrival polls per control period (the wait's resolution).
 _POLLS_PER_PERIOD = 40
 #: Vehicle seconds allowed per metre of flight to the initial positions and per metre of climb,
-#: on top of a fixed allowance: ArduCopter's default WPNAV speeds are 5 m/s across, 2.5 m/s up.
+#: on top of a fixed allowance: 1 s/m is 1 m/s, well below ArduCopter's default WPNAV speeds
+#: (WPNAV_SPEED 1000 cm/s = 10 m/s across, WPNAV_SPEED_UP 250 cm/s = 2.5 m/s up).
 _FLIGHT_S_PER_M = 1.0
 _FLIGHT_ALLOWANCE_S = 30.0
 
@@ -174,7 +176,7 @@ class MissionLoop:
                 continue
             try:
                 getattr(obs, hook)(*args)
-            except Exception as exc:
+            except Exception as exc:  # noqa: BLE001 - reported as an observer_error event
                 # a visual or log observer must never bring the flight down
                 self._broken_observers.add(k)
                 self.event("observer_error", observer=type(obs).__name__, error=f"{type(exc).__name__}: {exc}")
@@ -221,7 +223,7 @@ class MissionLoop:
                     ) -> dict[int, T | BaseException]:
         """``fn(sysid)`` for every vehicle at once; exceptions are returned, not raised."""
         results = await asyncio.gather(*(self._guarded(s, fn(s)) for s in sysids), return_exceptions=True)
-        return dict(zip(sysids, results))
+        return dict(zip(sysids, results, strict=True))
 
     @staticmethod
     def _raise_first(results: dict[int, Any]) -> None:
@@ -249,7 +251,7 @@ class MissionLoop:
         deadline = time.monotonic() + timeout_wall_s
         while True:
             pos, _ = self.backend.positions(sysids)
-            missing = [s for s, p in zip(sysids, pos) if not np.all(np.isfinite(p))]
+            missing = [s for s, p in zip(sysids, pos, strict=True) if not np.all(np.isfinite(p))]
             if not missing:
                 return
             if time.monotonic() >= deadline:
@@ -285,7 +287,7 @@ class MissionLoop:
             if now >= next_resend:
                 next_resend = now + resend_wall
                 late = np.flatnonzero(~there & live)
-                await self.backend.goto_many([sysids[k] for k in late], targets_m[late])
+                await self.backend.goto_many([sysids[k] for k in late.tolist()], targets_m[late])
             await asyncio.sleep(poll)
 
     # ------------------------------------------------------------------ pre-flight
@@ -374,7 +376,7 @@ class MissionLoop:
             if np.all(pos[:, 2] >= target_z - max(self.cfg.arrival_tolerance_m, 0.05 * alt)):
                 return
             if time.monotonic() >= deadline:
-                low = [b.describe(s) for s, z, t in zip(sysids, pos[:, 2], target_z) if not z >= t - 1.0]
+                low = [b.describe(s) for s, z, t in zip(sysids, pos[:, 2], target_z, strict=True) if not z >= t - 1.0]
                 raise LinkError(f"take-off to {alt:g} m not reached: {', '.join(low)}")
             await asyncio.sleep(poll)
 
@@ -588,7 +590,7 @@ class MissionLoop:
         self.event("safe_stop", action="hold", reason=reason, sysids=targets)
         try:
             await asyncio.wait_for(self._end_action("hold", targets), timeout=max(2.0, 3 * self.backend.ack_timeout_s))
-        except asyncio.TimeoutError:
+        except TimeoutError:
             self.event("safe_stop_timeout", sysids=targets)
 
     async def run(self) -> dict[str, Any]:

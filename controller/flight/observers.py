@@ -1,26 +1,35 @@
 """What watches a flight: the per-iteration record and the observers of the mission loop.
 
 One job: :class:`IterationRecord` (one control iteration as flown) and the observer interface
-:class:`MissionObserver` with the two observers every run has: :class:`ProgressPrinter` (the
-console) and :class:`FlightLogObserver` (the JSON-lines flight log). The rerun observer lives with
-the recording code in :mod:`controller.record.viz`. An observer that raises is reported once by
-the loop and then ignored, never crashing the flight.
+:class:`MissionObserver` with its implementations: :class:`ProgressPrinter` (the console),
+:class:`FlightLogObserver` (the JSON-lines flight log) and :class:`RerunMissionObserver` (the rerun
+visual log, drawn by :mod:`controller.record.viz`). An observer that raises is reported once by the
+loop and then ignored, never crashing the flight.
 """
 
 from __future__ import annotations
 
 import math
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import IO, Any, Sequence
+from typing import IO, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from controller.core.units import format_rate
 from controller.model.mission import Mission
+from controller.record.viz import IterationLike, RerunLogger
 
-__all__ = ["IterationRecord", "MissionObserver", "ProgressPrinter", "FlightLogObserver", "REFUSAL_REPEAT_EVERY"]
+__all__ = [
+    "REFUSAL_REPEAT_EVERY",
+    "FlightLogObserver",
+    "IterationRecord",
+    "MissionObserver",
+    "ProgressPrinter",
+    "RerunMissionObserver",
+]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -160,3 +169,32 @@ class ProgressPrinter(MissionObserver):
               f"lambda2 {record.lambda2:.4g}  worst margin {margin}  "
               f"alive {record.alive}/{record.n_vehicles}  "
               f"{'arrived' if record.arrived else 'period'}", file=self.stream, flush=True)
+
+
+class RerunMissionObserver(MissionObserver):
+    """Logs a flown mission to rerun through a :class:`controller.record.viz.RerunLogger`.
+
+    It passes each iteration's chain of system ids (so a lost vehicle drops out of the right
+    entity) and the measured positions (the UAV entities show where the vehicles are; the planner
+    targets go to ``world/uav/<sysid>/target``), and it writes the loop's events to ``events``.
+    """
+
+    def __init__(self, logger: RerunLogger) -> None:
+        self.logger = logger
+
+    def on_start(self, mission: Mission, sysids: Sequence[int], backend: str) -> None:
+        self.logger.log_event(f"mission {mission.name} starts over {backend}: UAVs {list(sysids)}", time_s=0.0)
+
+    def on_event(self, event: dict[str, Any]) -> None:
+        detail = ", ".join(f"{k}={v}" for k, v in event.items() if k not in ("kind", "mission_time_s"))
+        self.logger.log_event(f"{event.get('kind', 'event')}: {detail}", time_s=event.get("mission_time_s"))
+
+    def on_iteration(self, record: IterationRecord, result: IterationLike) -> None:
+        self.logger.log_iteration(result, time_s=float(record.mission_time_s), sysids=tuple(record.sysids),
+                                  measured_m=np.asarray(record.measured_m, dtype=float))
+
+    def on_finish(self, result: dict[str, Any]) -> None:
+        self.logger.flush()
+
+    def close(self) -> None:
+        self.logger.close()

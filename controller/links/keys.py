@@ -15,7 +15,7 @@ from pathlib import Path
 
 from controller.core.errors import InputError
 
-__all__ = ["load_signing_key", "parse_signing_key", "SIGNING_KEY_BYTES"]
+__all__ = ["SIGNING_KEY_BYTES", "load_signing_key", "parse_signing_key"]
 
 #: Length of a MAVLink 2 signing secret key, bytes.
 SIGNING_KEY_BYTES = 32

@@ -10,10 +10,14 @@ What each operation uses, and why:
 - telemetry: ``TelemetryAsync.set_rate_position`` and ``subscribe_position`` (ArduCopter streams
   nothing until a rate is set); liveness and the armed flag from a ``MavlinkDirectAsync``
   HEARTBEAT subscription; refusal reasons from ``subscribe_status_text``;
-- GUIDED (and LAND/RTL by mode): a raw COMMAND_LONG ``MAV_CMD_DO_SET_MODE (1, custom_mode)``
-  through ``MavlinkDirect.send_command_async``, since MAVSDK's flight-mode API has no GUIDED (it
-  reports GUIDED as OFFBOARD and cannot switch to it on ArduPilot);
-- arm, takeoff, land, RTL: ``ActionAsync`` (arm retried while the EKF is not ready);
+- mode changes (the mission loop asks for GUIDED only): a raw COMMAND_LONG
+  ``MAV_CMD_DO_SET_MODE (1, custom_mode)`` through ``MavlinkDirect.send_command_async``, since
+  MAVSDK's flight-mode API has no GUIDED (it reports GUIDED as OFFBOARD and cannot switch to it on
+  ArduPilot);
+- arm, takeoff, land, RTL: the Action plugin's blocking calls (``arm``, ``set_takeoff_altitude`` and
+  ``takeoff``, ``land``, ``return_to_launch``) on the backend's thread pool, so LAND and RTL go
+  through MAVSDK's commands here, not through a mode change as in the pymavlink backend (arm
+  retried while the EKF is not ready);
 - setpoints: a raw SET_POSITION_TARGET_GLOBAL_INT through ``MavlinkDirect.send_message``, not
   ``ActionAsync.goto_location``: on ArduPilot ``goto_location`` is a DO_REPOSITION command that
   waits for an ack per setpoint (a round trip per vehicle per iteration), while the raw message is
@@ -38,8 +42,9 @@ import concurrent.futures
 import json
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 from controller.core.frames import GeoOrigin
 from controller.links.base import COPTER_MODES, Identity, LinkBackend, LinkError, StatusTextLog, split_serial
@@ -117,6 +122,8 @@ class MavsdkBackend(LinkBackend):
         self._tasks: list[asyncio.Task] = []
         self._t0 = time.monotonic()
         self._closed = False
+        #: GCS heartbeats MAVSDK refused to queue (each is retried the next period).
+        self.heartbeat_send_errors = 0
         self._executor: concurrent.futures.ThreadPoolExecutor | None = None
         self._inflight: set[concurrent.futures.Future] = set()
         self._system_queries: set[asyncio.Task] = set()
@@ -142,7 +149,7 @@ class MavsdkBackend(LinkBackend):
                 await self._mav.add_any_connection(mavsdk_url(url))
             except LinkError:
                 raise
-            except Exception as exc:
+            except Exception as exc:  # noqa: BLE001 - MAVSDK raises its own types: one LinkError naming the URL
                 raise LinkError(f"link {url}: MAVSDK cannot open it: {exc}") from None
         self._tasks.append(asyncio.create_task(self._discover()))
         self._tasks.append(asyncio.create_task(self._gcs_heartbeat_loop()))
@@ -170,8 +177,10 @@ class MavsdkBackend(LinkBackend):
         for task in tasks:
             try:
                 await task
-            except (asyncio.CancelledError, Exception):
+            except asyncio.CancelledError:
                 pass
+            except Exception as exc:  # noqa: BLE001 - a task that died before close is reported, not raised
+                self.emit("task_error", 0, task=task.get_name(), error=f"{type(exc).__name__}: {exc}")
         # A blocking MAVSDK call still running (a lost vehicle's parameter write) ends by its own
         # timeout; destroying MAVSDK under it would leave its thread blocked for good.
         pending = list(self._inflight)
@@ -213,7 +222,7 @@ class MavsdkBackend(LinkBackend):
         task.add_done_callback(self._system_query_done)
         return await asyncio.shield(task)
 
-    def _system_query_done(self, task: "asyncio.Task[Any]") -> None:
+    def _system_query_done(self, task: asyncio.Task[Any]) -> None:
         self._system_queries.discard(task)
         if not task.cancelled():
             task.exception()  # retrieved: a caller cancelled meanwhile no longer awaits it
@@ -278,8 +287,8 @@ class MavsdkBackend(LinkBackend):
                     msg = MavlinkMessage("HEARTBEAT", GCS_SYSID, GCS_COMPID, 0, 0, fields)
                     try:
                         v.direct._plugin.send_message(msg)
-                    except Exception:
-                        pass  # a lost beat is retried next period
+                    except Exception:  # noqa: BLE001 - counted; a lost beat is retried next period
+                        self.heartbeat_send_errors += 1
 
     # ------------------------------------------------------------------ helpers
     def _vehicle(self, sysid: int) -> _Vehicle:
@@ -294,7 +303,7 @@ class MavsdkBackend(LinkBackend):
             raise LinkError(f"{self.describe(sysid)}: not discovered by MAVSDK yet")
         return v
 
-    def _blocking(self, fn: Any, *args: Any) -> "asyncio.Future[Any]":
+    def _blocking(self, fn: Any, *args: Any) -> asyncio.Future[Any]:
         """Run a blocking MAVSDK plugin call on the backend's own threads and await it.
 
         The plugins' ``*Async`` wrappers use the event loop's default executor, which has a handful
@@ -315,7 +324,7 @@ class MavsdkBackend(LinkBackend):
     async def _bounded(self, sysid: int, what: str, coro: Any) -> Any:
         try:
             return await asyncio.wait_for(coro, self._call_timeout_s)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             raise LinkError(f"{self.describe(sysid)}: {what}: no answer within {self._call_timeout_s:g} s") from None
 
     async def _command_long(self, sysid: int, command: int, params: Sequence[float]) -> int:
@@ -324,7 +333,8 @@ class MavsdkBackend(LinkBackend):
 
         v = self._ready(sysid)
         p = list(params) + [0.0] * (7 - len(params))
-        fields = {"target_system": sysid, "target_component": 1, "command": command, "confirmation": 0}
+        fields: dict[str, float] = {"target_system": sysid, "target_component": 1, "command": command,
+                                    "confirmation": 0}
         fields.update({f"param{k + 1}": (float(x) if math.isfinite(x) else 0.0) for k, x in enumerate(p)})
         msg = MavlinkMessage("COMMAND_LONG", GCS_SYSID, GCS_COMPID, sysid, 1, json.dumps(fields))
         loop = asyncio.get_running_loop()
@@ -335,7 +345,11 @@ class MavsdkBackend(LinkBackend):
             fut: asyncio.Future = loop.create_future()
 
             def done(result: Any, ack: Any, _user: Any, fut: asyncio.Future = fut) -> None:
-                loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result((result, ack)))
+                def resolve() -> None:
+                    if not fut.done():
+                        fut.set_result((result, ack))
+
+                loop.call_soon_threadsafe(resolve)
 
             v.direct._plugin.send_command_async(msg, done)
             result, ack = await self._bounded(sysid, f"command {command}", fut)
@@ -445,7 +459,7 @@ class MavsdkBackend(LinkBackend):
         try:
             # send_message only queues the packet in MAVSDK: cheap enough to call on the loop
             v.direct._plugin.send_message(msg)
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - reported as a send_error event
             self.emit("send_error", sysid, message="SET_POSITION_TARGET_GLOBAL_INT", error=str(exc))
 
     async def _select(self, v: _Vehicle, component: int) -> None:

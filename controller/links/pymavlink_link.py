@@ -22,27 +22,30 @@ Positions are mission ENU metres; the conversion to and from MAVLink GLOBAL_INT 
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 import os
 import time
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Awaitable, Callable, Sequence
+from typing import Any
 
 # MAVLink 2 must be chosen before pymavlink loads its dialect module.
 os.environ.setdefault("MAVLINK20", "1")
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
-from controller.core.frames import DEG_E7, GeoOrigin  # noqa: E402
-from controller.links.base import COPTER_MODES, Identity, LinkBackend, LinkError, StatusTextLog, split_serial  # noqa: E402
-from controller.model.mission import VehicleLink  # noqa: E402
+from controller.core.frames import DEG_E7, GeoOrigin
+from controller.links.base import COPTER_MODES, Identity, LinkBackend, LinkError, StatusTextLog, split_serial
+from controller.model.mission import VehicleLink
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
     os.environ["MAVLINK20"] = "1"
     mavutil.set_dialect("ardupilotmega")
 
 mavlink = mavutil.mavlink
+_log = logging.getLogger(__name__)
 
-__all__ = ["PymavlinkBackend", "GCS_SYSID", "GCS_COMPID", "POSITION_ONLY_TYPE_MASK"]
+__all__ = ["GCS_COMPID", "GCS_SYSID", "POSITION_ONLY_TYPE_MASK", "PymavlinkBackend"]
 
 GCS_SYSID = 255
 GCS_COMPID = mavlink.MAV_COMP_ID_MISSIONPLANNER
@@ -82,7 +85,6 @@ class _Vehicle:
     custom_mode: int = -1
     raw_position: tuple[int, int, float] | None = None
     position_received_s: float = -math.inf
-    ekf_flags: int = 0
     statustext: StatusTextLog = field(default_factory=StatusTextLog)
     ack_waiters: dict[int, list[asyncio.Future]] = field(default_factory=dict)
     param_waiters: dict[str, list[asyncio.Future]] = field(default_factory=dict)
@@ -114,6 +116,10 @@ class PymavlinkBackend(LinkBackend):
         self._t0 = time.monotonic()
         self._closed = False
         self.messages_received = 0
+        #: Receive errors (a read that raised) and messages whose handling raised: never silent.
+        self.receive_errors = 0
+        self.dispatch_errors = 0
+        self._dispatch_errors_logged: set[tuple[str, str]] = set()
 
     # ------------------------------------------------------------------ lifecycle
     async def connect(self, links: Sequence[VehicleLink]) -> None:
@@ -127,7 +133,7 @@ class PymavlinkBackend(LinkBackend):
             try:
                 # TCP and serial opens can block for their connect retries: keep them off the loop.
                 conn = await self._loop.run_in_executor(None, self._open, url)
-            except Exception as exc:  # pymavlink raises bare Exceptions and OSErrors alike
+            except Exception as exc:  # noqa: BLE001 - pymavlink raises bare Exceptions and OSErrors alike
                 first = min(sysids)
                 raise LinkError(f"{self.describe(first)}: cannot open link: {exc}") from None
             link = _Link(url, conn, sysids)
@@ -164,8 +170,10 @@ class PymavlinkBackend(LinkBackend):
         for task in self._tasks:
             try:
                 await task
-            except (asyncio.CancelledError, Exception):
+            except asyncio.CancelledError:
                 pass
+            except Exception as exc:  # noqa: BLE001 - a task that died before close is reported, not raised
+                self.emit("task_error", 0, task=task.get_name(), error=f"{type(exc).__name__}: {exc}")
         for link in self._links:
             if link.fd is not None and self._loop is not None:
                 self._loop.remove_reader(link.fd)
@@ -187,16 +195,28 @@ class PymavlinkBackend(LinkBackend):
             for _ in range(_MAX_MESSAGES_PER_WAKEUP):
                 try:
                     msg = link.conn.recv_msg()
-                except Exception:  # a malformed frame must not kill the receive path
+                except Exception:  # noqa: BLE001 - counted: a malformed frame must not kill the receive path
+                    self.receive_errors += 1
                     continue
                 if msg is None:
                     return
                 try:
                     self._dispatch(link, msg)
-                except Exception:  # nor may a message whose fields make no sense
-                    continue
+                except Exception as exc:  # noqa: BLE001 - counted and logged: nor may one message's handling
+                    self._dispatch_failed(msg, exc)
         finally:
             self.receive_cpu_s += time.thread_time() - t0
+
+    def _dispatch_failed(self, msg: Any, exc: Exception) -> None:
+        """Count a message whose handling raised and log the first of each kind with its traceback:
+        a message whose fields make no sense must not stop the receive path, and a bug in the
+        dispatch code must not hide behind it."""
+        self.dispatch_errors += 1
+        key = (msg.get_type(), type(exc).__name__)
+        if key not in self._dispatch_errors_logged:
+            self._dispatch_errors_logged.add(key)
+            _log.error("dispatching %s from system %s failed", key[0], msg.get_srcSystem(), exc_info=exc)
+            self.emit("dispatch_error", msg.get_srcSystem(), message=key[0], error=f"{key[1]}: {exc}")
 
     def _dispatch(self, link: _Link, msg: Any) -> None:
         mtype = msg.get_type()
@@ -237,8 +257,6 @@ class PymavlinkBackend(LinkBackend):
                     fut.set_result(float(msg.param_value))
         elif mtype == "STATUSTEXT":
             v.statustext.add(msg.text.rstrip("\x00"))
-        elif mtype == "EKF_STATUS_REPORT":
-            v.ekf_flags = msg.flags
 
     # ------------------------------------------------------------------ send path
     def _link_of(self, sysid: int) -> _Link:
@@ -284,7 +302,7 @@ class PymavlinkBackend(LinkBackend):
             self._send(sysid, "command_long", sysid, component, command, min(attempt, 255), *p)
             try:
                 return await asyncio.wait_for(fut, self.ack_timeout_s)
-            except asyncio.TimeoutError:
+            except TimeoutError:
                 if attempt + 1 < attempts:
                     self.emit("retry", sysid, command=command_name(command), attempt=attempt + 1)
             finally:
@@ -299,7 +317,7 @@ class PymavlinkBackend(LinkBackend):
         v = self._vehicle(sysid)
         try:
             await asyncio.wait_for(v.heartbeat_event.wait(), timeout_s)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             others = sorted(self._link_of(sysid).unexpected_sysids)
             if others:
                 raise LinkError(f"link {v.url}: heard system id {', '.join(map(str, others))}, "
@@ -326,20 +344,15 @@ class PymavlinkBackend(LinkBackend):
     def armed(self, sysid: int) -> bool:
         return bool(self._vehicle(sysid).base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
 
-    def ekf_flags(self, sysid: int) -> int:
-        """The last EKF_STATUS_REPORT flags (EKF_STATUS_FLAGS bits)."""
-        return self._vehicle(sysid).ekf_flags
-
     # ------------------------------------------------------------------ telemetry
     async def request_telemetry(self, sysid: int, rate_hz: float) -> None:
-        interval_us = 1e6 / rate_hz
-        for msg_id, interval in ((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, interval_us),
-                                 (mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 1e6),
-                                 (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 1e6)):
-            result = await self._command(sysid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, interval])
-            if result != mavlink.MAV_RESULT_ACCEPTED:
-                raise LinkError(f"{self.describe(sysid)}: SET_MESSAGE_INTERVAL for message {msg_id} "
-                                f"refused ({result_name(result)})")
+        # GLOBAL_POSITION_INT is the only stream the controller decodes (HEARTBEAT, acks, PARAM_VALUE
+        # and STATUSTEXT come unasked)
+        msg_id = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+        result = await self._command(sysid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, 1e6 / rate_hz])
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            raise LinkError(f"{self.describe(sysid)}: SET_MESSAGE_INTERVAL for message {msg_id} "
+                            f"refused ({result_name(result)})")
 
     def latest_lla(self, sysid: int) -> tuple[float, float, float, float] | None:
         v = self._vehicle(sysid)

@@ -21,10 +21,10 @@ import hmac
 import time
 
 __all__ = [
-    "SIGNING_EPOCH_UNIX_S",
     "ACCEPT_UNSIGNED_MSG_IDS",
-    "signing_timestamp_now",
+    "SIGNING_EPOCH_UNIX_S",
     "SignatureChecker",
+    "signing_timestamp_now",
 ]
 
 #: 2015-01-01T00:00:00Z as a Unix time, the signing timestamp's epoch.

@@ -38,8 +38,13 @@ from pymavlink import mavutil
 
 from controller.links.signature import ACCEPT_UNSIGNED_MSG_IDS, SignatureChecker
 
-__all__ = ["harden_connection", "install_signing", "parse_per_datagram", "SigningStats",
-           "ACCEPT_UNSIGNED_MSG_IDS"]
+__all__ = [
+    "ACCEPT_UNSIGNED_MSG_IDS",
+    "SigningStats",
+    "harden_connection",
+    "install_signing",
+    "parse_per_datagram",
+]
 
 #: Not a message id: asking the checker with it gets the pure signature-and-timestamp verdict,
 #: since pymavlink consults ``allow_unsigned_callback`` itself for the accept-unsigned list.
@@ -146,7 +151,7 @@ def parse_per_datagram(conn: Any) -> None:
         for _ in range(len(data) + 2):  # each turn consumes at least one byte: bounded work
             try:
                 msg = mav.parse_char(chunk)
-            except Exception:  # a header or payload pymavlink cannot unpack: skip one byte
+            except Exception:  # noqa: BLE001 - a frame pymavlink cannot unpack: skip a byte, the caller sees BAD_DATA
                 msg = None
                 mav.buf_index = min(mav.buf_index + 1, len(mav.buf))
                 mav.expected_length = _FRESH_EXPECTED_LENGTH
@@ -160,7 +165,7 @@ def parse_per_datagram(conn: Any) -> None:
             if msg.get_type() != "BAD_DATA":
                 try:
                     conn.post_message(msg)
-                except Exception:  # mavutil's bookkeeping must not lose the message
+                except Exception:  # noqa: BLE001 - mavutil's bookkeeping only: the message is still delivered
                     pass
                 pending.append(msg)
             if mav.buf_len() <= 0:

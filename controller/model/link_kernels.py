@@ -7,13 +7,13 @@ the node and hop indexing and the safety-term truncation are those of :mod:`cont
 (its module docstring and ``rate_vjp``'s docstring state them); this module adds no model.
 Positions are mission ENU metres, powers W, rates bit/s, throughout.
 
-Why compiled. The same arithmetic in vectorized numpy (``controller/model/radio.py`` up to commit
-ef91bdb) is several dozen array operations per evaluation and per VJP, on arrays of 9 to 20
-elements at N = 8: numpy's per-call overhead, not the arithmetic, was the cost, and a planner
-iteration evaluates the radio model once at the gradient point and once per backtracking trial.
-``python benchmarks/planner.py`` at ef91bdb and after it gives the difference per iteration. ``tests/test_radio.py`` checks these kernels against their own Python code run
-uncompiled, and every model test (finite differences of the gradient, the safety sum against a
-dense sum) runs through them.
+Why compiled. The same arithmetic in vectorized numpy is several dozen array operations per
+evaluation and per VJP, on arrays of 9 to 20 elements at N = 8: numpy's per-call overhead, not the
+arithmetic, is the cost, and a planner iteration evaluates the radio model once at the gradient
+point and once per backtracking trial (``python benchmarks/planner.py`` times whole iterations).
+``tests/test_radio.py`` checks these kernels against their own Python code run uncompiled, and every
+model test (finite differences of the gradient, the safety sum against a dense sum) runs through
+them.
 
 Like :mod:`controller.optim.chain_ipm`, every kernel has an explicit signature and is cached on disk
 beside this file, so it is compiled (or loaded) when this module is imported and no control tick
@@ -30,7 +30,7 @@ import numpy as np
 from numba import types as _nt
 from numpy.typing import NDArray
 
-__all__ = ["sigmoid", "dense_pairs", "hop_rates", "link_state", "rate_vjp"]
+__all__ = ["dense_pairs", "hop_rates", "link_state", "rate_vjp", "sigmoid"]
 
 _f = _nt.float64
 _i = _nt.int64
@@ -38,10 +38,9 @@ _vec = _nt.float64[::1]
 _ivec = _nt.intp[::1]
 _mat = _nt.float64[:, ::1]
 _cube = _nt.float64[:, :, ::1]
-_OPTS = {"cache": True, "error_model": "numpy"}
 
 
-@numba.njit(_f(_f), **_OPTS)
+@numba.njit(_f(_f), cache=True, error_model="numpy")
 def sigmoid(t: float) -> float:
     """``1 / (1 + exp(-t))`` without overflow for either sign of ``t`` (as ``scipy.special.expit``)."""
     if t >= 0.0:
@@ -50,7 +49,7 @@ def sigmoid(t: float) -> float:
     return e / (1.0 + e)
 
 
-@numba.njit(_nt.Tuple((_ivec, _ivec, _vec))(_mat, _f), **_OPTS)
+@numba.njit(_nt.Tuple((_ivec, _ivec, _vec))(_mat, _f), cache=True, error_model="numpy")
 def dense_pairs(nodes_m: NDArray[np.float64], cutoff_m: float
                 ) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64]]:
     """Unordered node pairs ``i < j`` closer than ``cutoff_m`` and their distances, by a full scan."""
@@ -74,7 +73,7 @@ def dense_pairs(nodes_m: NDArray[np.float64], cutoff_m: float
     return pi[:k].copy(), pj[:k].copy(), pd[:k].copy()
 
 
-@numba.njit(_nt.void(_vec, _ivec, _vec, _f, _vec, _vec), **_OPTS)
+@numba.njit(_nt.void(_vec, _ivec, _vec, _f, _vec, _vec), cache=True, error_model="numpy")
 def hop_rates(p_node_w: NDArray[np.float64], tx: NDArray[np.intp], coef: NDArray[np.float64],
               half_b_over_ln2: float, sir_out: NDArray[np.float64], rates_out: NDArray[np.float64]) -> None:
     """``SIR_h = P_tx(h) c_h`` per directed hop and ``a_e = B/(2 ln 2) (ln(1+SIR_e) + ln(1+SIR_{E+e}))``."""
@@ -87,7 +86,7 @@ def hop_rates(p_node_w: NDArray[np.float64], tx: NDArray[np.intp], coef: NDArray
 
 @numba.njit(_nt.Tuple((_cube, _mat, _mat, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec))(
     _mat, _vec, _ivec, _ivec, _vec, _vec, _f, _mat, _vec, _mat, _f,
-    _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f, _f, _f), **_OPTS)
+    _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f, _f, _f), cache=True, error_model="numpy")
 def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, si_power_w, g2_si,  # type: ignore[no-untyped-def]
                alpha_a2g, pair_i, pair_j, pair_d_m, chi_w, zeta, kappa, ln_y0, r_int_m, cutoff_m,
                floor_w, half_b_over_ln2):
@@ -148,7 +147,7 @@ def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, s
 
 
 @numba.njit(_mat(_vec, _mat, _ivec, _ivec, _vec, _vec, _vec, _vec, _vec, _vec, _mat, _mat, _cube, _f,
-                 _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f), **_OPTS)
+                 _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f), cache=True, error_model="numpy")
 def rate_vjp(g_edge, nodes_m, tx, rx, alpha_hop, sir, den_w, d_m, u_hop, si_power_w, si_h2, si_d_m,  # type: ignore[no-untyped-def]
              si_diff_m, alpha_a2g, pair_i, pair_j, pair_d_m, chi_w, zeta, kappa, ln_y0, r_int_m,
              half_b_over_ln2):

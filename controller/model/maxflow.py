@@ -35,7 +35,7 @@ from scipy.sparse.csgraph import maximum_flow
 
 from controller.core.errors import InputError
 
-__all__ = ["LineFlow", "MeshFlow", "line_max_flow", "mesh_max_flow", "min_cut_edges", "cut_capacity_bps"]
+__all__ = ["LineFlow", "MeshFlow", "cut_capacity_bps", "line_max_flow", "mesh_max_flow", "min_cut_edges"]
 
 _INT32_MAX = 2**31 - 1
 

@@ -19,9 +19,10 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,16 +32,16 @@ from controller.core.frames import GeoOrigin
 from controller.core.units import dbm_to_w
 
 __all__ = [
-    "Mission",
-    "RadioConfig",
-    "SafetyTermConfig",
-    "InterferenceConfig",
     "GraphConfig",
+    "InterferenceConfig",
+    "Mission",
     "PlannerConfig",
+    "RadioConfig",
     "SafetyBox",
+    "SafetyTermConfig",
+    "SigningConfig",
     "VehicleLink",
     "VehiclesConfig",
-    "SigningConfig",
     "load_mission",
     "parse_mission",
     "si_layout",
@@ -246,7 +247,7 @@ class Mission:
     def n_uav(self) -> int:
         return int(self.uav_initial_m.shape[0])
 
-    def replace(self, **changes: Any) -> "Mission":
+    def replace(self, **changes: Any) -> Mission:
         """A copy with some fields changed (``dataclasses.replace``), for sweeps and tests."""
         return dataclasses.replace(self, **changes)
 
@@ -284,7 +285,7 @@ class _Table:
             raise InputError(self._where(key), "<missing>", "a value (the key is required)")
         return default
 
-    def sub(self, key: str, required: bool = False) -> "_Table":
+    def sub(self, key: str, required: bool = False) -> _Table:
         value = self.raw(key, _MISSING if required else {})
         return _Table(self.source, f"{self.path}.{key}" if self.path else key, value)
 
@@ -412,7 +413,8 @@ def _scalar_or_list(t: _Table, key: str, count: int, default: Any, *, allow_inf:
     return np.full(count, _check_number(t, key, value, None, high, False, allow_inf))
 
 
-def si_layout(count: int, seed: int, x_range_m: Sequence[float], y_range_m: Sequence[float],
+def si_layout(count: int, seed: int, x_range_m: Sequence[float] | NDArray[np.float64],
+              y_range_m: Sequence[float] | NDArray[np.float64],
               altitude_m: float) -> NDArray[np.float64]:
     """Seeded uniform SI layout in the xy box at a fixed altitude (mission ENU, m), as in Sec. V."""
     rng = np.random.default_rng(seed)

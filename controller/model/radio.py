@@ -55,16 +55,16 @@ from controller.model import link_kernels
 from controller.model.mission import Mission
 
 __all__ = [
-    "SAFETY_TOL_W",
     "DENSE_PAIR_LIMIT",
-    "path_loss_db",
-    "channel_gain",
-    "smooth_step",
-    "smooth_step_slope",
-    "safety_cutoff_m",
-    "Topology",
+    "SAFETY_TOL_W",
     "LinkState",
     "RadioModel",
+    "Topology",
+    "channel_gain",
+    "path_loss_db",
+    "safety_cutoff_m",
+    "smooth_step",
+    "smooth_step_slope",
 ]
 
 #: ``chi * u`` below this (W) is dropped from the safety sum; also the SIR denominator's floor.
@@ -154,7 +154,7 @@ class Topology:
         return int(self.edges.shape[0])
 
     @staticmethod
-    def build(n_uav: int, kind: str) -> "Topology":
+    def build(n_uav: int, kind: str) -> Topology:
         """The line (chain hops only) or mesh (all pairs, chain hops first) of ``n_uav`` UAVs."""
         n = n_uav + 2
         chain = np.column_stack([np.arange(n - 1), np.arange(1, n)])
@@ -363,7 +363,8 @@ class RadioModel:
         return out
 
     # ------------------------------------------------------------------ evaluation
-    def _pairs(self, s: _Structure, nodes: NDArray[np.float64]) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64]]:
+    def _pairs(self, s: _Structure,
+               nodes: NDArray[np.float64]) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64]]:
         """Unordered node pairs closer than the safety cutoff, with their distances."""
         if self.cutoff_m <= 0.0:
             empty = np.zeros(0, dtype=np.intp)

@@ -53,14 +53,14 @@ from controller.model.radio import LinkState, RadioModel, Topology
 __all__ = [
     "VARIANTS",
     "Fiedler",
-    "node_weights",
-    "laplacian_dense",
+    "ObjectiveValue",
     "fiedler",
     "fiedler_dense",
     "lambda2_edge_sensitivity",
-    "softmin",
-    "ObjectiveValue",
     "lambda2_objective",
+    "laplacian_dense",
+    "node_weights",
+    "softmin",
     "softmin_objective",
 ]
 
@@ -84,7 +84,9 @@ def node_weights(n_uav: int, graph: GraphConfig) -> NDArray[np.float64]:
 
 def _degrees(rates: NDArray[np.float64], topo: Topology) -> NDArray[np.float64]:
     n = topo.n_nodes
-    return np.bincount(topo.edges[:, 0], rates, minlength=n) + np.bincount(topo.edges[:, 1], rates, minlength=n)
+    # with weights, bincount sums them in float64 (numpy's stubs say an integer array)
+    deg = np.bincount(topo.edges[:, 0], rates, minlength=n) + np.bincount(topo.edges[:, 1], rates, minlength=n)
+    return np.asarray(deg, dtype=np.float64)
 
 
 def laplacian_dense(rates: NDArray[np.float64], topo: Topology, weights: NDArray[np.float64],
@@ -124,7 +126,7 @@ def _tridiagonal_second(diag: NDArray[np.float64], off: NDArray[np.float64]) -> 
         if info == 0:
             return Fiedler(float(w[0]), vec[:, 0])
     vals, vecs = scipy.linalg.eigh_tridiagonal(diag, off, select="i", select_range=(1, 1))
-    return Fiedler(float(vals[0]), vecs[:, 0])
+    return Fiedler(float(vals[0]), np.asarray(vecs[:, 0], dtype=np.float64))
 
 
 def fiedler(rates: NDArray[np.float64], topo: Topology, weights: NDArray[np.float64], variant: str) -> Fiedler:
@@ -142,7 +144,7 @@ def fiedler(rates: NDArray[np.float64], topo: Topology, weights: NDArray[np.floa
         return _tridiagonal_second(diag, off)
     m = laplacian_dense(rates, topo, weights, variant)
     vals, vecs = scipy.linalg.eigh(m, subset_by_index=[1, 1], check_finite=False)
-    return Fiedler(float(vals[0]), vecs[:, 0])
+    return Fiedler(float(vals[0]), np.asarray(vecs[:, 0], dtype=np.float64))
 
 
 def fiedler_dense(rates: NDArray[np.float64], topo: Topology, weights: NDArray[np.float64], variant: str) -> Fiedler:

@@ -437,6 +437,7 @@ class Planner:
         events: list[str] = []
         here = self.gradient(uav, p, state)
         value, g = here.value, here.gradient_m
+        assert g is not None  # gradient() always computes it
         gmax = float(np.sqrt(np.max(np.einsum("ij,ij->i", g, g)))) if g.size else 0.0
         if not math.isfinite(gmax) or gmax == 0.0:
             events.append("trajectory step skipped: zero or non-finite gradient")

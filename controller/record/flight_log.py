@@ -76,7 +76,7 @@ class FlightLog:
             self._file.close()
             self._file = None
 
-    def __enter__(self) -> "FlightLog":
+    def __enter__(self) -> FlightLog:
         return self
 
     def __exit__(self, *exc: object) -> None:

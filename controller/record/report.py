@@ -19,8 +19,9 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,7 +35,7 @@ if TYPE_CHECKING:
     from controller.model.mission import Mission
     from controller.optim.planner import IterationResult
 
-__all__ = ["result_json", "write_result", "caps_hold", "evaluate_configuration"]
+__all__ = ["caps_hold", "evaluate_configuration", "result_json", "write_result"]
 
 #: Relative slack of the cap test: rounding of ``I_th`` through dBm and back, not a tolerance of the model.
 CAPS_RTOL = 1e-9
@@ -48,7 +49,7 @@ def caps_hold(interference_w: NDArray[np.float64], i_th_w: NDArray[np.float64]) 
     return bool(np.all(interference_w <= np.asarray(i_th_w, dtype=float) * (1.0 + CAPS_RTOL)))
 
 
-def result_json(mission: "Mission", results: Sequence["IterationResult"], converged: bool) -> dict[str, Any]:
+def result_json(mission: Mission, results: Sequence[IterationResult], converged: bool) -> dict[str, Any]:
     """The ``skyrelay sim`` result of a planner run (JSON-ready: lists, ``null`` for inf/NaN).
 
     Parameters

@@ -40,9 +40,10 @@ import argparse
 import math
 import time
 import uuid
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol, Sequence
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -51,8 +52,15 @@ from controller.core.errors import InputError
 from controller.core.units import format_rate, w_to_dbm
 from controller.model.mission import Mission
 
-__all__ = ["RerunLogger", "RerunMissionObserver", "IterationLike", "RrdContents", "add_arguments",
-           "logger_from_args", "hop_colors", "read_rrd"]
+__all__ = [
+    "IterationLike",
+    "RerunLogger",
+    "RrdContents",
+    "add_arguments",
+    "hop_colors",
+    "logger_from_args",
+    "read_rrd",
+]
 
 APPLICATION_ID = "skyrelay"
 
@@ -63,15 +71,25 @@ _BS_RGB, _UE_RGB, _SI_RGB, _UAV_RGB = (40, 90, 230), (20, 170, 60), (220, 40, 40
 
 
 class IterationLike(Protocol):
-    """What the logger reads from a planner iteration (``controller.optim.planner.IterationResult``)."""
+    """What the logger reads from a planner iteration (``controller.optim.planner.IterationResult``).
 
-    iteration: int
-    uav_positions_m: NDArray[np.float64]
-    uav_power_dbm: NDArray[np.float64]
-    max_flow_bps: float
-    lambda2: float
-    hop_rates_bps: NDArray[np.float64]
-    interference_w: NDArray[np.float64]
+    Read-only properties, so a frozen dataclass (or any object with these attributes) satisfies it.
+    """
+
+    @property
+    def iteration(self) -> int: ...
+    @property
+    def uav_positions_m(self) -> NDArray[np.float64]: ...
+    @property
+    def uav_power_dbm(self) -> NDArray[np.float64]: ...
+    @property
+    def max_flow_bps(self) -> float: ...
+    @property
+    def lambda2(self) -> float: ...
+    @property
+    def hop_rates_bps(self) -> NDArray[np.float64]: ...
+    @property
+    def interference_w(self) -> NDArray[np.float64]: ...
 
 
 def hop_colors(hop_rates_bps: NDArray[np.float64]) -> NDArray[np.uint8]:
@@ -307,7 +325,7 @@ class RerunLogger:
         ue_kind = "aerial" if m.ue_aerial else "ground"
         rec.log("world/ue", rr.Points3D([m.ue_m], labels=[f"UE ({ue_kind})"], colors=[_UE_RGB], radii=[2.0]),
                 static=True)
-        for k, (si, th) in enumerate(zip(m.interference.si_m, self._i_th_dbm)):
+        for k, (si, th) in enumerate(zip(m.interference.si_m, self._i_th_dbm, strict=True)):
             rec.log(f"world/si/{k}",
                     rr.Points3D([si], labels=[f"SI {k}  cap {self._cap_text(th)}"], colors=[_SI_RGB], radii=[1.5]),
                     rr.AnyValues(i_th_dbm=float(th),
@@ -360,7 +378,7 @@ class RerunLogger:
         if targets.shape[0] != len(ids):
             raise InputError("IterationResult.uav_positions_m", targets.shape, f"({len(ids)}, 3): one per sysid")
         pos = targets if measured_m is None else np.array(measured_m, dtype=float).reshape(len(ids), 3)
-        for sid, p in zip(ids, pos):
+        for sid, p in zip(ids, pos, strict=True):
             self._trail.setdefault(sid, []).append(p)
         interf = np.asarray(result.interference_w, dtype=float).reshape(len(ids), -1)
         with np.errstate(divide="ignore"):
@@ -410,8 +428,8 @@ class RerunLogger:
             sel = [r for r in rows if sid in r.sysids]
             where = [r.sysids.index(sid) for r in sel]
             n_sel = len(sel)
-            pw = np.array([r.power_dbm[i] for r, i in zip(sel, where)])
-            pos = np.array([r.positions_m[i] for r, i in zip(sel, where)])
+            pw = np.array([r.power_dbm[i] for r, i in zip(sel, where, strict=True)])
+            pos = np.array([r.positions_m[i] for r, i in zip(sel, where, strict=True)])
             trail = np.asarray(self._trail[sid])                     # (L, 3)
             ix = idx if n_sel == t else index(sel)   # the common case: the UAV is in every row
             rec.send_columns(f"power/{sid}_dbm", indexes=ix, columns=[_column(scalars, "scalar", pw)])
@@ -426,7 +444,7 @@ class RerunLogger:
                          _column(_descriptor("Points3D", "labels"), "text", [f"UAV {sid}  {x:.1f} dBm" for x in pw]),
                          _trail_column(trail, np.array([r.trail_len[sid] for r in sel]))])
             if all(r.targets_m is not None for r in sel):
-                tgt = np.array([r.targets_m[i] for r, i in zip(sel, where)])  # type: ignore[index]
+                tgt = np.array([r.targets_m[i] for r, i in zip(sel, where, strict=True)])  # type: ignore[index]
                 if sid not in self._styled_targets:
                     self._styled_targets.add(sid)
                     rec.log(f"world/uav/{sid}/target", rr.Points3D.from_fields(colors=[_UAV_RGB], radii=[0.5]),
@@ -447,7 +465,7 @@ class RerunLogger:
 
         # hop k joins node k and k+1 with 0 = BS, 1..n = UAVs in chain order, n+1 = UE
         hops = np.array([r.hop_rates_bps.shape[0] for r in rows])
-        for r, h in zip(rows, hops):
+        for r, h in zip(rows, hops, strict=True):
             if h != r.positions_m.shape[0] + 1:
                 raise InputError("IterationResult.hop_rates_bps", (h,),
                                  f"({r.positions_m.shape[0] + 1},) chain hop rates")
@@ -491,42 +509,11 @@ class RerunLogger:
         self.recording.disconnect()
         self._closed = True
 
-    def __enter__(self) -> "RerunLogger":
+    def __enter__(self) -> RerunLogger:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-class RerunMissionObserver:
-    """A :class:`controller.flight.mission_loop.MissionObserver` that logs a flown mission to rerun.
-
-    It passes each iteration's chain of system ids (so a
-    lost vehicle drops out of the right entity) and the measured positions (the UAV entities
-    show where the vehicles are; the planner targets go to ``world/uav/<sysid>/target``), and it
-    writes the loop's events to ``events``. The loop looks hooks up by name, so no import of the
-    loop is needed here.
-    """
-
-    def __init__(self, logger: RerunLogger) -> None:
-        self.logger = logger
-
-    def on_start(self, mission: Mission, sysids: Sequence[int], backend: str) -> None:
-        self.logger.log_event(f"mission {mission.name} starts over {backend}: UAVs {list(sysids)}", time_s=0.0)
-
-    def on_event(self, event: dict[str, Any]) -> None:
-        detail = ", ".join(f"{k}={v}" for k, v in event.items() if k not in ("kind", "mission_time_s"))
-        self.logger.log_event(f"{event.get('kind', 'event')}: {detail}", time_s=event.get("mission_time_s"))
-
-    def on_iteration(self, record: Any, result: IterationLike) -> None:
-        self.logger.log_iteration(result, time_s=float(record.mission_time_s), sysids=tuple(record.sysids),
-                                  measured_m=np.asarray(record.measured_m, dtype=float))
-
-    def on_finish(self, result: dict[str, Any]) -> None:
-        self.logger.flush()
-
-    def close(self) -> None:
-        self.logger.close()
 
 
 # ----------------------------------------------------------------------------------------------
