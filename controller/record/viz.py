@@ -571,6 +571,7 @@ def read_rrd(path: str | Path) -> RrdContents:
 
     Meant for checks and small scripts (skyrelay recordings are small), not as a viewer.
     """
+    import pyarrow as pa
     from rerun.chunk import RrdReader
 
     static: dict[str, dict[str, list[Any]]] = {}
@@ -582,6 +583,6 @@ def read_rrd(path: str | Path) -> RrdContents:
             if name in ("rerun.controls.RowId", "log_time"):
                 continue
             col = batch.column(name)
-            values = col.cast("int64").to_pylist() if name == "time" else col.to_pylist()
+            values = col.cast(pa.int64()).to_pylist() if name == "time" else col.to_pylist()
             cols.setdefault(name, []).extend(values)
     return RrdContents(static=static, temporal=temporal)
