@@ -216,12 +216,7 @@ class MockSwarm:
 
     def stop(self, timeout_s: float = 5.0) -> None:
         """Stop the loop, join its thread and close every socket."""
-        self._stop.set()
-        if self._wake_w is not None:
-            try:
-                self._wake_w.send(b"x")
-            except OSError:
-                pass
+        self.request_stop()
         if self._thread is not None:
             self._thread.join(timeout_s)
             self._thread = None

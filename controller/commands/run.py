@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 from typing import Any
 
 __all__ = ["EXIT_INTERRUPTED", "EXIT_LINK_FAILURE", "add_arguments", "run"]
@@ -47,17 +46,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     viz.add_arguments(parser)
 
 
-def _check_out(path: str | None) -> Path | None:
-    from controller.core.errors import InputError
-
-    if path is None:
-        return None
-    p = Path(path)
-    if not p.parent.exists():
-        raise InputError("--out", path, "a file in an existing directory")
-    return p
-
-
 def run(args: argparse.Namespace) -> int:
     """Fly the mission; progress lines on stderr, the result JSON to ``--out`` or stdout."""
     import asyncio
@@ -66,12 +54,12 @@ def run(args: argparse.Namespace) -> int:
     from controller.links.base import LinkError, MissionAbort
     from controller.model.mission import load_mission
     from controller.record.flight_log import FlightLog, to_jsonable
-    from controller.record.report import write_result
+    from controller.record.report import check_out, write_result
 
     mission = load_mission(args.mission)
     if args.max_iterations is not None and args.max_iterations < 1:
         raise InputError("--max-iterations", args.max_iterations, "an integer >= 1")
-    _check_out(args.out)  # before flying: a bad --out must not cost a whole mission
+    check_out(args.out)  # before flying: a bad --out must not cost a whole mission
     signing_key = None
     if args.signing_key is not None:
         from controller.links.keys import load_signing_key

@@ -4,22 +4,14 @@ One job: run :class:`controller.optim.planner.Planner` from the mission's initia
 convergence, print one progress line per iteration on stderr (iteration, max flow, lambda_2, worst
 interference margin) and write the result JSON (to ``--out``, or to stdout without it).
 
-The JSON (positions in the mission ENU frame, metres; ``inf`` thresholds as ``null``, since JSON
-has no infinity)::
-
-    {"bs", "ue", "si", "si_power_dbm", "i_th_dbm", "initial_uav_positions_m", "uav_positions_m",
-     "uav_power_dbm", "max_flow_bps", "lambda2", "iterations", "interference_dbm" [[per UAV, per SI]],
-     "history": [{"iteration", "max_flow_bps", "lambda2", "uav_positions_m", "uav_power_dbm", ...}],
-     ... extras: "initial_max_flow_bps", "hop_rates_bps", "worst_margin_db", "caps_hold",
-     "p_cap_dbm", "total_power_w", "maxmin_total_power_w", "laplacian", "topology", "objective",
-     "mode", "converged", "mission", "frame", "origin"}
+The JSON document (positions in the mission ENU frame, metres; ``inf`` thresholds as ``null``)
+is :func:`controller.record.report.result_json`'s; its keys are listed in that module's docstring.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -47,15 +39,12 @@ def progress_line(res: IterationResult) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Plan the mission and write the result; progress on stderr."""
-    from controller.core.errors import InputError
     from controller.model.mission import load_mission
     from controller.optim.planner import Planner
-    from controller.record.report import result_json, write_result
+    from controller.record.report import check_out, result_json, write_result
 
     mission = load_mission(args.mission)
-    out_path = Path(args.out) if args.out else None
-    if out_path is not None and not out_path.parent.exists():
-        raise InputError("--out", args.out, "a file in an existing directory")
+    check_out(args.out)
     from controller.record import viz
 
     planner = Planner(mission)
