@@ -98,7 +98,8 @@ def render(cfg: FigureConfig, outcomes: list[RunOutcome], out_dir: Path) -> list
     ext_rows: list[list[Any]] = []
     n_panels = len(cfg.readings) + (1 if extended else 0)
     fig, axes = plt.subplots(1, n_panels, figsize=(6.0 * n_panels, 4.2), squeeze=False)
-    for ax, reading in zip(axes[0], cfg.readings, strict=True):
+    # one panel per reading; the extended-range panel, when there is one, is the last and drawn below
+    for ax, reading in zip(axes[0], cfg.readings, strict=False):
         for mode in MODES:
             stats = _curve(groups, reading, mode, caps)
             rows.extend([reading, mode, th, s["mean"], s["std"], s["min"], s["max"], s["n"]]

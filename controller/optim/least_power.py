@@ -14,9 +14,9 @@ certificate (:func:`kkt_certified`: primal and dual feasibility, and complementa
 stationarity as a duality-gap bound of at most ``CERT_RTOL`` = 1e-10 of the total power); the problem
 is convex, so a certified point is the global optimum to that gap. The interior point is used rather
 than OSQP because the planner levels the hop rates: at ``R* (1 - 1e-4)`` the feasible set is a
-sliver next to the caps, nearly an LP whose active set changes from tick to tick, which OSQP's ADMM
-resolves only to about 1e-5..1e-7 (the timings behind that choice: ``docs/RESULTS.md``, "Solver
-choices, measured").
+sliver next to the caps, nearly an LP whose active set changes from tick to tick, which ADMM resolves
+only slowly to high accuracy (the timings behind that choice: ``docs/RESULTS.md``, "Solver choices,
+measured").
 
 OSQP is the fallback when the interior point does not certify (``python benchmarks/stage2_wide.py``
 counts how often on chains whose SIRs span 11 decades; the tests force it with
