@@ -3,7 +3,7 @@
 :class:`MockSwarm` binds one non-blocking UDP socket per vehicle (``host:base_port + i``) and runs a
 single ``selectors`` loop that (1) steps the shared flight model in fixed 20 ms simulated steps,
 ``speedup`` times faster than the wall clock, and the vehicles' slow logic every fifth step,
-(2) reads every datagram that arrived and hands it to that vehicle's :class:`~sitl_mock.protocol.VehicleLink`,
+(2) reads every datagram that arrived and hands it to that vehicle's :class:`~sitl_mock.protocol.VehicleEndpoint`,
 (3) sends the telemetry that is due according to the vectorized stream table, and (4) applies the
 injected faults (loss, latency, duplication, kill) to traffic in both directions.
 
@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 
 from controller.core.frames import GeoOrigin
 from sitl_mock.params import ParamStore
-from sitl_mock.protocol import STREAM_MSG_IDS, Clock, StreamTable, VehicleLink
+from sitl_mock.protocol import STREAM_MSG_IDS, Clock, StreamTable, VehicleEndpoint
 from sitl_mock.vehicle import PHYSICS_DT_S, Fleet, Vehicle
 
 __all__ = ["MockSwarm", "Clock", "DEFAULT_HOME", "find_free_port_range"]
@@ -161,14 +161,14 @@ class MockSwarm:
         self._step = 0
         home_lla = origin.enu_to_geodetic(home_m)
         self.vehicles: list[Vehicle] = []
-        self.links: list[VehicleLink] = []
+        self.links: list[VehicleEndpoint] = []
         for i in range(n):
             params = ParamStore({"MAV_SYSID": ids[i]})
             veh = Vehicle(i, ids[i], self.fleet, params, float(ekf_warmup_s))
             params.on_change = veh.apply_params
             veh.apply_params()
             veh.update(0.0)  # boot: with no warm-up the EKF is ready from the start
-            link = VehicleLink(veh, self.geo, home_lla[i], origin, self.clock, signing_key)
+            link = VehicleEndpoint(veh, self.geo, home_lla[i], origin, self.clock, signing_key)
             link.streams = self.streams
             self.vehicles.append(veh)
             self.links.append(link)

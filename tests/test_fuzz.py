@@ -5,7 +5,7 @@ parameter; heartbeats and positions that would speak for a vehicle), unsigned an
 by one bit flip, a truncation, a changed length field, a broken CRC, a signature made with the
 wrong key, a corrupted signature byte, another system id, or a splice with random bytes.
 
-Fed to (a) the mock's per-datagram handler :meth:`sitl_mock.protocol.VehicleLink.receive`, directly
+Fed to (a) the mock's per-datagram handler :meth:`sitl_mock.protocol.VehicleEndpoint.receive`, directly
 and over UDP to a running swarm, and (b) the controller's receive path
 (:meth:`controller.links.pymavlink_link.PymavlinkBackend._drain`, the handler the event loop calls
 when the link's socket is readable), directly and over UDP. The checks: no exception escapes, every
