@@ -1,9 +1,14 @@
 """The mock vehicle's parameter table: ArduCopter names, types, defaults and ranges.
 
 A :class:`ParamStore` holds one vehicle's values. It implements what the MAVLink parameter protocol
-needs: lookup by name or index, the count, and a set that keeps the parameter's own type, rounds
-integer types and clamps to the parameter's range (the stored value is what PARAM_VALUE reports).
-Values travel as floats cast from the stored value (ArduPilot's ``PARAM_ENCODE_C_CAST``).
+needs: lookup by name or index, the count, and a set that stores a value as ArduPilot's
+``AP_Param::set_float`` does: a float parameter keeps the float32 of what was sent; an integer
+parameter keeps the value plus 0.01 towards its sign, truncated and limited to its C type (INT8,
+INT16, INT32) only, so WPNAV_SPEED 5 stays 5 and DISARM_DELAY 2.7 becomes 2. NaN and infinity are
+ignored. The documented range of a parameter is not applied when it is stored: ArduPilot's code
+limits a value where it uses it, and so does the mock (:meth:`ParamStore.effective`, read by the
+flight model). The stored value is what PARAM_VALUE reports; values travel as floats cast from it
+(ArduPilot's ``PARAM_ENCODE_C_CAST``).
 
 Renamed parameters (``MAV_SYSID`` is ArduPilot 4.7's name for ``SYSID_THISMAV``; ``MAV_GCS_SYSID``
 for ``SYSID_MYGCS``) are aliases: both names are listed and share one value, so clients written for
@@ -33,7 +38,7 @@ RLY_TX_PWR_RANGE_DBM = (-30.0, 30.0)
 
 @dataclass(frozen=True)
 class ParamSpec:
-    """One parameter: name (<= 16 chars), MAV_PARAM_TYPE, default and inclusive range."""
+    """One parameter: name (<= 16 chars), MAV_PARAM_TYPE, default and the inclusive range its user applies."""
 
     name: str
     ptype: int
@@ -134,21 +139,27 @@ class ParamStore:
         spec = self.specs[index]
         return spec, self._values[spec.alias_of or spec.name]
 
-    def set(self, name: str, value: float) -> float:
-        """Store ``value`` for ``name``: typed, rounded for integers, clamped to the range.
+    def effective(self, name: str) -> float:
+        """The stored value limited to the parameter's range: what the vehicle's code uses."""
+        spec = self.specs[self.index_of[name]]
+        return min(max(self._values[spec.alias_of or name], spec.low), spec.high)
 
-        Returns the stored value. NaN is refused (value unchanged), as ArduPilot ignores it.
-        KeyError if there is no such parameter.
+    def set(self, name: str, value: float) -> float:
+        """Store ``value`` for ``name`` as ArduPilot's ``AP_Param::set_float`` does (see the module docstring).
+
+        Returns the stored value. NaN and infinity are refused (value unchanged), as ArduPilot
+        ignores them. KeyError if there is no such parameter.
         """
         spec = self.specs[self.index_of[name]]
         canonical = spec.alias_of or name
         v = float(value)
-        if math.isnan(v):
+        if not math.isfinite(v):
             return self._values[canonical]
-        v = min(max(v, spec.low), spec.high)
         if spec.ptype != REAL32:
+            # float -> integer: nudge by 0.01 so 2.9999999 stays 3, then the C cast truncates
+            v = _to_float32(v + (0.01 if v >= 0 else -0.01))
             lo, hi = _INT_LIMITS[spec.ptype]
-            v = float(min(max(int(round(v)), lo), hi))
+            v = float(math.trunc(min(max(v, lo), hi)))
         else:
             # REAL32 storage: what the vehicle reports is the float32 value
             v = _to_float32(v)

@@ -14,8 +14,9 @@ What the vehicle does with a message lives with its family, as ArduCopter handle
   REQUEST_DATA_STREAM;
 - :mod:`sitl_mock.param_protocol`: the parameter protocol (storage in :mod:`sitl_mock.params`);
 - :mod:`sitl_mock.setpoints`: SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT;
-- here: HEARTBEAT (GCS presence for the failsafe), TIMESYNC and the read side of the mission
-  protocol (the mission holds only home, as on a fresh ArduCopter).
+- :mod:`sitl_mock.missions`: the mission, fence and rally protocols and guided MISSION_ITEM targets;
+- :mod:`sitl_mock.ftp`: MAVFTP (FILE_TRANSFER_PROTOCOL), enough for ``@PARAM/param.pck``;
+- here: HEARTBEAT (GCS presence for the failsafe) and TIMESYNC.
 
 Positions: the vehicle's local NED frame is NED about its own home (ArduPilot's EKF origin is where
 the vehicle got its first fix); global frames go through the mission's :class:`~controller.core.frames.GeoOrigin`.
@@ -36,6 +37,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from controller.core.frames import GeoOrigin
 from controller.links.signature import SignatureChecker
 from sitl_mock.commands import CommandHandler
+from sitl_mock.ftp import FtpHandler
+from sitl_mock.missions import MissionProtocol
 from sitl_mock.param_protocol import ParamProtocol
 from sitl_mock.params import ParamStore
 from sitl_mock.setpoints import SetpointHandler
@@ -46,6 +49,11 @@ __all__ = ["STREAM_GROUPS", "STREAM_MSG_IDS", "Clock", "Faults", "StreamTable", 
 
 M = mavlink
 log = logging.getLogger(__name__)
+_MISSION_MSG_IDS = frozenset({
+    M.MAVLINK_MSG_ID_MISSION_COUNT, M.MAVLINK_MSG_ID_MISSION_ITEM_INT, M.MAVLINK_MSG_ID_MISSION_ITEM,
+    M.MAVLINK_MSG_ID_MISSION_REQUEST_LIST, M.MAVLINK_MSG_ID_MISSION_REQUEST_INT, M.MAVLINK_MSG_ID_MISSION_REQUEST,
+    M.MAVLINK_MSG_ID_MISSION_CLEAR_ALL, M.MAVLINK_MSG_ID_MISSION_SET_CURRENT,
+})
 
 
 class Faults:
@@ -140,6 +148,8 @@ class VehicleEndpoint:
         self.commands = CommandHandler(self)
         self.param_protocol = ParamProtocol(self)
         self.setpoints = SetpointHandler(self)
+        self.missions = MissionProtocol(self)
+        self.ftp = FtpHandler(self)
 
     # ------------------------------------------------------------------ encode
     def send(self, msg) -> None:
@@ -286,26 +296,9 @@ class VehicleEndpoint:
         elif mid == M.MAVLINK_MSG_ID_TIMESYNC:
             if msg.tc1 == 0:
                 self.send(self.enc.timesync_encode(int(self.clock.sim_s * 1e9), msg.ts1))
-        elif mid == M.MAVLINK_MSG_ID_MISSION_REQUEST_LIST:
-            count = 1 if msg.mission_type == M.MAV_MISSION_TYPE_MISSION else 0
-            self.send(self.enc.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(), count,
-                                                    msg.mission_type))
-        elif mid in (M.MAVLINK_MSG_ID_MISSION_REQUEST_INT, M.MAVLINK_MSG_ID_MISSION_REQUEST):
-            self._mission_item(msg)
-        elif mid == M.MAVLINK_MSG_ID_MISSION_COUNT:
-            # the mock flies GUIDED only: mission upload is refused, visibly
-            self.send(self.enc.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
-                                                  M.MAV_MISSION_UNSUPPORTED, msg.mission_type))
+        elif mid in _MISSION_MSG_IDS:
+            self.missions.handle(msg)
+        elif mid == M.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL:
+            self.ftp.handle(msg)
         return True
-
-    # ------------------------------------------------------------------ missions (read side)
-    def _mission_item(self, msg) -> None:
-        if msg.mission_type != M.MAV_MISSION_TYPE_MISSION or msg.seq != 0 or not self.v.ekf_ready:
-            self.send(self.enc.mission_ack_encode(msg.get_srcSystem(), msg.get_srcComponent(),
-                                                  M.MAV_MISSION_INVALID_SEQUENCE, msg.mission_type))
-            return
-        lat, lon, alt_mm = self.home_int
-        self.send(self.enc.mission_item_int_encode(
-            msg.get_srcSystem(), msg.get_srcComponent(), 0, M.MAV_FRAME_GLOBAL, M.MAV_CMD_NAV_WAYPOINT, 0, 1,
-            0.0, 0.0, 0.0, 0.0, lat, lon, alt_mm / 1000.0, M.MAV_MISSION_TYPE_MISSION))
 

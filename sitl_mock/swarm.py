@@ -342,6 +342,8 @@ class MockSwarm:
                 for link in links:
                     if link.param_cursor is not None:
                         link.pump_params()
+                    if link.missions.pending:
+                        link.missions.update()
                     if link.v.texts or link.v.home_changed:
                         link.flush_texts()
                     if link.checker is not None and self._step % 50 == 0:

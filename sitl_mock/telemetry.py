@@ -98,6 +98,9 @@ EKF_FLAGS_READY = (
     M.EKF_ATTITUDE | M.EKF_VELOCITY_HORIZ | M.EKF_VELOCITY_VERT | M.EKF_POS_HORIZ_REL
     | M.EKF_POS_HORIZ_ABS | M.EKF_POS_VERT_ABS | M.EKF_PRED_POS_HORIZ_REL | M.EKF_PRED_POS_HORIZ_ABS
 )
+#: ArduCopter modes that report MAV_MODE_FLAG_GUIDED_ENABLED (AUTO, GUIDED, LOITER, RTL, CIRCLE, POSHOLD,
+#: BRAKE, AVOID_ADSB, SMART_RTL, FOLLOW).
+_GUIDED_FLAG_MODES = frozenset({3, 4, 5, 6, 7, 16, 17, 19, 21, 23})
 EKF_FLAGS_WARMUP = M.EKF_ATTITUDE | M.EKF_VELOCITY_VERT | M.EKF_POS_VERT_ABS | M.EKF_CONST_POS_MODE
 
 
@@ -192,7 +195,7 @@ class Telemetry:
         mode = self.v.mode
         bm = (M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
               | M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED)
-        if mode in (3, 4, 5, 6, 17):
+        if mode in _GUIDED_FLAG_MODES:
             bm |= M.MAV_MODE_FLAG_GUIDED_ENABLED
         if self.v.armed:
             bm |= M.MAV_MODE_FLAG_SAFETY_ARMED
@@ -234,8 +237,11 @@ class Telemetry:
 
     def _tx_sys_status(self) -> None:
         v, f, i = self.v, self.v.fleet, self.i
-        health = SENSORS if v.ekf_ready else SENSORS_NOT_READY
-        self.send(self.enc.sys_status_encode(SENSORS, SENSORS, health, 200, int(f.voltage_v[i] * 1000),
+        health = (SENSORS if v.ekf_ready else SENSORS_NOT_READY) | M.MAV_SYS_STATUS_GEOFENCE
+        # the fence is present on every ArduCopter, enabled by FENCE_ENABLE, healthy unless breached
+        enabled = SENSORS | (M.MAV_SYS_STATUS_GEOFENCE if self.params.get("FENCE_ENABLE") else 0)
+        self.send(self.enc.sys_status_encode(SENSORS | M.MAV_SYS_STATUS_GEOFENCE, enabled, health, 200,
+                                             int(f.voltage_v[i] * 1000),
                                              int(f.current_a[i] * 100), int(f.battery_remaining(i) * 100),
                                              0, 0, 0, 0, 0, 0, 0, 0, 0))
 
@@ -280,7 +286,8 @@ class Telemetry:
         self.send(self.enc.extended_sys_state_encode(M.MAV_VTOL_STATE_UNDEFINED, self._landed_state()))
 
     def _tx_mission_current(self) -> None:
-        self.send(self.enc.mission_current_encode(0, 1, M.MISSION_STATE_NO_MISSION, 0))
+        seq, total, state = self.link.missions.mission_current()
+        self.send(self.enc.mission_current_encode(seq, total, state, 0))
 
     def _tx_home_position(self) -> None:
         self.send_home()
@@ -291,7 +298,7 @@ class Telemetry:
 
     def _tx_named_value_float(self) -> None:
         self.send(self.enc.named_value_float_encode(self.time_boot_ms(), b"RLY_PWR",
-                                                    self.params.get("RLY_TX_PWR_DBM")))
+                                                    self.params.effective("RLY_TX_PWR_DBM")))
 
     def _target_mask(self) -> int:
         # what the vehicle is following: a position (velocity etc. ignored) or a velocity

@@ -41,21 +41,35 @@ __all__ = [
 PHYSICS_DT_S = 0.02
 GRAVITY_M_S2 = 9.80665
 
-# ArduCopter custom_mode numbers
+# ArduCopter custom_mode numbers (ArduCopter 4.6, a multicopter build: no AUTOROTATE, heli only)
 STABILIZE, ACRO, ALT_HOLD, AUTO, GUIDED, LOITER, RTL, CIRCLE, LAND, BRAKE = 0, 1, 2, 3, 4, 5, 6, 7, 9, 17
+DRIFT, SPORT, FLIP, AUTOTUNE, POSHOLD, THROW, AVOID_ADSB, GUIDED_NOGPS = 11, 13, 14, 15, 16, 18, 19, 20
+SMART_RTL, FLOWHOLD, FOLLOW, ZIGZAG, SYSTEMID, AUTO_RTL, TURTLE = 21, 22, 23, 24, 25, 27, 28
 MODE_NUMBERS: dict[str, int] = {
-    "STABILIZE": STABILIZE, "ALT_HOLD": ALT_HOLD, "AUTO": AUTO, "GUIDED": GUIDED,
-    "LOITER": LOITER, "RTL": RTL, "LAND": LAND, "BRAKE": BRAKE,
+    "STABILIZE": STABILIZE, "ACRO": ACRO, "ALT_HOLD": ALT_HOLD, "AUTO": AUTO, "GUIDED": GUIDED,
+    "LOITER": LOITER, "RTL": RTL, "CIRCLE": CIRCLE, "LAND": LAND, "DRIFT": DRIFT, "SPORT": SPORT,
+    "FLIP": FLIP, "AUTOTUNE": AUTOTUNE, "POSHOLD": POSHOLD, "BRAKE": BRAKE, "THROW": THROW,
+    "AVOID_ADSB": AVOID_ADSB, "GUIDED_NOGPS": GUIDED_NOGPS, "SMART_RTL": SMART_RTL, "FLOWHOLD": FLOWHOLD,
+    "FOLLOW": FOLLOW, "ZIGZAG": ZIGZAG, "SYSTEMID": SYSTEMID, "AUTO_RTL": AUTO_RTL, "TURTLE": TURTLE,
 }
 MODE_NAMES: dict[int, str] = {v: k for k, v in MODE_NUMBERS.items()}
-_NEEDS_POSITION = {AUTO, GUIDED, LOITER, RTL, BRAKE}
-_ARMABLE = {STABILIZE, ALT_HOLD, GUIDED, LOITER}
-_PILOT_MODES = {STABILIZE, ALT_HOLD, LOITER}
+#: The names ArduCopter's modes give themselves in STATUSTEXT (``Mode::name()``).
+_TEXT_NAMES = {**MODE_NAMES, SMART_RTL: "SMARTRTL", AUTO_RTL: "AUTO RTL"}
+#: Modes whose ``requires_GPS()`` is true: refused while armed without a position estimate.
+_NEEDS_POSITION = {AUTO, GUIDED, LOITER, RTL, CIRCLE, DRIFT, POSHOLD, BRAKE, THROW, AVOID_ADSB, SMART_RTL, FOLLOW,
+                   ZIGZAG, AUTO_RTL}
+#: Modes whose ``allows_arming()`` is true for a GCS arming command.
+_ARMABLE = {STABILIZE, ACRO, ALT_HOLD, GUIDED, LOITER, DRIFT, SPORT, POSHOLD, THROW, GUIDED_NOGPS, FLOWHOLD,
+            ZIGZAG}
+_PILOT_MODES = {STABILIZE, ACRO, ALT_HOLD, LOITER, DRIFT, SPORT, POSHOLD, FLOWHOLD}
+_RTL_MODES = {RTL, SMART_RTL, AUTO_RTL}
 
 # MAV_RESULT
 ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
 # MAV_SEVERITY
 SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 4, 5, 6
+
+_NAV_TAKEOFF, _DO_LAND_START = 22, 189  # MAV_CMD ids
 
 #: Magic param2 of MAV_CMD_COMPONENT_ARM_DISARM that skips the checks (ArduPilot's force value).
 FORCE_ARM_MAGIC = 21196.0
@@ -219,6 +233,8 @@ class Vehicle:
     gcs_last_s: float = 0.0
     gcs_failsafe: bool = False
     target_set: bool = False
+    #: Command ids of the stored mission after home (set by the mission protocol), for AUTO's checks.
+    mission_commands: tuple[int, ...] = ()
 
     # ---------------------------------------------------------------- state views
     @property
@@ -239,7 +255,7 @@ class Vehicle:
 
     def apply_params(self, name: str | None = None) -> None:
         """Copy the flight-model limits from the parameters (cm, cm/s, cm/s/s -> m, m/s, m/s/s)."""
-        f, i, g = self.fleet, self.index, self.params.get
+        f, i, g = self.fleet, self.index, self.params.effective
         f.vxy_max[i] = g("WPNAV_SPEED") / 100.0
         f.vup_max[i] = g("WPNAV_SPEED_UP") / 100.0
         f.vdn_max[i] = g("WPNAV_SPEED_DN") / 100.0
@@ -298,24 +314,56 @@ class Vehicle:
         self._disarm("command")
         return ACCEPTED
 
-    def set_mode(self, mode: int, now_s: float) -> int:
-        """SET_MODE / MAV_CMD_DO_SET_MODE with an ArduCopter custom mode number."""
-        if mode not in MODE_NAMES:
-            return FAILED
-        name = MODE_NAMES[mode]
+    def _mode_refusal(self, mode: int) -> str | None:
+        """Why ArduCopter's ``Copter::set_mode`` would refuse ``mode`` now (its STATUSTEXT), or None.
+
+        As in ArduCopter, the checks apply while armed only (``ignore_checks = !armed``), except the
+        modes that cannot start at all: FOLLOW without FOLL_ENABLE, SMART_RTL without a recorded
+        path (it records from arming), FLOWHOLD without an optical flow sensor, TURTLE without
+        reversible motors, AUTO_RTL without a DO_LAND_START in the mission.
+        """
+        name = _TEXT_NAMES[mode]
+        cmds = self.mission_commands
+        if mode == FOLLOW:
+            return "Set FOLL_ENABLE = 1"
+        if mode in (FLOWHOLD, TURTLE) or (mode == SMART_RTL and not self.armed):
+            return f"Mode change to {name} failed: init failed"
+        if mode == AUTO_RTL and _DO_LAND_START not in cmds:
+            return f"Mode change to {name} failed: no DO_LAND_START"
+        if not self.armed:
+            return None
         if mode in _NEEDS_POSITION and not self.ekf_ready:
-            self.text(SEV_WARNING, f"Mode change to {name} failed: requires position")
-            return FAILED
-        if mode == AUTO and self.armed:
-            self.text(SEV_WARNING, "Auto: Missing Takeoff Cmd")
-            return FAILED
+            return f"Mode change to {name} failed: requires position"
+        if mode == AUTO and not cmds:
+            return f"Mode change to {name} failed: init failed"  # ModeAuto::init needs a mission
+        if mode == AUTO and not self.flying and cmds[0] != _NAV_TAKEOFF:
+            return "Auto: Missing Takeoff Cmd"
+        flip_from = {ACRO, STABILIZE, ALT_HOLD}
+        if (mode == FLIP and (not self.flying or self.mode not in flip_from)) or (
+                mode in (AUTOTUNE, SYSTEMID) and not self.flying) or mode == THROW:
+            return f"Mode change to {name} failed: init failed"
+        return None
+
+    def set_mode(self, mode: int, now_s: float) -> int:
+        """SET_MODE / MAV_CMD_DO_SET_MODE with an ArduCopter custom mode number.
+
+        The mock flies GUIDED, LAND and the RTL modes (SMART_RTL and AUTO_RTL as RTL); every other
+        accepted mode holds position, so AUTO accepts a mission but does not fly it.
+        """
         if mode == self.mode:
             return ACCEPTED
+        if mode not in MODE_NAMES:
+            self.text(SEV_WARNING, f"No such mode {mode}")
+            return FAILED
+        refusal = self._mode_refusal(mode)
+        if refusal is not None:
+            self.text(SEV_WARNING, refusal)
+            return FAILED
         self.mode = mode
         self.target_set = False
         if mode == LAND:
             self._land_here()
-        elif mode == RTL:
+        elif mode in _RTL_MODES:
             self._start_rtl(now_s)
         else:
             self.rtl_phase = ""
@@ -422,7 +470,7 @@ class Vehicle:
                 elif now_s - self.touchdown_s >= LAND_DISARM_DELAY_S:
                     self.flying = False
                     self.touchdown_s = None
-                    if self.mode in (LAND, RTL):
+                    if self.mode == LAND or self.mode in _RTL_MODES:
                         self._disarm("landed")
                         return
                     self.armed_on_ground_s = now_s
@@ -436,7 +484,7 @@ class Vehicle:
         if f.kind[i] == CTRL_VEL and now_s - self.vel_target_s > self.params.get("GUID_TIMEOUT"):
             # ArduCopter stops (zero velocity) when velocity targets stop arriving
             f.target_vel_m_s[i] = 0.0
-        if self.mode == RTL and self.rtl_phase:
+        if self.mode in _RTL_MODES and self.rtl_phase:
             self._rtl_update(now_s)
         self._failsafe_check(now_s)
 

@@ -86,9 +86,9 @@ def test_full_vehicle_sequence(backend, mission):
             np.testing.assert_allclose(b.position(1).position_m, swarm.position_enu_m(0), atol=0.1)
             assert b.position(1).age_s < 1.0
 
-            # before the EKF has a position estimate ArduCopter refuses and says why in STATUSTEXT
-            with pytest.raises(LinkError, match=r"vehicle 1 .*mode GUIDED refused.*requires position"):
-                await b.set_mode(1, "GUIDED")
+            # before the EKF has a position estimate ArduCopter refuses arming and says why in STATUSTEXT
+            # (a disarmed vehicle takes any mode: Copter::set_mode checks position only when armed)
+            await b.set_mode(1, "GUIDED")
             with pytest.raises(LinkError, match=r"vehicle 1 .*arming refused.*Need Position Estimate"):
                 await b.arm(1, timeout_s=0.3)
             # waiting out the warm-up (1.5 s wall at 10x) both are accepted
@@ -108,9 +108,11 @@ def test_full_vehicle_sequence(backend, mission):
             assert readback == pytest.approx(7.25)
             assert swarm.param(0, "RLY_TX_PWR_DBM") == pytest.approx(7.25)
             assert await b.get_param(1, "RLY_TX_PWR_DBM", 1) == pytest.approx(7.25)
-            # the mock clamps to the radio's range, as ArduPilot clamps to a parameter's range
-            with pytest.raises(LinkError, match="RLY_TX_PWR_DBM reads back 30"):
-                await b.set_param(1, "RLY_TX_PWR_DBM", 45.0, 1)
+            # a read-back that differs from the value set is an error: an integer parameter keeps the
+            # truncated value, as ArduPilot's AP_Param::set_float stores it (MAVSDK's float API
+            # refuses an integer parameter outright)
+            with pytest.raises(LinkError, match=r"DISARM_DELAY (reads back 2,|not confirmed.*WRONG_TYPE)"):
+                await b.set_param(1, "DISARM_DELAY", 2.7, 1)
             await b.hold(1)
             await b.land(1)
             await _wait(lambda: b.position(1).position_m[2] < home[2] + 0.2, 20.0, "landing")

@@ -76,13 +76,14 @@ def test_pymavlink_flies_eight_vehicles(swarm: MockSwarm, clients: list[Client])
         assert gp.lat == round(lat * 1e7) and gp.lon == round(lon * 1e7)
         assert gp.alt == pytest.approx(alt * 1000, abs=2) and gp.relative_alt == 0
 
-    # RLY_TX_PWR_DBM: set, read back, clamped to the radio's range, reported in telemetry
+    # RLY_TX_PWR_DBM: set, read back; stored as sent (a float parameter, as ArduPilot stores it),
+    # the radio transmits within its range and telemetry reports what it transmits
     for i, c in enumerate(clients):
         pv = c.param_set("RLY_TX_PWR_DBM", 1.25 * i)
         assert pv.param_value == pytest.approx(1.25 * i) and pv.param_type == M.MAV_PARAM_TYPE_REAL32
         assert c.param_read("RLY_TX_PWR_DBM").param_value == pytest.approx(1.25 * i)
-    assert clients[0].param_set("RLY_TX_PWR_DBM", 99.0).param_value == 30.0
-    assert clients[0].param_set("RLY_TX_PWR_DBM", -99.0).param_value == -30.0
+    assert clients[0].param_set("RLY_TX_PWR_DBM", 99.0).param_value == 99.0
+    assert clients[0].param_set("RLY_TX_PWR_DBM", -99.0).param_value == -99.0
     assert clients[0].set_interval(M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT, 5).result == M.MAV_RESULT_ACCEPTED
     nv = clients[0].wait("NAMED_VALUE_FLOAT", lambda m: m.name == "RLY_PWR")
     assert nv.value == -30.0
@@ -186,9 +187,21 @@ def test_parameter_protocol(swarm: MockSwarm, clients: list[Client]) -> None:
     # by name: param_index 65535, as ArduPilot answers
     pv = c.param_read("WPNAV_SPEED_UP")
     assert pv.param_index == 65535 and pv.param_value == 250.0
-    # type kept (INT8 stays INT8 even when set as REAL32) and value rounded
+    # type kept (INT8 stays INT8 even when set as REAL32) and the value truncated, as AP_Param::set_float
+    # stores it (plus 0.01 towards its sign first, so 2.999999 is 3)
     pv = c.param_set("FS_GCS_ENABLE", 1.7)
-    assert pv.param_type == M.MAV_PARAM_TYPE_INT8 and pv.param_value == 2.0
+    assert pv.param_type == M.MAV_PARAM_TYPE_INT8 and pv.param_value == 1.0
+    assert c.param_set("FS_GCS_ENABLE", 2.999999).param_value == 3.0
+    assert c.param_set("DISARM_DELAY", 2.7, M.MAV_PARAM_TYPE_INT8).param_value == 2.0
+    assert c.param_set("DISARM_DELAY", -1.5, M.MAV_PARAM_TYPE_INT8).param_value == -1.0
+    # integer types are limited to their C type only (INT8: -128..127), not to the documented range
+    assert c.param_set("DISARM_DELAY", 500, M.MAV_PARAM_TYPE_INT8).param_value == 127.0
+    c.param_set("DISARM_DELAY", 10, M.MAV_PARAM_TYPE_INT8)
+    # a float parameter keeps what was sent, below its documented minimum too (ArduCopter's
+    # waypoint controller limits the speed where it uses it; so does the mock's flight model)
+    assert c.param_set("WPNAV_SPEED", 5.0).param_value == 5.0
+    assert swarm.fleet.vxy_max[2] == pytest.approx(0.10)
+    assert c.param_set("WPNAV_SPEED", 5.5).param_value == 5.5
     # unknown names get no answer at all
     c.mav.param_set_send(c.sysid, 1, b"NO_SUCH_PARAM", 1.0, M.MAV_PARAM_TYPE_REAL32)
     c.mav.param_request_read_send(c.sysid, 1, b"NO_SUCH_PARAM", -1)
