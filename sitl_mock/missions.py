@@ -23,10 +23,13 @@ Uploads and downloads follow the MAVLink mission microservice, driven by the veh
   changes only the target altitude.
 
 Item 0 of the mission is home, as on ArduPilot: the list of a fresh vehicle holds home alone, an
-uploaded item 0 is stored but reads back as the vehicle's home. Items are otherwise stored as they
-were sent (ArduPilot packs them into its own storage format, which can drop parameters that a
-command does not use: not modelled) and live as long as the vehicle, so they survive a client's
-reconnect. Positions in items are global MAVLink frames (lat/lon 1e-7 degrees, altitude AMSL, above
+uploaded item 0 is stored but reads back as the vehicle's home. An item with a position reads back
+as ArduPilot's storage returns it: in MAV_FRAME_GLOBAL, _RELATIVE_ALT or _TERRAIN_ALT (never the
+``_INT`` frame numbers, whatever was sent), its altitude truncated to centimetres for the mission
+and to whole metres for rally points, zero for fence points. ArduPilot's storage also packs some
+commands' parameters (a waypoint's acceptance radius into a byte, unused ones dropped): not
+modelled, parameters come back as sent. Lists live as long as the vehicle, so they survive a
+client's reconnect. Positions in items are global MAVLink frames (lat/lon 1e-7 degrees, altitude AMSL, above
 home or above terrain); a guided target goes to mission ENU metres through
 :func:`sitl_mock.setpoints.global_to_enu`. AUTO is accepted with a mission; the mock does not fly it.
 """
@@ -57,6 +60,9 @@ _FRAMES = frozenset({
     M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
     M.MAV_FRAME_GLOBAL_TERRAIN_ALT, M.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT, M.MAV_FRAME_MISSION,
 })
+_NON_INT_FRAME = {M.MAV_FRAME_GLOBAL_INT: M.MAV_FRAME_GLOBAL,
+                  M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: M.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                  M.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT: M.MAV_FRAME_GLOBAL_TERRAIN_ALT}
 #: Seconds (simulated) before the outstanding request is sent again, and before an upload is given up.
 REQUEST_RETRY_S = 1.0
 UPLOAD_TIMEOUT_S = 8.0
@@ -79,6 +85,14 @@ class MissionItem:
     y: int
     z: float
     mission_type: int
+
+    def as_stored(self) -> MissionItem:
+        """The item as ArduPilot's storage gives it back (frame without ``_INT``, altitude units)."""
+        if self.frame == M.MAV_FRAME_MISSION:
+            return self
+        z = float(int(self.z * 100.0)) / 100.0 if self.mission_type == MISSION else (
+            float(int(self.z)) if self.mission_type == RALLY else 0.0)
+        return replace(self, frame=_NON_INT_FRAME.get(self.frame, self.frame), z=z)
 
     @classmethod
     def from_message(cls, msg) -> MissionItem:
@@ -231,7 +245,7 @@ class MissionProtocol:
             self.upload = None
             self._ack(peer, err, up.mission_type)
             return
-        up.items.append(item)
+        up.items.append(item.as_stored())
         up.last_s = self.clock.sim_s
         if len(up.items) < up.count:
             self._request(up)

@@ -165,7 +165,8 @@ def test_mission_fence_rally_upload_download_clear(swarm) -> None:
         mission = _items(home, 10)
         assert _upload(c, mission) == M.MAV_MISSION_ACCEPTED
         back = _download(c)
-        assert back[1:] == mission[1:]                                       # every value is exact in float32
+        # as ArduPilot's storage returns them: MAV_FRAME_GLOBAL_RELATIVE_ALT, not the _INT number sent
+        assert back[1:] == [(it[0], M.MAV_FRAME_GLOBAL_RELATIVE_ALT, *it[2:]) for it in mission[1:]]
         assert back[0][9] == round(home[0] * 1e7)                             # item 0 reads back as home
         for mt, n in ((1, 5), (2, 3)):
             assert _upload(c, _items(home, n, mt), mt) == M.MAV_MISSION_ACCEPTED
