@@ -13,6 +13,14 @@ from controller.core.errors import InputError
 from controller.core.units import w_to_dbm
 from controller.model.mission import Mission, load_mission
 from controller.optim.planner import IterationResult, Planner
+from controller.record.blueprint import (
+    VIEW_FLOW,
+    VIEW_INTERFERENCE,
+    VIEW_LAMBDA2,
+    VIEW_POWER,
+    VIEW_SCENE,
+    read_blueprint,
+)
 from controller.record.viz import (
     RerunLogger,
     RerunMissionObserver,
@@ -54,6 +62,42 @@ def test_recording_has_every_entity(mission: Mission, logged: tuple[list[Iterati
         si = contents.static[f"/world/si/{k}"]
         np.testing.assert_allclose(si["Points3D:positions"][0][0], mission.interference.si_m[k], atol=1e-4)
         assert si["i_th_dbm"][0][0] == pytest.approx(mission.interference.i_th_dbm[k])
+
+
+def _assert_designed_layout(path: Path) -> None:
+    """The default blueprint saved in ``path`` is the designed one (read back with rerun's reader)."""
+    root, timeline = read_blueprint(path)
+    assert timeline == "iteration"
+    assert root.kind == "Horizontal" and root.shares == (3.0, 2.0) and len(root.children) == 2
+    left, right = root.children
+    assert left.kind == "Vertical" and right.kind == "Vertical"
+    assert [(v.view_class, v.origin) for v in left.views()] == [("3D", "/world"), ("TextLog", "/events")]
+    assert left.views()[0].name == VIEW_SCENE and left.views()[0].contents == ("$origin/**",)
+    assert [(v.view_class, v.origin, v.name) for v in right.views()] == [
+        ("TimeSeries", "/metrics/max_flow_bps", VIEW_FLOW), ("TimeSeries", "/metrics/lambda2", VIEW_LAMBDA2),
+        ("TimeSeries", "/power", VIEW_POWER), ("TimeSeries", "/interference", VIEW_INTERFERENCE)]
+
+
+def test_recording_opens_with_the_designed_layout(mission: Mission,
+                                                  logged: tuple[list[IterationResult], Path]) -> None:
+    results, path = logged
+    _assert_designed_layout(path)
+    contents = read_rrd(path)
+    # what the views show: the power cap and each SI's I_th as grey reference series beside the data
+    cap = contents.temporal["/power/cap_dbm"]
+    assert cap["iteration"] == [r.iteration for r in results]
+    assert cap["Scalars:scalars"] == [[mission.radio.p_max_dbm]] * len(results)
+    assert contents.static["/power/cap_dbm"]["SeriesLines:names"] == [["cap p_max"]]
+    for k, th in enumerate(np.asarray(mission.interference.i_th_dbm).reshape(-1)):
+        style = contents.static[f"/interference/{k}_dbm"]["SeriesLines:names"][0]
+        if np.isfinite(th):
+            assert style == [f"SI {k} received", f"SI {k} I_th"]
+            assert contents.temporal[f"/interference/{k}_dbm"]["Scalars:scalars"][-1][1] == pytest.approx(th)
+        else:
+            assert style == [f"SI {k} received"]
+    # the 3D view's contents: the scene entities are all under its origin
+    assert {"/world/bs", "/world/ue", "/world/links", "/world/geofence"} <= set(contents.entities)
+    assert any(e.startswith("/world/uav/") for e in contents.entities)
 
 
 def test_logged_values_equal_the_planner_numbers(mission: Mission,
@@ -181,3 +225,4 @@ def test_sim_command_writes_a_recording(tmp_path: Path) -> None:
     flow = read_rrd(rrd).temporal["/metrics/max_flow_bps"]
     assert flow["iteration"] == [h["iteration"] for h in doc["history"]]
     assert flow["Scalars:scalars"][-1] == [doc["max_flow_bps"]]
+    _assert_designed_layout(rrd)

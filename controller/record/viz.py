@@ -13,8 +13,13 @@ the SDK's global recording, so tests and sweeps can hold several at once). The r
   with the rate; the bottleneck hop is drawn thicker and labelled ``bottleneck``;
 - ``metrics/max_flow_bps``, ``metrics/lambda2``, ``power/<sysid>_dbm`` and ``interference/<k>_dbm``
   (received interference and, when finite, the cap ``I_th`` as a second series) as Scalars;
+- ``power/cap_dbm``: the UAVs' power cap ``radio.p_max_dbm`` as a reference line beside their powers;
 - two timelines: ``iteration`` (sequence) and ``time`` (seconds: mission time when the caller gives
   it, otherwise wall-clock seconds since the logger was opened).
+
+Every recording carries the designed layout of :mod:`controller.record.blueprint` as its default
+blueprint, in the ``.rrd`` and in a spawned viewer alike (a viewer whose user rearranged it keeps
+the user's layout until reset, as rerun treats any default blueprint).
 
 The interference an SI receives is the largest over the UAVs of ``P_i |h_im|^2``: under TDMA one
 relay transmits at a time, so the worst slot is what the co-existing receiver sees and what the
@@ -50,9 +55,11 @@ from numpy.typing import NDArray
 from controller.core.errors import InputError
 from controller.core.units import format_rate, w_to_dbm
 from controller.model.mission import Mission
+from controller.record.blueprint import REFERENCE_RGB as _REFERENCE_RGB
+from controller.record.blueprint import mission_blueprint
 
-__all__ = ["RerunLogger", "RerunMissionObserver", "IterationLike", "RrdContents", "add_arguments",
-           "logger_from_args", "hop_colors", "read_rrd"]
+__all__ = ["IterationLike", "RerunLogger", "RerunMissionObserver", "RrdContents", "add_arguments", "hop_colors",
+           "logger_from_args", "read_rrd"]
 
 APPLICATION_ID = "skyrelay"
 
@@ -60,7 +67,6 @@ APPLICATION_ID = "skyrelay"
 _RATE_STOPS = np.array([[215, 48, 39], [252, 174, 97], [254, 224, 139], [166, 217, 106], [26, 152, 80]], float)
 _BOTTLENECK_RGB = (230, 0, 230)
 _BS_RGB, _UE_RGB, _SI_RGB, _UAV_RGB = (40, 90, 230), (20, 170, 60), (220, 40, 40), (250, 170, 20)
-
 
 class IterationLike(Protocol):
     """What the logger reads from a planner iteration (``controller.optim.planner.IterationResult``)."""
@@ -280,7 +286,7 @@ class RerunLogger:
             self.recording.spawn(connect=False)
             sinks.append(rr.GrpcSink())
         if sinks:
-            self.recording.set_sinks(*sinks)
+            self.recording.set_sinks(*sinks, default_blueprint=mission_blueprint(mission))
         elif memory:
             # held so the in-memory sink lives as long as the logger (the benchmark measures it)
             self._memory = self.recording.memory_recording()
@@ -314,8 +320,10 @@ class RerunLogger:
                                  si_power_dbm=float(np.asarray(m.interference.si_power_dbm).reshape(-1)[k])),
                     static=True)
             names = ["received"] + (["I_th"] if math.isfinite(th) else [])
-            colors = [_SI_RGB] + ([(120, 120, 120)] if math.isfinite(th) else [])
-            rec.log(f"interference/{k}_dbm", rr.SeriesLines(names=names, colors=colors), static=True)
+            colors = [_SI_RGB] + ([_REFERENCE_RGB] if math.isfinite(th) else [])
+            widths = [2.0] + ([1.0] if math.isfinite(th) else [])
+            rec.log(f"interference/{k}_dbm", rr.SeriesLines(names=[f"SI {k} {n}" for n in names], colors=colors,
+                                                            widths=widths), static=True)
         box = m.safety
         lo = np.array([box.geofence_min_m[0], box.geofence_min_m[1], box.altitude_min_m])
         hi = np.array([box.geofence_max_m[0], box.geofence_max_m[1], box.altitude_max_m])
@@ -325,6 +333,8 @@ class RerunLogger:
         rec.log("metrics/lambda2", rr.SeriesLines(names=["lambda_2"]), static=True)
         for sid in self._sysids:
             rec.log(f"power/{sid}_dbm", rr.SeriesLines(names=[f"UAV {sid} power (dBm)"]), static=True)
+        rec.log("power/cap_dbm", rr.SeriesLines(names=["cap p_max"], colors=[_REFERENCE_RGB], widths=[1.0]),
+                static=True)
 
     @staticmethod
     def _cap_text(th_dbm: float) -> str:
@@ -405,6 +415,8 @@ class RerunLogger:
                          columns=[_column(scalars, "scalar", [r.max_flow_bps for r in rows])])
         rec.send_columns("metrics/lambda2", indexes=idx,
                          columns=[_column(scalars, "scalar", [r.lambda2 for r in rows])])
+        rec.send_columns("power/cap_dbm", indexes=idx,
+                         columns=[_column(scalars, "scalar", np.full(t, float(m.radio.p_max_dbm)))])
 
         for sid in dict.fromkeys(s for r in rows for s in r.sysids):
             sel = [r for r in rows if sid in r.sysids]
@@ -598,3 +610,4 @@ def read_rrd(path: str | Path) -> RrdContents:
             values = col.cast("int64").to_pylist() if name == "time" else col.to_pylist()
             cols.setdefault(name, []).extend(values)
     return RrdContents(static=static, temporal=temporal)
+
