@@ -5,7 +5,7 @@ the mission / fence / rally protocols over UDP with a pymavlink client (upload, 
 acks and their errors, storage per vehicle across a reconnect, guided MISSION_ITEM_INT targets),
 parameter storage as ArduPilot's ``AP_Param::set_float`` does it, and ArduCopter's flight modes
 with their refusals. The same exchanges driven by the real MAVProxy and MAVSDK are in
-``test_mock_mavproxy.py`` and ``test_mock_mavsdk_mission.py``.
+``test_mock_mavproxy.py`` and ``test_mock_mavsdk_plugins.py``.
 """
 
 from __future__ import annotations

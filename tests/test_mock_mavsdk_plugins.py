@@ -1,4 +1,4 @@
-"""MAVSDK 4.x's mission and parameter plugins against a mock ArduCopter over UDP.
+"""MAVSDK 4.x's mission, parameter and FTP plugins against a mock ArduCopter over UDP.
 
 ``MissionRaw`` (the plugin MAVSDK's maintainers point ArduPilot users to) uploads a 10-item
 mission with home as item 0, as ArduPilot expects, and downloads it again: the same items come
@@ -7,7 +7,8 @@ back, in the frames ArduPilot returns (MAV_FRAME_GLOBAL_RELATIVE_ALT for MAVSDK'
 way. MAVSDK's higher-level ``Mission`` plugin is written for PX4: against ArduPilot its first item
 lands in the home slot and its download fails (MAVSDK issues 2029 and 2735); the mock behaves as
 ArduPilot does, and the test pins that down. The ``Param`` plugin lists every parameter with its
-type and sets a float and an integer one through the calls for each type.
+type and sets a float and an integer one through the calls for each type. The ``Ftp`` plugin lists
+the vehicle's directories and downloads ``@PARAM/param.pck`` with and without burst reads.
 """
 
 from __future__ import annotations
@@ -20,12 +21,14 @@ import pytest
 pytest.importorskip("mavsdk")
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+from mavsdk.asyncio.plugins.ftp import FtpAsync
 from mavsdk.asyncio.plugins.mission import MissionAsync
 from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
 from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.plugins.mission.mission import MissionItem, MissionPlan
 from mavsdk.plugins.mission_raw.mission_raw import MissionItem as RawItem
 
+from sitl_mock import ftp
 from sitl_mock.client import M
 from sitl_mock.swarm import MockSwarm
 
@@ -149,3 +152,29 @@ def test_param_plugin_list_and_typed_sets() -> None:
         asyncio.run(main())
     finally:
         swarm.stop()
+
+
+def test_ftp_plugin_lists_and_downloads_the_parameter_file(tmp_path) -> None:
+    swarm = MockSwarm(count=1, base_port=None, ekf_warmup_s=0.0).start()
+
+    async def main() -> None:
+        cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        async with Mavsdk(cfg) as mav:
+            client = FtpAsync(await _system(mav, swarm.ports[0]))
+            root = await asyncio.wait_for(client.list_directory("/"), 10)
+            assert [e.name for e in root.entries] == ["@PARAM"]
+            listing = await asyncio.wait_for(client.list_directory("@PARAM"), 10)
+            expected = ftp.pack_params(swarm.vehicles[0].params)
+            assert [(e.name, e.size_bytes) for e in listing.entries] == \
+                [("param.pck", len(expected))]
+            for burst in (True, False):
+                (tmp_path / str(burst)).mkdir()
+                async for _ in client.download("@PARAM/param.pck", str(tmp_path / str(burst)), burst):
+                    pass
+                assert (tmp_path / str(burst) / "param.pck").read_bytes() == expected
+
+    try:
+        asyncio.run(main())
+    finally:
+        swarm.stop()
+    assert swarm.errors == 0 and swarm.links[0].handler_errors == 0
