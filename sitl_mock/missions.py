@@ -36,6 +36,7 @@ home or above terrain); a guided target goes to mission ENU metres through
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, replace
 from typing import Any
@@ -98,7 +99,8 @@ class MissionItem:
     def from_message(cls, msg) -> MissionItem:
         """From MISSION_ITEM_INT, or MISSION_ITEM (float degrees, turned into 1e-7 degrees)."""
         if msg.get_type() == "MISSION_ITEM":
-            x, y = round(msg.x * 1e7), round(msg.y * 1e7)
+            # degrees as float; a value that is not finite becomes one the range checks refuse
+            x, y = (round(v * 1e7) if math.isfinite(v) else 2**31 - 1 for v in (msg.x, msg.y))
         else:
             x, y = int(msg.x), int(msg.y)
         return cls(int(msg.seq), int(msg.frame), int(msg.command), int(msg.current), int(msg.autocontinue),

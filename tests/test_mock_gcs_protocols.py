@@ -342,3 +342,25 @@ def test_arducopter_modes_and_refusals() -> None:
     v = _vehicle()
     assert v.set_mode(n["GUIDED"], 0.0) == 0 and v.arm(True, False, 0.0) == 0 and v.takeoff(10.0, 0.0) == 0
     assert v.set_mode(n["SMART_RTL"], 1.0) == 0 and v.rtl_phase == "climb"
+
+
+def test_random_frames_of_the_new_families_raise_nothing() -> None:
+    """Valid-CRC frames with random payloads (NaN, huge, garbage paths) never make a handler fail."""
+    from pymavlink.mavutil import x25crc
+
+    sw = MockSwarm(count=1, base_port=None, ekf_warmup_s=0.0)
+    link = sw.links[0]
+    rng = np.random.default_rng(17)
+    kinds = ["FILE_TRANSFER_PROTOCOL", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_COUNT", "MISSION_CLEAR_ALL",
+             "MISSION_SET_CURRENT", "MISSION_REQUEST_LIST", "MISSION_REQUEST_INT", "MISSION_REQUEST"]
+    for n in range(6000):
+        cls = getattr(M, f"MAVLink_{kinds[n % len(kinds)].lower()}_message")
+        size = cls.unpacker.size
+        payload = bytearray(rng.integers(0, 256, int(rng.integers(1, size + 1)), dtype=np.uint8).tobytes())
+        header = bytes([0xFD, len(payload), 0, 0, 0, 255, 190]) + cls.id.to_bytes(3, "little")
+        crc = x25crc(header[1:] + bytes(payload) + bytes([cls.crc_extra])).crc
+        link.receive(header + bytes(payload) + crc.to_bytes(2, "little"))
+        link.missions.update()
+        link.out.clear()
+    assert link.received > 500          # enough of them were addressed to the vehicle to reach a handler
+    assert link.handler_errors == 0
