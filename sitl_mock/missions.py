@@ -129,6 +129,7 @@ class MissionProtocol:
         self.clock = link.clock
         self.lists: dict[int, list[MissionItem]] = {MISSION: [], FENCE: [], RALLY: []}
         self.current_seq = 0
+        #: the upload in progress (the swarm calls :meth:`update` while there is one)
         self.upload: _Upload | None = None
         self._done: tuple[tuple[int, int], int, int] | None = None  # (peer, type, last seq) of the last upload
 
@@ -290,11 +291,6 @@ class MissionProtocol:
         self._ack(peer, M.MAV_MISSION_ACCEPTED if ok else M.MAV_MISSION_ERROR, MISSION)
 
     # ------------------------------------------------------------------ timers
-    @property
-    def pending(self) -> bool:
-        """Whether an upload is waiting for an item (so :meth:`update` has work)."""
-        return self.upload is not None
-
     def update(self) -> None:
         """Re-ask for the outstanding item after :data:`REQUEST_RETRY_S`; cancel after :data:`UPLOAD_TIMEOUT_S`."""
         up = self.upload

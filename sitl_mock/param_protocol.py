@@ -26,13 +26,17 @@ def param_name(raw: bytes | str) -> str:
 
 
 class ParamProtocol:
-    """One vehicle's parameter protocol state (the cursor of a list answer in progress)."""
+    """One vehicle's parameter protocol.
+
+    The cursor of a list answer in progress is the endpoint's plain ``param_cursor`` attribute (the
+    swarm's loop reads it for every vehicle on every turn).
+    """
 
     def __init__(self, link: Any) -> None:
         self.params = link.params
         self.enc = link.enc
         self.send = link.send
-        self.cursor: int | None = None
+        self.link = link
 
     def value(self, index: int, reply_index: int) -> None:
         """Queue PARAM_VALUE of parameter ``index``, reported with ``reply_index``."""
@@ -61,14 +65,14 @@ class ParamProtocol:
 
     def request_list(self) -> None:
         """PARAM_REQUEST_LIST: start (or restart) the list answer."""
-        self.cursor = 0
+        self.link.param_cursor = 0
 
     def pump(self) -> None:
         """Send the next burst of a PARAM_REQUEST_LIST answer."""
-        c = self.cursor
+        c = self.link.param_cursor
         if c is None:
             return
         end = min(c + PARAM_BURST, self.params.count)
         for index in range(c, end):
             self.value(index, index)
-        self.cursor = None if end >= self.params.count else end
+        self.link.param_cursor = None if end >= self.params.count else end

@@ -144,6 +144,8 @@ class VehicleEndpoint:
         # seen_types: how the MAVSDK connect sequence in the docs was found
         self.seen_types: dict[str, int] = {}
         self.log_rx = False
+        #: index of the next parameter of a PARAM_REQUEST_LIST answer in progress, None when idle
+        self.param_cursor: int | None = None
         self.tx = Telemetry(self)
         self.commands = CommandHandler(self)
         self.param_protocol = ParamProtocol(self)
@@ -193,11 +195,6 @@ class VehicleEndpoint:
     def interval_us(self, msg_id: int) -> int:
         """Current interval of a message for MESSAGE_INTERVAL, microseconds; -1 when off."""
         return self.commands.interval_us(msg_id)
-
-    @property
-    def param_cursor(self) -> int | None:
-        """Index of the next parameter of a PARAM_REQUEST_LIST answer in progress, None when idle."""
-        return self.param_protocol.cursor
 
     def pump_params(self) -> None:
         """Send the next burst of a PARAM_REQUEST_LIST answer."""

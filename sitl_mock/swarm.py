@@ -342,7 +342,7 @@ class MockSwarm:
                 for link in links:
                     if link.param_cursor is not None:
                         link.pump_params()
-                    if link.missions.pending:
+                    if link.missions.upload is not None:
                         link.missions.update()
                     if link.v.texts or link.v.home_changed:
                         link.flush_texts()
