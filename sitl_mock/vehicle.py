@@ -324,10 +324,12 @@ class Vehicle:
         """
         name = _TEXT_NAMES[mode]
         cmds = self.mission_commands
+        failed = f"Mode change to {name} failed: init failed"
         if mode == FOLLOW:
-            return "Set FOLL_ENABLE = 1"
+            self.text(SEV_WARNING, "Set FOLL_ENABLE = 1")  # ModeFollow::init says why, then set_mode
+            return failed
         if mode in (FLOWHOLD, TURTLE) or (mode == SMART_RTL and not self.armed):
-            return f"Mode change to {name} failed: init failed"
+            return failed
         if mode == AUTO_RTL and _DO_LAND_START not in cmds:
             return f"Mode change to {name} failed: no DO_LAND_START"
         if not self.armed:
@@ -335,13 +337,14 @@ class Vehicle:
         if mode in _NEEDS_POSITION and not self.ekf_ready:
             return f"Mode change to {name} failed: requires position"
         if mode == AUTO and not cmds:
-            return f"Mode change to {name} failed: init failed"  # ModeAuto::init needs a mission
+            return failed  # ModeAuto::init needs a mission
         if mode == AUTO and not self.flying and cmds[0] != _NAV_TAKEOFF:
-            return "Auto: Missing Takeoff Cmd"
+            self.text(SEV_CRITICAL, "Auto: Missing Takeoff Cmd")
+            return failed
         flip_from = {ACRO, STABILIZE, ALT_HOLD}
         if (mode == FLIP and (not self.flying or self.mode not in flip_from)) or (
                 mode in (AUTOTUNE, SYSTEMID) and not self.flying) or mode == THROW:
-            return f"Mode change to {name} failed: init failed"
+            return failed
         return None
 
     def set_mode(self, mode: int, now_s: float) -> int:

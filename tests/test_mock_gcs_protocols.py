@@ -307,11 +307,13 @@ def test_arducopter_modes_and_refusals() -> None:
     for name in ("GUIDED", "LOITER", "POSHOLD", "CIRCLE", "AUTO", "BRAKE", "ALT_HOLD", "ACRO", "SPORT", "DRIFT"):
         assert v.set_mode(n[name], 0.0) == 0, name
     # modes that cannot start at all
-    for name, text in (("FOLLOW", "Set FOLL_ENABLE = 1"), ("FLOWHOLD", "init failed"),
+    for name, text in (("FOLLOW", "FOLLOW failed: init failed"), ("FLOWHOLD", "init failed"),
                        ("SMART_RTL", "SMARTRTL failed: init failed"), ("AUTO_RTL", "DO_LAND_START")):
         v.texts.clear()
         assert v.set_mode(n[name], 0.0) == 4, name
         assert text in v.texts[-1][1]
+        if name == "FOLLOW":
+            assert v.texts[0][1] == "Set FOLL_ENABLE = 1"
     assert v.set_mode(8, 0.0) == 4 and v.texts[-1][1] == "No such mode 8"
     assert v.set_mode(26, 0.0) == 4                        # AUTOROTATE: helicopters only
     # arming: the modes whose allows_arming() is true
@@ -326,7 +328,8 @@ def test_arducopter_modes_and_refusals() -> None:
     assert v.set_mode(n["GUIDED"], 0.0) == 0 and v.arm(True, False, 0.0) == 0
     assert v.set_mode(n["AUTO"], 0.0) == 4 and "init failed" in v.texts[-1][1]
     v.mission_commands = (M.MAV_CMD_NAV_WAYPOINT,)
-    assert v.set_mode(n["AUTO"], 0.0) == 4 and v.texts[-1][1] == "Auto: Missing Takeoff Cmd"
+    assert v.set_mode(n["AUTO"], 0.0) == 4 and v.texts[-2][1] == "Auto: Missing Takeoff Cmd"
+    assert v.texts[-1][1] == "Mode change to AUTO failed: init failed"
     for name in ("THROW", "FLIP", "AUTOTUNE"):
         assert v.set_mode(n[name], 0.0) == 4, name
     v.mission_commands = (M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_NAV_WAYPOINT)
