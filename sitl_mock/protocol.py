@@ -509,7 +509,9 @@ class VehicleLink:
                 continue
             if msg is None:
                 break  # an incomplete (truncated) frame: discard the rest of this datagram
-            if msg.get_type() == "BAD_DATA":
+            if msg.get_type() == "BAD_DATA" or isinstance(msg, mavlink.MAVLink_unknown):
+                # an unknown message id has no CRC_EXTRA, so pymavlink cannot check its CRC: a
+                # corrupted id is indistinguishable from noise and must never count as a packet
                 self.bad_frames += 1
                 continue
             authenticated = True

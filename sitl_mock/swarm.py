@@ -182,6 +182,8 @@ class MockSwarm:
         self._wake_r: socket.socket | None = None
         self._wake_w: socket.socket | None = None
         self.wall_started_s = 0.0
+        #: times simulated time slipped behind the wall clock (overload or a stopped process)
+        self.clock_slips = 0
         #: exceptions caught in the loop (a correct mock keeps this at zero)
         self.errors = 0
         #: the exception that ended the loop, if one did; :meth:`stop` re-raises it
@@ -321,9 +323,14 @@ class MockSwarm:
                 target_sim = sim0 + (now_w - wall0) * speedup
                 steps = int((target_sim - phys_s) / PHYSICS_DT_S)
                 if steps > MAX_STEPS_PER_TURN:
-                    # overloaded: let simulated time slip rather than fall ever further behind
+                    # overloaded, or stopped (SIGSTOP, a suspended laptop): let simulated time slip
+                    # rather than fall ever further behind, and take the telemetry clock along:
+                    # a target computed before the slip would schedule every stream as far ahead
+                    # as the stall lasted, and the vehicle would stay silent as long again
                     sim0 -= (steps - MAX_STEPS_PER_TURN) * PHYSICS_DT_S
                     steps = MAX_STEPS_PER_TURN
+                    target_sim = sim0 + (now_w - wall0) * speedup
+                    self.clock_slips += 1
                 for _ in range(steps):
                     fleet.step(PHYSICS_DT_S)
                     phys_s += PHYSICS_DT_S

@@ -47,7 +47,7 @@ BAD = [
     ("bandwidth_hz = 10.0e3", "bandwidth_hz = nan", "radio.bandwidth_hz", "nan", "finite number"),
     ("altitude_max_m = 120.0", "altitude_max_m = 2.0", "safety.altitude_max_m", "2.0", "> safety.altitude_min_m"),
     ("i_th_dbm = -30.0", "i_th_dbm = 25.0", "interference.i_th_dbm", "25.0", "below radio.p_max_dbm"),
-    ("count = 8\n", "count = 0\n", "uavs.count", "0", "an integer in [1, 100000]"),
+    ("count = 8\n", "count = 0\n", "uavs.count", "0", "an integer in [1, 255]"),
     ("[uavs]\n", "[uavs]\nsysids = [1, 2, 3, 3, 5, 6, 7, 8]\n", "uavs.sysids", "[1, 2, 3, 3", "duplicated: 3"),
     ("[radio]\n", "[radio]\nbandwith_hz = 5e3\n", "radio.bandwith_hz", "5000.0", "no such key"),
     ("y0 = 1.0e-3", "y0 = 0.0", "safety_term.y0", "0.0", "(0, 1]"),
@@ -55,7 +55,7 @@ BAD = [
     ("[22.2, 0.0, 16.1],", "[22.2, 0.0, 1.0],", "uavs.initial_m[0]", "1.0", "altitude bounds"),
     ("[22.2, 0.0, 16.1],", "[22.2, 0.0],", "uavs.initial_m[0]", "[22.2, 0.0]", "3 finite numbers"),
     ("mode = \"3d\"", "mode = \"xyz\"", "planner.mode", "'xyz'", '"3d", "xy", "xz", "yz"'),
-    ("max_iterations = 200", "max_iterations = 2.5", "planner.max_iterations", "2.5", "an integer >= 1"),
+    ("max_iterations = 200", "max_iterations = 2.5", "planner.max_iterations", "2.5", "an integer in [1, 1000000]"),
 ]
 
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 from typing import Any
 
 __all__ = ["add_arguments", "run", "EXIT_LINK_FAILURE", "EXIT_INTERRUPTED"]
@@ -47,21 +46,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     viz.add_arguments(parser)
 
 
-def _check_out(path: str | None) -> Path | None:
-    from controller.core.errors import InputError
-
-    if path is None:
-        return None
-    p = Path(path)
-    if not p.parent.exists():
-        raise InputError("--out", path, "a file in an existing directory")
-    return p
-
-
 def run(args: argparse.Namespace) -> int:
     """Fly the mission; progress lines on stderr, the result JSON to ``--out`` or stdout."""
     import asyncio
 
+    from controller.commands.checks import GuardedLog, check_outputs, in_mission_terms
     from controller.core.errors import InputError
     from controller.links.base import LinkError, MissionAbort
     from controller.model.mission import load_mission
@@ -69,9 +58,11 @@ def run(args: argparse.Namespace) -> int:
     from controller.record.report import write_result
 
     mission = load_mission(args.mission)
-    if args.max_iterations is not None and args.max_iterations < 1:
-        raise InputError("--max-iterations", args.max_iterations, "an integer >= 1")
-    _check_out(args.out)  # before flying: a bad --out must not cost a whole mission
+    if args.max_iterations is not None and not 1 <= args.max_iterations <= 1_000_000:
+        raise InputError("--max-iterations", args.max_iterations, "an integer in [1, 1000000]")
+    # before flying: a bad output must not cost a whole mission, nor overwrite an input
+    check_outputs({"--out": args.out, "--log": args.log, "--rrd": getattr(args, "rrd", None)},
+                  [args.mission, args.signing_key, mission.signing.key_file])
     signing_key = None
     if args.signing_key is not None:
         from controller.links.keys import load_signing_key
@@ -80,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     if args.backend == "mavsdk" and (signing_key is not None or mission.signing.key_file is not None):
         raise InputError("--backend", "mavsdk", "pymavlink with a signing key (MAVSDK cannot sign)")
     viz_logger = _viz_logger(args, mission)
-    log = FlightLog(args.log)
+    log = GuardedLog(FlightLog(args.log))  # a write failure in flight is reported once, never fatal
     try:
         result = asyncio.run(fly(mission, backend=args.backend, log=log, viz_logger=viz_logger,
                                  max_iterations=args.max_iterations, signing_key=signing_key))
@@ -88,6 +79,10 @@ def run(args: argparse.Namespace) -> int:
         log.write("end", status="failed", error=str(exc))
         print(f"skyrelay run: error: {exc}", file=sys.stderr)
         return EXIT_LINK_FAILURE
+    except InputError as exc:  # from the model or planner mid-flight (validation is meant to make it unreachable)
+        err = in_mission_terms(exc, mission.source)
+        log.write("end", status="failed", error=str(err))
+        raise err from None
     except (KeyboardInterrupt, asyncio.CancelledError):
         log.write("end", status="interrupted")
         print("skyrelay run: interrupted; vehicles told to hold", file=sys.stderr)

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
@@ -47,18 +46,20 @@ def progress_line(res: "IterationResult") -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Plan the mission and write the result; progress on stderr."""
+    from controller.commands.checks import check_outputs, in_mission_terms
     from controller.core.errors import InputError
     from controller.model.mission import load_mission
     from controller.optim.planner import Planner
     from controller.record.report import result_json, write_result
 
     mission = load_mission(args.mission)
-    out_path = Path(args.out) if args.out else None
-    if out_path is not None and not out_path.parent.exists():
-        raise InputError("--out", args.out, "a file in an existing directory")
+    check_outputs({"--out": args.out, "--rrd": getattr(args, "rrd", None)}, [args.mission])
     from controller.record import viz
 
-    planner = Planner(mission)
+    try:
+        planner = Planner(mission)
+    except InputError as err:
+        raise in_mission_terms(err, mission.source) from None
     logger = viz.logger_from_args(args, mission)
 
     def progress(r: "IterationResult") -> None:
@@ -68,6 +69,8 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         results = planner.run(progress=progress)
+    except InputError as err:
+        raise in_mission_terms(err, mission.source) from None
     finally:
         if logger is not None:
             logger.close()

@@ -22,7 +22,10 @@ def describe_value(value: Any, limit: int = 80) -> str:
     A long value loses its middle, not its end: the end of a path is the file name the user
     needs to see.
     """
-    text = repr(value).replace("\n", " ")
+    try:
+        text = repr(value).replace("\n", " ")
+    except (ValueError, RecursionError):  # an integer past Python's digit limit, a structure nested too deep
+        text = f"<{type(value).__name__} too large to show>"
     if len(text) <= limit:
         return text
     head = (limit - 3) // 3

@@ -14,6 +14,7 @@ import string
 from pathlib import Path
 
 from controller.core.errors import InputError
+from controller.core.files import MAX_KEY_BYTES, read_user_text
 
 __all__ = ["load_signing_key", "parse_signing_key", "SIGNING_KEY_BYTES"]
 
@@ -54,20 +55,13 @@ def load_signing_key(path: str | Path, field: str = "--signing-key") -> bytes:
     Raises
     ------
     InputError
-        The file is missing, unreadable, not UTF-8 text, or empty. The message names the file,
+        The file is missing, unreadable, not a regular file (a device, a FIFO, a directory), larger
+        than :data:`~controller.core.files.MAX_KEY_BYTES`, not UTF-8 text, or empty. The message names the file,
         never its contents.
     """
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(field, str(p), "an existing key file") from None
-    except IsADirectoryError:
-        raise InputError(field, str(p), "a key file, not a directory") from None
-    except UnicodeDecodeError:
-        raise InputError(field, str(p), "a text file with 64 hex characters or a passphrase") from None
-    except OSError as err:
-        raise InputError(field, str(p), f"a readable key file ({err.strerror})") from None
+    # a regular file of at most MAX_KEY_BYTES: never a device, a FIFO or a directory
+    text = read_user_text(p, field, MAX_KEY_BYTES, "key file")
     try:
         return parse_signing_key(text)
     except ValueError as err:

@@ -126,7 +126,7 @@ class PymavlinkBackend(LinkBackend):
         for url, sysids in by_url.items():
             try:
                 # TCP and serial opens can block for their connect retries: keep them off the loop.
-                conn = await self._loop.run_in_executor(None, self._open, url)
+                conn = await self._loop.run_in_executor(None, self._open, url, sysids)
             except Exception as exc:  # pymavlink raises bare Exceptions and OSErrors alike
                 first = min(sysids)
                 raise LinkError(f"{self.describe(first)}: cannot open link: {exc}") from None
@@ -141,7 +141,7 @@ class PymavlinkBackend(LinkBackend):
         self._send_gcs_heartbeats()
         self._tasks.append(asyncio.create_task(self._gcs_heartbeat_loop()))
 
-    def _open(self, url: str) -> Any:
+    def _open(self, url: str, sysids: set[int] | None = None) -> Any:
         serial = split_serial(url)
         if serial is not None:
             conn = mavutil.mavlink_connection(serial[0], baud=serial[1], source_system=GCS_SYSID,
@@ -151,8 +151,20 @@ class PymavlinkBackend(LinkBackend):
                                               autoreconnect=url.startswith("tcp:"))
         from controller.links.signing import harden_connection
 
-        # signing both ways (with a key) and one parse per UDP datagram: controller.links.signing
-        conn.skyrelay_signing = harden_connection(conn, self.signing_key, self.signing_link_id)
+        # on UDP: bound to the interface that reaches the vehicle, only its datagrams parsed
+        # (controller.links.peers); signing both ways (with a key) and one parse per UDP datagram
+        # (controller.links.signing)
+        first = min(sysids) if sysids else 0
+
+        def on_drop(addr: tuple[str, int], total: int) -> None:
+            self.emit("foreign_datagrams", first, url=url, source=f"{addr[0]}:{addr[1]}", dropped_so_far=total)
+
+        try:
+            conn.skyrelay_signing = harden_connection(conn, self.signing_key, self.signing_link_id, url,
+                                                      sysids or (), on_drop)
+        except OSError:
+            conn.close()
+            raise
         return conn
 
     async def close(self) -> None:

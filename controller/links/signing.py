@@ -31,11 +31,13 @@ The key is never logged: nothing here formats it, and :class:`SigningStats` hold
 from __future__ import annotations
 
 import collections
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
 from pymavlink import mavutil
 
+from controller.links.peers import PeerFilter, restrict_peer
 from controller.links.signature import ACCEPT_UNSIGNED_MSG_IDS, SignatureChecker
 
 __all__ = ["harden_connection", "install_signing", "parse_per_datagram", "SigningStats",
@@ -121,7 +123,7 @@ def _reset_parser(mav: Any) -> None:
     mav.have_prefix_error = False
 
 
-def parse_per_datagram(conn: Any) -> None:
+def parse_per_datagram(conn: Any, peer_filter: PeerFilter | None = None) -> None:
     """Make a UDP ``mavutil`` connection's ``recv_msg`` parse each datagram on its own.
 
     ``recv_msg`` keeps its contract for the caller: one message per call, ``None`` when no datagram
@@ -133,6 +135,8 @@ def parse_per_datagram(conn: Any) -> None:
     mav.robust_parsing = True  # bad bytes come back as BAD_DATA instead of an exception per byte
     pending: collections.deque = collections.deque()
     nothing_valid = mavutil.mavlink.MAVLink_bad_data(bytearray(), "datagram without a valid frame")
+    unknown = [0]  # frames with an unknown message id, dropped (conn.skyrelay_unknown_frames())
+    conn.skyrelay_unknown_frames = lambda: unknown[0]
 
     def recv_msg() -> Any:
         if pending:
@@ -157,7 +161,11 @@ def parse_per_datagram(conn: Any) -> None:
             chunk = b""
             if msg is None:
                 break  # an unfinished frame at the end of the datagram: dropped with it
-            if msg.get_type() != "BAD_DATA":
+            if isinstance(msg, mavutil.mavlink.MAVLink_unknown):
+                # an unknown message id: pymavlink cannot check its CRC (no CRC_EXTRA), so it may be
+                # any known message with a flipped id bit; never acted on, counted as dropped
+                unknown[0] += 1
+            elif msg.get_type() != "BAD_DATA" and (peer_filter is None or peer_filter.message_ok(msg, conn)):
                 try:
                     conn.post_message(msg)
                 except Exception:  # mavutil's bookkeeping must not lose the message
@@ -166,18 +174,27 @@ def parse_per_datagram(conn: Any) -> None:
             if mav.buf_len() <= 0:
                 break
         _reset_parser(mav)
+        if peer_filter is not None:
+            peer_filter.after_recv(conn)
         return pending.popleft() if pending else nothing_valid
 
     conn.recv_msg = recv_msg
 
 
-def harden_connection(conn: Any, secret_key: bytes | None, link_id: int) -> SigningStats | None:
-    """Prepare a fresh ``mavutil`` connection: per-datagram parsing on UDP, signing with a key.
+def harden_connection(conn: Any, secret_key: bytes | None, link_id: int, url: str | None = None,
+                      sysids: Iterable[int] = (),
+                      on_drop: Callable[[tuple[str, int], int], None] | None = None) -> SigningStats | None:
+    """Prepare a fresh ``mavutil`` connection: peer rule and per-datagram parsing on UDP, signing with a key.
 
-    Returns the signing counters, or ``None`` without a key.
+    With ``url`` (the link URL it was opened from) and the link's expected ``sysids``, a UDP link
+    trusts only its peer (:func:`controller.links.peers.restrict_peer`); the filter is left on
+    ``conn.skyrelay_peers``. Returns the signing counters, or ``None`` without a key.
     """
+    conn.skyrelay_peers = None
     if isinstance(conn, mavutil.mavudp):
-        parse_per_datagram(conn)
+        if url is not None:
+            conn.skyrelay_peers = restrict_peer(conn, url, sysids, on_drop)
+        parse_per_datagram(conn, conn.skyrelay_peers)
     if secret_key is None:
         return None
     return install_signing(conn.mav, secret_key, link_id)

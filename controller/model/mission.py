@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller.core.errors import InputError
+from controller.core.files import MAX_MISSION_BYTES, read_user_text
 from controller.core.frames import GeoOrigin
 from controller.core.units import dbm_to_w
 
@@ -47,6 +48,17 @@ __all__ = [
 ]
 
 SPEED_OF_LIGHT_M_S = 299_792_458.0
+#: Largest |coordinate| of any mission position, geofence corner or SI box, metres (mission ENU).
+#: 100 km keeps every derived quantity in range: the mock's GLOBAL_INT fields (int32 degE7 and
+#: millimetres), path gains (no underflow to zero at 20 dBm) and the planner's rates.
+MAX_EXTENT_M = 100_000.0
+#: Altitudes (z of positions, safety bounds) lie in [MIN_ALTITUDE_M, MAX_ALTITUDE_M], mission ENU m.
+MIN_ALTITUDE_M = -1_000.0
+MAX_ALTITUDE_M = 10_000.0
+#: The most UAVs a mission can have: each needs its own MAVLink system id, and there are 255 (1..255).
+MAX_UAVS = 255
+#: Least distance between a UAV's initial position and any other node (BS, UE, SI, UAV), metres.
+MIN_NODE_DISTANCE_M = 0.1
 PLANE_MODES = ("3d", "xy", "xz", "yz")
 
 
@@ -342,13 +354,17 @@ class _Table:
             raise self.fail(extra[0], self.data[extra[0]], "no such key here (check the spelling)")
 
 
+def _bound_text(x: float) -> str:
+    return str(x) if isinstance(x, int) else f"{x:g}"
+
+
 def _range_text(kind: str, low: float | None, high: float | None, low_open: bool) -> str:
     if low is not None and high is not None:
-        return f"{kind} in {'(' if low_open else '['}{low:g}, {high:g}]"
+        return f"{kind} in {'(' if low_open else '['}{_bound_text(low)}, {_bound_text(high)}]"
     if low is not None:
-        return f"{kind} {'>' if low_open else '>='} {low:g}"
+        return f"{kind} {'>' if low_open else '>='} {_bound_text(low)}"
     if high is not None:
-        return f"{kind} <= {high:g}"
+        return f"{kind} <= {_bound_text(high)}"
     return kind
 
 
@@ -359,7 +375,10 @@ def _check_number(t: _Table, key: str, value: Any, low: float | None, high: floa
         expected += " (or inf for none)"
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise t.fail(key, value, expected)
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:  # an integer beyond the float range: no range here admits it
+        raise t.fail(key, value, expected) from None
     if math.isnan(x) or (math.isinf(x) and not (allow_inf and x > 0)):
         raise t.fail(key, value, expected)
     if math.isinf(x):
@@ -371,12 +390,19 @@ def _check_number(t: _Table, key: str, value: Any, low: float | None, high: floa
     return x
 
 
-def _check_vector(t: _Table, key: str, value: Any, length: int) -> NDArray[np.float64]:
-    expected = f"a list of {length} finite numbers"
+def _check_vector(t: _Table, key: str, value: Any, length: int, limit: float = MAX_EXTENT_M
+                  ) -> NDArray[np.float64]:
+    expected = f"a list of {length} finite numbers in [-{limit:g}, {limit:g}] m"
     if not isinstance(value, list) or len(value) != length:
         raise t.fail(key, value, expected)
     for v in value:
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise t.fail(key, value, expected)
+        try:
+            x = float(v)
+        except OverflowError:
+            raise t.fail(key, value, expected) from None
+        if not (math.isfinite(x) and abs(x) <= limit):
             raise t.fail(key, value, expected)
     return np.asarray(value, dtype=float)
 
@@ -402,14 +428,14 @@ def _check_link_url(t: _Table, url: str) -> str:
 
 
 def _scalar_or_list(t: _Table, key: str, count: int, default: Any, *, allow_inf: bool,
-                    high: float | None = None) -> NDArray[np.float64]:
+                    low: float | None = None, high: float | None = None) -> NDArray[np.float64]:
     value = t.raw(key, default)
     if isinstance(value, list):
         if len(value) != count:
             raise t.fail(key, value, f"one number, or a list of {count} (one per SI)")
-        return np.array([_check_number(t, f"{key}[{i}]", v, None, high, False, allow_inf)
+        return np.array([_check_number(t, f"{key}[{i}]", v, low, high, False, allow_inf)
                          for i, v in enumerate(value)])
-    return np.full(count, _check_number(t, key, value, None, high, False, allow_inf))
+    return np.full(count, _check_number(t, key, value, low, high, False, allow_inf))
 
 
 def si_layout(count: int, seed: int, x_range_m: Sequence[float], y_range_m: Sequence[float],
@@ -426,20 +452,73 @@ def si_layout(count: int, seed: int, x_range_m: Sequence[float], y_range_m: Sequ
 
 
 def load_mission(path: str | Path) -> Mission:
-    """Read and validate a mission TOML file; raise :class:`InputError` on the first bad value."""
+    """Read and validate a mission TOML file; raise :class:`InputError` on the first bad value.
+
+    The file must be a regular UTF-8 file of at most :data:`~controller.core.files.MAX_MISSION_BYTES`;
+    arrays and inline tables may nest at most :data:`MAX_TOML_NESTING` deep (checked before
+    ``tomllib`` sees the text, whose recursive parser would otherwise exhaust the stack).
+    """
     p = Path(path)
     source = str(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError("mission file", source, "an existing TOML file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError("mission file", source, f"a readable UTF-8 file ({exc.__class__.__name__})") from None
+    text = read_user_text(p, "mission file", MAX_MISSION_BYTES, "TOML file")
+    depth = _toml_nesting(text)
+    if depth > MAX_TOML_NESTING:
+        raise InputError(f"{source}: TOML nesting", f"{depth} levels", f"at most {MAX_TOML_NESTING} nested arrays "
+                         "or inline tables")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{source}: TOML syntax", str(exc), "valid TOML") from None
+    except ValueError as exc:  # Python's integer-to-string limit: an integer of thousands of digits
+        raise InputError(f"{source}: TOML value", str(exc).split(";")[0], "numbers of at most "
+                         f"{MAX_INTEGER_DIGITS} digits") from None
+    except RecursionError:  # belt and braces: _toml_nesting should have caught it
+        raise InputError(f"{source}: TOML nesting", "too deep", f"at most {MAX_TOML_NESTING} levels") from None
     return parse_mission(data, source=source, base_dir=p.parent)
+
+
+#: Deepest nesting of arrays and inline tables accepted in a mission file (the format needs 3).
+MAX_TOML_NESTING = 32
+#: Longest integer accepted anywhere in a mission (digits); larger ones are refused by value.
+MAX_INTEGER_DIGITS = 20
+
+
+def _toml_nesting(text: str) -> int:
+    """The deepest nesting of ``[`` and ``{`` in TOML ``text``, outside strings and comments.
+
+    A linear scan, not a parser: table headers count as one or two levels, which is far below
+    :data:`MAX_TOML_NESTING`; an unterminated string ends the scan (tomllib then reports it).
+    """
+    depth = deepest = 0
+    i, n = 0, len(text)
+    while i < n:
+        c = text[i]
+        if c in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif c in "]}":
+            depth = max(0, depth - 1)
+        elif c == "#":
+            j = text.find("\n", i)
+            i = n if j < 0 else j
+            continue
+        elif c in "\"'":
+            triple = text.startswith(c * 3, i)
+            quote = c * 3 if triple else c
+            j = i + len(quote)
+            while j < n:
+                if c == '"' and text[j] == "\\":
+                    j += 2
+                    continue
+                if text.startswith(quote, j):
+                    break
+                if not triple and text[j] == "\n":
+                    break
+                j += 1
+            i = j + len(quote)
+            continue
+        i += 1
+    return deepest
 
 
 def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Path | None = None) -> Mission:
@@ -460,7 +539,7 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Pat
     r = root.sub("radio")
     radio = RadioConfig(
         carrier_hz=r.number("carrier_hz", RadioConfig.carrier_hz, low=1e6, high=1e12),
-        bandwidth_hz=r.number("bandwidth_hz", RadioConfig.bandwidth_hz, low=0.0, low_open=True),
+        bandwidth_hz=r.number("bandwidth_hz", RadioConfig.bandwidth_hz, low=1.0, high=1e10),
         alpha_a2a=r.number("alpha_a2a", RadioConfig.alpha_a2a, low=0.0, low_open=True, high=10.0),
         alpha_a2g=r.number("alpha_a2g", RadioConfig.alpha_a2g, low=0.0, low_open=True, high=10.0),
         reference_loss=r.string("reference_loss", RadioConfig.reference_loss, choices=("free_space", "none")),
@@ -469,7 +548,7 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Pat
         bs_power_dbm=r.number("bs_power_dbm", RadioConfig.bs_power_dbm, low=-60.0, high=60.0),
         ue_power_dbm=r.number("ue_power_dbm", RadioConfig.ue_power_dbm, low=-60.0, high=60.0),
         fading=r.string("fading", RadioConfig.fading, choices=("none", "rayleigh")),
-        fading_seed=r.integer("fading_seed", RadioConfig.fading_seed, low=0),
+        fading_seed=r.integer("fading_seed", RadioConfig.fading_seed, low=0, high=2**63 - 1),
     )
     if radio.p_min_dbm >= radio.p_max_dbm:
         raise r.fail("p_min_dbm", radio.p_min_dbm, f"a number < radio.p_max_dbm ({radio.p_max_dbm:g})")
@@ -477,11 +556,11 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Pat
 
     s = root.sub("safety_term")
     safety_term = SafetyTermConfig(
-        chi_w=s.number("chi_w", SafetyTermConfig.chi_w, low=0.0),
-        zeta=s.number("zeta", SafetyTermConfig.zeta, low=0.0),
-        kappa=s.number("kappa", SafetyTermConfig.kappa, low=0.0, low_open=True),
+        chi_w=s.number("chi_w", SafetyTermConfig.chi_w, low=0.0, high=1e6),
+        zeta=s.number("zeta", SafetyTermConfig.zeta, low=0.0, high=1e6),
+        kappa=s.number("kappa", SafetyTermConfig.kappa, low=0.0, low_open=True, high=1e6),
         y0=s.number("y0", SafetyTermConfig.y0, low=0.0, low_open=True, high=1.0),
-        r_int_m=s.number("r_int_m", SafetyTermConfig.r_int_m, low=0.0, low_open=True),
+        r_int_m=s.number("r_int_m", SafetyTermConfig.r_int_m, low=0.0, low_open=True, high=MAX_EXTENT_M),
     )
     s.finish()
 
@@ -495,19 +574,19 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Pat
     fmin = sb.vector("geofence_min_m", 2, list(SafetyBox.geofence_min_m))
     fmax = sb.vector("geofence_max_m", 2, list(SafetyBox.geofence_max_m))
     safety = SafetyBox(
-        altitude_min_m=sb.number("altitude_min_m", SafetyBox.altitude_min_m),
-        altitude_max_m=sb.number("altitude_max_m", SafetyBox.altitude_max_m),
+        altitude_min_m=sb.number("altitude_min_m", SafetyBox.altitude_min_m, low=MIN_ALTITUDE_M, high=MAX_ALTITUDE_M),
+        altitude_max_m=sb.number("altitude_max_m", SafetyBox.altitude_max_m, low=MIN_ALTITUDE_M, high=MAX_ALTITUDE_M),
         geofence_min_m=(float(fmin[0]), float(fmin[1])),
         geofence_max_m=(float(fmax[0]), float(fmax[1])),
-        min_separation_m=sb.number("min_separation_m", SafetyBox.min_separation_m, low=0.0),
-        max_speed_m_s=sb.number("max_speed_m_s", SafetyBox.max_speed_m_s, low=0.0, low_open=True),
+        min_separation_m=sb.number("min_separation_m", SafetyBox.min_separation_m, low=0.0, high=1000.0),
+        max_speed_m_s=sb.number("max_speed_m_s", SafetyBox.max_speed_m_s, low=0.0, low_open=True, high=100.0),
     )
     if safety.altitude_max_m <= safety.altitude_min_m:
         raise sb.fail("altitude_max_m", safety.altitude_max_m,
                       f"a number > safety.altitude_min_m ({safety.altitude_min_m:g})")
     for axis, label in ((0, "x"), (1, "y")):
         if fmax[axis] <= fmin[axis]:
-            raise sb.fail("geofence_max_m", list(fmax), f"{label} > geofence_min_m {label} ({fmin[axis]:g})")
+            raise sb.fail("geofence_max_m", fmax.tolist(), f"{label} > geofence_min_m {label} ({fmin[axis]:g})")
     sb.finish()
 
     i = root.sub("interference", required=True)
@@ -519,16 +598,17 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Pat
         xr = lay.vector("x_range_m", 2)
         yr = lay.vector("y_range_m", 2)
         if xr[1] < xr[0]:
-            raise lay.fail("x_range_m", list(xr), "[low, high] with low <= high")
+            raise lay.fail("x_range_m", xr.tolist(), "[low, high] with low <= high")
         if yr[1] < yr[0]:
-            raise lay.fail("y_range_m", list(yr), "[low, high] with low <= high")
-        si_m = si_layout(count, lay.integer("seed", 0, low=0), xr, yr, lay.number("altitude_m", 20.0))
+            raise lay.fail("y_range_m", yr.tolist(), "[low, high] with low <= high")
+        si_m = si_layout(count, lay.integer("seed", 0, low=0, high=2**63 - 1), xr, yr,
+                         lay.number("altitude_m", 20.0, low=MIN_ALTITUDE_M, high=MAX_ALTITUDE_M))
         lay.finish()
     else:
         si_m = i.points("si_m")
     m_si = si_m.shape[0]
-    si_power_dbm = _scalar_or_list(i, "si_power_dbm", m_si, 30.0, allow_inf=False, high=90.0)
-    i_th_dbm = _scalar_or_list(i, "i_th_dbm", m_si, -30.0, allow_inf=True, high=90.0)
+    si_power_dbm = _scalar_or_list(i, "si_power_dbm", m_si, 30.0, allow_inf=False, low=-100.0, high=90.0)
+    i_th_dbm = _scalar_or_list(i, "i_th_dbm", m_si, -30.0, allow_inf=True, low=-200.0, high=90.0)
     for k, th in enumerate(i_th_dbm):
         if math.isfinite(th) and th >= radio.p_max_dbm:
             key = "i_th_dbm" if not isinstance(i.data.get("i_th_dbm"), list) else f"i_th_dbm[{k}]"
@@ -541,7 +621,7 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Pat
     initial = u.points("initial_m")
     if len(initial) == 0 and "count" not in u.data:
         raise u.fail("initial_m", [], "at least one [x, y, z] point in metres (one per UAV)")
-    count = u.integer("count", len(initial), low=1, high=100_000)
+    count = u.integer("count", len(initial), low=1, high=MAX_UAVS)
     if count != len(initial):
         raise u.fail("initial_m", f"{len(initial)} points", f"{count} points (uavs.count)")
     sysids_raw = u.raw("sysids", list(range(1, count + 1)))
@@ -553,18 +633,26 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Pat
         raise u.fail("sysids", sysids_raw, f"distinct system ids (duplicated: {dup[0]})")
     for k, p in enumerate(initial):
         if not safety.altitude_min_m <= p[2] <= safety.altitude_max_m:
-            raise u.fail(f"initial_m[{k}]", list(p), f"z within safety altitude bounds "
+            raise u.fail(f"initial_m[{k}]", p.tolist(), f"z within safety altitude bounds "
                          f"[{safety.altitude_min_m:g}, {safety.altitude_max_m:g}] m")
         if not (fmin[0] <= p[0] <= fmax[0] and fmin[1] <= p[1] <= fmax[1]):
-            raise u.fail(f"initial_m[{k}]", list(p), "x, y inside the safety geofence box")
+            raise u.fail(f"initial_m[{k}]", p.tolist(), "x, y inside the safety geofence box")
+        # a node on top of another has an infinite path gain: the model has no rate there
+        others = [("nodes.bs_m", bs_m), ("nodes.ue_m", ue_m)]
+        others += [(f"uavs.initial_m[{j}]", initial[j]) for j in range(k)]
+        others += [(f"SI {j} (interference)", si_m[j]) for j in range(si_m.shape[0])]
+        for label, q in others:
+            if float(np.linalg.norm(p - q)) < MIN_NODE_DISTANCE_M:
+                raise u.fail(f"initial_m[{k}]", p.tolist(), f"a point at least {MIN_NODE_DISTANCE_M:g} m from {label} "
+                             f"{list(np.asarray(q).tolist())}")
     u.finish()
 
     g = root.sub("graph")
     graph = GraphConfig(
         topology=g.string("topology", GraphConfig.topology, choices=("line", "mesh")),
         laplacian=g.string("laplacian", GraphConfig.laplacian, choices=("weighted", "normalized")),
-        endpoint_weight=g.number("endpoint_weight", GraphConfig.endpoint_weight, low=0.0, low_open=True),
-        uav_weight=g.number("uav_weight", GraphConfig.uav_weight, low=0.0, low_open=True),
+        endpoint_weight=g.number("endpoint_weight", GraphConfig.endpoint_weight, low=1e-9, high=1e9),
+        uav_weight=g.number("uav_weight", GraphConfig.uav_weight, low=1e-9, high=1e9),
     )
     g.finish()
 
@@ -572,12 +660,12 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Pat
     planner = PlannerConfig(
         objective=pl.string("objective", PlannerConfig.objective, choices=("lambda2", "softmin")),
         mode=pl.string("mode", PlannerConfig.mode, choices=PLANE_MODES),
-        max_step_m=pl.number("max_step_m", PlannerConfig.max_step_m, low=0.0, low_open=True),
-        max_iterations=pl.integer("max_iterations", PlannerConfig.max_iterations, low=1),
-        epsilon_bps=pl.number("epsilon_bps", PlannerConfig.epsilon_bps, low=0.0),
+        max_step_m=pl.number("max_step_m", PlannerConfig.max_step_m, low=0.0, low_open=True, high=MAX_EXTENT_M),
+        max_iterations=pl.integer("max_iterations", PlannerConfig.max_iterations, low=1, high=1_000_000),
+        epsilon_bps=pl.number("epsilon_bps", PlannerConfig.epsilon_bps, low=0.0, high=1e12),
         min_power_stage=pl.boolean("min_power_stage", PlannerConfig.min_power_stage),
         softmin_temperature_bps=pl.number("softmin_temperature_bps", PlannerConfig.softmin_temperature_bps,
-                                          low=0.0, low_open=True),
+                                          low=0.0, low_open=True, high=1e12),
     )
     pl.finish()
 
@@ -602,19 +690,21 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Pat
         links=tuple(links),
         power_param=v.string("power_param", vd.power_param),
         power_param_component=v.integer("power_param_component", vd.power_param_component, low=0, high=255),
-        heartbeat_timeout_s=v.number("heartbeat_timeout_s", vd.heartbeat_timeout_s, low=0.0, low_open=True),
-        ack_timeout_s=v.number("ack_timeout_s", vd.ack_timeout_s, low=0.0, low_open=True),
+        heartbeat_timeout_s=v.number("heartbeat_timeout_s", vd.heartbeat_timeout_s, low=0.01, high=3600.0),
+        ack_timeout_s=v.number("ack_timeout_s", vd.ack_timeout_s, low=0.001, high=60.0),
         retries=v.integer("retries", vd.retries, low=0, high=100),
-        arm_timeout_s=v.number("arm_timeout_s", vd.arm_timeout_s, low=0.0, low_open=True),
-        takeoff_altitude_m=v.number("takeoff_altitude_m", vd.takeoff_altitude_m, low=0.0, low_open=True),
-        control_period_s=v.number("control_period_s", vd.control_period_s, low=0.0, low_open=True),
-        arrival_tolerance_m=v.number("arrival_tolerance_m", vd.arrival_tolerance_m, low=0.0, low_open=True),
-        power_deadband_db=v.number("power_deadband_db", vd.power_deadband_db, low=0.0),
+        arm_timeout_s=v.number("arm_timeout_s", vd.arm_timeout_s, low=0.01, high=3600.0),
+        takeoff_altitude_m=v.number("takeoff_altitude_m", vd.takeoff_altitude_m, low=0.0, low_open=True,
+                                    high=MAX_ALTITUDE_M),
+        control_period_s=v.number("control_period_s", vd.control_period_s, low=0.01, high=3600.0),
+        arrival_tolerance_m=v.number("arrival_tolerance_m", vd.arrival_tolerance_m, low=0.0, low_open=True,
+                                     high=1000.0),
+        power_deadband_db=v.number("power_deadband_db", vd.power_deadband_db, low=0.0, high=100.0),
         end_action=v.string("end_action", vd.end_action, choices=("land", "rtl", "hold")),
         loss_policy=v.string("loss_policy", vd.loss_policy, choices=("replan", "abort")),
         mock_base_port=v.integer("mock_base_port", vd.mock_base_port, low=1024, high=65535 - count),
-        mock_speedup=v.number("mock_speedup", vd.mock_speedup, low=0.0, low_open=True, high=1000.0),
-        mock_ekf_warmup_s=v.number("mock_ekf_warmup_s", vd.mock_ekf_warmup_s, low=0.0),
+        mock_speedup=v.number("mock_speedup", vd.mock_speedup, low=0.1, high=1000.0),
+        mock_ekf_warmup_s=v.number("mock_ekf_warmup_s", vd.mock_ekf_warmup_s, low=0.0, high=3600.0),
     )
     if len(vehicles.power_param) > 16 or not vehicles.power_param:
         raise v.fail("power_param", vehicles.power_param, "a parameter name of 1 to 16 characters")

@@ -1,0 +1,250 @@
+"""The adversarial findings of issue 13, each replayed over real UDP on 127.0.0.1 and refused.
+
+- a spoofed, unsigned GLOBAL_POSITION_INT sent to a ``udpout`` link from another local port is not
+  believed, and the link is bound to loopback (unreachable from the LAN) for a loopback vehicle;
+- a ``udpin`` link locks to the first address that sends a vehicle heartbeat for an expected
+  system id: earlier and later datagrams from anyone else are dropped (and counted), and the
+  controller's own traffic stops going to them;
+- a HEARTBEAT whose message id has one flipped bit (unknown id, CRC unverifiable) never redirects
+  an unsigned mock vehicle's telemetry;
+- after a stall (SIGSTOP/SIGCONT of ``skyrelay mock``) telemetry resumes at once, not after as long
+  again.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from controller.core.frames import GeoOrigin
+from controller.links.base import make_backend
+from controller.model.mission import VehicleLink
+from sitl_mock.swarm import MockSwarm, find_free_port_range
+
+REPO = Path(__file__).resolve().parents[1]
+ORIGIN = GeoOrigin(35.7275, -78.6960, 100.0)
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def _udp() -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    s.settimeout(1.0)
+    return s
+
+
+def _position(mav: Any, x_m: float) -> bytes:
+    lat_e7, lon_e7, alt_m = ORIGIN.enu_to_global_int(np.array([x_m, 0.0, 20.0]))
+    return mav.global_position_int_encode(0, lat_e7, lon_e7, int(alt_m * 1000), 20_000, 0, 0, 0, 0).pack(mav)
+
+
+def _heartbeat(mav: Any) -> bytes:
+    return mav.heartbeat_encode(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA, 0x81, 4, 4).pack(mav)
+
+
+async def _settle(backend: Any, seconds: float = 0.15) -> None:
+    await asyncio.sleep(seconds)  # the loop drains what arrived
+
+
+def _x(backend: Any) -> float | None:
+    p = backend.position(1)
+    return None if p is None else float(p.position_m[0])
+
+
+def test_udpout_link_is_bound_to_loopback_and_ignores_a_spoofed_position() -> None:
+    vehicle, spoofer = _udp(), _udp()
+    genuine, stranger = M.MAVLink(None, srcSystem=1, srcComponent=1), M.MAVLink(None, srcSystem=1, srcComponent=1)
+
+    async def scenario() -> None:
+        events: list[Any] = []
+        backend = make_backend("pymavlink", ORIGIN, ack_timeout_s=0.2, retries=0, gcs_heartbeat_period_s=0.1)
+        backend.on_event = events.append
+        await backend.connect([VehicleLink(f"udpout:127.0.0.1:{vehicle.getsockname()[1]}", 1)])
+        try:
+            _, controller_addr = vehicle.recvfrom(4096)  # its first GCS heartbeat
+            link_sock = backend._links[0].conn.port
+            assert link_sock.getsockname()[0] == "127.0.0.1", "a loopback link must not listen on the LAN"
+            vehicle.sendto(_position(genuine, 10.0), controller_addr)
+            await _settle(backend)
+            assert _x(backend) == pytest.approx(10.0, abs=0.05)
+            # the spoofed position, from another local port, as in the adversarial pass
+            for _ in range(5):
+                spoofer.sendto(_position(stranger, 150.0), controller_addr)
+                spoofer.sendto(_heartbeat(stranger), controller_addr)
+            await _settle(backend)
+            assert _x(backend) == pytest.approx(10.0, abs=0.05), "a spoofed position was believed"
+            peers = backend._links[0].conn.skyrelay_peers
+            assert peers.dropped[spoofer.getsockname()] == 10
+            assert [e.kind for e in events].count("foreign_datagrams") == 1  # reported once per source
+            vehicle.sendto(_position(genuine, 20.0), controller_addr)
+            await _settle(backend)
+            assert _x(backend) == pytest.approx(20.0, abs=0.05)
+        finally:
+            await backend.close()
+
+    try:
+        asyncio.run(scenario())
+    finally:
+        vehicle.close()
+        spoofer.close()
+
+
+def test_udpin_link_locks_to_the_first_vehicle_heartbeat() -> None:
+    port, socks = find_free_port_range(1)
+    for s in socks:
+        s.close()
+    vehicle, stranger = _udp(), _udp()
+    genuine, fake = M.MAVLink(None, srcSystem=1, srcComponent=1), M.MAVLink(None, srcSystem=1, srcComponent=1)
+    dest = ("127.0.0.1", port)
+
+    async def scenario() -> None:
+        backend = make_backend("pymavlink", ORIGIN, ack_timeout_s=0.2, retries=0, gcs_heartbeat_period_s=0.05)
+        await backend.connect([VehicleLink(f"udpin:127.0.0.1:{port}", 1)])
+        try:
+            stranger.sendto(_position(fake, 150.0), dest)  # before any heartbeat: not believed
+            await _settle(backend)
+            assert _x(backend) is None
+            vehicle.sendto(_heartbeat(genuine), dest)
+            vehicle.sendto(_position(genuine, 10.0), dest)
+            await _settle(backend)
+            assert _x(backend) == pytest.approx(10.0, abs=0.05)
+            assert backend.heartbeat_age(1) < 1.0
+            stranger.sendto(_heartbeat(fake), dest)  # a second "vehicle 1": too late, dropped
+            stranger.sendto(_position(fake, 150.0), dest)
+            await _settle(backend)
+            assert _x(backend) == pytest.approx(10.0, abs=0.05), "a stranger's position was believed"
+            peers = backend._links[0].conn.skyrelay_peers
+            assert peers.peers == {1: vehicle.getsockname()}
+            assert peers.dropped[stranger.getsockname()] == 3
+            # the controller's heartbeats go to the locked peer only
+            for s in (vehicle, stranger):
+                s.setblocking(False)
+                while True:
+                    try:
+                        s.recv(4096)
+                    except BlockingIOError:
+                        break
+            await asyncio.sleep(0.3)
+            got = {}
+            for name, s in (("vehicle", vehicle), ("stranger", stranger)):
+                try:
+                    s.recv(4096)
+                    got[name] = True
+                except BlockingIOError:
+                    got[name] = False
+            assert got == {"vehicle": True, "stranger": False}
+        finally:
+            await backend.close()
+
+    try:
+        asyncio.run(scenario())
+    finally:
+        vehicle.close()
+        stranger.close()
+
+
+def _flip_msgid_bit(frame: bytes) -> bytes:
+    b = bytearray(frame)
+    b[7] ^= 0x08  # MAVLink 2 message id, low byte: HEARTBEAT (0) becomes id 8, which ardupilotmega lacks
+    return bytes(b)
+
+
+def test_heartbeat_with_a_corrupted_message_id_never_redirects_mock_telemetry() -> None:
+    sw = MockSwarm(count=1, base_port=None, speedup=5.0, ekf_warmup_s=0.0).start()
+    gcs, stranger = _udp(), _udp()
+    try:
+        mav = M.MAVLink(None, srcSystem=255, srcComponent=190)
+        hb = mav.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(mav)
+        assert M.MAVLink(None).parse_buffer(_flip_msgid_bit(hb))[0].get_type().startswith("UNKNOWN")
+        assert not sw.links[0].receive(_flip_msgid_bit(hb))  # direct: not accepted
+        dest = ("127.0.0.1", sw.ports[0])
+        gcs.sendto(hb, dest)
+        assert gcs.recv(4096)  # the vehicle answers its GCS
+        for _ in range(20):
+            stranger.sendto(_flip_msgid_bit(hb), dest)
+        time.sleep(0.3)
+        assert sw._peers[0] == gcs.getsockname(), "a frame with an unverifiable CRC took the telemetry"
+        stranger.settimeout(0.3)
+        with pytest.raises(socket.timeout):
+            stranger.recv(4096)
+        assert sw.links[0].bad_frames >= 20
+    finally:
+        gcs.close()
+        stranger.close()
+        sw.stop()
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGSTOP"), reason="needs SIGSTOP")
+def test_mock_telemetry_resumes_at_once_after_a_stall() -> None:
+    port, socks = find_free_port_range(1)
+    for s in socks:
+        s.close()
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen([sys.executable, "-m", "controller", "mock", "--count", "1", "--speedup", "5",
+                             "--base-port", str(port), "--ekf-warmup", "0"], cwd=REPO, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    gcs = _udp()
+    mav = M.MAVLink(None, srcSystem=255, srcComponent=190)
+    hb = mav.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(mav)
+    dest = ("127.0.0.1", port)
+    try:
+        assert proc.stdout is not None and "vehicle" in proc.stdout.readline()  # the banner: bound
+
+        def next_heartbeat(timeout_s: float) -> float | None:
+            t0 = time.monotonic()
+            gcs.settimeout(0.05)
+            while time.monotonic() - t0 < timeout_s:
+                gcs.sendto(hb, dest)
+                try:
+                    msgs = M.MAVLink(None).parse_buffer(gcs.recv(4096)) or []
+                except (socket.timeout, M.MAVError):
+                    continue
+                if any(m.get_type() == "HEARTBEAT" for m in msgs):
+                    return time.monotonic() - t0
+            return None
+
+        assert next_heartbeat(5.0) is not None
+        os.kill(proc.pid, signal.SIGSTOP)
+        time.sleep(2.0)
+        gcs.setblocking(False)
+        while True:  # what was queued before the stop
+            try:
+                gcs.recv(4096)
+            except BlockingIOError:
+                break
+        os.kill(proc.pid, signal.SIGCONT)
+        # heartbeats stream at 1 Hz simulated, every 0.2 s wall at speedup 5: about 7 in 1.5 s. A
+        # scheduler left on the time before the slip sent one and then stayed silent for about as
+        # long as the stall (~1.8 s here)
+        t0, beats = time.monotonic(), 0
+        gcs.settimeout(0.05)
+        while time.monotonic() - t0 < 1.5:
+            gcs.sendto(hb, dest)
+            try:
+                msgs = M.MAVLink(None).parse_buffer(gcs.recv(4096)) or []
+            except (socket.timeout, M.MAVError):
+                continue
+            beats += sum(m.get_type() == "HEARTBEAT" for m in msgs)
+        assert beats >= 4, f"{beats} heartbeats in the 1.5 s after the stall"
+    finally:
+        gcs.close()
+        os.kill(proc.pid, signal.SIGCONT)
+        proc.send_signal(signal.SIGTERM)
+        try:
+            _, err = proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            _, err = proc.communicate()
+    assert "Traceback" not in err
