@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -145,13 +147,117 @@ MISSION_CASES = [
 ]
 
 
+# issue 13: values that passed validation and crashed later (tracebacks, hangs, mock thread errors)
+MISSION_CASES += [
+    pytest.param("p_max_dbm = 20.0", "p_max_dbm = 20.0\nbandwidth_hz = 1" + "0" * 400, "radio.bandwidth_hz",
+                 "1000", id="400-digit-bandwidth"),
+    pytest.param("[safety]\n", "[safety]\ngeofence_min_m = [-1e308, -1e308]\ngeofence_max_m = [1e308, 1e308]\n",
+                 "safety.geofence_min_m", "1e+308", id="geofence-1e308"),
+    pytest.param("[40.0, 0.0, 18.0]]", "[500000000.0, 0.0, 18.0]]", "uavs.initial_m[1]", "500000000.0",
+                 id="uav-5e8-m-away"),
+    pytest.param("[vehicles]\n", "[vehicles]\nmock_speedup = 1e-300\n", "vehicles.mock_speedup", "1e-300",
+                 id="speedup-1e-300"),
+    pytest.param("[[20.0, 0.0, 16.0]", "[[30.0, 40.0, 20.0]", "uavs.initial_m[0]", "30.0", id="uav-on-an-si"),
+    pytest.param("[40.0, 0.0, 18.0]]", "[20.0, 0.0, 16.0]]", "uavs.initial_m[1]", "20.0", id="two-uavs-in-one-place"),
+    pytest.param("[[20.0, 0.0, 16.0]", "[[0.0, 0.0, 15.0]", "uavs.initial_m[0]", "15.0", id="uav-on-the-bs"),
+    pytest.param("i_th_dbm = -30.0", "i_th_dbm = -1e308", "interference.i_th_dbm", "-1e+308", id="threshold-1e308"),
+    pytest.param("count = 2\n", "count = 2\nsysids = [1, 256]\n", "uavs.sysids", "256", id="sysid-256"),
+    pytest.param("[planner]\n", "[planner]\nmax_step_m = 1e300\n", "planner.max_step_m", "1e+300",
+                 id="step-1e300"),
+    pytest.param("max_iterations = 3", "max_iterations = 100000000000000000000", "planner.max_iterations",
+                 "100000000000000000000", id="huge-iteration-count"),
+]
+
+#: Internal names of the planner's own checks: an error line must never show them.
+INTERNAL_NAMES = ("r_target_bps", "p_cap_w", "c_fwd_per_w", "c_bwd_per_w", "gain_uav_si", "i_th_w", "p_low_w",
+                  "array(", "np.float64")
+
+
 @pytest.mark.parametrize(("old", "new", "key", "value"), MISSION_CASES)
 def test_bad_mission_file_through_the_cli(tmp_path: Path, old: str, new: str, key: str, value: str) -> None:
     path = mission_file(tmp_path, old, new)
     rc, out, err = run_cli(["sim", str(path)])
     line = assert_one_line_error(rc, err, key, value)
     assert str(path) in line  # the file is named too, so a user with several missions knows which
+    assert not any(name in line for name in INTERNAL_NAMES), line
     assert out == ""
+
+
+def test_the_uav_limit_is_the_255_system_ids(tmp_path: Path) -> None:
+    points = ", ".join(f"[{1.0 + k}, 0.0, 16.0]" for k in range(256))
+    path = mission_file(tmp_path, "count = 2\ninitial_m = [[20.0, 0.0, 16.0], [40.0, 0.0, 18.0]]",
+                        f"count = 256\ninitial_m = [{points}]")
+    rc, _, err = run_cli(["sim", str(path)])
+    line = assert_one_line_error(rc, err, "uavs.count", "256")
+    assert "[1, 255]" in line
+
+
+@pytest.mark.parametrize(("edit", "key"), [
+    (("max_iterations = 3", "max_iterations = " + "9" * 5000), "TOML value"),
+    (("[planner]\n", "[planner]\nnested = " + "[" * 5000 + "]" * 5000 + "\n"), "TOML nesting"),
+    (("[planner]\n", "[planner]\nnested = " + "{a = " * 3000 + "1" + "}" * 3000 + "\n"), "TOML nesting"),
+], ids=["5000-digit-integer", "arrays-nested-5000-deep", "tables-nested-3000-deep"])
+def test_toml_that_breaks_the_parser_is_one_line(tmp_path: Path, edit: tuple[str, str], key: str) -> None:
+    path = mission_file(tmp_path, *edit)
+    rc, out, err = run_cli(["sim", str(path)])
+    line = assert_one_line_error(rc, err, key, "")
+    assert str(path) in line and len(line) < 400
+
+
+def test_mission_file_over_the_size_bound(tmp_path: Path) -> None:
+    path = mission_file(tmp_path, "[planner]\n", "# padding\n" * 200_000 + "[planner]\n")
+    rc, _, err = run_cli(["sim", str(path)])
+    line = assert_one_line_error(rc, err, "mission file", str(path))
+    assert "bytes" in line
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("kind", ["directory", "/dev/zero", "/dev/urandom", "fifo"])
+@pytest.mark.parametrize("role", ["mission", "key"])
+def test_input_files_must_be_regular_files(tmp_path: Path, kind: str, role: str) -> None:
+    if kind == "directory":
+        target = "adir"
+        (tmp_path / target).mkdir()
+    elif kind == "fifo":
+        target = "a.fifo"
+        os.mkfifo(tmp_path / target)
+    else:
+        target = kind
+    if role == "mission":
+        argv, key = ["sim", target], "mission file"
+    else:
+        argv, key = ["run", str(mission_file(tmp_path)), "--signing-key", target, "--log", "f.jsonl"], "--signing-key"
+    rc, out, err = run_cli(argv)  # reading a FIFO or a device used to hang or run out of memory
+    line = assert_one_line_error(rc, err, key, target)
+    assert "regular file" in line or "directory" in line
+    assert out == ""
+
+
+def test_outputs_are_checked_before_any_vehicle_is_touched(tmp_path: Path) -> None:
+    mission = mission_file(tmp_path)
+    original = (tmp_path / mission).read_bytes()
+    Path("outdir").mkdir()
+    Path("rrddir.rrd").mkdir()
+    for argv, key, value in [
+        (["--out", "outdir"], "--out", "outdir"),
+        (["--log", str(mission)], "--log", str(mission)),
+        (["--out", str(mission)], "--out", str(mission)),
+        (["--rrd", "rrddir.rrd"], "--rrd", "rrddir.rrd"),
+        (["--out", "same.json", "--log", "same.json"], "--log", "same.json"),
+        (["--log", "outdir"], "--log", "outdir"),
+    ]:
+        t0 = time.monotonic()
+        rc, out, err = run_cli(["run", str(mission), *argv])
+        assert_one_line_error(rc, err, key, value)
+        assert time.monotonic() - t0 < 5.0, "the check came after a flight"
+        assert out == ""
+    assert (tmp_path / mission).read_bytes() == original  # never overwritten by an output
+    assert not Path("flight.jsonl").exists()  # nothing was started
+    key = Path("k.key")
+    key.write_text("a passphrase\n", encoding="utf-8")
+    rc, _, err = run_cli(["run", str(mission), "--signing-key", str(key), "--log", str(key)])
+    assert_one_line_error(rc, err, "--log", str(key))
+    assert key.read_text(encoding="utf-8") == "a passphrase\n"
 
 
 def test_malformed_link_url_stops_skyrelay_run_before_flying(tmp_path: Path) -> None:

@@ -248,3 +248,29 @@ def test_mock_telemetry_resumes_at_once_after_a_stall() -> None:
             proc.kill()
             _, err = proc.communicate()
     assert "Traceback" not in err
+
+
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+def test_a_log_that_fails_mid_flight_is_reported_once_and_the_flight_completes(tmp_path: Path) -> None:
+    import contextlib
+    import io
+    import json
+
+    from test_bad_input import BASE
+
+    from controller.__main__ import main
+
+    mission = tmp_path / "mission.toml"
+    mission.write_text(BASE.replace("[vehicles]\n", "[vehicles]\nmock_speedup = 20.0\nmock_ekf_warmup_s = 0.5\n")
+                       .replace("max_iterations = 3", "max_iterations = 2"), encoding="utf-8")
+    out = tmp_path / "result.json"
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        rc = main(["run", str(mission), "--log", "/dev/full", "--out", str(out)])
+    text = err.getvalue()
+    assert "Traceback" not in text
+    assert rc == 0, text
+    warnings = [line for line in text.splitlines() if "write failed" in line]
+    assert len(warnings) == 1 and "/dev/full" in warnings[0], text
+    result = json.loads(out.read_text(encoding="utf-8"))  # the result JSON is still written
+    assert result["iterations_flown"] >= 1 and len(result["sysids"]) == 2

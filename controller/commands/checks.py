@@ -53,7 +53,9 @@ def check_outputs(outputs: dict[str, str | Path | None], inputs: Iterable[str | 
 def in_mission_terms(err: InputError, source: str) -> InputError:
     """``err`` unchanged when it names a mission key or an option; else restated for the mission file."""
     field = str(err.field)
-    if field.startswith(source) or field.startswith("-") or field in ("mission file",):
+    # the mission's own keys are dotted (signing.key_file), options start with "-"; the planner's
+    # argument names are bare identifiers (r_target_bps)
+    if field.startswith(source) or field.startswith("-") or "." in field or " " in field:
         return err
     return InputError(f"{source}: the mission as a whole", "its positions and radio settings",
                       f"a scenario the model can evaluate (the planner found {err.expected}, "
