@@ -38,6 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--signing-key", metavar="FILE",
                         help="MAVLink 2 signing key file: 64 hex characters, or a passphrase (SHA-256, as MAVProxy); "
                              "default: the mission's signing.key_file")
+    parser.add_argument("--per-vehicle-keys", action="store_true", default=None,
+                        help="the key file is a master secret: vehicle N signs with its own derived key "
+                             "(as signing.keys = \"per_vehicle\"; default: the mission's signing.keys, else shared)")
 
 
 def _number(field: str, text: str, *, low: float, high: float, low_open: bool = False) -> float:
@@ -129,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
     from sitl_mock.swarm import MockSwarm
 
     swarm = MockSwarm(count=n, base_port=base_port, speedup=speedup, home=home, mission=mission, gcs=gcs,
-                      ekf_warmup_s=warmup, signing_key=key)
+                      ekf_warmup_s=warmup, signing_key=key, per_vehicle_keys=args.per_vehicle_keys)
     try:
         swarm.bind()
     except OSError as err:
@@ -143,7 +146,7 @@ def run(args: argparse.Namespace) -> int:
     sysids = [v.sysid for v in swarm.vehicles]
     print(f"skyrelay mock: {n} vehicle(s), sysid {sysids[0]}..{sysids[-1]} on udp 127.0.0.1:{base_port}"
           f"..{base_port + n - 1}, speedup {speedup:g}, EKF warm-up {warmup:g} s"
-          f"{', signing on' if key is not None else ''}{f', streaming to {gcs[0]}:{gcs[1]}' if gcs else ''}",
+          f"{(', signing on' + (' (per-vehicle keys)' if swarm.per_vehicle_keys else '')) if key is not None else ''}{f', streaming to {gcs[0]}:{gcs[1]}' if gcs else ''}",
           flush=True)
     try:
         swarm.run()

@@ -114,7 +114,11 @@ class MockSwarm:
     ekf_warmup_s:
         Simulated seconds from boot until the EKF has a position estimate (arming refused before).
     signing_key:
-        32-byte MAVLink 2 signing key, or None.
+        32-byte MAVLink 2 signing key, or None. With ``per_vehicle_keys`` (or a mission whose
+        ``signing.keys`` is ``"per_vehicle"``) it is the master secret and vehicle ``i`` signs with
+        :func:`controller.links.keys.vehicle_key` of it and its system id.
+    per_vehicle_keys:
+        Derive one key per vehicle from ``signing_key`` (default: the mission's ``signing.keys``).
     host:
         Address the vehicles bind.
     spacing_m:
@@ -128,7 +132,8 @@ class MockSwarm:
     def __init__(self, count: int | None = None, base_port: int | None = 14560, speedup: float = 1.0,
                  home: Sequence[float] | None = None, mission=None, gcs: tuple[str, int] | None = None,
                  ekf_warmup_s: float = 40.0, signing_key: bytes | None = None, host: str = "127.0.0.1",
-                 spacing_m: float = 3.0, seed: int = 0, sysids: Sequence[int] | None = None) -> None:
+                 spacing_m: float = 3.0, seed: int = 0, sysids: Sequence[int] | None = None,
+                 per_vehicle_keys: bool | None = None) -> None:
         if mission is not None:
             origin: GeoOrigin = mission.origin
             n = mission.n_uav if count is None else int(count)
@@ -160,6 +165,14 @@ class MockSwarm:
         self._geo_step = -1
         self._step = 0
         home_lla = origin.enu_to_geodetic(home_m)
+        if per_vehicle_keys is None:
+            per_vehicle_keys = mission is not None and mission.signing.keys == "per_vehicle"
+        self.per_vehicle_keys = bool(per_vehicle_keys)
+        keys: list[bytes | None] = [signing_key] * n
+        if signing_key is not None and per_vehicle_keys:
+            from controller.links.keys import vehicle_key
+
+            keys = [vehicle_key(signing_key, ids[i]) for i in range(n)]
         self.vehicles: list[Vehicle] = []
         self.links: list[VehicleLink] = []
         for i in range(n):
@@ -168,7 +181,7 @@ class MockSwarm:
             params.on_change = veh.apply_params
             veh.apply_params()
             veh.update(0.0)  # boot: with no warm-up the EKF is ready from the start
-            link = VehicleLink(veh, self.geo, home_lla[i], origin, self.clock, signing_key)
+            link = VehicleLink(veh, self.geo, home_lla[i], origin, self.clock, keys[i])
             link.streams = self.streams
             self.vehicles.append(veh)
             self.links.append(link)

@@ -274,3 +274,98 @@ def test_a_log_that_fails_mid_flight_is_reported_once_and_the_flight_completes(t
     assert len(warnings) == 1 and "/dev/full" in warnings[0], text
     result = json.loads(out.read_text(encoding="utf-8"))  # the result JSON is still written
     assert result["iterations_flown"] >= 1 and len(result["sysids"]) == 2
+
+
+# ------------------------------------------------------------------ per-vehicle signing keys
+
+
+def test_hkdf_sha256_matches_rfc_5869_test_case_1() -> None:
+    from controller.links.keys import hkdf_sha256
+
+    okm = hkdf_sha256(bytes([0x0B] * 22), bytes(range(13)), bytes(range(0xF0, 0xFA)), 42)
+    assert okm.hex() == ("3cb25f25faacd57a90434f64d0362f2a2d2d0a90cf1a5a4c5db02d56ecc4c5bf"
+                         "34007208d5b887185865")
+
+
+def test_keys_derive_writes_mavproxy_passphrases(tmp_path: Path) -> None:
+    import hashlib
+
+    from controller.__main__ import main
+    from controller.links.keys import load_signing_key, vehicle_key
+
+    master = tmp_path / "master.key"
+    master.write_text("a long master passphrase for the swarm\n", encoding="utf-8")
+    out = tmp_path / "keys"
+    assert main(["keys", "derive", str(master), "--sysids", "1,2,7", "--out-dir", str(out)]) == 0
+    mk = load_signing_key(master)
+    seen = set()
+    for s in (1, 2, 7):
+        f = out / f"sysid-{s}.passphrase"
+        assert f.stat().st_mode & 0o077 == 0
+        phrase = f.read_text(encoding="utf-8").strip()
+        # MAVProxy's `signing setup PASSPHRASE` installs SHA-256 of the passphrase
+        assert hashlib.sha256(phrase.encode()).digest() == vehicle_key(mk, s)
+        # and the same file given to skyrelay as a key file gives the same key
+        assert load_signing_key(f) == vehicle_key(mk, s)
+        seen.add(vehicle_key(mk, s))
+    assert len(seen) == 3 and mk not in seen
+    assert main(["keys", "derive", str(master), "--sysids", "1", "--out-dir", str(out)]) == 2  # no overwrite
+
+
+def test_a_frame_captured_on_one_link_is_rejected_on_another(tmp_path: Path) -> None:
+    """Per-vehicle keys: the cross-vehicle replay of the adversarial pass (a GCS HEARTBEAT and a
+    SET_MESSAGE_INTERVAL signed for vehicle 1, replayed to vehicle 2) is refused by vehicle 2."""
+    import hashlib
+
+    from test_bad_input import BASE
+
+    from controller.links.keys import vehicle_key
+    from controller.links.signature import signing_timestamp_now
+    from controller.model.mission import load_mission
+
+    master = hashlib.sha256(b"skyrelay master").digest()
+    path = tmp_path / "m.toml"
+    path.write_text(BASE.replace("[vehicles]\n", '[signing]\nkey_file = "m.key"\nkeys = "per_vehicle"\n\n[vehicles]\n'),
+                    encoding="utf-8")
+    mission = load_mission(path)
+    assert mission.signing.keys == "per_vehicle"
+    sw = MockSwarm(mission=mission, base_port=None, speedup=5.0, ekf_warmup_s=0.0, signing_key=master).start()
+    gcs, replayer = _udp(), _udp()
+    try:
+        mav = M.MAVLink(None, srcSystem=255, srcComponent=190)
+        mav.signing.secret_key = vehicle_key(master, 1)
+        mav.signing.sign_outgoing = True
+        mav.signing.timestamp = signing_timestamp_now()
+        hb = mav.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(mav)
+        interval = mav.command_long_encode(0, 0, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                           M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 4000, 0, 0, 0, 0, 0).pack(mav)
+        gcs.sendto(hb, ("127.0.0.1", sw.ports[0]))
+        assert gcs.recv(4096)  # vehicle 1 takes its own key's frames
+        rejected = sw.links[1].rejected
+        replayer.sendto(hb, ("127.0.0.1", sw.ports[1]))
+        replayer.sendto(interval, ("127.0.0.1", sw.ports[1]))
+        time.sleep(0.3)
+        assert sw.links[1].rejected == rejected + 2, "vehicle 2 accepted a frame signed for vehicle 1"
+        assert sw._peers[1] is None
+        assert sw.streams.interval_us(1, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT) == -1
+    finally:
+        gcs.close()
+        replayer.close()
+        sw.stop()
+
+
+def test_skyrelay_run_flies_with_per_vehicle_keys(tmp_path: Path) -> None:
+    import asyncio as aio
+
+    from test_bad_input import BASE
+
+    from controller.commands.run import fly
+    from controller.model.mission import load_mission
+
+    (tmp_path / "m.key").write_text("per-vehicle master passphrase\n", encoding="utf-8")
+    path = tmp_path / "m.toml"
+    path.write_text(BASE.replace("[vehicles]\n", '[signing]\nkey_file = "m.key"\nkeys = "per_vehicle"\n\n'
+                                 "[vehicles]\nmock_speedup = 20.0\nmock_ekf_warmup_s = 0.5\n")
+                    .replace("max_iterations = 3", "max_iterations = 1"), encoding="utf-8")
+    result = aio.run(fly(load_mission(path), progress=False))
+    assert result["iterations_flown"] == 1 and len(result["sysids"]) == 2

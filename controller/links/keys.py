@@ -5,18 +5,30 @@ other text, taken as a passphrase and turned into the key by SHA-256, exactly as
 ``signing setup PASSPHRASE`` does, so a passphrase set on a vehicle with MAVProxy and the same
 passphrase in a key file give the same key. Leading and trailing whitespace (a trailing newline
 from an editor) is stripped first. The key is never logged or put in an error message.
+
+Per-vehicle keys (``signing.keys = "per_vehicle"``): the key file then holds a *master* secret,
+and vehicle ``N`` gets its own key, so a frame captured on one vehicle's link is not valid on
+another's. The derivation is HKDF-SHA256 (RFC 5869, written here with :mod:`hmac`), salt
+:data:`KDF_SALT`, input keying material the 32-byte master key, info ``b"sysid=N"``, 32 bytes of
+output; the output's hex, prefixed ``sr1-``, is the vehicle's *passphrase*
+(:func:`vehicle_passphrase`) and its SHA-256 the vehicle's key (:func:`vehicle_key`). A passphrase
+because MAVProxy's ``signing setup`` takes one (and hashes it with SHA-256); the prefix keeps it
+from reading as a 64-hex-character key in a skyrelay key file. ``skyrelay keys derive`` writes the
+passphrases out.
 """
 
 from __future__ import annotations
 
 import hashlib
+import hmac
 import string
 from pathlib import Path
 
 from controller.core.errors import InputError
 from controller.core.files import MAX_KEY_BYTES, read_user_text
 
-__all__ = ["load_signing_key", "parse_signing_key", "SIGNING_KEY_BYTES"]
+__all__ = ["load_signing_key", "parse_signing_key", "SIGNING_KEY_BYTES", "hkdf_sha256", "vehicle_passphrase",
+           "vehicle_key", "KDF_SALT"]
 
 #: Length of a MAVLink 2 signing secret key, bytes.
 SIGNING_KEY_BYTES = 32
@@ -67,3 +79,32 @@ def load_signing_key(path: str | Path, field: str = "--signing-key") -> bytes:
     except ValueError as err:
         found = f", not {err}" if "hex" in str(err) else ""
         raise InputError(field, str(p), f"a non-empty key file (64 hex characters{found}, or a passphrase)") from None
+
+
+#: HKDF salt of the per-vehicle derivation (a fixed, public domain separator, not a secret).
+KDF_SALT = b"skyrelay MAVLink 2 signing v1"
+_PASSPHRASE_PREFIX = "sr1-"
+
+
+def hkdf_sha256(ikm: bytes, salt: bytes, info: bytes, length: int = 32) -> bytes:
+    """HKDF with SHA-256 (RFC 5869): extract with ``salt``, expand with ``info`` to ``length`` bytes."""
+    if not 0 < length <= 255 * 32:
+        raise ValueError("HKDF-SHA256 output is 1 to 8160 bytes")
+    prk = hmac.new(salt, ikm, hashlib.sha256).digest()
+    out, block = b"", b""
+    for counter in range(1, -(-length // 32) + 1):
+        block = hmac.new(prk, block + info + bytes([counter]), hashlib.sha256).digest()
+        out += block
+    return out[:length]
+
+
+def vehicle_passphrase(master_key: bytes, sysid: int) -> str:
+    """The MAVProxy ``signing setup`` passphrase of vehicle ``sysid`` under ``master_key``."""
+    if len(master_key) != SIGNING_KEY_BYTES or not 1 <= int(sysid) <= 255:
+        raise ValueError("a 32-byte master key and a system id in [1, 255]")
+    return _PASSPHRASE_PREFIX + hkdf_sha256(master_key, KDF_SALT, f"sysid={int(sysid)}".encode()).hex()
+
+
+def vehicle_key(master_key: bytes, sysid: int) -> bytes:
+    """Vehicle ``sysid``'s 32-byte signing key: SHA-256 of its passphrase, as MAVProxy computes it."""
+    return hashlib.sha256(vehicle_passphrase(master_key, sysid).encode("utf-8")).digest()

@@ -159,9 +159,12 @@ class PymavlinkBackend(LinkBackend):
         def on_drop(addr: tuple[str, int], total: int) -> None:
             self.emit("foreign_datagrams", first, url=url, source=f"{addr[0]}:{addr[1]}", dropped_so_far=total)
 
+        key = self.signing_key
+        per_vehicle: dict[int, bytes] | None = getattr(self, "signing_keys", None)
+        if per_vehicle and sysids:
+            key = per_vehicle[first]  # per-vehicle keys: one vehicle per link (checked by the mission)
         try:
-            conn.skyrelay_signing = harden_connection(conn, self.signing_key, self.signing_link_id, url,
-                                                      sysids or (), on_drop)
+            conn.skyrelay_signing = harden_connection(conn, key, self.signing_link_id, url, sysids or (), on_drop)
         except OSError:
             conn.close()
             raise

@@ -227,10 +227,15 @@ class VehiclesConfig:
 
 @dataclass(frozen=True)
 class SigningConfig:
-    """MAVLink 2 signing. ``key_file`` holds 64 hex characters or a passphrase (SHA-256, as MAVProxy)."""
+    """MAVLink 2 signing. ``key_file`` holds 64 hex characters or a passphrase (SHA-256, as MAVProxy).
+
+    ``keys``: ``"shared"`` (the file's key signs every link) or ``"per_vehicle"`` (the file's key is
+    a master secret; vehicle N's key is derived from it, see :mod:`controller.links.keys`).
+    """
 
     key_file: Path | None = None
     link_id: int = 0
+    keys: str = "shared"
 
 
 @dataclass(frozen=True)
@@ -719,7 +724,11 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Pat
         key_file = Path(key_file_raw)
         if not key_file.is_absolute() and base_dir is not None:
             key_file = base_dir / key_file
-    signing = SigningConfig(key_file=key_file, link_id=sg.integer("link_id", 0, low=0, high=255))
+    signing = SigningConfig(key_file=key_file, link_id=sg.integer("link_id", 0, low=0, high=255),
+                            keys=sg.string("keys", "shared", choices=("shared", "per_vehicle")))
+    if signing.keys == "per_vehicle" and links and len({lk.url for lk in links}) != len(links):
+        raise sg.fail("keys", signing.keys, "one link URL per vehicle in vehicles.links (a link signs with "
+                      "one key), or \"shared\"")
     sg.finish()
 
     root.finish()
