@@ -369,3 +369,82 @@ def test_skyrelay_run_flies_with_per_vehicle_keys(tmp_path: Path) -> None:
                     .replace("max_iterations = 3", "max_iterations = 1"), encoding="utf-8")
     result = aio.run(fly(load_mission(path), progress=False))
     assert result["iterations_flown"] == 1 and len(result["sysids"]) == 2
+
+
+# ------------------------------------------------------------------ another GCS, a signing clock ahead
+
+
+def test_another_ground_station_on_the_link_is_reported_once() -> None:
+    vehicle = _udp()
+    veh = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    other = M.MAVLink(None, srcSystem=200, srcComponent=190)
+
+    async def scenario() -> list[Any]:
+        events: list[Any] = []
+        backend = make_backend("pymavlink", ORIGIN, ack_timeout_s=0.2, retries=0, gcs_heartbeat_period_s=0.1)
+        backend.on_event = events.append
+        await backend.connect([VehicleLink(f"udpout:127.0.0.1:{vehicle.getsockname()[1]}", 1)])
+        try:
+            _, addr = vehicle.recvfrom(4096)
+            for _ in range(3):  # ArduPilot routes the other station's heartbeats to every link
+                vehicle.sendto(other.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(other),
+                               addr)
+                vehicle.sendto(veh.command_ack_encode(M.MAV_CMD_NAV_LAND, 0, 0, 0, 200, 190).pack(veh), addr)
+            await _settle(backend)
+        finally:
+            await backend.close()
+        return events
+
+    try:
+        events = asyncio.run(scenario())
+    finally:
+        vehicle.close()
+    seen = [e for e in events if e.kind == "other_gcs"]
+    assert len(seen) == 1 and seen[0].detail["other_sysid"] == 200 and seen[0].sysid == 1
+
+
+def test_a_vehicle_signing_clock_a_year_ahead_is_reported_and_followed() -> None:
+    import hashlib
+
+    from controller.links.signature import SignatureChecker, signing_timestamp_now
+
+    key = hashlib.sha256(b"clock test").digest()
+    year_units = 365 * 24 * 3600 * 100_000
+    vehicle = _udp()
+    veh = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    veh.signing.secret_key, veh.signing.sign_outgoing = key, True
+    veh.signing.timestamp = signing_timestamp_now() + year_units  # its clock jumped a year
+    vehicle_checker = SignatureChecker(key)
+    vehicle_checker.timestamp = veh.signing.timestamp
+
+    async def scenario() -> tuple[list[Any], bool]:
+        events: list[Any] = []
+        backend = make_backend("pymavlink", ORIGIN, ack_timeout_s=0.2, retries=0, signing_key=key,
+                               gcs_heartbeat_period_s=0.05)
+        backend.on_event = events.append
+        await backend.connect([VehicleLink(f"udpout:127.0.0.1:{vehicle.getsockname()[1]}", 1)])
+        try:
+            first, addr = vehicle.recvfrom(4096)
+            # what a vehicle whose clock jumped does with a fresh GCS's frame: a new stream more
+            # than a minute behind its clock, rejected (as the MAVLink C library and ArduPilot do)
+            assert vehicle_checker.accept(first, 0) == (False, False)
+            vehicle.sendto(_heartbeat(veh), addr)
+            await _settle(backend)
+            vehicle.setblocking(False)
+            latest = b""
+            while True:
+                try:
+                    latest = vehicle.recv(4096)
+                except BlockingIOError:
+                    break
+            return events, vehicle_checker.accept(latest, 0)[0]
+        finally:
+            await backend.close()
+
+    try:
+        events, accepted = asyncio.run(scenario())
+    finally:
+        vehicle.close()
+    ahead = [e for e in events if e.kind == "signing_clock_ahead"]
+    assert len(ahead) == 1 and ahead[0].detail["ahead_s"] > 364 * 24 * 3600
+    assert accepted, "after hearing the vehicle, the controller's frames are new to it again"

@@ -124,7 +124,8 @@ class FlightLogObserver(MissionObserver):
 
 #: Event kinds worth a line of their own on the console (the rest go to the flight log only).
 _CONSOLE_EVENTS = {"phase", "refused", "vehicle_lost", "vehicle_back", "rejoined", "replan",
-                   "reattach_failed", "abort", "interrupted", "observer_error"}
+                   "reattach_failed", "abort", "interrupted", "observer_error",
+                   "other_gcs", "signing_clock_ahead", "foreign_datagrams"}
 
 
 #: A refusal repeated with the same reason is printed again only every this many attempts (the

@@ -16,6 +16,10 @@ receive the controller's traffic. :func:`restrict_peer` changes that on a fresh 
   controller sends only to the locked peers. Before any lock only HEARTBEATs are parsed, so the
   controller can say which system ids it heard.
 
+Another ground station on the same vehicles shows on a link as a GCS HEARTBEAT from another
+system id (ArduPilot routes heartbeats to all its links) or as a vehicle's COMMAND_ACK addressed to
+another system id; each such station is reported once (``on_other_gcs``).
+
 Every datagram dropped is counted per source address (:class:`PeerFilter`), for the error line
 and the flight's events. The filter works per datagram: a flood from a stranger costs one
 ``recvfrom`` and one comparison per datagram, and the drain loop's bound per wakeup keeps it from
@@ -32,6 +36,8 @@ from typing import Any
 __all__ = ["PeerFilter", "local_address_for", "restrict_peer"]
 
 _HEARTBEAT = 0
+_COMMAND_ACK = 77
+_MAV_TYPE_GCS = 6
 #: Foreign datagrams one read skips before it yields (the socket stays readable: the loop comes back).
 MAX_DROPS_PER_READ = 64
 _MAV_AUTOPILOT_INVALID = 8
@@ -61,12 +67,17 @@ class PeerFilter:
     """
 
     def __init__(self, sysids: Iterable[int], fixed_peer: tuple[str, int] | None,
-                 on_drop: Callable[[tuple[str, int], int], None] | None = None) -> None:
+                 on_drop: Callable[[tuple[str, int], int], None] | None = None,
+                 on_other_gcs: Callable[[int, int, str], None] | None = None, own_sysid: int = 255) -> None:
         self.sysids = frozenset(int(s) for s in sysids)
         self.fixed_peer = fixed_peer
         self.peers: dict[int, tuple[str, int]] = {}
         self.dropped: Counter[tuple[str, int]] = Counter()
         self.on_drop = on_drop
+        self.on_other_gcs = on_other_gcs
+        self.own_sysid = int(own_sysid)
+        #: other ground stations seen on this link: their system id -> how they showed
+        self.other_gcs: dict[int, str] = {}
         self.last_addr: tuple[str, int] | None = None
 
     @property
@@ -86,9 +97,26 @@ class PeerFilter:
         self._drop(addr)
         return False
 
+    def _watch_for_other_gcs(self, msg: Any) -> None:
+        """Another ground station on the same vehicles: its heartbeat (ArduPilot routes heartbeats
+        to every link) or a vehicle's COMMAND_ACK addressed to it."""
+        mid = msg.get_msgId()
+        other, how = None, ""
+        if mid == _HEARTBEAT and getattr(msg, "type", None) == _MAV_TYPE_GCS and msg.get_srcSystem() != self.own_sysid:
+            other, how = msg.get_srcSystem(), "its heartbeat"
+        elif mid == _COMMAND_ACK and msg.get_srcSystem() in self.sysids:
+            target = getattr(msg, "target_system", 0)
+            if target not in (0, self.own_sysid):
+                other, how = target, f"vehicle {msg.get_srcSystem()} acknowledged its command {msg.command}"
+        if other is not None and other not in self.other_gcs:
+            self.other_gcs[other] = how
+            if self.on_other_gcs is not None:
+                self.on_other_gcs(other, msg.get_srcSystem(), how)
+
     def message_ok(self, msg: Any, conn: Any) -> bool:
         """Whether to hand a parsed message from the current datagram on (the ``udpin`` rule)."""
         if self.fixed_peer is not None:
+            self._watch_for_other_gcs(msg)
             return True
         addr = self.last_addr
         if addr is None:
@@ -97,6 +125,7 @@ class PeerFilter:
         locked = self.peers.get(src)
         if locked is not None:
             if addr == locked:
+                self._watch_for_other_gcs(msg)
                 return True
             self._drop(addr)
             return False
@@ -120,7 +149,8 @@ class PeerFilter:
 
 
 def restrict_peer(conn: Any, url: str, sysids: Iterable[int],
-                  on_drop: Callable[[tuple[str, int], int], None] | None = None) -> PeerFilter | None:
+                  on_drop: Callable[[tuple[str, int], int], None] | None = None,
+                  on_other_gcs: Callable[[int, int, str], None] | None = None) -> PeerFilter | None:
     """Apply the peer rule to a fresh pymavlink UDP connection opened from ``url``; returns the filter.
 
     ``None`` for anything but ``udpin:`` / ``udpout:`` / ``udp:`` (TCP and serial have one peer by
@@ -134,9 +164,9 @@ def restrict_peer(conn: Any, url: str, sysids: Iterable[int],
         ip = socket.gethostbyname(host)
         peer = (ip, int(port_text))
         conn.port.bind((local_address_for(ip, peer[1]), 0))
-        filt = PeerFilter(sysids, peer, on_drop)
+        filt = PeerFilter(sysids, peer, on_drop, on_other_gcs, conn.mav.srcSystem)
     else:
-        filt = PeerFilter(sysids, None, on_drop)
+        filt = PeerFilter(sysids, None, on_drop, on_other_gcs, conn.mav.srcSystem)
     raw_recv = conn.recv
 
     def recv(n: int | None = None) -> bytes | str:

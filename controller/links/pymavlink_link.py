@@ -163,8 +163,15 @@ class PymavlinkBackend(LinkBackend):
         per_vehicle: dict[int, bytes] | None = getattr(self, "signing_keys", None)
         if per_vehicle and sysids:
             key = per_vehicle[first]  # per-vehicle keys: one vehicle per link (checked by the mission)
+        def on_other_gcs(other: int, sysid: int, how: str) -> None:
+            self.emit("other_gcs", sysid if sysid in (sysids or ()) else first, url=url, other_sysid=other, seen=how)
+
+        def on_clock_ahead(ahead_s: float) -> None:
+            self.emit("signing_clock_ahead", first, url=url, ahead_s=round(ahead_s, 1))
+
         try:
-            conn.skyrelay_signing = harden_connection(conn, key, self.signing_link_id, url, sysids or (), on_drop)
+            conn.skyrelay_signing = harden_connection(conn, key, self.signing_link_id, url, sysids or (), on_drop,
+                                                      on_other_gcs, on_clock_ahead)
         except OSError:
             conn.close()
             raise
@@ -333,7 +340,9 @@ class PymavlinkBackend(LinkBackend):
             return (f" ({rejected} packets on this link failed the MAVLink 2 signature check: "
                     "is the signing key the vehicle's?)")
         return (" (MAVLink 2 signing is on: a vehicle with another key, or none, ignores every signed "
-                "packet and never answers)")
+                "packet and never answers; so does one whose signing clock is more than a minute ahead "
+                "of this computer's, which ArduPilot keeps in storage: run `signing setup` over USB again "
+                "to reset it, see docs/SECURITY.md)")
 
     def heartbeat_age(self, sysid: int) -> float:
         return time.monotonic() - self._vehicle(sysid).last_heartbeat_s

@@ -38,7 +38,13 @@ from typing import Any
 from pymavlink import mavutil
 
 from controller.links.peers import PeerFilter, restrict_peer
-from controller.links.signature import ACCEPT_UNSIGNED_MSG_IDS, SignatureChecker
+from controller.links.signature import (
+    ACCEPT_UNSIGNED_MSG_IDS,
+    NEW_STREAM_MAX_AGE_UNITS,
+    SIGNING_UNITS_PER_S,
+    SignatureChecker,
+    signing_timestamp_now,
+)
 
 __all__ = ["harden_connection", "install_signing", "parse_per_datagram", "SigningStats",
            "ACCEPT_UNSIGNED_MSG_IDS"]
@@ -55,6 +61,8 @@ class SigningStats:
     """Receive-side counters of one signed connection (for errors, events and tests; no key material)."""
 
     checker: SignatureChecker
+    #: how far ahead of the wall clock an authenticated peer's timestamp was (s), once seen
+    clock_ahead_s: float | None = None
 
     @property
     def accepted(self) -> int:
@@ -72,7 +80,8 @@ def _accept_unsigned(_mav: Any, msg_id: int) -> bool:
     return msg_id in ACCEPT_UNSIGNED_MSG_IDS
 
 
-def install_signing(mav: Any, secret_key: bytes, link_id: int) -> SigningStats:
+def install_signing(mav: Any, secret_key: bytes, link_id: int,
+                    on_clock_ahead: Callable[[float], None] | None = None) -> SigningStats:
     """Make ``mav`` (a pymavlink ``MAVLink`` object) sign every packet and check every one received.
 
     Parameters
@@ -83,6 +92,11 @@ def install_signing(mav: Any, secret_key: bytes, link_id: int) -> SigningStats:
         The 32-byte shared secret (see :func:`controller.links.keys.load_signing_key`).
     link_id:
         The MAVLink 2 signing link id stamped on outgoing packets (0..255).
+    on_clock_ahead:
+        Called once, with the lead in seconds, when an authenticated packet's timestamp is more
+        than a minute ahead of the wall clock (the peer's signing clock jumped; see
+        ``docs/SECURITY.md``). The controller adopts that timestamp for what it sends, as the
+        specification asks, so the vehicle keeps accepting it.
 
     Returns
     -------
@@ -94,6 +108,7 @@ def install_signing(mav: Any, secret_key: bytes, link_id: int) -> SigningStats:
     if not 0 <= int(link_id) <= 255:
         raise ValueError("a MAVLink 2 signing link id is in [0, 255]")
     checker = SignatureChecker(secret_key)
+    stats = SigningStats(checker)
     signing = mav.signing
     signing.secret_key = bytes(secret_key)
     signing.link_id = int(link_id)
@@ -106,6 +121,12 @@ def install_signing(mav: Any, secret_key: bytes, link_id: int) -> SigningStats:
         # newest timestamp accepted from a peer
         checker.timestamp = max(checker.timestamp, signing.timestamp)
         _, ok = checker.accept(msgbuf, _NO_MSG_ID)  # (act, authenticated): only a valid signature counts
+        if ok and stats.clock_ahead_s is None:
+            ahead_units = checker.timestamp - signing_timestamp_now()
+            if ahead_units > NEW_STREAM_MAX_AGE_UNITS:
+                stats.clock_ahead_s = ahead_units / SIGNING_UNITS_PER_S
+                if on_clock_ahead is not None:
+                    on_clock_ahead(stats.clock_ahead_s)
         # pymavlink only adds 1 per packet sent: without the wall clock a long run would fall more
         # than a minute behind and a rebooted vehicle would take the controller for a stale stream
         signing.timestamp = max(signing.timestamp, checker.tick())
@@ -113,7 +134,7 @@ def install_signing(mav: Any, secret_key: bytes, link_id: int) -> SigningStats:
 
     # an instance attribute shadows MAVLink.check_signature, which decode() calls as self.check_signature
     mav.check_signature = check_signature
-    return SigningStats(checker)
+    return stats
 
 
 def _reset_parser(mav: Any) -> None:
@@ -183,7 +204,9 @@ def parse_per_datagram(conn: Any, peer_filter: PeerFilter | None = None) -> None
 
 def harden_connection(conn: Any, secret_key: bytes | None, link_id: int, url: str | None = None,
                       sysids: Iterable[int] = (),
-                      on_drop: Callable[[tuple[str, int], int], None] | None = None) -> SigningStats | None:
+                      on_drop: Callable[[tuple[str, int], int], None] | None = None,
+                      on_other_gcs: Callable[[int, int, str], None] | None = None,
+                      on_clock_ahead: Callable[[float], None] | None = None) -> SigningStats | None:
     """Prepare a fresh ``mavutil`` connection: peer rule and per-datagram parsing on UDP, signing with a key.
 
     With ``url`` (the link URL it was opened from) and the link's expected ``sysids``, a UDP link
@@ -193,8 +216,8 @@ def harden_connection(conn: Any, secret_key: bytes | None, link_id: int, url: st
     conn.skyrelay_peers = None
     if isinstance(conn, mavutil.mavudp):
         if url is not None:
-            conn.skyrelay_peers = restrict_peer(conn, url, sysids, on_drop)
+            conn.skyrelay_peers = restrict_peer(conn, url, sysids, on_drop, on_other_gcs)
         parse_per_datagram(conn, conn.skyrelay_peers)
     if secret_key is None:
         return None
-    return install_signing(conn.mav, secret_key, link_id)
+    return install_signing(conn.mav, secret_key, link_id, on_clock_ahead)
