@@ -50,7 +50,13 @@ LOGIC_EVERY = 5
 MAX_STEPS_PER_TURN = 50
 #: Loop turns coalesce events due within this wall time.
 COALESCE_S = 0.002
-MAX_DATAGRAMS_PER_TURN = 64
+#: Datagrams read from one vehicle's socket per loop turn (reading is cheap: a flood is drained)...
+MAX_DATAGRAMS_PER_TURN = 1024
+#: ...but at most this many from any one source address are parsed per turn; the rest are dropped
+#: and counted (``flood_dropped``). Parsing is the expensive part, so a flooding sender gets a
+#: bounded share of the vehicle's time and a GCS sending a few packets per turn is never crowded
+#: out (``benchmarks/flood.py`` measures it).
+MAX_PARSED_PER_SOURCE_PER_TURN = 8
 
 
 def _bind_udp(host: str, port: int) -> socket.socket:
@@ -187,6 +193,8 @@ class MockSwarm:
             self.links.append(link)
         self._rng = random.Random(seed)
         self._peers: list[tuple[str, int] | None] = [None] * n
+        #: per vehicle: datagrams dropped unparsed because their source exceeded its share of a turn
+        self.flood_dropped = [0] * n
         self._socks: list[socket.socket] = []
         self._delayed: list[tuple[float, int, str, int, bytes, tuple[str, int] | None]] = []
         self._counter = 0
@@ -393,6 +401,7 @@ class MockSwarm:
     def _read(self, i: int) -> None:
         sock = self._socks[i]
         link = self.links[i]
+        parsed: dict[tuple[str, int], int] = {}
         for _ in range(MAX_DATAGRAMS_PER_TURN):
             try:
                 data, addr = sock.recvfrom(65535)
@@ -401,6 +410,11 @@ class MockSwarm:
             except OSError:
                 # ICMP port unreachable from an earlier send, reported on this socket: harmless
                 continue
+            count = parsed.get(addr, 0)
+            if count >= MAX_PARSED_PER_SOURCE_PER_TURN:
+                self.flood_dropped[i] += 1
+                continue
+            parsed[addr] = count + 1
             f = link.faults
             if f.active:
                 if f.killed or (f.drop_prob > 0 and self._rng.random() < f.drop_prob):

@@ -39,7 +39,7 @@ _HEARTBEAT = 0
 _COMMAND_ACK = 77
 _MAV_TYPE_GCS = 6
 #: Foreign datagrams one read skips before it yields (the socket stays readable: the loop comes back).
-MAX_DROPS_PER_READ = 64
+MAX_DROPS_PER_READ = 4096
 _MAV_AUTOPILOT_INVALID = 8
 
 
@@ -167,6 +167,10 @@ def restrict_peer(conn: Any, url: str, sysids: Iterable[int],
         filt = PeerFilter(sysids, peer, on_drop, on_other_gcs, conn.mav.srcSystem)
     else:
         filt = PeerFilter(sysids, None, on_drop, on_other_gcs, conn.mav.srcSystem)
+    try:  # room for a burst: a flood at the port must not push the peer's datagrams out of the queue
+        conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    except OSError:
+        pass
     raw_recv = conn.recv
 
     def recv(n: int | None = None) -> bytes | str:
