@@ -179,7 +179,7 @@ def test_heartbeat_with_a_corrupted_message_id_never_redirects_mock_telemetry() 
         stranger.settimeout(0.3)
         with pytest.raises(socket.timeout):
             stranger.recv(4096)
-        assert sw.links[0].bad_frames >= 20
+        assert sw.links[0].bad_frames + sw.flood_dropped[0] >= 20  # parsed and dropped, or dropped unparsed
     finally:
         gcs.close()
         stranger.close()
