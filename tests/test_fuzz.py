@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import hashlib
+import math
 import os
 import socket
 import time
@@ -36,6 +37,7 @@ from controller.core.frames import GeoOrigin
 from controller.links.base import make_backend
 from controller.links.signature import signing_timestamp_now
 from controller.model.mission import VehicleLink
+from sitl_mock.protocol import STREAM_MSG_IDS
 from sitl_mock.swarm import MockSwarm
 
 KEY = hashlib.sha256(b"skyrelay fuzz key").digest()
@@ -332,3 +334,104 @@ def test_controller_receive_path_over_udp(controller: _Controller) -> None:
 
     fuzz()
     assert c.backend._vehicles[1].last_heartbeat_s == -np.inf  # no mutated heartbeat ever counted
+
+
+# ------------------------------------------------------------------ (c) the mission parser and validator
+
+_MISSION_BASE = None
+
+
+def _mission_base() -> str:
+    global _MISSION_BASE
+    if _MISSION_BASE is None:
+        from test_bad_input import BASE  # the small valid mission (tests/ is on the path under pytest)
+
+        _MISSION_BASE = BASE
+    return _MISSION_BASE
+
+
+#: (table, key) pairs the generator assigns; a few unknown ones too.
+_MISSION_KEYS = [
+    ("radio", "bandwidth_hz"), ("radio", "carrier_hz"), ("radio", "alpha_a2g"), ("radio", "p_min_dbm"),
+    ("radio", "fading_seed"), ("safety", "geofence_min_m"), ("safety", "geofence_max_m"),
+    ("safety", "max_speed_m_s"), ("safety", "altitude_min_m"), ("safety", "min_separation_m"),
+    ("planner", "max_step_m"), ("planner", "max_iterations"), ("planner", "epsilon_bps"),
+    ("vehicles", "mock_speedup"), ("vehicles", "mock_base_port"), ("vehicles", "heartbeat_timeout_s"),
+    ("vehicles", "links"), ("vehicles", "retries"), ("safety_term", "chi_w"), ("safety_term", "r_int_m"),
+    ("graph", "uav_weight"), ("interference", "si_power_dbm"), ("interference", "i_th_dbm"),
+    ("nodes", "bs_m"), ("uavs", "initial_m"), ("uavs", "sysids"), ("signing", "link_id"), ("signing", "keys"),
+    ("planner", "no_such_key"),
+]
+_FLOATS = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from(
+    [0.0, -0.0, 1e-300, -1e-300, 1e308, -1e308, 5e8, 1e5, 1e-9]))
+_INTS = st.one_of(st.integers(-(10**30), 10**30), st.integers(-5, 300), st.just(10**400))
+
+
+def _toml_float(x: float) -> str:
+    if math.isnan(x):
+        return "nan"
+    if math.isinf(x):
+        return "inf" if x > 0 else "-inf"
+    return repr(x)
+
+
+_SCALARS = st.one_of(_FLOATS.map(_toml_float), _INTS.map(str), st.booleans().map(lambda b: "true" if b else "false"),
+                     st.text(max_size=12).map(lambda t: '"' + t.replace("\\", "\\\\").replace('"', '\\"')
+                                              .replace("\n", "\\n") + '"'))
+_VALUES = st.recursive(_SCALARS, lambda inner: st.one_of(
+    st.lists(inner, max_size=4).map(lambda xs: "[" + ", ".join(xs) + "]"),
+    st.dictionaries(st.sampled_from(["url", "sysid", "x", "a"]), inner, max_size=3).map(
+        lambda d: "{" + ", ".join(f"{k} = {v}" for k, v in d.items()) + "}")), max_leaves=12)
+_NESTED = st.integers(1, 400).map(lambda d: "[" * d + "1" + "]" * d)
+
+
+@st.composite
+def mission_texts(draw: Any) -> str:
+    """The base mission with one to three keys set to generated TOML values, or its text mangled."""
+    text = _mission_base()
+    if draw(st.integers(0, 9)) == 0:  # raw mangling: a splice of random characters
+        pos = draw(st.integers(0, len(text)))
+        return text[:pos] + draw(st.text(max_size=20)) + text[pos + draw(st.integers(0, 20)):]
+    for _ in range(draw(st.integers(1, 3))):
+        table, key = draw(st.sampled_from(_MISSION_KEYS))
+        value = draw(st.one_of(_VALUES, _NESTED)) if draw(st.integers(0, 5)) else draw(_NESTED)
+        header = f"[{table}]\n"
+        if header not in text:
+            text += "\n" + header
+        # the key is removed from the table if present, then set right after the header
+        lines = [ln for ln in text.split("\n") if not ln.startswith(f"{key} =")]
+        text = "\n".join(lines).replace(header, f"{header}{key} = {value}\n", 1)
+    return text
+
+
+_INTERNAL_NAMES = ("r_target_bps", "p_cap_w", "c_fwd_per_w", "c_bwd_per_w", "gain_uav_si", "p_low_w", "array(")
+
+
+@FUZZ
+@given(text=mission_texts())
+def test_generated_missions_are_valid_or_one_line_errors(tmp_path_factory: Any, text: str) -> None:
+    """Every generated mission either loads, and then everything the mock and the result report
+    compute from it works (GLOBAL_INT packing of every telemetry message, the radio model at full
+    power), or fails with one InputError line naming the file and no internal variable."""
+    from controller.core.errors import InputError
+    from controller.model.mission import load_mission
+    from controller.record.report import evaluate_configuration
+
+    path = tmp_path_factory.mktemp("m") / "gen.toml"
+    path.write_text(text, encoding="utf-8")
+    try:
+        mission = _timed(lambda: load_mission(path))
+    except InputError as err:
+        line = str(err)
+        assert "\n" not in line and len(line) < 1000
+        assert line.startswith(str(path)) or line.startswith("mission file"), line
+        assert not any(name in line for name in _INTERNAL_NAMES), line
+        return
+    sw = MockSwarm(mission=mission, base_port=None, ekf_warmup_s=0.0)
+    sw.fleet.pos_m[:] = mission.uav_initial_m  # the farthest the mission puts them
+    for link in sw.links:
+        for mid in STREAM_MSG_IDS:
+            link.telemetry(mid)  # struct packing of every field must hold
+    p_w = np.full(mission.n_uav, mission.radio.p_max_w)
+    ev = evaluate_configuration(mission, mission.uav_initial_m, p_w)
+    assert math.isfinite(ev["max_flow_bps"]) and ev["max_flow_bps"] >= 0
