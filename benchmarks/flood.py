@@ -33,8 +33,8 @@ from pathlib import Path
 
 os.environ.setdefault("MAVLINK20", "1")
 
-import numpy as np  # noqa: E402
-from pymavlink.dialects.v20 import ardupilotmega as M  # noqa: E402
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as M
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))

@@ -80,6 +80,12 @@ def parse_home(text: str) -> tuple[float, float, float]:
     return lat, lon, alt
 
 
+def _signing_label(keyed: bool, per_vehicle: bool) -> str:
+    if not keyed:
+        return ""
+    return ", signing on (per-vehicle keys)" if per_vehicle else ", signing on"
+
+
 def parse_hostport(text: str, field: str = "--gcs") -> tuple[str, int]:
     """``HOST:PORT`` -> (host, port); InputError otherwise."""
     host, sep, port = text.rpartition(":")
@@ -146,7 +152,8 @@ def run(args: argparse.Namespace) -> int:
     sysids = [v.sysid for v in swarm.vehicles]
     print(f"skyrelay mock: {n} vehicle(s), sysid {sysids[0]}..{sysids[-1]} on udp 127.0.0.1:{base_port}"
           f"..{base_port + n - 1}, speedup {speedup:g}, EKF warm-up {warmup:g} s"
-          f"{(', signing on' + (' (per-vehicle keys)' if swarm.per_vehicle_keys else '')) if key is not None else ''}{f', streaming to {gcs[0]}:{gcs[1]}' if gcs else ''}",
+          f"{_signing_label(key is not None, swarm.per_vehicle_keys)}"
+          f"{f', streaming to {gcs[0]}:{gcs[1]}' if gcs else ''}",
           flush=True)
     try:
         swarm.run()

@@ -199,7 +199,7 @@ def test_the_uav_limit_is_the_255_system_ids(tmp_path: Path) -> None:
 ], ids=["5000-digit-integer", "arrays-nested-5000-deep", "tables-nested-3000-deep"])
 def test_toml_that_breaks_the_parser_is_one_line(tmp_path: Path, edit: tuple[str, str], key: str) -> None:
     path = mission_file(tmp_path, *edit)
-    rc, out, err = run_cli(["sim", str(path)])
+    rc, _, err = run_cli(["sim", str(path)])
     line = assert_one_line_error(rc, err, key, "")
     assert str(path) in line and len(line) < 400
 

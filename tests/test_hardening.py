@@ -209,7 +209,7 @@ def test_mock_telemetry_resumes_at_once_after_a_stall() -> None:
                 gcs.sendto(hb, dest)
                 try:
                     msgs = M.MAVLink(None).parse_buffer(gcs.recv(4096)) or []
-                except (socket.timeout, M.MAVError):
+                except (TimeoutError, M.MAVError):
                     continue
                 if any(m.get_type() == "HEARTBEAT" for m in msgs):
                     return time.monotonic() - t0
@@ -234,7 +234,7 @@ def test_mock_telemetry_resumes_at_once_after_a_stall() -> None:
             gcs.sendto(hb, dest)
             try:
                 msgs = M.MAVLink(None).parse_buffer(gcs.recv(4096)) or []
-            except (socket.timeout, M.MAVError):
+            except (TimeoutError, M.MAVError):
                 continue
             beats += sum(m.get_type() == "HEARTBEAT" for m in msgs)
         assert beats >= 4, f"{beats} heartbeats in the 1.5 s after the stall"

@@ -28,6 +28,7 @@ starving other links.
 
 from __future__ import annotations
 
+import contextlib
 import socket
 from collections import Counter
 from collections.abc import Callable, Iterable
@@ -167,10 +168,9 @@ def restrict_peer(conn: Any, url: str, sysids: Iterable[int],
         filt = PeerFilter(sysids, peer, on_drop, on_other_gcs, conn.mav.srcSystem)
     else:
         filt = PeerFilter(sysids, None, on_drop, on_other_gcs, conn.mav.srcSystem)
-    try:  # room for a burst: a flood at the port must not push the peer's datagrams out of the queue
+    # room for a burst: a flood at the port must not push the peer's datagrams out of the queue
+    with contextlib.suppress(OSError):
         conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-    except OSError:
-        pass
     raw_recv = conn.recv
 
     def recv(n: int | None = None) -> bytes | str:
