@@ -12,7 +12,8 @@ keyed ``udpout`` link (its socket read replaced by the generator). Every call is
 mutated may be acted on (the mock's ``receive`` returns False and its state stays; the
 controller's view of the vehicle stays), and every 1000 frames a valid packet must still be
 obeyed. Prints one JSON line per path: ``{"path", "frames", "wall_s", "mean_us", "slowest_ms",
-"slowest_frame_hex", "violations"}``. Exit code 1 on any violation or exception.
+"slowest_frame_retimed_ms", "slowest_frame_hex", "violations"}`` (the slowest frame timed again,
+median of 200 calls: a large gap means it was preempted, not slow). Exit code 1 on any violation or exception.
 
 ``--minutes M``: the hypothesis fuzz tests CI runs (a couple of hundred examples each), round after
 round with fresh seeds for M minutes, ``SKYRELAY_FUZZ_EXAMPLES`` examples per test per round; a
@@ -35,13 +36,26 @@ import re
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
 #: The fuzz tests: the receive paths of the mock and of the controller.
 FUZZ_TESTS = ["tests/test_fuzz.py",
               "tests/test_mock_signing.py::test_random_and_mutated_frames_never_raise_or_act",
               "tests/test_mock_faults.py::test_fuzzed_frames_with_valid_crc_never_raise"]
+
+
+def _retime(call: Callable[[], Any], repeats: int = 200) -> float:
+    """The median time of ``call`` over ``repeats`` runs, ms: whether the slowest frame is slow
+    itself, or was merely preempted (the machine is shared) when it was first timed."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - t0)
+    return round(1e3 * sorted(times)[repeats // 2], 3)
 
 
 def _frames_mode(n_frames: int, seed: int) -> bool:
@@ -98,6 +112,7 @@ def _frames_mode(n_frames: int, seed: int) -> bool:
     wall = time.perf_counter() - t_start
     print(json.dumps({"path": "mock", "frames": n_frames, "wall_s": round(wall, 1),
                       "mean_us": round(1e6 * total / n_frames, 1), "slowest_ms": round(1e3 * slowest, 3),
+                      "slowest_frame_retimed_ms": _retime(lambda: link.receive(slowest_frame)),
                       "slowest_frame_hex": slowest_frame.hex(), "violations": violations}), flush=True)
     ok = ok and violations == 0
 
@@ -132,10 +147,16 @@ def _frames_mode(n_frames: int, seed: int) -> bool:
                     violations += 1
                 view = c.view()
         wall = time.perf_counter() - t_start
+        def again() -> None:
+            feed.queue.append(slowest_frame)
+            c.backend._drain(c.link)
+
+        retimed = _retime(again)
     finally:
         c.close()
     print(json.dumps({"path": "controller", "frames": n_frames, "wall_s": round(wall, 1),
                       "mean_us": round(1e6 * total / n_frames, 1), "slowest_ms": round(1e3 * slowest, 3),
+                      "slowest_frame_retimed_ms": retimed,
                       "slowest_frame_hex": slowest_frame.hex(), "violations": violations}), flush=True)
     return ok and violations == 0
 
