@@ -448,3 +448,31 @@ def test_a_vehicle_signing_clock_a_year_ahead_is_reported_and_followed() -> None
     ahead = [e for e in events if e.kind == "signing_clock_ahead"]
     assert len(ahead) == 1 and ahead[0].detail["ahead_s"] > 364 * 24 * 3600
     assert accepted, "after hearing the vehicle, the controller's frames are new to it again"
+
+
+def test_no_heartbeat_error_says_what_the_peer_rule_dropped() -> None:
+    from controller.links.base import LinkError
+
+    vehicle, elsewhere = _udp(), _udp()
+    other_port = elsewhere.getsockname()[1]
+    veh = M.MAVLink(None, srcSystem=1, srcComponent=1)
+
+    async def scenario() -> str:
+        backend = make_backend("pymavlink", ORIGIN, ack_timeout_s=0.2, retries=0, gcs_heartbeat_period_s=0.1)
+        await backend.connect([VehicleLink(f"udpout:127.0.0.1:{vehicle.getsockname()[1]}", 1)])
+        try:
+            _, addr = vehicle.recvfrom(4096)
+            elsewhere.sendto(_heartbeat(veh), addr)  # the vehicle answering from another port
+            with pytest.raises(LinkError) as info:
+                await backend.wait_heartbeat(1, 0.3)
+            return str(info.value)
+        finally:
+            await backend.close()
+
+    try:
+        line = asyncio.run(scenario())
+    finally:
+        vehicle.close()
+        elsewhere.close()
+    assert "no HEARTBEAT" in line and "1 datagrams from other addresses dropped" in line
+    assert f"from 127.0.0.1:{other_port}" in line

@@ -327,8 +327,18 @@ class PymavlinkBackend(LinkBackend):
                 raise LinkError(f"link {v.url}: heard system id {', '.join(map(str, others))}, "
                                 f"expected {sysid} (check vehicles.links / uavs.sysids)") from None
             raise LinkError(f"{self.describe(sysid)}: no HEARTBEAT within {timeout_s:g} s"
-                            f"{self._signing_hint(self._link_of(sysid))}") from None
+                            f"{self._peer_hint(self._link_of(sysid))}{self._signing_hint(self._link_of(sysid))}"
+                            ) from None
         return Identity(sysid, v.autopilot, v.vehicle_type)
+
+    def _peer_hint(self, link: _Link) -> str:
+        """Datagrams the peer rule dropped (controller.links.peers), for the error line."""
+        peers = getattr(link.conn, "skyrelay_peers", None)
+        if peers is None or not peers.dropped:
+            return ""
+        sources = ", ".join(f"{ip}:{port}" for ip, port in list(peers.dropped)[:3])
+        return (f" ({peers.dropped_total} datagrams from other addresses dropped, from {sources}: "
+                "only the link's own peer is heard)")
 
     def _signing_hint(self, link: _Link) -> str:
         """Why a keyed link may be silent, for the error line (never the key itself)."""
