@@ -476,3 +476,49 @@ def test_no_heartbeat_error_says_what_the_peer_rule_dropped() -> None:
         elsewhere.close()
     assert "no HEARTBEAT" in line and "1 datagrams from other addresses dropped" in line
     assert f"from 127.0.0.1:{other_port}" in line
+
+
+@pytest.mark.parametrize("policy", ["continue", "abort"])
+def test_the_other_gcs_policy_decides_what_follows(tmp_path: Path, policy: str) -> None:
+    """Detection is tested over UDP above; here the mission's policy once a link has reported one."""
+    from test_bad_input import BASE
+
+    from controller.flight.embedded import swarm_links
+    from controller.flight.mission_loop import MissionLoop
+    from controller.flight.observers import MissionObserver
+    from controller.links.base import MissionAbort
+    from controller.model.mission import load_mission
+
+    path = tmp_path / "m.toml"
+    path.write_text(BASE.replace("[vehicles]\n", f'[vehicles]\nmock_ekf_warmup_s = 0.5\nother_gcs = "{policy}"\n'),
+                    encoding="utf-8")
+    mission = load_mission(path)
+    assert mission.vehicles.other_gcs == policy
+    events: list[dict] = []
+
+    async def main() -> Any:
+        swarm = MockSwarm(mission=mission, base_port=None, speedup=20.0, ekf_warmup_s=0.5).start()
+        try:
+            b = make_backend("pymavlink", mission.origin, ack_timeout_s=0.3, retries=5, gcs_heartbeat_period_s=0.05)
+
+            class Other(MissionObserver):
+                def on_iteration(self, record: Any, result: Any) -> None:
+                    if record.iteration == 1:  # as PeerFilter reports one (see the UDP test above)
+                        b.emit("other_gcs", 1, url="test", other_sysid=200, seen="its heartbeat")
+
+                def on_event(self, event: dict) -> None:
+                    events.append(event)
+
+            loop = MissionLoop(mission, b, swarm_links(swarm, mission.uav_sysids), time_scale=20.0,
+                               observers=[Other()], max_iterations=3)
+            return await loop.run()
+        finally:
+            swarm.stop()
+
+    if policy == "abort":
+        with pytest.raises(MissionAbort, match="another ground station .*system id 200"):
+            asyncio.run(main())
+    else:
+        assert asyncio.run(main())["iterations_flown"] == 3
+    reported = [e for e in events if e["kind"] == "other_gcs"]
+    assert len(reported) == 1 and reported[0]["policy"] == policy

@@ -128,6 +128,8 @@ class MissionLoop:
         self.time_scale = float(time_scale)
         self.observers = list(observers)
         self._broken_observers: set[int] = set()
+        #: the first other ground station a link reported (vehicles.other_gcs decides what follows)
+        self._other_gcs: LinkEvent | None = None
         if planner is None:
             from controller.optim.planner import Planner
 
@@ -190,7 +192,10 @@ class MissionLoop:
         self._notify("on_event", ev)
 
     def _on_link_event(self, ev: LinkEvent) -> None:
-        self.event(ev.kind, ev.sysid, **dict(ev.detail))
+        if ev.kind == "other_gcs" and self._other_gcs is None:
+            self._other_gcs = ev
+        self.event(ev.kind, ev.sysid, **dict(ev.detail), **(
+            {"policy": self.cfg.other_gcs} if ev.kind == "other_gcs" else {}))
 
     # ------------------------------------------------------------------ guarded concurrency
     async def _guarded(self, sysid: int, op: Awaitable[T]) -> T:
@@ -380,6 +385,10 @@ class MissionLoop:
 
     # ------------------------------------------------------------------ losses and re-attachment
     def _check_losses(self) -> None:
+        if self._other_gcs is not None and self.cfg.other_gcs == "abort":
+            other = self._other_gcs.detail.get("other_sysid")
+            raise MissionAbort(f"{self.backend.describe(self._other_gcs.sysid)}: another ground station "
+                               f"(system id {other}) is commanding the vehicles and vehicles.other_gcs is \"abort\"")
         hb = self.heartbeat_timeout_wall_s
         newly = [s for s in self.active if not self.backend.alive(s, hb)]
         for s in newly:
