@@ -516,7 +516,7 @@ def test_the_other_gcs_policy_decides_what_follows(tmp_path: Path, policy: str) 
             swarm.stop()
 
     if policy == "abort":
-        with pytest.raises(MissionAbort, match="another ground station .*system id 200"):
+        with pytest.raises(MissionAbort, match=r"another ground station .*system id 200"):
             asyncio.run(main())
     else:
         assert asyncio.run(main())["iterations_flown"] == 3
