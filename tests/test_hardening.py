@@ -522,3 +522,38 @@ def test_the_other_gcs_policy_decides_what_follows(tmp_path: Path, policy: str) 
         assert asyncio.run(main())["iterations_flown"] == 3
     reported = [e for e in events if e["kind"] == "other_gcs"]
     assert len(reported) == 1 and reported[0]["policy"] == policy
+
+
+def test_a_vehicle_clock_ahead_is_named_in_the_no_heartbeat_error() -> None:
+    """The issue's lock-out: a keyed mock whose signing clock jumped a year refuses a fresh GCS
+    (as ArduPilot does); `skyrelay run`'s error names that cause and its fix, not only the key."""
+    import hashlib
+
+    from controller.links.base import LinkError
+
+    key = hashlib.sha256(b"lockout").digest()
+    sw = MockSwarm(count=1, base_port=None, speedup=5.0, ekf_warmup_s=0.0, signing_key=key)
+    year_units = 365 * 24 * 3600 * 100_000
+    link = sw.links[0]
+    link.checker.timestamp += year_units
+    link.enc.signing.timestamp = link.checker.timestamp
+    sw.start()
+
+    async def scenario() -> str:
+        b = make_backend("pymavlink", ORIGIN, ack_timeout_s=0.2, retries=0, signing_key=key,
+                         gcs_heartbeat_period_s=0.05)
+        await b.connect([VehicleLink(f"udpout:127.0.0.1:{sw.ports[0]}", 1)])
+        try:
+            with pytest.raises(LinkError) as info:
+                await b.wait_heartbeat(1, 0.5)
+            return str(info.value)
+        finally:
+            await b.close()
+
+    try:
+        line = asyncio.run(scenario())
+        assert link.rejected > 0  # the fresh GCS's frames: a new stream "more than a minute old"
+    finally:
+        sw.stop()
+    assert "no HEARTBEAT" in line and "signing clock is more than a minute ahead" in line
+    assert "signing setup" in line
