@@ -557,3 +557,59 @@ def test_a_vehicle_clock_ahead_is_named_in_the_no_heartbeat_error() -> None:
         sw.stop()
     assert "no HEARTBEAT" in line and "signing clock is more than a minute ahead" in line
     assert "signing setup" in line
+
+
+_FLOODER = r"""
+import socket, sys, time
+dest = (sys.argv[1], int(sys.argv[2])); end = time.monotonic() + float(sys.argv[3])
+frame = bytes.fromhex(sys.argv[4]); s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+n = 0
+while time.monotonic() < end:
+    for _ in range(100):
+        try:
+            s.sendto(frame, dest); n += 1
+        except OSError:
+            pass
+print(n)
+"""
+
+
+def test_a_flood_at_a_vehicle_port_does_not_lose_the_vehicle() -> None:
+    """The adversarial pass's flood (unsigned mock, corrupted heartbeats from one port, as fast as
+    one process sends: ~20k/s here) while a GCS asks for a parameter every 50 ms: every request is
+    answered and the GCS keeps the vehicle's telemetry (benchmarks/flood.py measures latencies)."""
+    sw = MockSwarm(count=1, base_port=None, speedup=1.0, ekf_warmup_s=0.0).start()
+    gcs = _udp()
+    gcs.settimeout(0.05)
+    mav = M.MAVLink(None, srcSystem=255, srcComponent=190)
+    dest = ("127.0.0.1", sw.ports[0])
+    corrupt = _flip_msgid_bit(mav.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(mav))
+    flooder = subprocess.Popen([sys.executable, "-c", _FLOODER, dest[0], str(dest[1]), "2.5", corrupt.hex()],
+                               stdout=subprocess.PIPE, text=True)
+    try:
+        time.sleep(0.3)
+        answered, asked = 0, 0
+        t_end = time.monotonic() + 1.5
+        while time.monotonic() < t_end:
+            asked += 1
+            gcs.sendto(mav.param_request_read_encode(1, 1, b"SYSID_THISMAV", -1).pack(mav), dest)
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 1.0:
+                try:
+                    msgs = M.MAVLink(None).parse_buffer(gcs.recv(4096)) or []
+                except (TimeoutError, M.MAVError):
+                    continue
+                if any(m.get_type() == "PARAM_VALUE" for m in msgs):
+                    answered += 1
+                    break
+            time.sleep(0.05)
+        sent = int(flooder.communicate(timeout=10)[0] or 0)
+        assert sent > 5000, f"the flood was only {sent} datagrams"
+        assert answered == asked, f"{asked - answered} of {asked} requests unanswered under the flood"
+        assert sw._peers[0] == gcs.getsockname()
+        assert sw.flood_dropped[0] > 0
+    finally:
+        if flooder.poll() is None:
+            flooder.kill()
+        gcs.close()
+        sw.stop()
