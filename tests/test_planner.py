@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ import pytest
 from controller.core.errors import InputError
 from controller.model.mission import InterferenceConfig, Mission, SafetyBox, load_mission
 from controller.optim import power
+from controller.optim.max_min import max_min_closed_form
 from controller.optim.planner import IterationResult, Planner, max_flow_bps
 from controller.optim.safety import clip_setpoint, project, separate
 
@@ -19,7 +21,7 @@ PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper.toml"
 FROZEN = {"xy": 2, "xz": 1, "yz": 0}
 
 
-def paper(**planner: object) -> Mission:
+def paper(**planner: Any) -> Mission:
     m = load_mission(PAPER)
     return m.replace(planner=dataclasses.replace(m.planner, **planner)) if planner else m
 
@@ -46,6 +48,7 @@ def test_plane_modes_move_only_within_their_plane(mode: str) -> None:
     x = m.uav_initial_m
     caps = pl.evaluate(x).p_cap_w
     g = pl.gradient(x, caps).gradient_m
+    assert g is not None
     axis = FROZEN[mode]
     assert np.all(g[:, axis] == 0.0) and np.any(g != 0.0)
     res = pl.step(x)
@@ -63,6 +66,7 @@ def test_planner_gradient_matches_finite_differences_in_each_mode(mode: str, obj
     x[4] = x[3] + np.array([5.0, 4.0, 2.0])  # within 2 r_int
     p = rng.uniform(0.03, 0.1, 8)
     g = pl.gradient(x, p).gradient_m
+    assert g is not None
     h = 1e-3
     fd = np.zeros_like(x)
     for i in range(8):
@@ -127,7 +131,7 @@ def test_power_stage_is_max_min_then_min_total_power() -> None:
     pl = Planner(m)
     res = pl.evaluate(m.uav_initial_m)
     state = pl.model.evaluate(m.uav_initial_m, res.p_cap_w)
-    exact = power.max_min_closed_form(state.chain_coef_fwd, state.chain_coef_bwd, m.radio.bs_power_w,
+    exact = max_min_closed_form(state.chain_coef_fwd, state.chain_coef_bwd, m.radio.bs_power_w,
                                       m.radio.ue_power_w, m.radio.p_min_w, res.p_cap_w, m.radio.bandwidth_hz)
     # the transmitted powers keep the max-min flow (up to the min-power stage's rate slack) ...
     assert exact.min_rate_bps * (1 - power.MIN_POWER_RATE_SLACK - 1e-9) <= res.max_flow_bps <= exact.min_rate_bps
@@ -156,6 +160,7 @@ def test_osqp_stage1_matches_the_closed_form_along_a_whole_run(i_th_dbm: float, 
         state = pl.model.evaluate(r.uav_positions_m, r.p_cap_w)
         closed = float(state.chain_rates_bps.min())
         assert abs(r.max_min_rate_bps - closed) <= 1e-6 * closed
+        assert r.maxmin_power_w is not None
         assert np.all(r.maxmin_power_w <= r.p_cap_w) and np.all(r.uav_power_w <= r.p_cap_w)
     if min_power_stage:
         # stage 2: the interior point certifies every iteration, no OSQP fallback step
@@ -257,6 +262,7 @@ def test_the_mesh_transmits_the_caps_and_keeps_their_max_flow() -> None:
         at_caps = max_flow_bps(pl.model.evaluate(res.uav_positions_m, res.p_cap_w))
         assert res.max_flow_bps == pytest.approx(at_caps, rel=1e-12)
         # any lower allocation, e.g. the chain's least-power one, has at most that flow
+        assert res.maxmin_power_w is not None
         assert max_flow_bps(pl.model.evaluate(res.uav_positions_m, res.maxmin_power_w)) <= at_caps * (1 + 1e-12)
 
 
@@ -329,7 +335,7 @@ def test_clip_setpoint_limits_speed_and_box_and_says_so() -> None:
     text = "\n".join(events)
     assert "vehicle 0: move 50.00 m limited to 20.00 m" in text and "max_speed_m_s" in text
     assert "vehicle 2: altitude 130.00 m clipped to 120.00 m (safety.altitude_max_m)" in text
-    assert not any(e.startswith("vehicle 1") or e.startswith("vehicle 3") for e in events)
+    assert not any(e.startswith(("vehicle 1", "vehicle 3")) for e in events)
     # two targets closer than the minimum separation are pushed apart and reported
     out2, events2 = clip_setpoint(cur[:2], np.array([[50.0, 0.5, 20.0], [50.0, -0.5, 20.0]]), box, 10.0)
     assert np.linalg.norm(out2[0] - out2[1]) >= 2.0 - 1e-9

@@ -27,8 +27,8 @@ from pathlib import Path
 from controller.core.errors import InputError
 from controller.core.files import MAX_KEY_BYTES, read_user_text
 
-__all__ = ["load_signing_key", "parse_signing_key", "SIGNING_KEY_BYTES", "hkdf_sha256", "vehicle_passphrase",
-           "vehicle_key", "KDF_SALT"]
+__all__ = ["KDF_SALT", "SIGNING_KEY_BYTES", "hkdf_sha256", "load_signing_key", "parse_signing_key", "vehicle_key",
+           "vehicle_passphrase"]
 
 #: Length of a MAVLink 2 signing secret key, bytes.
 SIGNING_KEY_BYTES = 32

@@ -46,8 +46,13 @@ from controller.links.signature import (
     signing_timestamp_now,
 )
 
-__all__ = ["harden_connection", "install_signing", "parse_per_datagram", "SigningStats",
-           "ACCEPT_UNSIGNED_MSG_IDS"]
+__all__ = [
+    "ACCEPT_UNSIGNED_MSG_IDS",
+    "SigningStats",
+    "harden_connection",
+    "install_signing",
+    "parse_per_datagram",
+]
 
 #: Not a message id: asking the checker with it gets the pure signature-and-timestamp verdict,
 #: since pymavlink consults ``allow_unsigned_callback`` itself for the accept-unsigned list.
@@ -171,7 +176,7 @@ def parse_per_datagram(conn: Any, peer_filter: PeerFilter | None = None) -> None
         for _ in range(len(data) + 2):  # each turn consumes at least one byte: bounded work
             try:
                 msg = mav.parse_char(chunk)
-            except Exception:  # a header or payload pymavlink cannot unpack: skip one byte
+            except Exception:  # noqa: BLE001 - a frame pymavlink cannot unpack: skip a byte, the caller sees BAD_DATA
                 msg = None
                 mav.buf_index = min(mav.buf_index + 1, len(mav.buf))
                 mav.expected_length = _FRESH_EXPECTED_LENGTH
@@ -189,7 +194,7 @@ def parse_per_datagram(conn: Any, peer_filter: PeerFilter | None = None) -> None
             elif msg.get_type() != "BAD_DATA" and (peer_filter is None or peer_filter.message_ok(msg, conn)):
                 try:
                     conn.post_message(msg)
-                except Exception:  # mavutil's bookkeeping must not lose the message
+                except Exception:  # noqa: BLE001 - mavutil's bookkeeping only: the message is still delivered
                     pass
                 pending.append(msg)
             if mav.buf_len() <= 0:
