@@ -140,7 +140,10 @@ def bench_controller(seconds: float) -> dict:
     veh = M.MAVLink(None, srcSystem=1, srcComponent=1)
 
     async def run() -> dict:
+        from controller.links.pymavlink_link import PymavlinkBackend
+
         backend = make_backend("pymavlink", origin, ack_timeout_s=0.2, retries=0, gcs_heartbeat_period_s=1.0)
+        assert isinstance(backend, PymavlinkBackend)
         await backend.connect([VehicleLink(f"udpout:127.0.0.1:{vehicle.getsockname()[1]}", 1)])
         _, addr = vehicle.recvfrom(4096)
 

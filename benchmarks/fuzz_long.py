@@ -66,7 +66,7 @@ def _frames_mode(n_frames: int, seed: int) -> bool:
 
     rng = random.Random(seed)
 
-    def datagram(frames_for) -> bytes:  # type: ignore[no-untyped-def]
+    def datagram(frames_for: Callable[[str], list[bytes]]) -> bytes:
         r = rng.random()
         if r < 0.1:
             return rng.randbytes(rng.randrange(0, 600))

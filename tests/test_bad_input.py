@@ -253,11 +253,11 @@ def test_outputs_are_checked_before_any_vehicle_is_touched(tmp_path: Path) -> No
         assert out == ""
     assert (tmp_path / mission).read_bytes() == original  # never overwritten by an output
     assert not Path("flight.jsonl").exists()  # nothing was started
-    key = Path("k.key")
-    key.write_text("a passphrase\n", encoding="utf-8")
-    rc, _, err = run_cli(["run", str(mission), "--signing-key", str(key), "--log", str(key)])
-    assert_one_line_error(rc, err, "--log", str(key))
-    assert key.read_text(encoding="utf-8") == "a passphrase\n"
+    key_file = Path("k.key")
+    key_file.write_text("a passphrase\n", encoding="utf-8")
+    rc, _, err = run_cli(["run", str(mission), "--signing-key", str(key_file), "--log", str(key_file)])
+    assert_one_line_error(rc, err, "--log", str(key_file))
+    assert key_file.read_text(encoding="utf-8") == "a passphrase\n"
 
 
 def test_malformed_link_url_stops_skyrelay_run_before_flying(tmp_path: Path) -> None:

@@ -429,7 +429,7 @@ def test_generated_missions_are_valid_or_one_line_errors(tmp_path_factory: Any, 
     except InputError as err:
         line = str(err)
         assert "\n" not in line and len(line) < 1000
-        assert line.startswith(str(path)) or line.startswith("mission file"), line
+        assert line.startswith((str(path), "mission file")), line
         assert not any(name in line for name in _INTERNAL_NAMES), line
         return
     sw = MockSwarm(mission=mission, base_port=None, ekf_warmup_s=0.0)

@@ -29,6 +29,7 @@ from pymavlink.dialects.v20 import ardupilotmega as M
 
 from controller.core.frames import GeoOrigin
 from controller.links.base import make_backend
+from controller.links.pymavlink_link import PymavlinkBackend
 from controller.model.mission import VehicleLink
 from sitl_mock.swarm import MockSwarm, find_free_port_range
 
@@ -36,6 +37,12 @@ REPO = Path(__file__).resolve().parents[1]
 ORIGIN = GeoOrigin(35.7275, -78.6960, 100.0)
 
 pytestmark = pytest.mark.timeout(60)
+
+
+def _pymavlink(**kwargs: Any) -> PymavlinkBackend:
+    backend = _pymavlink(**kwargs)
+    assert isinstance(backend, PymavlinkBackend)
+    return backend
 
 
 def _udp() -> socket.socket:
@@ -69,7 +76,7 @@ def test_udpout_link_is_bound_to_loopback_and_ignores_a_spoofed_position() -> No
 
     async def scenario() -> None:
         events: list[Any] = []
-        backend = make_backend("pymavlink", ORIGIN, ack_timeout_s=0.2, retries=0, gcs_heartbeat_period_s=0.1)
+        backend = _pymavlink(ack_timeout_s=0.2, retries=0, gcs_heartbeat_period_s=0.1)
         backend.on_event = events.append
         await backend.connect([VehicleLink(f"udpout:127.0.0.1:{vehicle.getsockname()[1]}", 1)])
         try:
@@ -110,7 +117,7 @@ def test_udpin_link_locks_to_the_first_vehicle_heartbeat() -> None:
     dest = ("127.0.0.1", port)
 
     async def scenario() -> None:
-        backend = make_backend("pymavlink", ORIGIN, ack_timeout_s=0.2, retries=0, gcs_heartbeat_period_s=0.05)
+        backend = _pymavlink(ack_timeout_s=0.2, retries=0, gcs_heartbeat_period_s=0.05)
         await backend.connect([VehicleLink(f"udpin:127.0.0.1:{port}", 1)])
         try:
             stranger.sendto(_position(fake, 150.0), dest)  # before any heartbeat: not believed
@@ -381,7 +388,7 @@ def test_another_ground_station_on_the_link_is_reported_once() -> None:
 
     async def scenario() -> list[Any]:
         events: list[Any] = []
-        backend = make_backend("pymavlink", ORIGIN, ack_timeout_s=0.2, retries=0, gcs_heartbeat_period_s=0.1)
+        backend = _pymavlink(ack_timeout_s=0.2, retries=0, gcs_heartbeat_period_s=0.1)
         backend.on_event = events.append
         await backend.connect([VehicleLink(f"udpout:127.0.0.1:{vehicle.getsockname()[1]}", 1)])
         try:
@@ -419,7 +426,7 @@ def test_a_vehicle_signing_clock_a_year_ahead_is_reported_and_followed() -> None
 
     async def scenario() -> tuple[list[Any], bool]:
         events: list[Any] = []
-        backend = make_backend("pymavlink", ORIGIN, ack_timeout_s=0.2, retries=0, signing_key=key,
+        backend = _pymavlink(ack_timeout_s=0.2, retries=0, signing_key=key,
                                gcs_heartbeat_period_s=0.05)
         backend.on_event = events.append
         await backend.connect([VehicleLink(f"udpout:127.0.0.1:{vehicle.getsockname()[1]}", 1)])
@@ -458,7 +465,7 @@ def test_no_heartbeat_error_says_what_the_peer_rule_dropped() -> None:
     veh = M.MAVLink(None, srcSystem=1, srcComponent=1)
 
     async def scenario() -> str:
-        backend = make_backend("pymavlink", ORIGIN, ack_timeout_s=0.2, retries=0, gcs_heartbeat_period_s=0.1)
+        backend = _pymavlink(ack_timeout_s=0.2, retries=0, gcs_heartbeat_period_s=0.1)
         await backend.connect([VehicleLink(f"udpout:127.0.0.1:{vehicle.getsockname()[1]}", 1)])
         try:
             _, addr = vehicle.recvfrom(4096)
@@ -535,12 +542,13 @@ def test_a_vehicle_clock_ahead_is_named_in_the_no_heartbeat_error() -> None:
     sw = MockSwarm(count=1, base_port=None, speedup=5.0, ekf_warmup_s=0.0, signing_key=key)
     year_units = 365 * 24 * 3600 * 100_000
     link = sw.links[0]
+    assert link.checker is not None
     link.checker.timestamp += year_units
     link.enc.signing.timestamp = link.checker.timestamp
     sw.start()
 
     async def scenario() -> str:
-        b = make_backend("pymavlink", ORIGIN, ack_timeout_s=0.2, retries=0, signing_key=key,
+        b = _pymavlink(ack_timeout_s=0.2, retries=0, signing_key=key,
                          gcs_heartbeat_period_s=0.05)
         await b.connect([VehicleLink(f"udpout:127.0.0.1:{sw.ports[0]}", 1)])
         try:

@@ -29,7 +29,7 @@ from controller.core.files import check_output_path
 __all__ = ["GuardedLog", "check_outputs", "in_mission_terms"]
 
 
-def check_outputs(outputs: dict[str, str | Path | None], inputs: Iterable[str | Path]) -> None:
+def check_outputs(outputs: dict[str, str | Path | None], inputs: Iterable[str | Path | None]) -> None:
     """Check each named output path (option -> path, ``None`` for not given) before any work.
 
     Raises
@@ -38,12 +38,12 @@ def check_outputs(outputs: dict[str, str | Path | None], inputs: Iterable[str | 
         Naming the option and the path: a directory, an input file, an output named twice, a
         missing or unwritable directory, a non-regular existing file.
     """
-    inputs = [Path(p) for p in inputs if p is not None]
+    given = [Path(p) for p in inputs if p is not None]
     seen: dict[Path, str] = {}
     for option, path in outputs.items():
         if path is None:
             continue
-        check_output_path(path, option, inputs)
+        check_output_path(path, option, given)
         resolved = Path(path).resolve()
         if resolved in seen and not str(path).startswith("/dev/"):
             raise InputError(option, str(path), f"a file other than the one given to {seen[resolved]}")
@@ -55,7 +55,7 @@ def in_mission_terms(err: InputError, source: str) -> InputError:
     field = str(err.field)
     # the mission's own keys are dotted (signing.key_file), options start with "-"; the planner's
     # argument names are bare identifiers (r_target_bps)
-    if field.startswith(source) or field.startswith("-") or "." in field or " " in field:
+    if field.startswith((source, "-")) or "." in field or " " in field:
         return err
     return InputError(f"{source}: the mission as a whole", "its positions and radio settings",
                       f"a scenario the model can evaluate (the planner found {err.expected}, "

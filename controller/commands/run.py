@@ -156,8 +156,11 @@ async def fly(mission: Any, *, backend: str = "pymavlink", log: Any = None, viz_
                 signing_link_id=mission.signing.link_id, gcs_heartbeat_period_s=1.0 / time_scale)
             if signing_key is not None and mission.signing.keys == "per_vehicle":
                 from controller.links.keys import vehicle_key
+                from controller.links.pymavlink_link import PymavlinkBackend
 
                 # the key file holds the master secret; each link signs with its vehicle's own key
+                # (only the pymavlink backend signs: MAVSDK with a key is refused before this)
+                assert isinstance(link_backend, PymavlinkBackend)
                 link_backend.signing_keys = {s: vehicle_key(signing_key, s) for s in mission.uav_sysids}
             ml = MissionLoop(mission, link_backend, links, time_scale=time_scale, observers=observers,
                              max_iterations=max_iterations)

@@ -116,6 +116,8 @@ class PymavlinkBackend(LinkBackend):
         self._t0 = time.monotonic()
         self._closed = False
         self.messages_received = 0
+        #: per-vehicle signing keys (system id -> key, ``signing.keys = "per_vehicle"``); None: ``signing_key``
+        self.signing_keys: dict[int, bytes] | None = None
         #: Receive errors (a read that raised) and messages whose handling raised: never silent.
         self.receive_errors = 0
         self.dispatch_errors = 0
@@ -166,9 +168,8 @@ class PymavlinkBackend(LinkBackend):
             self.emit("foreign_datagrams", first, url=url, source=f"{addr[0]}:{addr[1]}", dropped_so_far=total)
 
         key = self.signing_key
-        per_vehicle: dict[int, bytes] | None = getattr(self, "signing_keys", None)
-        if per_vehicle and sysids:
-            key = per_vehicle[first]  # per-vehicle keys: one vehicle per link (checked by the mission)
+        if self.signing_keys and sysids:
+            key = self.signing_keys[first]  # per-vehicle keys: one vehicle per link (checked by the mission)
         def on_other_gcs(other: int, sysid: int, how: str) -> None:
             self.emit("other_gcs", sysid if sysid in (sysids or ()) else first, url=url, other_sysid=other, seen=how)
 
