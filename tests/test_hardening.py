@@ -40,7 +40,7 @@ pytestmark = pytest.mark.timeout(60)
 
 
 def _pymavlink(**kwargs: Any) -> PymavlinkBackend:
-    backend = _pymavlink(**kwargs)
+    backend = make_backend("pymavlink", ORIGIN, **kwargs)
     assert isinstance(backend, PymavlinkBackend)
     return backend
 
