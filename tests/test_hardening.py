@@ -2,18 +2,23 @@
 
 - a spoofed, unsigned GLOBAL_POSITION_INT sent to a ``udpout`` link from another local port is not
   believed, and the link is bound to loopback (unreachable from the LAN) for a loopback vehicle;
-- a ``udpin`` link locks to the first address that sends a vehicle heartbeat for an expected
-  system id: earlier and later datagrams from anyone else are dropped (and counted), and the
-  controller's own traffic stops going to them;
+- a ``udpin`` link locks to the first address that sends a vehicle heartbeat (signed, with a key)
+  for an expected system id: earlier and later datagrams from anyone else are dropped (and
+  counted), and the controller's own traffic stops going to them;
 - a HEARTBEAT whose message id has one flipped bit (unknown id, CRC unverifiable) never redirects
-  an unsigned mock vehicle's telemetry;
-- after a stall (SIGSTOP/SIGCONT of ``skyrelay mock``) telemetry resumes at once, not after as long
-  again.
+  an unsigned mock vehicle's telemetry, and a flood of them does not lose the vehicle;
+- after a stall (SIGSTOP/SIGCONT of ``skyrelay mock``) telemetry resumes at once;
+- a flight-log write failure mid-flight is one warning and the flight completes with its result;
+- per-vehicle keys (HKDF-SHA256): a frame signed for vehicle 1 is rejected by vehicle 2, and
+  ``skyrelay keys derive`` writes what MAVProxy's ``signing setup`` installs;
+- another ground station on a link is reported, and the mission's policy decides what follows;
+- a vehicle signing clock far ahead: followed and reported when heard, named in the error when not.
 """
 
 from __future__ import annotations
 
 import asyncio
+import math
 import os
 import signal
 import socket
@@ -621,3 +626,43 @@ def test_a_flood_at_a_vehicle_port_does_not_lose_the_vehicle() -> None:
             flooder.kill()
         gcs.close()
         sw.stop()
+
+
+def test_a_keyed_udpin_link_locks_only_to_a_signed_heartbeat() -> None:
+    import hashlib
+
+    from controller.links.signature import signing_timestamp_now
+
+    key = hashlib.sha256(b"udpin lock").digest()
+    port, socks = find_free_port_range(1)
+    for s in socks:
+        s.close()
+    vehicle, stranger = _udp(), _udp()
+    vehicle_addr = vehicle.getsockname()
+    signed = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    signed.signing.secret_key, signed.signing.sign_outgoing = key, True
+    signed.signing.timestamp = signing_timestamp_now()
+    unsigned = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    dest = ("127.0.0.1", port)
+
+    async def scenario() -> dict[int, tuple[str, int]]:
+        backend = _pymavlink(ack_timeout_s=0.2, retries=0, signing_key=key, gcs_heartbeat_period_s=0.05)
+        await backend.connect([VehicleLink(f"udpin:127.0.0.1:{port}", 1)])
+        try:
+            stranger.sendto(_heartbeat(unsigned), dest)  # unsigned: never a lock
+            await _settle(backend)
+            peers = backend._links[0].conn.skyrelay_peers
+            assert peers.peers == {} and backend.heartbeat_age(1) == math.inf
+            vehicle.sendto(_heartbeat(signed), dest)
+            await _settle(backend)
+            assert backend.heartbeat_age(1) < 1.0
+            return dict(peers.peers)
+        finally:
+            await backend.close()
+
+    try:
+        locked = asyncio.run(scenario())
+    finally:
+        vehicle.close()
+        stranger.close()
+    assert locked == {1: vehicle_addr}
