@@ -139,7 +139,8 @@ def test_udpin_link_locks_to_the_first_vehicle_heartbeat() -> None:
             assert _x(backend) == pytest.approx(10.0, abs=0.05), "a stranger's position was believed"
             peers = backend._links[0].conn.skyrelay_peers
             assert peers.peers == {1: vehicle.getsockname()}
-            assert peers.dropped[stranger.getsockname()] == 3
+            # the position before any heartbeat is counted apart; the two after the lock per source
+            assert peers.dropped_before_lock == 1 and peers.dropped[stranger.getsockname()] == 2
             # the controller's heartbeats go to the locked peer only
             for s in (vehicle, stranger):
                 s.setblocking(False)

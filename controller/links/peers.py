@@ -21,7 +21,8 @@ system id (ArduPilot routes heartbeats to all its links) or as a vehicle's COMMA
 another system id; each such station is reported once (``on_other_gcs``).
 
 Every datagram dropped is counted per source address (:class:`PeerFilter`), for the error line
-and the flight's events. The filter works per datagram: a flood from a stranger costs one
+and the flight's events (on ``udpin``, what arrives before an address's first heartbeat is counted
+apart, in ``dropped_before_lock``: that is usually the vehicle itself, not a stranger). The filter works per datagram: a flood from a stranger costs one
 ``recvfrom`` and one comparison per datagram, and the drain loop's bound per wakeup keeps it from
 starving other links.
 """
@@ -74,6 +75,8 @@ class PeerFilter:
         self.fixed_peer = fixed_peer
         self.peers: dict[int, tuple[str, int]] = {}
         self.dropped: Counter[tuple[str, int]] = Counter()
+        #: ``udpin``: messages dropped because their address had not sent a heartbeat yet
+        self.dropped_before_lock = 0
         self.on_drop = on_drop
         self.on_other_gcs = on_other_gcs
         self.own_sysid = int(own_sysid)
@@ -131,7 +134,9 @@ class PeerFilter:
             self._drop(addr)
             return False
         if msg.get_msgId() != _HEARTBEAT:
-            self._drop(addr)
+            # not yet anyone's peer: most likely the vehicle itself, streaming before its first
+            # heartbeat arrives; counted apart, not reported as a stranger
+            self.dropped_before_lock += 1
             return False
         if src in self.sysids and getattr(msg, "autopilot", _MAV_AUTOPILOT_INVALID) != _MAV_AUTOPILOT_INVALID:
             self.peers[src] = addr
