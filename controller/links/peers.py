@@ -22,9 +22,9 @@ another system id; each such station is reported once (``on_other_gcs``).
 
 Every datagram dropped is counted per source address (:class:`PeerFilter`), for the error line
 and the flight's events (on ``udpin``, what arrives before an address's first heartbeat is counted
-apart, in ``dropped_before_lock``: that is usually the vehicle itself, not a stranger). The filter works per datagram: a flood from a stranger costs one
-``recvfrom`` and one comparison per datagram, and the drain loop's bound per wakeup keeps it from
-starving other links.
+apart, in ``dropped_before_lock``: that is usually the vehicle itself, not a stranger). The
+filter works per datagram: a flood from a stranger costs one ``recvfrom`` and one comparison per
+datagram, at most :data:`MAX_DROPS_PER_READ` per read before the event loop gets control back.
 """
 
 from __future__ import annotations
