@@ -50,16 +50,19 @@ def run(args: argparse.Namespace) -> int:
     """Fly the mission; progress lines on stderr, the result JSON to ``--out`` or stdout."""
     import asyncio
 
+    from controller.commands.checks import GuardedLog, check_outputs, in_mission_terms
     from controller.core.errors import InputError
     from controller.links.base import LinkError, MissionAbort
     from controller.model.mission import load_mission
     from controller.record.flight_log import FlightLog, to_jsonable
-    from controller.record.report import check_out, write_result
+    from controller.record.report import write_result
 
     mission = load_mission(args.mission)
-    if args.max_iterations is not None and args.max_iterations < 1:
-        raise InputError("--max-iterations", args.max_iterations, "an integer >= 1")
-    check_out(args.out)  # before flying: a bad --out must not cost a whole mission
+    if args.max_iterations is not None and not 1 <= args.max_iterations <= 1_000_000:
+        raise InputError("--max-iterations", args.max_iterations, "an integer in [1, 1000000]")
+    # before flying: a bad output must not cost a whole mission, nor overwrite an input
+    check_outputs({"--out": args.out, "--log": args.log, "--rrd": getattr(args, "rrd", None)},
+                  [args.mission, args.signing_key, mission.signing.key_file])
     signing_key = None
     if args.signing_key is not None:
         from controller.links.keys import load_signing_key
@@ -68,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     if args.backend == "mavsdk" and (signing_key is not None or mission.signing.key_file is not None):
         raise InputError("--backend", "mavsdk", "pymavlink with a signing key (MAVSDK cannot sign)")
     viz_logger = _viz_logger(args, mission)
-    log = FlightLog(args.log)
+    log = GuardedLog(FlightLog(args.log))  # a write failure in flight is reported once, never fatal
     try:
         result = asyncio.run(fly(mission, backend=args.backend, log=log, viz_logger=viz_logger,
                                  max_iterations=args.max_iterations, signing_key=signing_key))
@@ -76,6 +79,10 @@ def run(args: argparse.Namespace) -> int:
         log.write("end", status="failed", error=str(exc))
         print(f"skyrelay run: error: {exc}", file=sys.stderr)
         return EXIT_LINK_FAILURE
+    except InputError as exc:  # from the model or planner mid-flight (validation is meant to make it unreachable)
+        err = in_mission_terms(exc, mission.source)
+        log.write("end", status="failed", error=str(err))
+        raise err from None
     except (KeyboardInterrupt, asyncio.CancelledError):
         log.write("end", status="interrupted")
         print("skyrelay run: interrupted; vehicles told to hold", file=sys.stderr)
@@ -147,6 +154,14 @@ async def fly(mission: Any, *, backend: str = "pymavlink", log: Any = None, viz_
                 backend, mission.origin, ack_timeout_s=mission.vehicles.ack_timeout_s,
                 retries=mission.vehicles.retries, signing_key=signing_key,
                 signing_link_id=mission.signing.link_id, gcs_heartbeat_period_s=1.0 / time_scale)
+            if signing_key is not None and mission.signing.keys == "per_vehicle":
+                from controller.links.keys import vehicle_key
+                from controller.links.pymavlink_link import PymavlinkBackend
+
+                # the key file holds the master secret; each link signs with its vehicle's own key
+                # (only the pymavlink backend signs: MAVSDK with a key is refused before this)
+                assert isinstance(link_backend, PymavlinkBackend)
+                link_backend.signing_keys = {s: vehicle_key(signing_key, s) for s in mission.uav_sysids}
             ml = MissionLoop(mission, link_backend, links, time_scale=time_scale, observers=observers,
                              max_iterations=max_iterations)
             return await ml.run()
