@@ -265,7 +265,7 @@ class _Controller:
         v = self.backend._vehicles[1]
         # (not messages_received: unknown message ids parse without a signature check, as in
         # pymavlink and the C library, and are counted, but nothing reads them)
-        return (v.last_heartbeat_s, v.raw_position, v.base_mode, len(v.statustext), dict(v.ack_waiters))
+        return (v.last_heartbeat_s, v.lla, v.base_mode, len(v.statustext), dict(v.ack_waiters))
 
     def valid_position(self, x_m: float) -> bytes:
         lat_e7, lon_e7, alt_m = ORIGIN.enu_to_global_int(np.array([x_m, 0.0, 20.0]))

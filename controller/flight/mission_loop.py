@@ -1,32 +1,23 @@
-"""Fly a relay mission over MAVLink: the pre-flight sequence and the closed control loop.
+"""Fly a relay mission over MAVLink: the closed control loop, from pre-flight to the end action.
 
 One job: drive every vehicle of a mission through a :class:`~controller.links.base.LinkBackend`
-on one asyncio event loop, closing the loop of Algorithm 1 on telemetry.
+on one asyncio event loop, closing the loop of Algorithm 1 on telemetry. The parts:
 
-Sequence (:meth:`MissionLoop.run`):
+- :mod:`controller.flight.preflight`: connect, first contact, telemetry, GUIDED, arm, take-off,
+  fly to ``mission.uav_initial_m``, initial powers;
+- :mod:`controller.flight.fleet`: which vehicles are in the chain (losses, re-attachment);
+- :mod:`controller.flight.guard`: per-vehicle operations guarded by the vehicle's heartbeat;
+- this module: the iterations and the end.
 
-1. connect every link and wait for each vehicle's HEARTBEAT (a vehicle that stays silent, or a
-   link on which another system id answers, is a :class:`LinkError` naming it);
-2. request telemetry (ArduCopter streams nothing but HEARTBEAT until asked), wait for a position;
-3. GUIDED, arm (retried while ArduCopter's EKF has no position estimate, the autopilot's
-   STATUSTEXT reason shown), take off all vehicles concurrently, fly to ``mission.uav_initial_m``;
-4. per iteration: read positions from telemetry (never from the plan), run
-   ``planner.step(measured_m, current_p_w)``, clip each target with
-   :func:`controller.optim.safety.clip_setpoint` (clips logged as events), send the setpoints, write the
-   power parameter where it changed by more than ``power_deadband_db`` (confirmed by read-back),
-   and wait until every vehicle is within ``arrival_tolerance_m`` of its setpoint or the control
-   period has passed;
-5. stop at convergence (a change of max flow below ``planner.epsilon_bps``) or the iteration cap,
-   settle, measure, read the powers back, then hold, land or RTL (``vehicles.end_action``).
-
-Every per-vehicle operation is issued for all vehicles at once (:func:`asyncio.gather`) and is
-guarded by the vehicle's heartbeat: a vehicle silent for ``heartbeat_timeout_s`` has its
-operations cancelled, is marked lost and, under ``loss_policy = "replan"``, the chain is
-re-planned with the survivors (the planner takes a chain of any length); under ``"abort"`` the
-mission stops with :class:`MissionAbort`. A lost vehicle whose heartbeat returns is re-attached in
-the background (telemetry re-requested, GUIDED, armed and lifted again if it restarted on the
-ground) and rejoins at its chain position. Cancellation (Ctrl-C, SIGTERM) tells every airborne
-vehicle to hold before it propagates.
+Per iteration (:meth:`MissionLoop._iteration`): read positions from telemetry (never from the
+plan), run ``planner.step(measured_m)``, clip each target with
+:func:`controller.optim.safety.clip_setpoint` (clips logged as events), send the setpoints, write
+the power parameter where it changed by more than ``power_deadband_db`` (confirmed by read-back),
+and wait until every vehicle is within ``arrival_tolerance_m`` of its setpoint or the control
+period has passed. The loop stops at convergence (a change of max flow below
+``planner.epsilon_bps``) or the iteration cap, settles, measures, reads the powers back, then
+holds, lands or returns (``vehicles.end_action``). Cancellation (Ctrl-C, SIGTERM) tells every
+airborne vehicle to hold before it propagates.
 
 Timing: mission durations (``control_period_s``, ``heartbeat_timeout_s``, ``arm_timeout_s`` and
 the flight waits) are vehicle seconds. They become wall seconds by dividing by ``time_scale``,
@@ -48,51 +39,33 @@ import asyncio
 import math
 import re
 import time
-from typing import Any, Awaitable, Callable, Sequence, TypeVar
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.core.units import dbm_to_w, w_to_dbm
+from controller.core.units import w_to_dbm
+from controller.flight.ending import Ending
+from controller.flight.fleet import FleetState
+from controller.flight.guard import RESEND_PERIOD_S, Guard, VehicleLost
 from controller.flight.observers import IterationRecord, MissionObserver
-from controller.links.base import MAV_AUTOPILOT_ARDUPILOTMEGA, LinkBackend, LinkError, LinkEvent, MissionAbort
+from controller.flight.preflight import TELEMETRY_RATE_HZ, Preflight
+from controller.links.base import LinkBackend, LinkError, LinkEvent, MissionAbort
 from controller.model.mission import Mission, VehicleLink
-from controller.record.report import evaluate_configuration
 
 __all__ = [
+    "TELEMETRY_RATE_HZ",
     "MissionLoop",
     "VehicleLost",
 ]
 
-T = TypeVar("T")
-
-#: Telemetry rate requested from every vehicle, vehicle Hz.
-TELEMETRY_RATE_HZ = 10.0
 #: Shortest wall time without a HEARTBEAT that counts as a loss. At a high mock speedup the
 #: mission's heartbeat timeout shrinks to a fraction of a second, shorter than the pauses of an
 #: in-process mock sharing the interpreter with a planner step; link silence is a wall-time matter.
 HEARTBEAT_TIMEOUT_FLOOR_S = 1.0
-#: A vehicle that has not arrived gets its setpoint again after this many vehicle seconds.
-_RESEND_PERIOD_S = 0.5
 #: Arrival polls per control period (the wait's resolution).
 _POLLS_PER_PERIOD = 40
-#: Vehicle seconds allowed per metre of flight to the initial positions and per metre of climb,
-#: on top of a fixed allowance: ArduCopter's default WPNAV speeds are 5 m/s across, 2.5 m/s up.
-_FLIGHT_S_PER_M = 1.0
-_FLIGHT_ALLOWANCE_S = 30.0
-
-
-class VehicleLost(Exception):
-    """A vehicle's heartbeat stopped while an operation on it was in flight."""
-
-    def __init__(self, sysid: int) -> None:
-        super().__init__(f"vehicle {sysid} lost")
-        self.sysid = sysid
-
-
-# ----------------------------------------------------------------------------------------------
-# The loop
-# ----------------------------------------------------------------------------------------------
 
 
 class MissionLoop:
@@ -135,21 +108,28 @@ class MissionLoop:
         self.planner = planner
         self.max_iterations = int(max_iterations or mission.planner.max_iterations)
         self.chain: tuple[int, ...] = tuple(mission.uav_sysids)
-        self.active: list[int] = list(self.chain)
-        self.lost: set[int] = set()
-        self.ready_to_rejoin: set[int] = set()
-        self._reattach_tasks: dict[int, asyncio.Task] = {}
-        self._reattach_failed_at: dict[int, float] = {}
+        self.fleet = FleetState(self, self.chain)
+        self.guard = Guard(backend, lambda: self.heartbeat_timeout_wall_s)
+        self.preflight = Preflight(self)
+        self.ending = Ending(self)
         self.power_dbm: dict[int, float] = {}
         self.events: list[dict[str, Any]] = []
         self.iterations: list[IterationRecord] = []
         self.initial_evaluation: dict[str, Any] | None = None
         self.planner_results: list[Any] = []
-        self._inflight: dict[int, set[asyncio.Task]] = {}
-        self._airborne = False
+        self.airborne = False
         self._t0 = time.monotonic()
         self._iteration_events: list[dict[str, Any]] = []
         backend.on_event = self._on_link_event
+
+    @property
+    def active(self) -> list[int]:
+        """The vehicles in the chain now (chain order)."""
+        return self.fleet.active
+
+    @property
+    def lost(self) -> set[int]:
+        return self.fleet.lost
 
     # ------------------------------------------------------------------ time
     def wall(self, vehicle_s: float) -> float:
@@ -167,6 +147,17 @@ class MissionLoop:
         hb = self.cfg.heartbeat_timeout_s
         return max(self.wall(hb), min(HEARTBEAT_TIMEOUT_FLOOR_S, hb))
 
+    @property
+    def poll_s(self) -> float:
+        """Wall seconds between telemetry polls in the waits."""
+        return max(0.002, min(0.05, self.wall(self.cfg.control_period_s) / _POLLS_PER_PERIOD))
+
+    async def wait_arrival(self, sysids: Sequence[int], targets_m: NDArray[np.float64],
+                           timeout_wall_s: float, tolerance_m: float) -> bool:
+        """:meth:`Guard.wait_arrival` at this loop's poll and resend periods (mission ENU m)."""
+        return await self.guard.wait_arrival(sysids, targets_m, timeout_wall_s, tolerance_m,
+                                             poll_s=self.poll_s, resend_wall_s=self.wall(RESEND_PERIOD_S))
+
     # ------------------------------------------------------------------ events and observers
     def _notify(self, hook: str, *args: Any) -> None:
         for k, obs in enumerate(self.observers):
@@ -174,7 +165,7 @@ class MissionLoop:
                 continue
             try:
                 getattr(obs, hook)(*args)
-            except Exception as exc:
+            except Exception as exc:  # noqa: BLE001 (reported as an event, then ignored)
                 # a visual or log observer must never bring the flight down
                 self._broken_observers.add(k)
                 self.event("observer_error", observer=type(obs).__name__, error=f"{type(exc).__name__}: {exc}")
@@ -192,289 +183,13 @@ class MissionLoop:
     def _on_link_event(self, ev: LinkEvent) -> None:
         self.event(ev.kind, ev.sysid, **dict(ev.detail))
 
-    # ------------------------------------------------------------------ guarded concurrency
-    async def _guarded(self, sysid: int, op: Awaitable[T]) -> T:
-        """Run one vehicle's operation; cancelled with :class:`VehicleLost` when its heartbeat stops."""
-        task = asyncio.ensure_future(op)
-        self._inflight.setdefault(sysid, set()).add(task)
-        try:
-            return await task
-        except asyncio.CancelledError:
-            current = asyncio.current_task()
-            if task.cancelled() and not (current is not None and current.cancelling()):
-                raise VehicleLost(sysid) from None
-            raise
-        finally:
-            self._inflight[sysid].discard(task)
-
-    async def _watchdog(self) -> None:
-        """Cancel the in-flight operations of any vehicle whose heartbeat has stopped."""
-        period = max(0.01, min(0.25, self.heartbeat_timeout_wall_s / 4))
-        while True:
-            await asyncio.sleep(period)
-            for sysid, tasks in self._inflight.items():
-                if tasks and not self.backend.alive(sysid, self.heartbeat_timeout_wall_s):
-                    for t in list(tasks):
-                        t.cancel()
-
-    async def _each(self, sysids: Sequence[int], fn: Callable[[int], Awaitable[T]]
-                    ) -> dict[int, T | BaseException]:
-        """``fn(sysid)`` for every vehicle at once; exceptions are returned, not raised."""
-        results = await asyncio.gather(*(self._guarded(s, fn(s)) for s in sysids), return_exceptions=True)
-        return dict(zip(sysids, results))
-
-    @staticmethod
-    def _raise_first(results: dict[int, Any]) -> None:
-        errors = [r for r in results.values() if isinstance(r, BaseException)]
-        if not errors:
-            return
-        for err in errors:
-            if not isinstance(err, (LinkError, VehicleLost)):
-                raise err
-        if len(errors) == 1:
-            raise LinkError(str(errors[0]))
-        # one line even for a swarm: the first few reasons, then a count
-        text = "; ".join(str(e) for e in errors[:3])
-        more = f"; and {len(errors) - 3} more" if len(errors) > 3 else ""
-        raise LinkError(f"{len(errors)} vehicles failed: {text}{more}")
-
-    async def _all(self, sysids: Sequence[int], fn: Callable[[int], Awaitable[T]]) -> dict[int, T]:
-        """``fn(sysid)`` for every vehicle at once; any failure is a :class:`LinkError` naming them."""
-        results = await self._each(sysids, fn)
-        self._raise_first(results)
-        return results  # type: ignore[return-value]
-
-    # ------------------------------------------------------------------ waits
-    async def _wait_positions(self, sysids: Sequence[int], timeout_wall_s: float) -> None:
-        deadline = time.monotonic() + timeout_wall_s
-        while True:
-            pos, _ = self.backend.positions(sysids)
-            missing = [s for s, p in zip(sysids, pos) if not np.all(np.isfinite(p))]
-            if not missing:
-                return
-            if time.monotonic() >= deadline:
-                names = ", ".join(self.backend.describe(s) for s in missing)
-                raise LinkError(f"no GLOBAL_POSITION_INT within {timeout_wall_s * self.time_scale:g} s "
-                                f"(vehicle time) after requesting telemetry: {names}")
-            await asyncio.sleep(min(0.05, timeout_wall_s / 20))
-
-    async def _wait_arrival(self, sysids: Sequence[int], targets_m: NDArray[np.float64],
-                            timeout_wall_s: float, tolerance_m: float) -> bool:
-        """Wait until every live vehicle is within ``tolerance_m`` of its target (mission ENU m).
-
-        Setpoints are fire-and-forget, so a vehicle not there yet gets its setpoint again every
-        :data:`_RESEND_PERIOD_S` vehicle seconds (a lost packet costs a resend period, not the
-        mission; GUIDED keeps the last target, so a repeat changes nothing).
-        """
-        start = time.monotonic()
-        deadline = start + timeout_wall_s
-        poll = max(0.002, min(0.05, self.wall(self.cfg.control_period_s) / _POLLS_PER_PERIOD))
-        resend_wall = self.wall(_RESEND_PERIOD_S)
-        next_resend = start + resend_wall
-        hb = self.heartbeat_timeout_wall_s
-        while True:
-            pos, _ = self.backend.positions(sysids)
-            dist = np.linalg.norm(pos - targets_m, axis=1)
-            live = np.array([self.backend.alive(s, hb) for s in sysids], dtype=bool)
-            there = dist <= tolerance_m
-            if np.all(there | ~live):
-                return True
-            now = time.monotonic()
-            if now >= deadline:
-                return False
-            if now >= next_resend:
-                next_resend = now + resend_wall
-                late = np.flatnonzero(~there & live)
-                await self.backend.goto_many([sysids[k] for k in late], targets_m[late])
-            await asyncio.sleep(poll)
-
-    # ------------------------------------------------------------------ pre-flight
-    async def _preflight(self) -> None:
-        b, cfg = self.backend, self.cfg
-        sysids = list(self.chain)
-        self.event("phase", phase="connect", links=len(self.links))
-        await b.connect(self.links)
-        self.event("phase", phase="wait_heartbeat")
-        # Finding a vehicle is a link matter (sockets, discovery, the first GCS heartbeat reaching
-        # it): the first heartbeat gets heartbeat_timeout_s of wall time, unscaled.
-        first_wait = max(cfg.heartbeat_timeout_s, self.heartbeat_timeout_wall_s)
-        idents = await self._all(sysids, lambda s: b.wait_heartbeat(s, first_wait))
-        bad = [i for i in idents.values() if i.autopilot != MAV_AUTOPILOT_ARDUPILOTMEGA]
-        if bad:
-            raise LinkError(f"{b.describe(bad[0].sysid)}: autopilot is {bad[0].autopilot_name}, expected "
-                            "ArduPilot (ArduCopter modes and parameters are used)")
-        self.event("phase", phase="request_telemetry")
-        await self._all(sysids, lambda s: b.request_telemetry(s, TELEMETRY_RATE_HZ))
-        self.event("phase", phase="guided")
-        # GUIDED, like arming, is refused until the EKF has a position estimate: same bound
-        await self._all(sysids, lambda s: b.set_mode(s, "GUIDED", wait_s=self.wall(cfg.arm_timeout_s)))
-        await self._wait_positions(sysids, self.heartbeat_timeout_wall_s)
-        await self._lift(sysids)
-        self.event("phase", phase="fly_to_initial")
-        tgt = np.asarray(self.mission.uav_initial_m, dtype=float)  # chain order, as sysids
-        await b.goto_many(sysids, tgt)
-        pos, _ = b.positions(sysids)
-        dist = float(np.max(np.linalg.norm(pos - tgt, axis=1)))
-        bound = self.wall(_FLIGHT_ALLOWANCE_S + _FLIGHT_S_PER_M * dist)
-        if not await self._wait_arrival(sysids, tgt, bound, cfg.arrival_tolerance_m):
-            raise LinkError(f"vehicles did not reach their initial positions within "
-                            f"{bound * self.time_scale:.0f} s (vehicle time)")
-        read = await self._all(sysids, lambda s: b.get_param(s, cfg.power_param, cfg.power_param_component))
-        self.power_dbm.update({s: float(v) for s, v in read.items()})
-        # iteration 0: the placement as flown, with the powers the vehicles have (measured) and
-        # with the planner's optimal powers (the sim result's initial_max_flow_bps)
-        measured, _ = b.positions(sysids)
-        p_dbm = np.array([self.power_dbm[s] for s in sysids])
-        self.initial_evaluation = evaluate_configuration(
-            self.mission, measured, np.asarray(dbm_to_w(p_dbm), dtype=float).reshape(-1))
-        self.initial_evaluation["uav_positions_m"] = measured
-        self.initial_evaluation["uav_power_dbm"] = p_dbm
-        # Algorithm 1 starts from the optimal powers of the initial placement, as skyrelay sim
-        initial = self.planner.evaluate(measured, iteration=0)
-        self.planner_results.append(initial)
-        await self._write_powers(sysids, measured, initial.uav_power_w)
-
-    async def _lift(self, sysids: Sequence[int]) -> None:
-        """Arm and take off to ``takeoff_altitude_m``, each vehicle on its own, then wait for the climb.
-
-        Each vehicle takes off as soon as it is armed: ArduCopter disarms a vehicle left armed on
-        the ground for ``DISARM_DELAY`` (10 s), which waiting for the slowest vehicle's arming
-        could exceed.
-        """
-        b, cfg, alt = self.backend, self.cfg, self.cfg.takeoff_altitude_m
-        self.event("phase", phase="arm_and_takeoff", altitude_m=alt)
-        ground, _ = b.positions(sysids)
-        ground_z = {s: float(ground[k, 2]) for k, s in enumerate(sysids)}
-
-        async def arm_and_takeoff(s: int) -> None:
-            for attempt in range(3):
-                await b.arm(s, self.wall(cfg.arm_timeout_s))
-                self._airborne = True
-                try:
-                    await b.takeoff(s, alt)
-                    return
-                except LinkError as exc:
-                    # NAV_TAKEOFF is not idempotent: when its ack is lost the retry is refused as
-                    # the vehicle already climbs. A climb in telemetry is the real acceptance.
-                    await asyncio.sleep(self.wall(1.0))
-                    tel = b.position(s)
-                    if tel is not None and tel.position_m[2] > ground_z[s] + 0.3:
-                        self.event("takeoff_ack_lost", s, error=str(exc))
-                        return
-                    if b.armed(s) or attempt == 2:
-                        raise
-                    self.event("disarmed_before_takeoff", s, error=str(exc))
-
-        await self._all(sysids, arm_and_takeoff)
-        target_z = ground[:, 2] + alt
-        deadline = time.monotonic() + self.wall(_FLIGHT_ALLOWANCE_S + _FLIGHT_S_PER_M * alt)
-        poll = max(0.002, min(0.05, self.wall(self.cfg.control_period_s) / _POLLS_PER_PERIOD))
-        while True:
-            pos, _ = b.positions(sysids)
-            if np.all(pos[:, 2] >= target_z - max(self.cfg.arrival_tolerance_m, 0.05 * alt)):
-                return
-            if time.monotonic() >= deadline:
-                low = [b.describe(s) for s, z, t in zip(sysids, pos[:, 2], target_z) if not z >= t - 1.0]
-                raise LinkError(f"take-off to {alt:g} m not reached: {', '.join(low)}")
-            await asyncio.sleep(poll)
-
-    # ------------------------------------------------------------------ losses and re-attachment
-    def _check_losses(self) -> None:
-        hb = self.heartbeat_timeout_wall_s
-        newly = [s for s in self.active if not self.backend.alive(s, hb)]
-        for s in newly:
-            self._mark_lost(s)
-
-    def _mark_lost(self, sysid: int) -> None:
-        if sysid in self.lost:
-            return
-        self.lost.add(sysid)
-        self.ready_to_rejoin.discard(sysid)
-        if sysid in self.active:
-            self.active.remove(sysid)
-        self.event("vehicle_lost", sysid, heartbeat_age_s=round(self.backend.heartbeat_age(sysid) * self.time_scale, 3),
-                   policy=self.cfg.loss_policy)
-        if self.cfg.loss_policy == "abort":
-            raise MissionAbort(f"{self.backend.describe(sysid)}: heartbeat lost for more than "
-                               f"{self.cfg.heartbeat_timeout_s:g} s and vehicles.loss_policy is \"abort\"")
-        if not self.active:
-            raise MissionAbort("every vehicle is lost")
-        self.event("replan", chain=list(self.active), reason=f"vehicle {sysid} lost")
-
-    def _start_reattach(self) -> None:
-        hb = self.heartbeat_timeout_wall_s
-        now = time.monotonic()
-        for s in sorted(self.lost):
-            if s in self._reattach_tasks or s in self.ready_to_rejoin:
-                continue
-            if not self.backend.alive(s, hb):
-                continue
-            if now - self._reattach_failed_at.get(s, -math.inf) < 5 * self.wall(self.cfg.control_period_s):
-                continue
-            self.event("vehicle_back", s)
-            self._reattach_tasks[s] = asyncio.create_task(self._reattach(s))
-
-    async def _reattach(self, sysid: int) -> None:
-        b, cfg = self.backend, self.cfg
-        try:
-            async def sequence() -> None:
-                await b.request_telemetry(sysid, TELEMETRY_RATE_HZ)
-                await b.set_mode(sysid, "GUIDED", wait_s=self.wall(cfg.arm_timeout_s))
-                await self._wait_positions([sysid], self.heartbeat_timeout_wall_s)
-                if not b.armed(sysid):
-                    # it restarted on the ground: arm and lift it again before it rejoins
-                    await self._lift([sysid])
-                self.power_dbm[sysid] = float(await b.get_param(sysid, cfg.power_param,
-                                                                cfg.power_param_component))
-
-            await self._guarded(sysid, sequence())
-            self.ready_to_rejoin.add(sysid)
-        except (LinkError, VehicleLost) as exc:
-            self._reattach_failed_at[sysid] = time.monotonic()
-            self.event("reattach_failed", sysid, error=str(exc))
-        finally:
-            self._reattach_tasks.pop(sysid, None)
-
-    def _rejoin(self) -> None:
-        if not self.ready_to_rejoin:
-            return
-        back = sorted(self.ready_to_rejoin)
-        self.ready_to_rejoin.clear()
-        self.lost.difference_update(back)
-        self.active = [s for s in self.chain if s in set(self.active) | set(back)]
-        for s in back:
-            self.event("rejoined", s, chain_position=self.chain.index(s))
-        self.event("replan", chain=list(self.active), reason=f"vehicles {back} rejoined")
-
-    def _split_failures(self, results: dict[int, Any], *, retry_later: str | None = None) -> dict[int, Any]:
-        """Mark vehicles whose operation failed because they went silent as lost; raise on others.
-
-        With ``retry_later`` (an event kind), a :class:`LinkError` of a vehicle that is still alive is
-        logged under that kind instead of ending the mission: the caller retries next iteration.
-        One lossy vehicle running out of PARAM_SET retries must not abort the whole swarm.
-        """
-        hb = self.heartbeat_timeout_wall_s
-        ok: dict[int, Any] = {}
-        fatal: dict[int, Any] = {}
-        for s, r in results.items():
-            if isinstance(r, VehicleLost) or (isinstance(r, LinkError) and not self.backend.alive(s, hb)):
-                self._mark_lost(s)
-            elif retry_later is not None and isinstance(r, LinkError):
-                self.event(retry_later, sysid=s, error=str(r))
-            elif isinstance(r, BaseException):
-                fatal[s] = r
-            else:
-                ok[s] = r
-        self._raise_first(fatal)
-        return ok
-
     # ------------------------------------------------------------------ one iteration
     async def _iteration(self, k: int) -> tuple[IterationRecord, Any]:
         b, cfg, box = self.backend, self.cfg, self.mission.safety
         self._iteration_events = []
-        self._rejoin()
-        self._check_losses()
-        self._start_reattach()
+        self.fleet.rejoin()
+        self.fleet.check_losses()
+        self.fleet.start_reattach()
         # controller CPU: the loop thread's, less the receive path that runs in the same window
         cpu0, wall0, rx0 = time.thread_time(), time.monotonic(), b.receive_cpu_s
 
@@ -499,17 +214,17 @@ class MissionLoop:
             await b.goto_many(sysids, setpoints)
         except LinkError as exc:
             self.event("send_error", error=str(exc))
-        params_task = asyncio.ensure_future(self._each(
+        params_task = asyncio.ensure_future(self.guard.each(
             list(change),
             lambda s: b.set_param(s, cfg.power_param, change[s], cfg.power_param_component)))
         await asyncio.sleep(0)  # let every PARAM_SET go out before the clock stops
         cpu_s = time.thread_time() - cpu0 - (b.receive_cpu_s - rx0)
         wall_s = time.monotonic() - wall0
         # the PARAM_VALUE round trips overlap with the vehicles' flight to their setpoints
-        arrived = await self._wait_arrival(sysids, setpoints, self.wall(period), cfg.arrival_tolerance_m)
+        arrived = await self.wait_arrival(sysids, setpoints, self.wall(period), cfg.arrival_tolerance_m)
         # a failed write keeps the last confirmed power in power_dbm, so the next iteration's
         # _power_changes sees the difference and writes again
-        for s, readback in self._split_failures(await params_task, retry_later="power_write_failed").items():
+        for s, readback in self.fleet.split_failures(await params_task, retry_later="power_write_failed").items():
             self.power_dbm[s] = float(readback)
 
         alive_ids = [s for s in sysids if s in self.active]
@@ -547,9 +262,9 @@ class MissionLoop:
         """Write the power parameter where it must change (see :meth:`_power_changes`), confirmed."""
         cfg = self.cfg
         change, _ = self._power_changes(sysids, positions_m, planned_w)
-        results = await self._each(list(change), lambda s: self.backend.set_param(
+        results = await self.guard.each(list(change), lambda s: self.backend.set_param(
             s, cfg.power_param, change[s], cfg.power_param_component))
-        for s, readback in self._split_failures(results).items():
+        for s, readback in self.fleet.split_failures(results).items():
             self.power_dbm[s] = float(readback)
 
     def _position_tolerant_caps_w(self, setpoints_m: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -573,32 +288,14 @@ class MissionLoop:
             per_si = i_th_w[None, :] / (state.uav_si_gain * growth)
         return np.minimum(caps, per_si.min(axis=1))
 
-    # ------------------------------------------------------------------ end
-    async def _end_action(self, action: str, sysids: Sequence[int]) -> dict[int, Any]:
-        b = self.backend
-        fn = {"land": b.land, "rtl": b.rtl, "hold": b.hold}[action]
-        return await self._each(list(sysids), fn)
-
-    async def _safe_stop(self, reason: str) -> None:
-        """Tell every reachable airborne vehicle to hold (best effort, bounded in time)."""
-        if not self._airborne:
-            return
-        hb = self.heartbeat_timeout_wall_s
-        targets = [s for s in self.chain if self.backend.alive(s, hb)]
-        self.event("safe_stop", action="hold", reason=reason, sysids=targets)
-        try:
-            await asyncio.wait_for(self._end_action("hold", targets), timeout=max(2.0, 3 * self.backend.ack_timeout_s))
-        except asyncio.TimeoutError:
-            self.event("safe_stop_timeout", sysids=targets)
-
     async def run(self) -> dict[str, Any]:
-        """Fly the mission; return the result JSON (see :meth:`result_json`)."""
+        """Fly the mission; return the result JSON (see :meth:`Ending.result_json`)."""
         self._notify("on_start", self.mission, self.chain, self.backend.name)
         self._watchdog_task: asyncio.Task | None = None
         try:
-            await self._preflight()
+            await self.preflight.run()
             # from here on a vehicle that falls silent is lost (before, silence is an error)
-            self._watchdog_task = asyncio.create_task(self._watchdog())
+            self._watchdog_task = asyncio.create_task(self.guard.watchdog())
             self.event("phase", phase="iterate", max_iterations=self.max_iterations)
             previous_flow = -math.inf
             previous_chain: tuple[int, ...] = ()
@@ -620,84 +317,22 @@ class MissionLoop:
                     converged = True
                     break
                 previous_flow, previous_chain = flow, record.sysids
-            out = await self._finish(converged)
+            out = await self.ending.finish(converged)
             self._notify("on_finish", out)
             return out
         except asyncio.CancelledError:
             self.event("interrupted")
-            await asyncio.shield(self._safe_stop("interrupted"))
+            await asyncio.shield(self.ending.safe_stop("interrupted"))
             raise
         except (LinkError, MissionAbort) as exc:
             self.event("abort", error=str(exc))
-            await self._safe_stop(str(exc))
+            await self.ending.safe_stop(str(exc))
             raise
         finally:
-            for task in list(self._reattach_tasks.values()):
-                task.cancel()
+            self.fleet.cancel()
             if self._watchdog_task is not None:
                 self._watchdog_task.cancel()
             await self.backend.close()
-
-    async def _finish(self, converged: bool) -> dict[str, Any]:
-        b, cfg = self.backend, self.cfg
-        self._check_losses()
-        sysids = list(self.active)
-        last = self.iterations[-1] if self.iterations else None
-        if last is not None:
-            # the last setpoints went out one period ago at most: give the vehicles time to settle
-            index = {s: i for i, s in enumerate(last.sysids)}
-            keep = [s for s in sysids if s in index]
-            final_sp = np.array([last.setpoint_m[index[s]] for s in keep]).reshape(-1, 3)
-            await self._wait_arrival(keep, final_sp, self.wall(2 * cfg.control_period_s),
-                                     0.5 * cfg.arrival_tolerance_m)
-        read = self._split_failures(await self._each(
-            sysids, lambda s: b.get_param(s, cfg.power_param, cfg.power_param_component)))
-        sysids = [s for s in sysids if s in read]
-        measured, _ = b.positions(sysids)
-        readback_dbm = np.array([float(read[s]) for s in sysids])
-        evaluation = evaluate_configuration(self.mission, measured,
-                                            np.asarray(dbm_to_w(readback_dbm), dtype=float).reshape(-1))
-        self.event("phase", phase="end_action", action=cfg.end_action)
-        ends = await self._end_action(cfg.end_action, sysids)
-        for s, r in ends.items():
-            if isinstance(r, BaseException):
-                self.event("end_action_failed", s, error=str(r))
-        return self.result_json(converged, sysids, measured, readback_dbm, evaluation)
-
-    def result_json(self, converged: bool, sysids: Sequence[int], measured_m: NDArray[np.float64],
-                    readback_dbm: NDArray[np.float64], evaluation: dict[str, Any]) -> dict[str, Any]:
-        """The ``skyrelay sim`` result shape plus what was measured on the vehicles.
-
-        ``max_flow_bps`` (and ``hop_rates_bps``, ``worst_margin_db``, ``caps_hold``) are computed
-        from the measured final positions and the read-back powers; ``planned_max_flow_bps`` is
-        the planner's own figure for its last targets.
-        """
-        from controller.record.report import result_json as sim_result_json
-
-        out = sim_result_json(self.mission, self.planner_results, converged=converged)
-        last = self.iterations[-1] if self.iterations else None
-        out.update({
-            "planned_max_flow_bps": out.get("max_flow_bps"),
-            "max_flow_bps": evaluation["max_flow_bps"],
-            "hop_rates_bps": evaluation["hop_rates_bps"],
-            "worst_margin_db": evaluation["worst_margin_db"],
-            "si_interference_dbm": evaluation["si_interference_dbm"],
-            "caps_hold": evaluation["caps_hold"],
-            "min_separation_m": evaluation["min_separation_m"],
-            "sysids": list(sysids),
-            "initial_measured": self.initial_evaluation,
-            "measured_uav_positions_m": measured_m,
-            "final_setpoints_m": [last.setpoint_m[list(last.sysids).index(s)] if s in last.sysids else None
-                                  for s in sysids] if last is not None else [],
-            "readback_uav_power_dbm": readback_dbm,
-            "lost_sysids": sorted(self.lost),
-            "events": self.events,
-            "backend": self.backend.name,
-            "time_scale": self.time_scale,
-            "iterations_flown": len(self.iterations),
-            "mission_time_s": self.mission_time_s(),
-        })
-        return out
 
 
 _VEHICLE_INDEX = re.compile(r"(?<=vehicle )\d+|(?<=vehicles )\d+|(?<= and )\d+")

@@ -18,6 +18,7 @@ from __future__ import annotations
 import abc
 import asyncio
 import collections
+import contextlib
 import math
 import time
 from dataclasses import dataclass, field
@@ -44,6 +45,14 @@ __all__ = [
     "MAV_AUTOPILOT_ARDUPILOTMEGA",
     "MAV_TYPE_NAMES",
     "split_serial",
+    "VehicleState",
+    "GCS_SYSID",
+    "GCS_COMPID",
+    "POSITION_ONLY_TYPE_MASK",
+    "MAV_RESULT_NAMES",
+    "result_name",
+    "COPTER_TYPES",
+    "MODE_NAMES",
 ]
 
 #: ArduCopter ``custom_mode`` numbers (ArduCopter ``mode.h``), used with MAV_CMD_DO_SET_MODE.
@@ -58,7 +67,30 @@ COPTER_MODES: dict[str, int] = {
     "BRAKE": 17,
 }
 
+#: ``custom_mode`` number -> ArduCopter mode name, for events naming the mode a vehicle is in.
+MODE_NAMES: dict[int, str] = {v: k for k, v in COPTER_MODES.items()}
+
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
+#: MAV_TYPE values of the multirotors ArduCopter flies (quad, coax, heli, hexa, octo, tri, dodeca,
+#: decarotor): the only vehicles whose custom mode 4 is GUIDED with a position hold.
+COPTER_TYPES: frozenset[int] = frozenset({2, 3, 4, 13, 14, 15, 29, 35})
+#: The GCS identity both backends use unless told otherwise: system 255 (ArduPilot's default
+#: MAV_GCS_SYSID, so its GCS failsafe counts our heartbeat), component 190 (MAV_COMP_ID_MISSIONPLANNER).
+GCS_SYSID = 255
+GCS_COMPID = 190
+#: SET_POSITION_TARGET_* type_mask using the position only: velocity (bits 3-5), acceleration
+#: (6-8), yaw (10) and yaw rate (11) ignored = 0b1101_1111_1000.
+POSITION_ONLY_TYPE_MASK = 3576
+MAV_RESULT_NAMES: dict[int, str] = {0: "MAV_RESULT_ACCEPTED", 1: "MAV_RESULT_TEMPORARILY_REJECTED",
+                                    2: "MAV_RESULT_DENIED", 3: "MAV_RESULT_UNSUPPORTED", 4: "MAV_RESULT_FAILED",
+                                    5: "MAV_RESULT_IN_PROGRESS", 6: "MAV_RESULT_CANCELLED"}
+#: Wall seconds added to :attr:`LinkBackend.command_budget_s` for a library's own thread hop.
+BUDGET_SLACK_S = 1.0
+
+
+def result_name(result: int) -> str:
+    """``MAV_RESULT_FAILED`` for 4: readable results in errors and events."""
+    return MAV_RESULT_NAMES.get(result, f"MAV_RESULT {result}")
 #: MAV_TYPE values a relay vehicle may report, for readable identities.
 MAV_TYPE_NAMES: dict[int, str] = {1: "fixed_wing", 2: "quadrotor", 3: "coaxial", 4: "helicopter",
                                   13: "hexarotor", 14: "octorotor", 15: "tricopter"}
@@ -162,6 +194,38 @@ class StatusTextLog:
         return None
 
 
+@dataclass
+class VehicleState:
+    """What a backend knows about one vehicle, updated by its receive path (wall times from
+    ``time.monotonic()``). Both backends keep exactly this; each may add its own fields."""
+
+    sysid: int
+    url: str
+    last_heartbeat_s: float = -math.inf
+    autopilot: int = -1
+    vehicle_type: int = -1
+    base_mode: int = 0
+    custom_mode: int = -1
+    #: last position (lat_deg, lon_deg, alt_m AMSL), or None before a position estimate
+    lla: tuple[float, float, float] | None = None
+    position_received_s: float = -math.inf
+    #: relative altitude above home from GLOBAL_POSITION_INT (m), NaN before the first
+    relative_alt_m: float = math.nan
+    ekf_flags: int = 0
+    #: EXTENDED_SYS_STATE landed_state (MAV_LANDED_STATE; 0 = undefined / not reported)
+    landed_state: int = 0
+    statustext: StatusTextLog = field(default_factory=StatusTextLog)
+
+
+async def cancel_and_wait(tasks: Sequence[asyncio.Future[Any]]) -> None:
+    """Cancel ``tasks`` and wait until each has ended (their exceptions are dropped: closing)."""
+    for task in tasks:
+        task.cancel()
+    for task in tasks:
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await task
+
+
 class LinkBackend(abc.ABC):
     """Per-vehicle MAVLink operations, addressed by system id.
 
@@ -187,13 +251,22 @@ class LinkBackend(abc.ABC):
     gcs_heartbeat_period_s:
         Period of the GCS HEARTBEAT sent to every vehicle, wall s: 1 s of vehicle time (ArduPilot's
         GCS failsafe counts vehicle seconds), so the embedded mock at speedup gets it faster.
+    gcs_sysid, gcs_compid:
+        The ground station's own MAVLink identity. ArduPilot's GCS failsafe counts heartbeats from
+        ``MAV_GCS_SYSID`` (255 by default) only; a second GCS on the same link should use another
+        component id, since acks are matched on system and component.
+
+    Bounds: one command or parameter operation (with its retries) ends within
+    :attr:`command_budget_s` wall seconds, ``ack_timeout_s * (retries + 1)``, plus
+    :data:`BUDGET_SLACK_S` for a library's own thread hop, on both backends.
     """
 
     name: str = "abstract"
 
     def __init__(self, origin: GeoOrigin, *, ack_timeout_s: float = 1.0, retries: int = 5,
                  on_event: EventSink | None = None, signing_key: bytes | None = None,
-                 signing_link_id: int = 0, gcs_heartbeat_period_s: float = 1.0) -> None:
+                 signing_link_id: int = 0, gcs_heartbeat_period_s: float = 1.0,
+                 gcs_sysid: int = GCS_SYSID, gcs_compid: int = GCS_COMPID) -> None:
         if signing_key is not None and len(signing_key) != 32:
             raise ValueError("a MAVLink 2 signing key is 32 bytes")
         self.origin = origin
@@ -207,6 +280,28 @@ class LinkBackend(abc.ABC):
         #: so the mission loop can tell its own per-iteration cost from telemetry handling.
         self.receive_cpu_s = 0.0
         self.urls: dict[int, str] = {}
+        self.gcs_sysid = int(gcs_sysid)
+        self.gcs_compid = int(gcs_compid)
+        self._vehicles: dict[int, Any] = {}
+
+    @property
+    def command_budget_s(self) -> float:
+        """Wall seconds one command or parameter operation may take with its retries."""
+        return self.ack_timeout_s * (self.retries + 1)
+
+    def budget_deadline(self) -> float:
+        """``time.monotonic()`` by which an operation starting now must have ended."""
+        return time.monotonic() + self.command_budget_s + BUDGET_SLACK_S
+
+    def _vehicle(self, sysid: int) -> Any:
+        try:
+            return self._vehicles[sysid]
+        except KeyError:
+            raise LinkError(f"vehicle {sysid}: not in this mission's links") from None
+
+    def state(self, sysid: int) -> VehicleState:
+        """The backend's state of one vehicle (read-only use: the receive path updates it)."""
+        return self._vehicle(sysid)
 
     def describe(self, sysid: int) -> str:
         """``"vehicle 3 (udpout:127.0.0.1:14562)"``: how errors name a vehicle."""
@@ -250,7 +345,11 @@ class LinkBackend(abc.ABC):
         attempts = self.retries + 1
         readback = math.nan
         last_error = ""
+        deadline = self.budget_deadline()
         for attempt in range(attempts):
+            if attempt and time.monotonic() >= deadline:
+                attempts = attempt
+                break
             try:
                 readback = float(await exchange(wanted))
             except (asyncio.TimeoutError, LinkError) as exc:
@@ -271,7 +370,11 @@ class LinkBackend(abc.ABC):
         """``read()`` with bounded retries (``asyncio.TimeoutError`` / :class:`LinkError` = no answer)."""
         attempts = self.retries + 1
         last_error = ""
+        deadline = self.budget_deadline()
         for attempt in range(attempts):
+            if attempt and time.monotonic() >= deadline:
+                attempts = attempt
+                break
             try:
                 return float(await read())
             except (asyncio.TimeoutError, LinkError) as exc:
@@ -305,27 +408,33 @@ class LinkBackend(abc.ABC):
         """Wait for the vehicle's HEARTBEAT; :class:`LinkError` naming the link on timeout or when a
         different system id answers on its link."""
 
-    @abc.abstractmethod
     def heartbeat_age(self, sysid: int) -> float:
         """Wall seconds since the vehicle's last HEARTBEAT (``inf`` if never heard)."""
+        return time.monotonic() - self._vehicle(sysid).last_heartbeat_s
 
     def alive(self, sysid: int, timeout_s: float) -> bool:
         """Whether a HEARTBEAT arrived within the last ``timeout_s`` wall seconds."""
         return self.heartbeat_age(sysid) <= timeout_s
 
-    @abc.abstractmethod
     def armed(self, sysid: int) -> bool:
-        """Whether the last HEARTBEAT said the motors are armed."""
+        """Whether the last HEARTBEAT said the motors are armed (MAV_MODE_FLAG_SAFETY_ARMED)."""
+        return bool(self._vehicle(sysid).base_mode & 128)
+
+    def mode_name(self, sysid: int) -> str:
+        """The ArduCopter mode of the last HEARTBEAT (``"GUIDED"``, ``"RTL"``, ``"mode 13"``)."""
+        mode = self._vehicle(sysid).custom_mode
+        return MODE_NAMES.get(mode, f"mode {mode}")
 
     # --- telemetry ---------------------------------------------------------------------------
     @abc.abstractmethod
     async def request_telemetry(self, sysid: int, rate_hz: float) -> None:
         """Ask for GLOBAL_POSITION_INT (and EKF/system status) at ``rate_hz`` vehicle Hz."""
 
-    @abc.abstractmethod
     def latest_lla(self, sysid: int) -> tuple[float, float, float, float] | None:
         """The last GLOBAL_POSITION_INT as (lat_deg, lon_deg, alt_m AMSL, arrival ``time.monotonic()``),
         or ``None`` before the first one (or while the autopilot reports no estimate)."""
+        v = self._vehicle(sysid)
+        return None if v.lla is None else (*v.lla, v.position_received_s)
 
     def position(self, sysid: int) -> Telemetry | None:
         """Latest position in mission ENU metres with its arrival time, or ``None`` if none yet."""

@@ -1,7 +1,7 @@
 """The MAVSDK link backend: MAVSDK 4.x's native binding, one ``Mavsdk`` instance for every vehicle.
 
-One ``Mavsdk`` configured as a ground station (system 255, component 190, as the pymavlink
-backend) gets one ``add_any_connection`` per link URL; the mission's pymavlink-style URLs are
+One ``Mavsdk`` configured as a ground station (the configured GCS identity, system 255 and
+component 190 by default, as the pymavlink backend) gets one ``add_any_connection`` per link URL; the mission's pymavlink-style URLs are
 converted by :func:`mavsdk_url` (``udpout:127.0.0.1:14560`` -> ``udpout://127.0.0.1:14560``).
 Systems are found by system id and must report ``Autopilot.ARDUPILOT``.
 
@@ -42,22 +42,26 @@ from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 from controller.core.frames import GeoOrigin
-from controller.links.base import COPTER_MODES, Identity, LinkBackend, LinkError, StatusTextLog, split_serial
+from controller.links.base import (
+    COPTER_MODES,
+    POSITION_ONLY_TYPE_MASK,
+    Identity,
+    LinkBackend,
+    LinkError,
+    VehicleState,
+    cancel_and_wait,
+    result_name,
+    split_serial,
+)
 from controller.model.mission import VehicleLink
 
 __all__ = ["MavsdkBackend", "mavsdk_url"]
 
-GCS_SYSID = 255
-GCS_COMPID = 190
 _MAV_CMD_DO_SET_MODE = 176
 _MAV_CMD_NAV_TAKEOFF = 22
 _MAV_RESULT_ACCEPTED = 0
 _MAV_FRAME_GLOBAL_INT = 5
 _MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
-_MAV_MODE_FLAG_SAFETY_ARMED = 128
-_POSITION_ONLY_TYPE_MASK = 3576
-_RESULT_NAMES = {0: "MAV_RESULT_ACCEPTED", 1: "MAV_RESULT_TEMPORARILY_REJECTED", 2: "MAV_RESULT_DENIED",
-                 3: "MAV_RESULT_UNSUPPORTED", 4: "MAV_RESULT_FAILED", 5: "MAV_RESULT_IN_PROGRESS"}
 
 
 def mavsdk_url(url: str) -> str:
@@ -82,23 +86,15 @@ def mavsdk_url(url: str) -> str:
 
 
 @dataclass
-class _Vehicle:
-    """What the backend knows about one vehicle, fed by MAVSDK's subscriptions."""
+class _Vehicle(VehicleState):
+    """:class:`VehicleState` plus this vehicle's MAVSDK system and plugins."""
 
-    sysid: int
-    url: str
     system: Any = None
     action: Any = None
     telemetry: Any = None
     param: Any = None
     direct: Any = None
     param_component: int = 1
-    last_heartbeat_s: float = -math.inf
-    base_mode: int = 0
-    mav_type: int = -1
-    lla: tuple[float, float, float] | None = None
-    position_received_s: float = -math.inf
-    statustext: StatusTextLog = field(default_factory=StatusTextLog)
     tasks: list[asyncio.Task] = field(default_factory=list)
 
 
@@ -113,7 +109,6 @@ class MavsdkBackend(LinkBackend):
             raise LinkError("the mavsdk backend cannot sign MAVLink 2 packets (MAVSDK does not implement "
                             "signing): use --backend pymavlink with a signing key")
         self._mav: Any = None
-        self._vehicles: dict[int, _Vehicle] = {}
         self._tasks: list[asyncio.Task] = []
         self._t0 = time.monotonic()
         self._closed = False
@@ -131,8 +126,8 @@ class MavsdkBackend(LinkBackend):
         self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=min(512, 4 * len(links) + 8),
                                                                thread_name_prefix="mavsdk")
         cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
-        cfg.system_id = GCS_SYSID
-        cfg.component_id = GCS_COMPID
+        cfg.system_id = self.gcs_sysid
+        cfg.component_id = self.gcs_compid
         self._mav = Mavsdk(cfg)
         for lk in links:
             self._vehicles[lk.sysid] = _Vehicle(lk.sysid, lk.url)
@@ -164,14 +159,7 @@ class MavsdkBackend(LinkBackend):
         if self._closed:
             return
         self._closed = True
-        tasks = self._tasks + [t for v in self._vehicles.values() for t in v.tasks]
-        for task in tasks:
-            task.cancel()
-        for task in tasks:
-            try:
-                await task
-            except (asyncio.CancelledError, Exception):
-                pass
+        await cancel_and_wait(self._tasks + [t for v in self._vehicles.values() for t in v.tasks])
         # A blocking MAVSDK call still running (a lost vehicle's parameter write) ends by its own
         # timeout; destroying MAVSDK under it would leave its thread blocked for good.
         pending = list(self._inflight)
@@ -246,7 +234,8 @@ class MavsdkBackend(LinkBackend):
                     continue
                 v.last_heartbeat_s = time.monotonic()
                 v.base_mode = int(fields.get("base_mode", 0))
-                v.mav_type = int(fields.get("type", -1))
+                v.custom_mode = int(fields.get("custom_mode", -1))
+                v.vehicle_type = int(fields.get("type", -1))
             finally:
                 self.receive_cpu_s += time.thread_time() - t0
 
@@ -256,6 +245,7 @@ class MavsdkBackend(LinkBackend):
             if (math.isfinite(pos.latitude_deg) and math.isfinite(pos.longitude_deg)
                     and not (pos.latitude_deg == 0.0 and pos.longitude_deg == 0.0)):  # 0, 0: no estimate yet
                 v.lla = (pos.latitude_deg, pos.longitude_deg, pos.absolute_altitude_m)
+                v.relative_alt_m = float(pos.relative_altitude_m)
                 v.position_received_s = time.monotonic()
             self.receive_cpu_s += time.thread_time() - t0
 
@@ -275,19 +265,13 @@ class MavsdkBackend(LinkBackend):
             await asyncio.sleep(self.gcs_heartbeat_period_s)
             for v in self._vehicles.values():
                 if v.direct is not None:
-                    msg = MavlinkMessage("HEARTBEAT", GCS_SYSID, GCS_COMPID, 0, 0, fields)
+                    msg = MavlinkMessage("HEARTBEAT", self.gcs_sysid, self.gcs_compid, 0, 0, fields)
                     try:
                         v.direct._plugin.send_message(msg)
                     except Exception:
                         pass  # a lost beat is retried next period
 
     # ------------------------------------------------------------------ helpers
-    def _vehicle(self, sysid: int) -> _Vehicle:
-        try:
-            return self._vehicles[sysid]
-        except KeyError:
-            raise LinkError(f"vehicle {sysid}: not in this mission's links") from None
-
     def _ready(self, sysid: int) -> _Vehicle:
         v = self._vehicle(sysid)
         if v.system is None:
@@ -309,14 +293,19 @@ class MavsdkBackend(LinkBackend):
 
     @property
     def _call_timeout_s(self) -> float:
-        """Bound on one MAVSDK call, which retries internally: the same budget as our retries."""
-        return self.ack_timeout_s * (self.retries + 1) + 1.0
+        """Bound on one MAVSDK call, which retries internally: the whole command budget."""
+        return self.command_budget_s + 1.0
 
-    async def _bounded(self, sysid: int, what: str, coro: Any) -> Any:
+    async def _bounded(self, sysid: int, what: str, coro: Any, deadline: float | None = None) -> Any:
+        """Await a MAVSDK call for at most :attr:`_call_timeout_s`, or until ``deadline``
+        (``time.monotonic()``) when an operation's retries share one budget."""
+        timeout = self._call_timeout_s
+        if deadline is not None:
+            timeout = min(timeout, max(self.ack_timeout_s, deadline - time.monotonic()))
         try:
-            return await asyncio.wait_for(coro, self._call_timeout_s)
+            return await asyncio.wait_for(coro, timeout)
         except asyncio.TimeoutError:
-            raise LinkError(f"{self.describe(sysid)}: {what}: no answer within {self._call_timeout_s:g} s") from None
+            raise LinkError(f"{self.describe(sysid)}: {what}: no answer within {timeout:.3g} s") from None
 
     async def _command_long(self, sysid: int, command: int, params: Sequence[float]) -> int:
         """A raw COMMAND_LONG through MavlinkDirect (MAVSDK retransmits); returns the MAV_RESULT."""
@@ -326,19 +315,23 @@ class MavsdkBackend(LinkBackend):
         p = list(params) + [0.0] * (7 - len(params))
         fields = {"target_system": sysid, "target_component": 1, "command": command, "confirmation": 0}
         fields.update({f"param{k + 1}": (float(x) if math.isfinite(x) else 0.0) for k, x in enumerate(p)})
-        msg = MavlinkMessage("COMMAND_LONG", GCS_SYSID, GCS_COMPID, sysid, 1, json.dumps(fields))
+        msg = MavlinkMessage("COMMAND_LONG", self.gcs_sysid, self.gcs_compid, sysid, 1, json.dumps(fields))
         loop = asyncio.get_running_loop()
         # MAVSDK's own retransmissions give up after a few lost packets: bounded retries on top,
-        # as the pymavlink backend's (every command sent this way is idempotent)
+        # within the same budget as the pymavlink backend's (every command sent this way is idempotent)
         attempts = self.retries + 1
+        deadline = self.budget_deadline()
         for attempt in range(attempts):
+            if attempt and time.monotonic() >= deadline:
+                attempts = attempt
+                break
             fut: asyncio.Future = loop.create_future()
 
             def done(result: Any, ack: Any, _user: Any, fut: asyncio.Future = fut) -> None:
                 loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result((result, ack)))
 
             v.direct._plugin.send_command_async(msg, done)
-            result, ack = await self._bounded(sysid, f"command {command}", fut)
+            result, ack = await self._bounded(sysid, f"command {command}", fut, deadline)
             if result == MavlinkDirectResult.SUCCESS:
                 return int(json.loads(ack.fields_json).get("result", -1))
             if attempt + 1 < attempts:
@@ -367,13 +360,7 @@ class MavsdkBackend(LinkBackend):
         kind = await v.system.autopilot_type()
         # MAVSDK's own classification decides ArduPilot-ness; the MAV_TYPE comes from the HEARTBEAT
         autopilot = 3 if kind == Autopilot.ARDUPILOT else (12 if kind == Autopilot.PX4 else 0)
-        return Identity(sysid, autopilot, v.mav_type)
-
-    def heartbeat_age(self, sysid: int) -> float:
-        return time.monotonic() - self._vehicle(sysid).last_heartbeat_s
-
-    def armed(self, sysid: int) -> bool:
-        return bool(self._vehicle(sysid).base_mode & _MAV_MODE_FLAG_SAFETY_ARMED)
+        return Identity(sysid, autopilot, v.vehicle_type)
 
     # ------------------------------------------------------------------ telemetry
     async def request_telemetry(self, sysid: int, rate_hz: float) -> None:
@@ -390,10 +377,6 @@ class MavsdkBackend(LinkBackend):
                     raise LinkError(f"{self.describe(sysid)}: position rate refused: {exc}") from None
                 self.emit("retry", sysid, command="set_rate_position", attempt=attempt + 1)
 
-    def latest_lla(self, sysid: int) -> tuple[float, float, float, float] | None:
-        v = self._vehicle(sysid)
-        return None if v.lla is None else (*v.lla, v.position_received_s)
-
     # ------------------------------------------------------------------ commands
     async def set_mode(self, sysid: int, mode: str, wait_s: float = 0.0) -> None:
         v = self._ready(sysid)
@@ -401,7 +384,7 @@ class MavsdkBackend(LinkBackend):
         async def attempt() -> str | None:
             result = await self._command_long(sysid, _MAV_CMD_DO_SET_MODE,
                                               [_MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, COPTER_MODES[mode]])
-            return None if result == _MAV_RESULT_ACCEPTED else _RESULT_NAMES.get(result, f"MAV_RESULT {result}")
+            return None if result == _MAV_RESULT_ACCEPTED else result_name(result)
 
         await self.until_accepted(sysid, f"mode {mode}", attempt, v.statustext, wait_s)
 
@@ -438,10 +421,11 @@ class MavsdkBackend(LinkBackend):
         v = self._ready(sysid)
         fields = {"time_boot_ms": int((time.monotonic() - self._t0) * 1000) & 0xFFFFFFFF,
                   "target_system": sysid, "target_component": 1, "coordinate_frame": _MAV_FRAME_GLOBAL_INT,
-                  "type_mask": _POSITION_ONLY_TYPE_MASK, "lat_int": lat_e7, "lon_int": lon_e7, "alt": alt_m,
+                  "type_mask": POSITION_ONLY_TYPE_MASK, "lat_int": lat_e7, "lon_int": lon_e7, "alt": alt_m,
                   "vx": 0.0, "vy": 0.0, "vz": 0.0, "afx": 0.0, "afy": 0.0, "afz": 0.0, "yaw": 0.0,
                   "yaw_rate": 0.0}
-        msg = MavlinkMessage("SET_POSITION_TARGET_GLOBAL_INT", GCS_SYSID, GCS_COMPID, sysid, 1, json.dumps(fields))
+        msg = MavlinkMessage("SET_POSITION_TARGET_GLOBAL_INT", self.gcs_sysid, self.gcs_compid, sysid, 1,
+                             json.dumps(fields))
         try:
             # send_message only queues the packet in MAVSDK: cheap enough to call on the loop
             v.direct._plugin.send_message(msg)
@@ -456,12 +440,12 @@ class MavsdkBackend(LinkBackend):
                                 self._blocking(v.param._plugin.select_component, component, ProtocolVersion.V1))
             v.param_component = component
 
-    async def _get_float(self, v: _Vehicle, name: str) -> float:
+    async def _get_float(self, v: _Vehicle, name: str, deadline: float | None = None) -> float:
         from mavsdk.plugins.param import ParamError
 
         try:
             return float(await self._bounded(v.sysid, f"get_param_float {name}",
-                                             self._blocking(v.param._plugin.get_param_float, name)))
+                                             self._blocking(v.param._plugin.get_param_float, name), deadline))
         except ParamError as exc:
             raise LinkError(f"{self.describe(v.sysid)}: get_param_float {name}: {exc}") from None
 
@@ -470,21 +454,23 @@ class MavsdkBackend(LinkBackend):
 
         v = self._ready(sysid)
         await self._select(v, component)
+        deadline = self.budget_deadline()  # the retries of confirm_param share one budget
 
         async def exchange(wanted: float) -> float:
             try:
                 await self._bounded(sysid, f"set_param_float {name}",
-                                    self._blocking(v.param._plugin.set_param_float, name, wanted))
+                                    self._blocking(v.param._plugin.set_param_float, name, wanted), deadline)
             except (ParamError, LinkError):
                 pass  # MAVSDK also times out when the vehicle answers with a clamped value: read back
-            return await self._get_float(v, name)
+            return await self._get_float(v, name, deadline)
 
         return await self.confirm_param(sysid, name, value, exchange)
 
     async def get_param(self, sysid: int, name: str, component: int) -> float:
         v = self._ready(sysid)
         await self._select(v, component)
-        return await self.read_param(sysid, name, lambda: self._get_float(v, name))
+        deadline = self.budget_deadline()
+        return await self.read_param(sysid, name, lambda: self._get_float(v, name, deadline))
 
     async def land(self, sysid: int) -> None:
         from mavsdk.plugins.action import ActionError

@@ -1,13 +1,14 @@
 """The default link backend: pymavlink connections driven from the asyncio event loop.
 
 One ``mavutil.mavlink_connection`` per distinct link URL (udpin/udpout/tcp/serial, spelled as
-pymavlink spells them, e.g. ``udpout:127.0.0.1:14560``), speaking MAVLink 2 as system 255,
-component 190 (MAV_COMP_ID_MISSIONPLANNER). Several vehicles may share one URL: incoming messages
+pymavlink spells them, e.g. ``udpout:127.0.0.1:14560``), speaking MAVLink 2 as the configured
+GCS identity (system 255, component 190 by default: :data:`controller.links.base.GCS_SYSID`). Several vehicles may share one URL: incoming messages
 are dispatched to per-vehicle state by their source system id.
 
 Receiving never blocks: each connection's socket is registered with ``loop.add_reader`` and
 drained with ``recv_msg`` when readable (a 5 ms poll task stands in where there is no file
-descriptor). Acknowledgements are matched by command id and source system, PARAM_VALUE by name;
+descriptor). Acknowledgements are matched by command id and source system, and must be addressed to our
+system and component (or broadcast); PARAM_VALUE by name;
 duplicated or late packets resolve nothing twice, lost ones are retried a bounded number of times.
 
 MAVLink 2 signing and receive hardening: every connection goes through
@@ -33,7 +34,19 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from controller.core.frames import DEG_E7, GeoOrigin  # noqa: E402
-from controller.links.base import COPTER_MODES, Identity, LinkBackend, LinkError, StatusTextLog, split_serial  # noqa: E402
+from controller.links.base import (  # noqa: E402
+    COPTER_MODES,
+    GCS_COMPID,
+    GCS_SYSID,
+    POSITION_ONLY_TYPE_MASK,
+    Identity,
+    LinkBackend,
+    LinkError,
+    VehicleState,
+    cancel_and_wait,
+    result_name,
+    split_serial,
+)
 from controller.model.mission import VehicleLink  # noqa: E402
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
@@ -44,16 +57,6 @@ mavlink = mavutil.mavlink
 
 __all__ = ["PymavlinkBackend", "GCS_SYSID", "GCS_COMPID", "POSITION_ONLY_TYPE_MASK"]
 
-GCS_SYSID = 255
-GCS_COMPID = mavlink.MAV_COMP_ID_MISSIONPLANNER
-#: SET_POSITION_TARGET_* type_mask using the position only (velocity, acceleration, yaw ignored).
-POSITION_ONLY_TYPE_MASK = (
-    mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE
-    | mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE
-    | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE
-    | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
-)
-_RESULT_NAMES = {k: v.name for k, v in mavlink.enums["MAV_RESULT"].items()}
 _POLL_PERIOD_S = 0.005
 #: Most messages handled per readable event, so one flooding link cannot starve the others.
 _MAX_MESSAGES_PER_WAKEUP = 2000
@@ -65,25 +68,10 @@ def command_name(command: int) -> str:
     return entry.name if entry is not None else f"MAV_CMD {command}"
 
 
-def result_name(result: int) -> str:
-    return _RESULT_NAMES.get(result, f"MAV_RESULT {result}")
-
-
 @dataclass
-class _Vehicle:
-    """What the backend knows about one vehicle, updated by the receive path."""
+class _Vehicle(VehicleState):
+    """:class:`VehicleState` plus the futures waiting for this vehicle's acks and parameters."""
 
-    sysid: int
-    url: str
-    last_heartbeat_s: float = -math.inf
-    autopilot: int = -1
-    vehicle_type: int = -1
-    base_mode: int = 0
-    custom_mode: int = -1
-    raw_position: tuple[int, int, float] | None = None
-    position_received_s: float = -math.inf
-    ekf_flags: int = 0
-    statustext: StatusTextLog = field(default_factory=StatusTextLog)
     ack_waiters: dict[int, list[asyncio.Future]] = field(default_factory=dict)
     param_waiters: dict[str, list[asyncio.Future]] = field(default_factory=dict)
     heartbeat_event: asyncio.Event = field(default_factory=asyncio.Event)
@@ -108,7 +96,6 @@ class PymavlinkBackend(LinkBackend):
     def __init__(self, origin: GeoOrigin, **kwargs: Any) -> None:
         super().__init__(origin, **kwargs)
         self._links: list[_Link] = []
-        self._vehicles: dict[int, _Vehicle] = {}
         self._tasks: list[asyncio.Task] = []
         self._loop: asyncio.AbstractEventLoop | None = None
         self._t0 = time.monotonic()
@@ -144,10 +131,10 @@ class PymavlinkBackend(LinkBackend):
     def _open(self, url: str) -> Any:
         serial = split_serial(url)
         if serial is not None:
-            conn = mavutil.mavlink_connection(serial[0], baud=serial[1], source_system=GCS_SYSID,
-                                              source_component=GCS_COMPID)
+            conn = mavutil.mavlink_connection(serial[0], baud=serial[1], source_system=self.gcs_sysid,
+                                              source_component=self.gcs_compid)
         else:
-            conn = mavutil.mavlink_connection(url, source_system=GCS_SYSID, source_component=GCS_COMPID,
+            conn = mavutil.mavlink_connection(url, source_system=self.gcs_sysid, source_component=self.gcs_compid,
                                               autoreconnect=url.startswith("tcp:"))
         from controller.links.signing import harden_connection
 
@@ -159,13 +146,7 @@ class PymavlinkBackend(LinkBackend):
         if self._closed:
             return
         self._closed = True
-        for task in self._tasks:
-            task.cancel()
-        for task in self._tasks:
-            try:
-                await task
-            except (asyncio.CancelledError, Exception):
-                pass
+        await cancel_and_wait(self._tasks)
         for link in self._links:
             if link.fd is not None and self._loop is not None:
                 self._loop.remove_reader(link.fd)
@@ -220,13 +201,15 @@ class PymavlinkBackend(LinkBackend):
         elif mtype == "GLOBAL_POSITION_INT":
             if msg.lat == 0 and msg.lon == 0:
                 return  # ArduPilot reports 0, 0 until it has a position estimate
-            v.raw_position = (msg.lat, msg.lon, msg.alt / 1000.0)
+            v.lla = (msg.lat / DEG_E7, msg.lon / DEG_E7, msg.alt / 1000.0)
+            v.relative_alt_m = msg.relative_alt / 1000.0
             v.position_received_s = now
         elif mtype == "COMMAND_ACK":
             if msg.result == mavlink.MAV_RESULT_IN_PROGRESS:
                 return  # the final ack follows
-            if getattr(msg, "target_system", 0) not in (0, GCS_SYSID):
-                return  # an ack meant for another ground station
+            if (getattr(msg, "target_system", 0) not in (0, self.gcs_sysid)
+                    or getattr(msg, "target_component", 0) not in (0, self.gcs_compid)):
+                return  # an ack meant for another ground station (or another component of ours)
             for fut in v.ack_waiters.pop(msg.command, []):
                 if not fut.done():
                     fut.set_result(msg.result)
@@ -239,6 +222,8 @@ class PymavlinkBackend(LinkBackend):
             v.statustext.add(msg.text.rstrip("\x00"))
         elif mtype == "EKF_STATUS_REPORT":
             v.ekf_flags = msg.flags
+        elif mtype == "EXTENDED_SYS_STATE":
+            v.landed_state = msg.landed_state
 
     # ------------------------------------------------------------------ send path
     def _link_of(self, sysid: int) -> _Link:
@@ -246,12 +231,6 @@ class PymavlinkBackend(LinkBackend):
             if sysid in link.sysids:
                 return link
         raise LinkError(f"{self.describe(sysid)}: not connected")
-
-    def _vehicle(self, sysid: int) -> _Vehicle:
-        try:
-            return self._vehicles[sysid]
-        except KeyError:
-            raise LinkError(f"vehicle {sysid}: not in this mission's links") from None
 
     def _send(self, sysid: int, fn_name: str, *args: Any) -> None:
         """Call ``conn.mav.<fn_name>_send(*args)``; a socket error counts as a lost packet."""
@@ -320,12 +299,6 @@ class PymavlinkBackend(LinkBackend):
         return (" (MAVLink 2 signing is on: a vehicle with another key, or none, ignores every signed "
                 "packet and never answers)")
 
-    def heartbeat_age(self, sysid: int) -> float:
-        return time.monotonic() - self._vehicle(sysid).last_heartbeat_s
-
-    def armed(self, sysid: int) -> bool:
-        return bool(self._vehicle(sysid).base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-
     def ekf_flags(self, sysid: int) -> int:
         """The last EKF_STATUS_REPORT flags (EKF_STATUS_FLAGS bits)."""
         return self._vehicle(sysid).ekf_flags
@@ -340,13 +313,6 @@ class PymavlinkBackend(LinkBackend):
             if result != mavlink.MAV_RESULT_ACCEPTED:
                 raise LinkError(f"{self.describe(sysid)}: SET_MESSAGE_INTERVAL for message {msg_id} "
                                 f"refused ({result_name(result)})")
-
-    def latest_lla(self, sysid: int) -> tuple[float, float, float, float] | None:
-        v = self._vehicle(sysid)
-        if v.raw_position is None:
-            return None
-        lat_e7, lon_e7, alt_m = v.raw_position
-        return lat_e7 / DEG_E7, lon_e7 / DEG_E7, alt_m, v.position_received_s
 
     # ------------------------------------------------------------------ commands
     def _accepting(self, sysid: int, command: int, params: Sequence[float]

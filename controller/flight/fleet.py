@@ -1,0 +1,138 @@
+"""Which vehicles are in the relay chain: losses, re-attachment and rejoining.
+
+One job: keep each vehicle's place in the mission: ``active`` (in the chain, flown by the loop),
+``lost`` (its HEARTBEAT stopped for the heartbeat timeout) or ready to rejoin (its heartbeat came
+back and the re-attach sequence succeeded). A loss follows ``vehicles.loss_policy``: ``"replan"``
+re-plans the chain with the survivors (the planner takes a chain of any length), ``"abort"`` stops
+the mission with :class:`MissionAbort`. A lost vehicle whose heartbeat returns is re-attached in
+the background and rejoins at its chain position at the start of an iteration.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from typing import Any
+
+from controller.flight.guard import VehicleLost
+from controller.links.base import LinkError, MissionAbort
+
+__all__ = ["FleetState"]
+
+
+class FleetState:
+    """The chain's membership for one mission loop ``ml`` (see the module docstring).
+
+    ``ml`` is the owning :class:`~controller.flight.mission_loop.MissionLoop`, typed ``Any``: importing
+    it here would make an import cycle (``tests/test_layers.py`` forbids them).
+    """
+
+    def __init__(self, ml: Any, chain: tuple[int, ...]) -> None:
+        self.ml = ml
+        self.chain = chain
+        self.active: list[int] = list(chain)
+        self.lost: set[int] = set()
+        self.ready_to_rejoin: set[int] = set()
+        self.reattach_tasks: dict[int, asyncio.Task[None]] = {}
+        self._reattach_failed_at: dict[int, float] = {}
+
+    def check_losses(self) -> None:
+        """Mark every active vehicle silent for the heartbeat timeout as lost."""
+        hb = self.ml.heartbeat_timeout_wall_s
+        for s in [s for s in self.active if not self.ml.backend.alive(s, hb)]:
+            self.mark_lost(s)
+
+    def mark_lost(self, sysid: int) -> None:
+        ml = self.ml
+        if sysid in self.lost:
+            return
+        self.lost.add(sysid)
+        self.ready_to_rejoin.discard(sysid)
+        if sysid in self.active:
+            self.active.remove(sysid)
+        ml.event("vehicle_lost", sysid, heartbeat_age_s=round(ml.backend.heartbeat_age(sysid) * ml.time_scale, 3),
+                 policy=ml.cfg.loss_policy)
+        if ml.cfg.loss_policy == "abort":
+            raise MissionAbort(f"{ml.backend.describe(sysid)}: heartbeat lost for more than "
+                               f"{ml.cfg.heartbeat_timeout_s:g} s and vehicles.loss_policy is \"abort\"")
+        if not self.active:
+            raise MissionAbort("every vehicle is lost")
+        ml.event("replan", chain=list(self.active), reason=f"vehicle {sysid} lost")
+
+    def split_failures(self, results: dict[int, Any], *, retry_later: str | None = None) -> dict[int, Any]:
+        """Mark vehicles whose operation failed because they went silent as lost; raise on others.
+
+        With ``retry_later`` (an event kind), a :class:`LinkError` of a vehicle that is still alive is
+        logged under that kind instead of ending the mission: the caller retries next iteration.
+        One lossy vehicle running out of PARAM_SET retries must not abort the whole swarm.
+        """
+        ml = self.ml
+        hb = ml.heartbeat_timeout_wall_s
+        ok: dict[int, Any] = {}
+        fatal: dict[int, Any] = {}
+        for s, r in results.items():
+            if isinstance(r, VehicleLost) or (isinstance(r, LinkError) and not ml.backend.alive(s, hb)):
+                self.mark_lost(s)
+            elif retry_later is not None and isinstance(r, LinkError):
+                ml.event(retry_later, sysid=s, error=str(r))
+            elif isinstance(r, BaseException):
+                fatal[s] = r
+            else:
+                ok[s] = r
+        ml.guard.raise_first(fatal)
+        return ok
+
+    # ------------------------------------------------------------------ re-attachment
+    def start_reattach(self) -> None:
+        """Start the re-attach sequence of every lost vehicle whose heartbeat is back."""
+        ml = self.ml
+        hb = ml.heartbeat_timeout_wall_s
+        now = time.monotonic()
+        for s in sorted(self.lost):
+            if s in self.reattach_tasks or s in self.ready_to_rejoin:
+                continue
+            if not ml.backend.alive(s, hb):
+                continue
+            if now - self._reattach_failed_at.get(s, -math.inf) < 5 * ml.wall(ml.cfg.control_period_s):
+                continue
+            ml.event("vehicle_back", s)
+            self.reattach_tasks[s] = asyncio.create_task(self._reattach(s))
+
+    async def _reattach(self, sysid: int) -> None:
+        ml = self.ml
+        b, cfg = ml.backend, ml.cfg
+        try:
+            async def sequence() -> None:
+                await ml.preflight.request_telemetry(sysid)
+                await b.set_mode(sysid, "GUIDED", wait_s=ml.wall(cfg.arm_timeout_s))
+                await ml.preflight.wait_positions([sysid], ml.heartbeat_timeout_wall_s)
+                if not b.armed(sysid):
+                    # it restarted on the ground: arm and lift it again before it rejoins
+                    await ml.preflight.lift([sysid])
+                ml.power_dbm[sysid] = float(await b.get_param(sysid, cfg.power_param, cfg.power_param_component))
+
+            await ml.guard.guarded(sysid, sequence())
+            self.ready_to_rejoin.add(sysid)
+        except (LinkError, VehicleLost) as exc:
+            self._reattach_failed_at[sysid] = time.monotonic()
+            ml.event("reattach_failed", sysid, error=str(exc))
+        finally:
+            self.reattach_tasks.pop(sysid, None)
+
+    def rejoin(self) -> None:
+        """Put every re-attached vehicle back at its chain position."""
+        if not self.ready_to_rejoin:
+            return
+        back = sorted(self.ready_to_rejoin)
+        self.ready_to_rejoin.clear()
+        self.lost.difference_update(back)
+        self.active = [s for s in self.chain if s in set(self.active) | set(back)]
+        for s in back:
+            self.ml.event("rejoined", s, chain_position=self.chain.index(s))
+        self.ml.event("replan", chain=list(self.active), reason=f"vehicles {back} rejoined")
+
+    def cancel(self) -> None:
+        """Cancel every re-attach sequence still running."""
+        for task in list(self.reattach_tasks.values()):
+            task.cancel()

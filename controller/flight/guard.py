@@ -1,0 +1,137 @@
+"""Per-vehicle concurrency for the mission loop: every operation guarded by the vehicle's heartbeat.
+
+One job: run one operation per vehicle for many vehicles at once (:func:`asyncio.gather`) so that a
+slow or silent vehicle times out alone. Each operation is registered as in flight for its vehicle;
+a watchdog cancels the in-flight operations of a vehicle whose HEARTBEAT has stopped for the
+heartbeat timeout, and the operation then ends with :class:`VehicleLost` instead of waiting for
+its own (longer) retries. The waits that poll telemetry (positions appear, vehicles arrive at
+their setpoints, mission ENU metres) live here too, since every phase of a flight uses them.
+
+Timeouts here are wall seconds; the caller converts vehicle seconds (see
+:mod:`controller.flight.mission_loop`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Awaitable, Callable, Sequence
+from typing import Any, TypeVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from controller.links.base import LinkBackend, LinkError
+
+__all__ = ["RESEND_PERIOD_S", "Guard", "VehicleLost"]
+
+T = TypeVar("T")
+
+#: A vehicle that has not arrived gets its setpoint again after this many vehicle seconds.
+RESEND_PERIOD_S = 0.5
+
+
+class VehicleLost(Exception):
+    """A vehicle's heartbeat stopped while an operation on it was in flight."""
+
+    def __init__(self, sysid: int) -> None:
+        super().__init__(f"vehicle {sysid} lost")
+        self.sysid = sysid
+
+
+class Guard:
+    """Guarded per-vehicle operations on one backend.
+
+    Parameters
+    ----------
+    backend:
+        The connected link backend.
+    heartbeat_timeout_wall_s:
+        Wall seconds without a HEARTBEAT that count as a loss (a callable: it is read each time).
+    """
+
+    def __init__(self, backend: LinkBackend, heartbeat_timeout_wall_s: Callable[[], float]) -> None:
+        self.backend = backend
+        self._hb = heartbeat_timeout_wall_s
+        self.inflight: dict[int, set[asyncio.Future[Any]]] = {}
+
+    async def guarded(self, sysid: int, op: Awaitable[T]) -> T:
+        """Run one vehicle's operation; cancelled with :class:`VehicleLost` when its heartbeat stops."""
+        task = asyncio.ensure_future(op)
+        self.inflight.setdefault(sysid, set()).add(task)
+        try:
+            return await task
+        except asyncio.CancelledError:
+            current = asyncio.current_task()
+            if task.cancelled() and not (current is not None and current.cancelling()):
+                raise VehicleLost(sysid) from None
+            raise
+        finally:
+            self.inflight[sysid].discard(task)
+
+    async def watchdog(self) -> None:
+        """Cancel the in-flight operations of any vehicle whose heartbeat has stopped."""
+        while True:
+            hb = self._hb()
+            await asyncio.sleep(max(0.01, min(0.25, hb / 4)))
+            for sysid, tasks in self.inflight.items():
+                if tasks and not self.backend.alive(sysid, hb):
+                    for t in list(tasks):
+                        t.cancel()
+
+    async def each(self, sysids: Sequence[int], fn: Callable[[int], Awaitable[T]]
+                   ) -> dict[int, T | BaseException]:
+        """``fn(sysid)`` for every vehicle at once; exceptions are returned, not raised."""
+        results = await asyncio.gather(*(self.guarded(s, fn(s)) for s in sysids), return_exceptions=True)
+        return dict(zip(sysids, results, strict=True))
+
+    @staticmethod
+    def raise_first(results: dict[int, Any]) -> None:
+        """Raise the first non-link error as is, else one :class:`LinkError` naming every failure."""
+        errors = [r for r in results.values() if isinstance(r, BaseException)]
+        if not errors:
+            return
+        for err in errors:
+            if not isinstance(err, (LinkError, VehicleLost)):
+                raise err
+        if len(errors) == 1:
+            raise LinkError(str(errors[0]))
+        # one line even for a swarm: the first few reasons, then a count
+        text = "; ".join(str(e) for e in errors[:3])
+        more = f"; and {len(errors) - 3} more" if len(errors) > 3 else ""
+        raise LinkError(f"{len(errors)} vehicles failed: {text}{more}")
+
+    async def all(self, sysids: Sequence[int], fn: Callable[[int], Awaitable[T]]) -> dict[int, T]:
+        """``fn(sysid)`` for every vehicle at once; any failure is a :class:`LinkError` naming them."""
+        results = await self.each(sysids, fn)
+        self.raise_first(results)
+        return results  # type: ignore[return-value]
+
+    async def wait_arrival(self, sysids: Sequence[int], targets_m: NDArray[np.float64], timeout_wall_s: float,
+                           tolerance_m: float, *, poll_s: float, resend_wall_s: float) -> bool:
+        """Wait until every live vehicle is within ``tolerance_m`` of its target (mission ENU m).
+
+        Setpoints are fire-and-forget, so a vehicle not there yet gets its setpoint again every
+        ``resend_wall_s`` (a lost packet costs a resend period, not the mission; GUIDED keeps the
+        last target, so a repeat changes nothing).
+        """
+        b = self.backend
+        start = time.monotonic()
+        deadline = start + timeout_wall_s
+        next_resend = start + resend_wall_s
+        while True:
+            hb = self._hb()
+            pos, _ = b.positions(sysids)
+            dist = np.linalg.norm(pos - targets_m, axis=1)
+            live = np.array([b.alive(s, hb) for s in sysids], dtype=bool)
+            there = dist <= tolerance_m
+            if np.all(there | ~live):
+                return True
+            now = time.monotonic()
+            if now >= deadline:
+                return False
+            if now >= next_resend:
+                next_resend = now + resend_wall_s
+                late = np.flatnonzero(~there & live)
+                await b.goto_many([sysids[k] for k in late], targets_m[late])
+            await asyncio.sleep(poll_s)
