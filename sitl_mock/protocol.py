@@ -339,6 +339,8 @@ class VehicleLink:
     def _tx_global_position_int(self) -> None:
         i = self.i
         lat, lon, alt = self.geo()[i].tolist()
+        if not self.v.ekf_ready:
+            lat = lon = 0.0  # ArduPilot reports 0, 0 until GPS lock and a position estimate
         vx, vy, vz = self.v.fleet.vel_m_s[i].tolist()
         self.send(self.enc.global_position_int_encode(
             self.time_boot_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),
@@ -362,7 +364,9 @@ class VehicleLink:
 
     def _tx_sys_status(self) -> None:
         v, f, i = self.v, self.v.fleet, self.i
-        health = SENSORS if v.ekf_ready else SENSORS_NOT_READY
+        # ArduPilot sets the geofence health bit whenever the fence is not breached, present or not
+        # (MAVProxy reads a clear bit as "fence breach")
+        health = (SENSORS if v.ekf_ready else SENSORS_NOT_READY) | M.MAV_SYS_STATUS_GEOFENCE
         self.send(self.enc.sys_status_encode(SENSORS, SENSORS, health, 200, int(f.voltage_v[i] * 1000),
                                              int(f.current_a[i] * 100), int(f.battery_remaining(i) * 100),
                                              0, 0, 0, 0, 0, 0, 0, 0, 0))

@@ -23,12 +23,13 @@ import errno
 import heapq
 import logging
 import math
+import queue
 import random
 import selectors
 import socket
 import threading
 import time
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -36,7 +37,7 @@ from numpy.typing import NDArray
 from controller.core.frames import GeoOrigin
 from sitl_mock.params import ParamStore
 from sitl_mock.protocol import STREAM_MSG_IDS, Clock, StreamTable, VehicleLink
-from sitl_mock.vehicle import PHYSICS_DT_S, Fleet, Vehicle
+from sitl_mock.vehicle import MODE_NAMES, MODE_NUMBERS, PHYSICS_DT_S, Fleet, Vehicle
 
 __all__ = ["MockSwarm", "Clock", "DEFAULT_HOME", "find_free_port_range"]
 
@@ -178,6 +179,8 @@ class MockSwarm:
         self._delayed: list[tuple[float, int, str, int, bytes, tuple[str, int] | None]] = []
         self._counter = 0
         self._stop = threading.Event()
+        #: (vehicle index, fn(vehicle, sim_s)) run on the swarm's thread between physics steps
+        self._injections: queue.SimpleQueue[tuple[int, Callable[[Vehicle, float], object]]] = queue.SimpleQueue()
         self._thread: threading.Thread | None = None
         self._wake_r: socket.socket | None = None
         self._wake_w: socket.socket | None = None
@@ -292,6 +295,32 @@ class MockSwarm:
         """Resume vehicle ``i``'s traffic after :meth:`kill`."""
         self.links[i].faults.killed = False
 
+    def inject(self, i: int, fn: Callable[[Vehicle, float], object]) -> None:
+        """Run ``fn(vehicle, sim_s)`` on vehicle ``i`` from the swarm's own thread (fault injection:
+        what a pilot, a failsafe or a reboot would do), before its next physics step."""
+        self._injections.put((i, fn))
+
+    def set_mode(self, i: int, mode: str) -> None:
+        """Change vehicle ``i``'s flight mode from outside the GCS (a pilot's switch or a failsafe)."""
+        number = MODE_NUMBERS[mode]
+        self.inject(i, lambda v, now: v.set_mode(number, now))
+
+    def reboot(self, i: int, warmup_s: float | None = None) -> None:
+        """Reboot vehicle ``i`` on the ground (disarmed, parameters kept, EKF warming up again)."""
+        w = self.vehicles[i].ekf_warmup_s if warmup_s is None else warmup_s
+        self.inject(i, lambda v, now: v.reboot(now, float(w)))
+
+    def set_down_armed(self, i: int) -> None:
+        """Put vehicle ``i`` on the ground, armed in GUIDED (see :meth:`Vehicle.set_down_armed`)."""
+        self.inject(i, lambda v, now: v.set_down_armed(now))
+
+    def mode(self, i: int) -> str:
+        """Vehicle ``i``'s flight mode name now."""
+        return MODE_NAMES.get(self.vehicles[i].mode, str(self.vehicles[i].mode))
+
+    def armed(self, i: int) -> bool:
+        return self.vehicles[i].armed
+
     def geo(self) -> NDArray[np.float64]:
         """(N, 3) lat_deg, lon_deg, alt_m AMSL of every vehicle, computed once per physics step."""
         if self._geo_step != self._step:
@@ -324,6 +353,9 @@ class MockSwarm:
                     # overloaded: let simulated time slip rather than fall ever further behind
                     sim0 -= (steps - MAX_STEPS_PER_TURN) * PHYSICS_DT_S
                     steps = MAX_STEPS_PER_TURN
+                while not self._injections.empty():
+                    k, fn = self._injections.get()
+                    fn(vehicles[k], phys_s)
                 for _ in range(steps):
                     fleet.step(PHYSICS_DT_S)
                     phys_s += PHYSICS_DT_S

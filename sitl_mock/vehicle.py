@@ -369,6 +369,36 @@ class Vehicle:
         self.fleet.vxy_max[self.index] = speed_m_s
         return ACCEPTED
 
+    # ---------------------------------------------------------------- fault injection
+    def reboot(self, now_s: float, warmup_s: float) -> bool:
+        """Reboot on the ground: disarmed, STABILIZE, EKF warming up again for ``warmup_s``
+        simulated seconds; parameters kept. Refused (False) while flying, as ArduPilot does."""
+        if self.flying:
+            return False
+        if self.armed:
+            self._disarm("reboot")
+        self.mode = STABILIZE
+        self.ekf_ready = False
+        self.ekf_warmup_s = now_s + warmup_s
+        self.target_set = False
+        self.gcs_seen = self.gcs_failsafe = False
+        self.text(SEV_INFO, "Rebooting")
+        return True
+
+    def set_down_armed(self, now_s: float) -> None:
+        """Put the vehicle on the ground below where it is, armed in GUIDED, motors idling (a
+        vehicle another GCS armed and never launched); DISARM_DELAY then counts from now."""
+        f, i = self.fleet, self.index
+        f.pos_m[i, 2] = self.home_m[2]
+        f.vel_m_s[i] = 0.0
+        f.armed[i] = True
+        self.mode = GUIDED
+        self.flying = False
+        self.touchdown_s = None
+        self.rtl_phase = ""
+        self.armed_on_ground_s = now_s
+        self._hold()
+
     # ---------------------------------------------------------------- RTL
     def _start_rtl(self, now_s: float) -> None:
         if not self.armed or not self.flying:

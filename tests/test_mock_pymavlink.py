@@ -73,7 +73,8 @@ def test_pymavlink_flies_eight_vehicles(swarm: MockSwarm, clients: list[Client])
         assert c.set_interval(M.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 2).result == M.MAV_RESULT_ACCEPTED
         gp = c.wait("GLOBAL_POSITION_INT")
         lat, lon, alt = swarm.origin.enu_to_geodetic(swarm.home_enu_m(i))
-        assert gp.lat == round(lat * 1e7) and gp.lon == round(lon * 1e7)
+        # as ArduPilot: lat = lon = 0 until GPS lock and an EKF position (the warm-up)
+        assert gp.lat == 0 and gp.lon == 0
         assert gp.alt == pytest.approx(alt * 1000, abs=2) and gp.relative_alt == 0
 
     # RLY_TX_PWR_DBM: set, read back, clamped to the radio's range, reported in telemetry
@@ -99,6 +100,10 @@ def test_pymavlink_flies_eight_vehicles(swarm: MockSwarm, clients: list[Client])
     # after the warm-up the flags show a position and arming works
     assert clients[0].wait("EKF_STATUS_REPORT", lambda m: m.flags & M.EKF_POS_HORIZ_ABS, timeout_s=10) is not None
     assert wait_until(lambda: all(v.ekf_ready for v in swarm.vehicles), 5)
+    for i, c in enumerate(clients):
+        lat, lon, _ = swarm.origin.enu_to_geodetic(swarm.home_enu_m(i))
+        gp = c.wait("GLOBAL_POSITION_INT", lambda m: m.lat != 0)
+        assert gp.lat == round(lat * 1e7) and gp.lon == round(lon * 1e7)
 
     for k, c in enumerate(clients):
         # junk between valid commands: ignored, and the next command is answered at once

@@ -54,7 +54,7 @@ def test_run_on_embedded_mock_writes_result_and_log(tmp_path, capsys):
     assert result["max_flow_bps"] > result["initial_measured"]["max_flow_bps"]
     records = read_flight_log(log)
     assert [r["kind"] for r in records].count("iteration") == 4
-    assert records[-1]["kind"] == "result"
+    assert [r["kind"] for r in records[-2:]] == ["result", "end"] and records[-1]["status"] == "completed"
     assert rrd.stat().st_size > 0
     err = capsys.readouterr().err
     assert err.count("iter ") == 4 and "alive 8/8" in err and "worst margin" in err
@@ -84,7 +84,7 @@ def test_silent_link_is_exit_1_naming_the_vehicle(tmp_path, capsys):
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    text = PAPER.read_text().replace("[vehicles]", "[vehicles]\nheartbeat_timeout_s = 0.5\nlinks = [" + ", ".join(
+    text = PAPER.read_text().replace("[vehicles]", "[vehicles]\nheartbeat_timeout_s = 0.5\nconnect_timeout_s = 0.5\nlinks = [" + ", ".join(
         f'{{ url = "udpout:127.0.0.1:{port + k}", sysid = {k + 1} }}' for k in range(8)) + "]")
     path = tmp_path / "links.toml"
     path.write_text(text)

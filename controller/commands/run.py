@@ -11,9 +11,12 @@ written and flushed record by record; default ``flight.jsonl``), ``--backend pym
 (override ``planner.max_iterations``), ``--signing-key FILE`` (MAVLink 2 signing key, else the
 mission's ``signing.key_file``; the key is never logged).
 
-Exit codes: 0 success; 1 a vehicle or link failed (one line naming it) or the mission was aborted
-by its loss policy; 2 bad input (mission file, options); 130 interrupted (Ctrl-C or SIGTERM: every
-airborne vehicle is told to hold first and the logs are flushed).
+Exit codes: 0 success; 1 a vehicle or link failed (one line naming it), the mission was aborted by
+its loss policy, or any other error stopped the flight; 2 bad input (mission file, options, or a
+mission the planner rejects at iteration 0, found before any link opens); 130 interrupted (Ctrl-C
+or SIGTERM at any moment). On every way out but bad input, every vehicle this run armed or took
+over gets the safe stop (disarm on the ground, hold in the air, nothing in LAND or RTL) and the
+flight log ends with an ``end`` record.
 """
 
 from __future__ import annotations
@@ -68,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
     from controller.record.flight_log import FlightLog, to_jsonable
     from controller.record.report import write_result
 
+    _catch_sigterm()  # before anything slow: a SIGTERM now must still end with a flushed `end` record
     mission = load_mission(args.mission)
     if args.max_iterations is not None and args.max_iterations < 1:
         raise InputError("--max-iterations", args.max_iterations, "an integer >= 1")
@@ -80,8 +84,12 @@ def run(args: argparse.Namespace) -> int:
     if args.backend == "mavsdk" and (signing_key is not None or mission.signing.key_file is not None):
         raise InputError("--backend", "mavsdk", "pymavlink with a signing key (MAVSDK cannot sign)")
     viz_logger = _viz_logger(args, mission)
+    # a signal while the log opens is held until the `try` below, which writes the `end` record on
+    # every way out: success, a failure, an interrupt
+    blocked = _block_signals(True)
     log = FlightLog(args.log)
     try:
+        _block_signals(False, blocked)
         result = asyncio.run(fly(mission, backend=args.backend, log=log, viz_logger=viz_logger,
                                  max_iterations=args.max_iterations, signing_key=signing_key))
     except (LinkError, MissionAbort) as exc:
@@ -90,8 +98,19 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_LINK_FAILURE
     except (KeyboardInterrupt, asyncio.CancelledError):
         log.write("end", status="interrupted")
-        print("skyrelay run: interrupted; vehicles told to hold", file=sys.stderr)
+        print("skyrelay run: interrupted; the vehicles this run armed were stopped safely", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except InputError as exc:
+        # found before any vehicle armed (the planner's iteration 0 on the mission): bad input
+        log.write("end", status="bad_input", error=str(exc))
+        raise
+    except Exception as exc:  # noqa: BLE001 (logged, reported in one line, exit 1)
+        # a planner ValueError, an OverflowError, ...: the loop has stopped the vehicles safely
+        log.write("end", status="failed", error=f"{type(exc).__name__}: {exc}")
+        print(f"skyrelay run: error: {type(exc).__name__}: {exc} (vehicles stopped safely)", file=sys.stderr)
+        return EXIT_LINK_FAILURE
+    else:
+        log.write("end", status="completed", iterations_flown=result.get("iterations_flown"))
     finally:
         log.close()
         if viz_logger is not None:
@@ -101,6 +120,37 @@ def run(args: argparse.Namespace) -> int:
           f"(measured) in {result['iterations_flown']} iterations, {len(result['sysids'])} vehicles, "
           f"{'converged' if result.get('converged') else 'iteration cap'}", file=sys.stderr)
     return 0
+
+
+def _catch_sigterm() -> None:
+    """SIGTERM raises KeyboardInterrupt (as SIGINT does) until :func:`fly` installs its handlers, so a
+    SIGTERM at any moment ends through the same path: safe stop, `end` record, exit 130."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return
+
+    def raise_interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, raise_interrupt)
+
+
+def _block_signals(block: bool, which: Any = None) -> Any:
+    """Hold (``block``) or release SIGINT and SIGTERM on the main thread; returns what was held."""
+    import signal
+    import threading
+
+    if not hasattr(signal, "pthread_sigmask") or threading.current_thread() is not threading.main_thread():
+        return None
+    if block:
+        sigs = {signal.SIGINT, signal.SIGTERM}
+        signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+        return sigs
+    if which:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, which)
+    return None
 
 
 def _flow(x: Any) -> str:
@@ -118,12 +168,33 @@ async def fly(mission: Any, *, backend: str = "pymavlink", log: Any = None, viz_
               signing_key: bytes | None = None) -> dict[str, Any]:
     """Fly ``mission`` (embedded mock when it has no links) and return the result JSON.
 
-    SIGINT and SIGTERM cancel the flight: the loop tells every airborne vehicle to hold, the logs
-    are flushed and :class:`asyncio.CancelledError` propagates.
+    SIGINT and SIGTERM cancel the flight: the loop gives every vehicle it armed the safe stop, the
+    logs are flushed and :class:`asyncio.CancelledError` propagates.
     """
     import asyncio
     import signal
 
+    # The signal handlers come first, before anything slow and before any link opens: a signal at any
+    # moment cancels this task, and the loop's safe stop runs on every vehicle it armed.
+    task = asyncio.current_task()
+    loop = asyncio.get_running_loop()
+    installed = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, task.cancel)  # type: ignore[union-attr]
+            installed.append(sig)
+        except (NotImplementedError, RuntimeError, ValueError):
+            pass  # not the main thread (tests) or no signal support: Ctrl-C still raises
+    try:
+        return await _fly(mission, backend=backend, log=log, viz_logger=viz_logger, max_iterations=max_iterations,
+                          progress=progress, signing_key=signing_key)
+    finally:
+        for sig in installed:
+            loop.remove_signal_handler(sig)
+
+
+async def _fly(mission: Any, *, backend: str, log: Any, viz_logger: Any, max_iterations: int | None,
+               progress: bool, signing_key: bytes | None) -> dict[str, Any]:
     # Before any link opens: importing the planner compiles the stage-2 kernel (controller.optim.chain_ipm;
     # seconds on a fresh install, then loaded from numba's cache), which must not stall a connected loop.
     import controller.optim.planner  # noqa: F401
@@ -137,15 +208,6 @@ async def fly(mission: Any, *, backend: str = "pymavlink", log: Any = None, viz_
         from controller.links.keys import load_signing_key
 
         signing_key = load_signing_key(mission.signing.key_file, field="signing.key_file")
-    task = asyncio.current_task()
-    loop = asyncio.get_running_loop()
-    installed = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        try:
-            loop.add_signal_handler(sig, task.cancel)
-            installed.append(sig)
-        except (NotImplementedError, RuntimeError, ValueError):
-            pass  # not the main thread (tests) or no signal support: Ctrl-C still raises
     observers = []
     if progress:
         observers.append(ProgressPrinter())
@@ -153,15 +215,12 @@ async def fly(mission: Any, *, backend: str = "pymavlink", log: Any = None, viz_
         observers.append(FlightLogObserver(log))
     if viz_logger is not None:
         observers.append(viz.RerunMissionObserver(viz_logger))
-    try:
-        async with embedded_swarm(mission, signing_key=signing_key) as (links, time_scale):
-            link_backend = make_backend(
-                backend, mission.origin, ack_timeout_s=mission.vehicles.ack_timeout_s,
-                retries=mission.vehicles.retries, signing_key=signing_key,
-                signing_link_id=mission.signing.link_id, gcs_heartbeat_period_s=1.0 / time_scale)
-            ml = MissionLoop(mission, link_backend, links, time_scale=time_scale, observers=observers,
-                             max_iterations=max_iterations)
-            return await ml.run()
-    finally:
-        for sig in installed:
-            loop.remove_signal_handler(sig)
+    async with embedded_swarm(mission, signing_key=signing_key) as (links, time_scale):
+        link_backend = make_backend(
+            backend, mission.origin, ack_timeout_s=mission.vehicles.ack_timeout_s,
+            retries=mission.vehicles.retries, signing_key=signing_key,
+            signing_link_id=mission.signing.link_id, gcs_heartbeat_period_s=1.0 / time_scale,
+            gcs_sysid=mission.vehicles.gcs_sysid, gcs_compid=mission.vehicles.gcs_compid)
+        ml = MissionLoop(mission, link_backend, links, time_scale=time_scale, observers=observers,
+                         max_iterations=max_iterations)
+        return await ml.run()

@@ -4,8 +4,17 @@ One job: keep each vehicle's place in the mission: ``active`` (in the chain, flo
 ``lost`` (its HEARTBEAT stopped for the heartbeat timeout) or ready to rejoin (its heartbeat came
 back and the re-attach sequence succeeded). A loss follows ``vehicles.loss_policy``: ``"replan"``
 re-plans the chain with the survivors (the planner takes a chain of any length), ``"abort"`` stops
-the mission with :class:`MissionAbort`. A lost vehicle whose heartbeat returns is re-attached in
-the background and rejoins at its chain position at the start of an iteration.
+the mission with :class:`MissionAbort`.
+
+Never fight the autopilot: a vehicle whose mode leaves GUIDED (a pilot's switch, a GCS or battery
+failsafe's RTL or LAND, a geofence breach) leaves the chain (``left``) with an event naming the
+mode and is never commanded again. The default is that it stays out: whoever changed the mode had
+a reason the controller cannot see, and taking it back would cancel a failsafe. With
+``vehicles.rejoin_after_mode_change`` it rejoins when someone else puts it back in GUIDED (the
+controller never sets GUIDED on it). A lost vehicle whose heartbeat returns is re-attached in the
+background only if it is still armed in GUIDED (it then rejoins at its chain position at the start
+of an iteration); found disarmed it is re-armed and launched only with
+``vehicles.rearm_on_reattach``; found in another mode it leaves the chain.
 """
 
 from __future__ import annotations
@@ -34,6 +43,8 @@ class FleetState:
         self.active: list[int] = list(chain)
         self.lost: set[int] = set()
         self.ready_to_rejoin: set[int] = set()
+        #: vehicles that left the chain because their mode changed outside the GCS -> that mode
+        self.left: dict[int, str] = {}
         self.reattach_tasks: dict[int, asyncio.Task[None]] = {}
         self._reattach_failed_at: dict[int, float] = {}
 
@@ -59,6 +70,30 @@ class FleetState:
         if not self.active:
             raise MissionAbort("every vehicle is lost")
         ml.event("replan", chain=list(self.active), reason=f"vehicle {sysid} lost")
+
+    def check_modes(self) -> None:
+        """Every active vehicle no longer in GUIDED leaves the chain (never fight the autopilot)."""
+        b = self.ml.backend
+        for s in list(self.active):
+            mode = b.mode_name(s)
+            if mode != "GUIDED" and b.state(s).custom_mode >= 0:
+                self.mark_left(s, mode)
+
+    def mark_left(self, sysid: int, mode: str) -> None:
+        """A pilot, a failsafe or the geofence took the vehicle out of GUIDED: it leaves the chain and
+        is never commanded again (no setpoint, power write, end action or safe stop), unless
+        ``vehicles.rejoin_after_mode_change`` and someone puts it back in GUIDED."""
+        ml = self.ml
+        self.left[sysid] = mode
+        self.ready_to_rejoin.discard(sysid)
+        ml.controlled.discard(sysid)
+        if sysid in self.active:
+            self.active.remove(sysid)
+        ml.event("left_chain", sysid, mode=mode, armed=ml.backend.armed(sysid),
+                 reason=f"mode changed to {mode} outside this controller (pilot, failsafe or geofence)")
+        if not self.active:
+            raise MissionAbort(f"every vehicle left the chain (the last, {ml.backend.describe(sysid)}, is in {mode})")
+        ml.event("replan", chain=list(self.active), reason=f"vehicle {sysid} left the chain in {mode}")
 
     def split_failures(self, results: dict[int, Any], *, retry_later: str | None = None) -> dict[int, Any]:
         """Mark vehicles whose operation failed because they went silent as lost; raise on others.
@@ -89,6 +124,11 @@ class FleetState:
         ml = self.ml
         hb = ml.heartbeat_timeout_wall_s
         now = time.monotonic()
+        if ml.cfg.rejoin_after_mode_change:
+            for s in sorted(self.left):
+                if ml.backend.mode_name(s) == "GUIDED" and ml.backend.armed(s) and ml.backend.alive(s, hb):
+                    del self.left[s]
+                    self.lost.add(s)  # rejoins through the re-attach sequence below
         for s in sorted(self.lost):
             if s in self.reattach_tasks or s in self.ready_to_rejoin:
                 continue
@@ -103,17 +143,32 @@ class FleetState:
         ml = self.ml
         b, cfg = ml.backend, ml.cfg
         try:
-            async def sequence() -> None:
+            async def sequence() -> bool:
                 await ml.preflight.request_telemetry(sysid)
-                await b.set_mode(sysid, "GUIDED", wait_s=ml.wall(cfg.arm_timeout_s))
-                await ml.preflight.wait_positions([sysid], ml.heartbeat_timeout_wall_s)
+                await ml.preflight.wait_positions([sysid], ml.wall(cfg.ekf_timeout_s))
                 if not b.armed(sysid):
-                    # it restarted on the ground: arm and lift it again before it rejoins
+                    if not cfg.rearm_on_reattach:
+                        # it restarted (or landed) on the ground: re-arming is the mission's call
+                        ml.event("not_rearmed", sysid, reason="found disarmed; vehicles.rearm_on_reattach is false")
+                        self.lost.discard(sysid)
+                        self.left[sysid] = "disarmed"
+                        return False
+                    await b.set_mode(sysid, "GUIDED", wait_s=ml.wall(cfg.arm_timeout_s))
                     await ml.preflight.lift([sysid])
+                elif b.mode_name(sysid) != "GUIDED":
+                    # a failsafe (RTL, LAND) or a pilot took it while we could not hear it: leave it
+                    self.lost.discard(sysid)
+                    self.left[sysid] = b.mode_name(sysid)
+                    ml.controlled.discard(sysid)
+                    ml.event("left_chain", sysid, mode=self.left[sysid], armed=True,
+                             reason="came back outside GUIDED: not taken back")
+                    return False
                 ml.power_dbm[sysid] = float(await b.get_param(sysid, cfg.power_param, cfg.power_param_component))
+                return True
 
-            await ml.guard.guarded(sysid, sequence())
-            self.ready_to_rejoin.add(sysid)
+            if await ml.guard.guarded(sysid, sequence()):
+                ml.controlled.add(sysid)
+                self.ready_to_rejoin.add(sysid)
         except (LinkError, VehicleLost) as exc:
             self._reattach_failed_at[sysid] = time.monotonic()
             ml.event("reattach_failed", sysid, error=str(exc))

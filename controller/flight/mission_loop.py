@@ -117,7 +117,11 @@ class MissionLoop:
         self.iterations: list[IterationRecord] = []
         self.initial_evaluation: dict[str, Any] | None = None
         self.planner_results: list[Any] = []
-        self.airborne = False
+        #: vehicles this controller armed or took over (they get the end action or the safe stop)
+        self.controlled: set[int] = set()
+        #: vehicles an arm command was sent to (armed, or maybe armed with the ack lost)
+        self.arming: set[int] = set()
+        self.ended = False
         self._t0 = time.monotonic()
         self._iteration_events: list[dict[str, Any]] = []
         backend.on_event = self._on_link_event
@@ -189,6 +193,7 @@ class MissionLoop:
         self._iteration_events = []
         self.fleet.rejoin()
         self.fleet.check_losses()
+        self.fleet.check_modes()
         self.fleet.start_reattach()
         # controller CPU: the loop thread's, less the receive path that runs in the same window
         cpu0, wall0, rx0 = time.thread_time(), time.monotonic(), b.receive_cpu_s
@@ -293,6 +298,8 @@ class MissionLoop:
         self._notify("on_start", self.mission, self.chain, self.backend.name)
         self._watchdog_task: asyncio.Task | None = None
         try:
+            # everything skyrelay sim validates (iteration 0 on the mission), before any link opens
+            self.planner.evaluate(np.asarray(self.mission.uav_initial_m, dtype=float), iteration=0)
             await self.preflight.run()
             # from here on a vehicle that falls silent is lost (before, silence is an error)
             self._watchdog_task = asyncio.create_task(self.guard.watchdog())
@@ -324,9 +331,11 @@ class MissionLoop:
             self.event("interrupted")
             await asyncio.shield(self.ending.safe_stop("interrupted"))
             raise
-        except (LinkError, MissionAbort) as exc:
-            self.event("abort", error=str(exc))
-            await self.ending.safe_stop(str(exc))
+        except BaseException as exc:
+            # any error, not only a link's: a planner ValueError, an OverflowError, a KeyboardInterrupt
+            text = str(exc) if isinstance(exc, (LinkError, MissionAbort)) else f"{type(exc).__name__}: {exc}"
+            self.event("abort", error=text)
+            await asyncio.shield(self.ending.safe_stop(text))
             raise
         finally:
             self.fleet.cancel()

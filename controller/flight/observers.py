@@ -124,7 +124,10 @@ class FlightLogObserver(MissionObserver):
 
 #: Event kinds worth a line of their own on the console (the rest go to the flight log only).
 _CONSOLE_EVENTS = {"phase", "refused", "vehicle_lost", "vehicle_back", "rejoined", "replan",
-                   "reattach_failed", "abort", "interrupted", "observer_error"}
+                   "reattach_failed", "abort", "interrupted", "observer_error", "first_contact",
+                   "waiting_heartbeat", "waiting_position", "adopted", "adopt_wait_landed", "landed",
+                   "left_chain", "not_rearmed", "safe_stop", "safe_stop_failed", "final_read_failed",
+                   "end_action_failed", "warning"}
 
 
 #: A refusal repeated with the same reason is printed again only every this many attempts (the

@@ -17,6 +17,7 @@ Positions are mission ENU metres; durations in the mission are vehicle seconds, 
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -24,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from controller.core.units import dbm_to_w
-from controller.links.base import MAV_AUTOPILOT_ARDUPILOTMEGA, LinkError
+from controller.links.base import COPTER_TYPES, MAV_AUTOPILOT_ARDUPILOTMEGA, Identity, LinkError
 from controller.record.report import evaluate_configuration
 
 __all__ = ["FLIGHT_ALLOWANCE_S", "FLIGHT_S_PER_M", "TELEMETRY_RATE_HZ", "Preflight"]
@@ -35,6 +36,16 @@ TELEMETRY_RATE_HZ = 10.0
 #: on top of a fixed allowance: ArduCopter's default WPNAV speeds are 5 m/s across, 2.5 m/s up.
 FLIGHT_S_PER_M = 1.0
 FLIGHT_ALLOWANCE_S = 30.0
+#: Wall seconds between progress events while waiting for first contact or a position.
+PROGRESS_PERIOD_S = 5.0
+#: Relative altitude (m above home) above which an armed vehicle without a landed state flies.
+AIRBORNE_ALT_M = 1.0
+#: Relative altitude (m) below which a vehicle whose landed state says ON_GROUND is on the ground.
+GROUND_ALT_M = 0.3
+#: MAV_LANDED_STATE values.
+LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
+#: EKF_STATUS_FLAGS bit EKF_POS_HORIZ_ABS: the EKF has an absolute horizontal position.
+EKF_POS_HORIZ_ABS = 16
 
 
 class Preflight:
@@ -46,20 +57,40 @@ class Preflight:
     async def request_telemetry(self, sysid: int) -> None:
         await self.ml.backend.request_telemetry(sysid, TELEMETRY_RATE_HZ)
 
-    async def wait_positions(self, sysids: Sequence[int], timeout_wall_s: float) -> None:
-        """Wait until every vehicle has reported a position; :class:`LinkError` naming the others."""
+    async def wait_positions(self, sysids: Sequence[int], timeout_wall_s: float, *, progress: bool = False) -> None:
+        """Wait until every vehicle reports a position estimate (ArduPilot sends 0, 0 until GPS lock
+        and its EKF has a position); :class:`LinkError` naming the others and why, as far as they say."""
         ml = self.ml
         deadline = time.monotonic() + timeout_wall_s
+        next_progress = time.monotonic() + PROGRESS_PERIOD_S
         while True:
             pos, _ = ml.backend.positions(sysids)
             missing = [s for s, p in zip(sysids, pos, strict=True) if not np.all(np.isfinite(p))]
             if not missing:
                 return
-            if time.monotonic() >= deadline:
-                names = ", ".join(ml.backend.describe(s) for s in missing)
-                raise LinkError(f"no GLOBAL_POSITION_INT within {timeout_wall_s * ml.time_scale:g} s "
-                                f"(vehicle time) after requesting telemetry: {names}")
+            now = time.monotonic()
+            if now >= deadline:
+                names = "; ".join(f"{ml.backend.describe(s)} ({self.no_position_reason(s)})" for s in missing)
+                raise LinkError(f"no position estimate within {timeout_wall_s * ml.time_scale:g} s (vehicle time; "
+                                f"vehicles.ekf_timeout_s): {names}")
+            if progress and now >= next_progress:
+                next_progress = now + PROGRESS_PERIOD_S
+                for s in missing:
+                    ml.event("waiting_position", s, reason=self.no_position_reason(s))
             await asyncio.sleep(min(0.05, timeout_wall_s / 20))
+
+    def no_position_reason(self, sysid: int) -> str:
+        """What the vehicle says about its missing position: EKF flags, the last STATUSTEXT."""
+        st = self.ml.backend.state(sysid)
+        parts = []
+        if st.ekf_flags and not st.ekf_flags & EKF_POS_HORIZ_ABS:
+            parts.append(f"EKF has no absolute position (flags 0x{st.ekf_flags:04x})")
+        elif st.position_received_s == -math.inf:
+            parts.append("no GLOBAL_POSITION_INT with a position yet (0, 0 before GPS lock)")
+        text = st.statustext.latest(-math.inf)
+        if text:
+            parts.append(f"last STATUSTEXT: {text}")
+        return "; ".join(parts) or "no reason reported"
 
     async def run(self) -> None:
         ml = self.ml
@@ -67,22 +98,13 @@ class Preflight:
         sysids = list(ml.chain)
         ml.event("phase", phase="connect", links=len(ml.links))
         await b.connect(ml.links)
-        ml.event("phase", phase="wait_heartbeat")
-        # Finding a vehicle is a link matter (sockets, discovery, the first GCS heartbeat reaching
-        # it): the first heartbeat gets heartbeat_timeout_s of wall time, unscaled.
-        first_wait = max(cfg.heartbeat_timeout_s, ml.heartbeat_timeout_wall_s)
-        idents = await ml.guard.all(sysids, lambda s: b.wait_heartbeat(s, first_wait))
-        bad = [i for i in idents.values() if i.autopilot != MAV_AUTOPILOT_ARDUPILOTMEGA]
-        if bad:
-            raise LinkError(f"{b.describe(bad[0].sysid)}: autopilot is {bad[0].autopilot_name}, expected "
-                            "ArduPilot (ArduCopter modes and parameters are used)")
+        await self.first_contact(sysids)
         ml.event("phase", phase="request_telemetry")
         await ml.guard.all(sysids, self.request_telemetry)
-        ml.event("phase", phase="guided")
-        # GUIDED, like arming, is refused until the EKF has a position estimate: same bound
-        await ml.guard.all(sysids, lambda s: b.set_mode(s, "GUIDED", wait_s=ml.wall(cfg.arm_timeout_s)))
-        await self.wait_positions(sysids, ml.heartbeat_timeout_wall_s)
-        await self.lift(sysids)
+        ml.event("phase", phase="wait_position")
+        await self.wait_positions(sysids, ml.wall(cfg.ekf_timeout_s), progress=True)
+        await self.check_parameters(sysids)
+        await self.bring_up(sysids)
         await self.fly_to_initial(sysids)
         read = await ml.guard.all(sysids, lambda s: b.get_param(s, cfg.power_param, cfg.power_param_component))
         ml.power_dbm.update({s: float(v) for s, v in read.items()})
@@ -98,6 +120,123 @@ class Preflight:
         initial = ml.planner.evaluate(measured, iteration=0)
         ml.planner_results.append(initial)
         await ml._write_powers(sysids, measured, initial.uav_power_w)
+
+    async def first_contact(self, sysids: Sequence[int]) -> None:
+        """Wait up to ``connect_timeout_s`` (wall s) for every vehicle's first HEARTBEAT, an event per
+        vehicle heard and a progress event naming the silent ones every :data:`PROGRESS_PERIOD_S`;
+        then check each is ArduPilot on a multirotor."""
+        ml = self.ml
+        b = ml.backend
+        # Finding a vehicle is a link matter (sockets, discovery, a booting autopilot): wall time.
+        timeout = max(ml.cfg.connect_timeout_s, ml.heartbeat_timeout_wall_s)
+        ml.event("phase", phase="wait_heartbeat", timeout_s=timeout)
+
+        async def one(s: int) -> Identity:
+            ident = await b.wait_heartbeat(s, timeout)
+            ml.event("first_contact", s, autopilot=ident.autopilot_name, vehicle=ident.vehicle_name,
+                     mode=b.mode_name(s), armed=b.armed(s))
+            return ident
+
+        waiting = asyncio.ensure_future(ml.guard.all(sysids, one))
+        started = time.monotonic()
+        while not waiting.done():
+            await asyncio.wait([waiting], timeout=PROGRESS_PERIOD_S)
+            silent = [s for s in sysids if not math.isfinite(b.heartbeat_age(s))]
+            if silent and not waiting.done():
+                ml.event("waiting_heartbeat", sysids=silent, waited_s=round(time.monotonic() - started, 1),
+                         timeout_s=timeout)
+        idents = waiting.result()
+        for ident in idents.values():
+            if ident.autopilot != MAV_AUTOPILOT_ARDUPILOTMEGA:
+                raise LinkError(f"{b.describe(ident.sysid)}: autopilot is {ident.autopilot_name}, expected "
+                                "ArduPilot (ArduCopter modes and parameters are used)")
+            if ident.vehicle_type not in COPTER_TYPES:
+                raise LinkError(f"{b.describe(ident.sysid)}: vehicle type is {ident.vehicle_name}, expected a "
+                                "multirotor flying ArduCopter (GUIDED is mode 4 only on ArduCopter)")
+
+    async def check_parameters(self, sysids: Sequence[int]) -> None:
+        """FS_GCS_ENABLE by ``vehicles.gcs_failsafe``; the commanded speed set to ``safety.max_speed_m_s``
+        (WPNAV_SPEED, cm/s, confirmed by read-back) so the vehicles fly at the speed the plan assumes."""
+        ml = self.ml
+        b, cfg = ml.backend, ml.cfg
+        if cfg.gcs_failsafe != "ignore":
+            fs = await ml.guard.all(sysids, lambda s: b.get_param(s, "FS_GCS_ENABLE", 1))
+            off = sorted(s for s, v in fs.items() if float(v) == 0.0)
+            if off and cfg.gcs_failsafe == "require":
+                raise LinkError(f"{b.describe(off[0])}: FS_GCS_ENABLE is 0 (no GCS failsafe: the vehicle would "
+                                "keep flying if this controller stopped) and vehicles.gcs_failsafe is \"require\"")
+            for s in off:
+                ml.event("warning", s, warning="FS_GCS_ENABLE is 0: no GCS failsafe on this vehicle")
+        speed_cm_s = 100.0 * ml.mission.safety.max_speed_m_s
+        await ml.guard.all(sysids, lambda s: b.set_param(s, "WPNAV_SPEED", speed_cm_s, 1))
+        ml.event("speed_set", param="WPNAV_SPEED", cm_s=speed_cm_s, sysids=list(sysids))
+
+    # ------------------------------------------------------------------ adoption
+    def airborne(self, sysid: int) -> bool:
+        """Whether the vehicle flies: armed, and EXTENDED_SYS_STATE says in the air (taking off,
+        landing) or it is more than :data:`AIRBORNE_ALT_M` above home (or its altitude is unknown)."""
+        b = self.ml.backend
+        if not b.armed(sysid):
+            return False
+        st = b.state(sysid)
+        # in doubt it flies: NAV_TAKEOFF or a disarm must never reach a vehicle in the air, and the
+        # landed state streams slower than the position (it may still say ON_GROUND at lift-off)
+        if st.landed_state in (LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING):
+            return True
+        return not (st.relative_alt_m <= AIRBORNE_ALT_M)
+
+    def on_ground(self, sysid: int) -> bool:
+        """Whether the vehicle is surely on the ground: the landed state and the altitude agree."""
+        st = self.ml.backend.state(sysid)
+        return st.landed_state == LANDED_ON_GROUND and bool(st.relative_alt_m <= GROUND_ALT_M)
+
+    async def bring_up(self, sysids: Sequence[int]) -> None:
+        """Adopt every vehicle in the state it is found in (see the module docstring), then take off
+        those on the ground."""
+        ml = self.ml
+        b, cfg = ml.backend, ml.cfg
+        ml.event("phase", phase="adopt")
+        # the landed state streams at 2 Hz: give it a moment before judging who flies
+        deadline = time.monotonic() + ml.wall(1.5)
+        while any(not b.state(s).landed_state for s in sysids) and time.monotonic() < deadline:
+            await asyncio.sleep(ml.poll_s)
+        to_launch: list[int] = []
+
+        async def adopt(s: int) -> None:
+            mode = b.mode_name(s)
+            if self.airborne(s) and mode in ("LAND", "RTL") and not cfg.take_over:
+                ml.event("adopt_wait_landed", s, mode=mode, relative_alt_m=round(b.state(s).relative_alt_m, 2))
+                await self.wait_landed(s, mode)
+            if self.airborne(s):
+                if mode != "GUIDED":
+                    if not cfg.take_over:
+                        raise LinkError(f"{b.describe(s)}: flying in {mode} (a pilot, a failsafe or another GCS "
+                                        "has it): not taken over; vehicles.take_over = true takes it")
+                    await b.set_mode(s, "GUIDED")
+                ml.controlled.add(s)
+                ml.event("adopted", s, state="airborne", mode=mode)
+                return
+            ml.event("adopted", s, state="on_ground", armed=b.armed(s), mode=b.mode_name(s))
+            # GUIDED, like arming, is refused until the EKF has a position estimate: same bound
+            await b.set_mode(s, "GUIDED", wait_s=ml.wall(cfg.arm_timeout_s))
+            to_launch.append(s)
+
+        await ml.guard.all(sysids, adopt)
+        if to_launch:
+            await self.lift([s for s in sysids if s in to_launch])
+
+    async def wait_landed(self, sysid: int, mode: str) -> None:
+        """Wait up to ``adopt_wait_s`` (vehicle s) for a vehicle in LAND or RTL to land and disarm."""
+        ml = self.ml
+        b = ml.backend
+        deadline = time.monotonic() + ml.wall(ml.cfg.adopt_wait_s)
+        while b.armed(sysid):
+            if time.monotonic() >= deadline:
+                raise LinkError(f"{b.describe(sysid)}: still armed in {b.mode_name(sysid)} after "
+                                f"{ml.cfg.adopt_wait_s:g} s (vehicle time) waiting for it to land; "
+                                "vehicles.adopt_wait_s or vehicles.take_over decide")
+            await asyncio.sleep(ml.poll_s)
+        ml.event("landed", sysid, mode=b.mode_name(sysid))
 
     async def fly_to_initial(self, sysids: Sequence[int]) -> None:
         """Fly every vehicle to its ``mission.uav_initial_m`` (mission ENU m), bounded in time."""
@@ -129,8 +268,9 @@ class Preflight:
 
         async def arm_and_takeoff(s: int) -> None:
             for attempt in range(3):
+                ml.arming.add(s)
                 await b.arm(s, ml.wall(cfg.arm_timeout_s))
-                ml.airborne = True
+                ml.controlled.add(s)
                 try:
                     await b.takeoff(s, alt)
                     return

@@ -476,6 +476,10 @@ class LinkBackend(abc.ABC):
         the :class:`LinkError` carries the autopilot's STATUSTEXT reason."""
 
     @abc.abstractmethod
+    async def disarm(self, sysid: int) -> None:
+        """Disarm (refused by ArduCopter while flying: used on the ground only)."""
+
+    @abc.abstractmethod
     async def takeoff(self, sysid: int, altitude_m: float) -> None:
         """Take off to ``altitude_m`` above home (the vehicle must be GUIDED and armed)."""
 

@@ -13,7 +13,9 @@ What each operation uses, and why:
 - GUIDED (and LAND/RTL by mode): a raw COMMAND_LONG ``MAV_CMD_DO_SET_MODE (1, custom_mode)``
   through ``MavlinkDirect.send_command_async``, since MAVSDK's flight-mode API has no GUIDED (it
   reports GUIDED as OFFBOARD and cannot switch to it on ArduPilot);
-- arm, takeoff, land, RTL: ``ActionAsync`` (arm retried while the EKF is not ready);
+- arm and disarm: a raw COMMAND_LONG ``MAV_CMD_COMPONENT_ARM_DISARM`` (MAVSDK's ``arm`` may change
+  the flight mode first, from a stale cached mode), retried while the EKF is not ready;
+- takeoff, land, RTL: ``ActionAsync``;
 - setpoints: a raw SET_POSITION_TARGET_GLOBAL_INT through ``MavlinkDirect.send_message``, not
   ``ActionAsync.goto_location``: on ArduPilot ``goto_location`` is a DO_REPOSITION command that
   waits for an ack per setpoint (a round trip per vehicle per iteration), while the raw message is
@@ -59,6 +61,7 @@ __all__ = ["MavsdkBackend", "mavsdk_url"]
 
 _MAV_CMD_DO_SET_MODE = 176
 _MAV_CMD_NAV_TAKEOFF = 22
+_MAV_CMD_COMPONENT_ARM_DISARM = 400
 _MAV_RESULT_ACCEPTED = 0
 _MAV_FRAME_GLOBAL_INT = 5
 _MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
@@ -218,7 +221,7 @@ class MavsdkBackend(LinkBackend):
         v.param = ParamAsync(system)
         v.direct = MavlinkDirectAsync(system)
         v.tasks += [asyncio.create_task(self._heartbeats(v)), asyncio.create_task(self._positions(v)),
-                    asyncio.create_task(self._statustext(v))]
+                    asyncio.create_task(self._statustext(v)), asyncio.create_task(self._landed(v))]
 
     async def _heartbeats(self, v: _Vehicle) -> None:
         async for msg in v.direct.subscribe_message("HEARTBEAT"):
@@ -248,6 +251,11 @@ class MavsdkBackend(LinkBackend):
                 v.relative_alt_m = float(pos.relative_altitude_m)
                 v.position_received_s = time.monotonic()
             self.receive_cpu_s += time.thread_time() - t0
+
+    async def _landed(self, v: _Vehicle) -> None:
+        """EXTENDED_SYS_STATE's landed state (MAVSDK's LandedState numbers are MAV_LANDED_STATE's)."""
+        async for state in v.telemetry.subscribe_landed_state():
+            v.landed_state = int(state.value) if hasattr(state, "value") else int(state)
 
     async def _statustext(self, v: _Vehicle) -> None:
         async for st in v.telemetry.subscribe_status_text():
@@ -371,11 +379,17 @@ class MavsdkBackend(LinkBackend):
             try:
                 await self._bounded(sysid, "set_rate_position",
                                     self._blocking(v.telemetry._plugin.set_rate_position, float(rate_hz)))
-                return
+                break
             except TelemetryError as exc:
                 if attempt == self.retries:
                     raise LinkError(f"{self.describe(sysid)}: position rate refused: {exc}") from None
                 self.emit("retry", sysid, command="set_rate_position", attempt=attempt + 1)
+        try:
+            # the landed state adopts vehicles found in the air; without it the relative altitude decides
+            await self._bounded(sysid, "set_rate_landed_state",
+                                self._blocking(v.telemetry._plugin.set_rate_landed_state, 2.0))
+        except (TelemetryError, LinkError) as exc:
+            self.emit("landed_state_rate_refused", sysid, error=str(exc))
 
     # ------------------------------------------------------------------ commands
     async def set_mode(self, sysid: int, mode: str, wait_s: float = 0.0) -> None:
@@ -389,18 +403,21 @@ class MavsdkBackend(LinkBackend):
         await self.until_accepted(sysid, f"mode {mode}", attempt, v.statustext, wait_s)
 
     async def arm(self, sysid: int, timeout_s: float) -> None:
-        from mavsdk.plugins.action import ActionError
-
+        # A raw MAV_CMD_COMPONENT_ARM_DISARM, not ActionAsync.arm: MAVSDK's arm judges the flight mode
+        # from its cached HEARTBEAT and may switch mode first (a vehicle just set GUIDED after a LAND
+        # was refused "Arm: Mode not armable"); the raw command arms in the mode the vehicle is in.
         v = self._ready(sysid)
 
         async def attempt() -> str | None:
-            try:
-                await self._bounded(sysid, "arm", self._blocking(v.action._plugin.arm))
-                return None
-            except ActionError as exc:
-                return exc.result.name
+            result = await self._command_long(sysid, _MAV_CMD_COMPONENT_ARM_DISARM, [1.0])
+            return None if result == _MAV_RESULT_ACCEPTED else result_name(result)
 
         await self.until_accepted(sysid, "arming", attempt, v.statustext, timeout_s)
+
+    async def disarm(self, sysid: int) -> None:
+        result = await self._command_long(sysid, _MAV_CMD_COMPONENT_ARM_DISARM, [0.0])
+        if result != _MAV_RESULT_ACCEPTED:
+            raise LinkError(f"{self.describe(sysid)}: disarm refused ({result_name(result)})")
 
     async def takeoff(self, sysid: int, altitude_m: float) -> None:
         from mavsdk.plugins.action import ActionError
@@ -447,6 +464,12 @@ class MavsdkBackend(LinkBackend):
             return float(await self._bounded(v.sysid, f"get_param_float {name}",
                                              self._blocking(v.param._plugin.get_param_float, name), deadline))
         except ParamError as exc:
+            if "WRONG_TYPE" in str(exc):  # an integer parameter (FS_GCS_ENABLE, ...): MAVSDK reads it apart
+                try:
+                    return float(await self._bounded(v.sysid, f"get_param_int {name}",
+                                                     self._blocking(v.param._plugin.get_param_int, name), deadline))
+                except ParamError as exc2:
+                    raise LinkError(f"{self.describe(v.sysid)}: get_param_int {name}: {exc2}") from None
             raise LinkError(f"{self.describe(v.sysid)}: get_param_float {name}: {exc}") from None
 
     async def set_param(self, sysid: int, name: str, value: float, component: int) -> float:

@@ -308,7 +308,8 @@ class PymavlinkBackend(LinkBackend):
         interval_us = 1e6 / rate_hz
         for msg_id, interval in ((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, interval_us),
                                  (mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 1e6),
-                                 (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 1e6)):
+                                 (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 1e6),
+                                 (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 0.5e6)):
             result = await self._command(sysid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, interval])
             if result != mavlink.MAV_RESULT_ACCEPTED:
                 raise LinkError(f"{self.describe(sysid)}: SET_MESSAGE_INTERVAL for message {msg_id} "
@@ -333,6 +334,11 @@ class PymavlinkBackend(LinkBackend):
     async def arm(self, sysid: int, timeout_s: float) -> None:
         attempt = self._accepting(sysid, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [1.0])
         await self.until_accepted(sysid, "arming", attempt, self._vehicle(sysid).statustext, timeout_s)
+
+    async def disarm(self, sysid: int) -> None:
+        result = await self._command(sysid, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [0.0])
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            raise LinkError(f"{self.describe(sysid)}: disarm refused ({result_name(result)})")
 
     async def takeoff(self, sysid: int, altitude_m: float) -> None:
         v = self._vehicle(sysid)

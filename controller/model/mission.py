@@ -211,6 +211,15 @@ class VehiclesConfig:
     mock_base_port: int = 14560
     mock_speedup: float = 10.0
     mock_ekf_warmup_s: float = 2.0
+    connect_timeout_s: float = 60.0
+    ekf_timeout_s: float = 60.0
+    adopt_wait_s: float = 120.0
+    take_over: bool = False
+    rejoin_after_mode_change: bool = False
+    rearm_on_reattach: bool = False
+    gcs_failsafe: str = "warn"
+    gcs_sysid: int = 255
+    gcs_compid: int = 190
 
 
 @dataclass(frozen=True)
@@ -615,6 +624,15 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Pat
         mock_base_port=v.integer("mock_base_port", vd.mock_base_port, low=1024, high=65535 - count),
         mock_speedup=v.number("mock_speedup", vd.mock_speedup, low=0.0, low_open=True, high=1000.0),
         mock_ekf_warmup_s=v.number("mock_ekf_warmup_s", vd.mock_ekf_warmup_s, low=0.0),
+        connect_timeout_s=v.number("connect_timeout_s", vd.connect_timeout_s, low=0.0, low_open=True),
+        ekf_timeout_s=v.number("ekf_timeout_s", vd.ekf_timeout_s, low=0.0, low_open=True),
+        adopt_wait_s=v.number("adopt_wait_s", vd.adopt_wait_s, low=0.0),
+        take_over=v.boolean("take_over", vd.take_over),
+        rejoin_after_mode_change=v.boolean("rejoin_after_mode_change", vd.rejoin_after_mode_change),
+        rearm_on_reattach=v.boolean("rearm_on_reattach", vd.rearm_on_reattach),
+        gcs_failsafe=v.string("gcs_failsafe", vd.gcs_failsafe, choices=("warn", "require", "ignore")),
+        gcs_sysid=v.integer("gcs_sysid", vd.gcs_sysid, low=1, high=255),
+        gcs_compid=v.integer("gcs_compid", vd.gcs_compid, low=0, high=255),
     )
     if len(vehicles.power_param) > 16 or not vehicles.power_param:
         raise v.fail("power_param", vehicles.power_param, "a parameter name of 1 to 16 characters")

@@ -1,0 +1,441 @@
+"""Flying like a careful GCS (issue 12), over UDP against the mock ArduCopter swarm.
+
+What a user relies on:
+- a cold start (EKF warm-up of 40 s vehicle time, 0, 0 positions until then) flies, with no GUIDED
+  refused on the way, on both backends; a warm-up longer than ``ekf_timeout_s`` is one error
+  naming the vehicle and the reason;
+- a second run adopts a swarm as the first left it: one still landing (waited for, then launched),
+  one armed on the ground (launched without a second arming), the rest hovering in GUIDED (flown
+  from where they are, never sent NAV_TAKEOFF);
+- a vehicle moved to RTL mid-mission leaves the chain and is left alone (still in RTL at the end,
+  the end action not applied to it), the others re-plan;
+- an exception in the planner mid-flight gives every vehicle the safe stop (hold in the air), an
+  ``end`` record, exit 1; a cancellation during arming or during take-off disarms the vehicles on
+  the ground and holds the ones in the air (none keeps climbing to the take-off altitude);
+- one vehicle's failed final parameter read leaves it out of the measurement, and every vehicle
+  still lands;
+- FS_GCS_ENABLE = 0 is refused under ``gcs_failsafe = "require"``; a non-copter is refused.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from controller.flight.embedded import swarm_links
+from controller.flight.mission_loop import MissionLoop
+from controller.flight.observers import MissionObserver
+from controller.links.base import LinkError, make_backend
+from controller.model.mission import load_mission
+from controller.record.flight_log import read_flight_log
+from sitl_mock import MockSwarm
+
+ROOT = Path(__file__).resolve().parents[1]
+BACKENDS = ["pymavlink", "mavsdk"]
+SPEEDUP = 10.0
+
+pytestmark = pytest.mark.timeout(150)
+
+
+def _mission(**vehicles: Any):
+    m = load_mission(ROOT / "missions" / "paper.toml")
+    base = {"mock_speedup": SPEEDUP, "mock_ekf_warmup_s": 1.0, "end_action": "hold", "ack_timeout_s": 0.3,
+            "retries": 8}
+    v = dataclasses.replace(m.vehicles, **{**base, **vehicles})
+    return m.replace(vehicles=v)
+
+
+class _Events(MissionObserver):
+    def __init__(self, on_event=None, on_iteration=None) -> None:
+        self.kinds: list[dict[str, Any]] = []
+        self._ev, self._it = on_event, on_iteration
+
+    def on_event(self, event) -> None:
+        self.kinds.append(event)
+        if self._ev is not None:
+            self._ev(event)
+
+    def on_iteration(self, record, result) -> None:
+        if self._it is not None:
+            self._it(record.iteration)
+
+
+async def _run(swarm: MockSwarm, mission, backend: str, *, iterations: int, observers=(), planner=None):
+    b = make_backend(backend, mission.origin, ack_timeout_s=mission.vehicles.ack_timeout_s,
+                     retries=mission.vehicles.retries, gcs_heartbeat_period_s=1.0 / SPEEDUP)
+    loop = MissionLoop(mission, b, swarm_links(swarm, mission.uav_sysids), time_scale=SPEEDUP,
+                       observers=list(observers), max_iterations=iterations, planner=planner)
+    return loop, await loop.run()
+
+
+def _swarm(mission, warmup_s: float | None = None) -> MockSwarm:
+    return MockSwarm(mission=mission, base_port=None, speedup=SPEEDUP,
+                     ekf_warmup_s=mission.vehicles.mock_ekf_warmup_s if warmup_s is None else warmup_s).start()
+
+
+def _sleep_vehicle_s(vehicle_s: float) -> None:
+    time.sleep(vehicle_s / SPEEDUP)
+
+
+# ---------------------------------------------------------------------------------------------- cold start
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_cold_start_with_a_40_s_ekf_warm_up(backend):
+    mission = _mission(mock_ekf_warmup_s=40.0)
+    obs = _Events()
+
+    async def main():
+        swarm = _swarm(mission)
+        try:
+            return await _run(swarm, mission, backend, iterations=2, observers=[obs])
+        finally:
+            swarm.stop()
+
+    loop, result = asyncio.run(main())
+    assert result["iterations_flown"] == 2 and result["lost_sysids"] == []
+    phases = {e["phase"]: e["mission_time_s"] for e in obs.kinds if e["kind"] == "phase"}
+    # the position wait, not the heartbeat timeout, bounds the warm-up; GUIDED is asked only after it
+    assert phases["adopt"] >= 30.0  # (the loop's clock starts a moment after the mock's)
+    assert not [e for e in obs.kinds if e["kind"] == "refused" and "GUIDED" in str(e.get("command"))]
+    assert {e["sysid"] for e in obs.kinds if e["kind"] == "first_contact"} == set(mission.uav_sysids)
+
+
+def test_warm_up_longer_than_ekf_timeout_is_one_error_with_the_reason():
+    mission = _mission(mock_ekf_warmup_s=60.0, ekf_timeout_s=10.0)
+
+    async def main():
+        swarm = _swarm(mission)
+        try:
+            return await _run(swarm, mission, "pymavlink", iterations=1)
+        finally:
+            swarm.stop()
+
+    with pytest.raises(LinkError, match=r"no position estimate within 10 s .*ekf_timeout_s.*vehicle 1 "
+                                         r"\(udpout:127\.0\.0\.1:\d+\) \(EKF has no absolute position"):
+        asyncio.run(main())
+
+
+# ---------------------------------------------------------------------------------------------- adoption
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_second_run_adopts_a_landing_a_grounded_armed_and_hovering_swarm(backend):
+    mission = _mission()
+    obs = _Events()
+
+    async def main():
+        swarm = _swarm(mission)
+        try:
+            await _run(swarm, mission, backend, iterations=1)  # ends with "hold": all hover in GUIDED
+            swarm.set_mode(0, "LAND")
+            swarm.inject(1, lambda v, now: v.params.set("DISARM_DELAY", 0))
+            swarm.set_down_armed(1)
+            await asyncio.sleep(0.3)
+            assert swarm.mode(0) == "LAND" and swarm.position_enu_m(0)[2] > 2.0  # still descending
+            assert swarm.armed(1) and swarm.position_enu_m(1)[2] < 0.1
+            loop, result = await _run(swarm, mission, backend, iterations=2, observers=[obs])
+            return loop, result, [swarm.mode(i) for i in range(swarm.n)]
+        finally:
+            swarm.stop()
+
+    loop, result, modes = asyncio.run(main())
+    assert result["iterations_flown"] == 2 and sorted(result["sysids"]) == sorted(mission.uav_sysids)
+    adopted = {e["sysid"]: e for e in obs.kinds if e["kind"] == "adopted"}
+    assert [e["sysid"] for e in obs.kinds if e["kind"] == "adopt_wait_landed"] == [1]
+    assert adopted[1]["state"] == "on_ground" and adopted[1]["armed"] is False  # landed and disarmed first
+    assert adopted[2]["state"] == "on_ground" and adopted[2]["armed"] is True
+    assert all(adopted[s]["state"] == "airborne" and adopted[s]["mode"] == "GUIDED" for s in range(3, 9))
+    # NAV_TAKEOFF only to the two on the ground: none refused, no vehicle left stranded
+    assert not [e for e in obs.kinds if e["kind"] == "refused"]
+    assert modes == ["GUIDED"] * 8
+
+
+def test_airborne_vehicle_in_a_pilot_mode_is_not_taken_over():
+    mission = _mission()
+
+    async def main():
+        swarm = _swarm(mission)
+        try:
+            await _run(swarm, mission, "pymavlink", iterations=1)
+            swarm.set_mode(4, "LOITER")
+            await asyncio.sleep(0.2)
+            try:
+                await _run(swarm, mission, "pymavlink", iterations=1)
+            finally:
+                mode = swarm.mode(4)
+            return mode
+        finally:
+            swarm.stop()
+
+    with pytest.raises(LinkError, match=r"vehicle 5 .*flying in LOITER .*not taken over.*take_over"):
+        asyncio.run(main())
+
+
+# ---------------------------------------------------------------------------------------------- never fight
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_vehicle_switched_to_rtl_leaves_the_chain_and_is_left_alone(backend):
+    mission = _mission()
+    state: dict[str, Any] = {}
+
+    async def main():
+        swarm = _swarm(mission)
+        try:
+            def at(k: int) -> None:
+                if k == 2:
+                    swarm.set_mode(3, "RTL")  # a failsafe or the pilot
+
+            obs = _Events(on_iteration=at)
+            loop, result = await _run(swarm, mission, backend, iterations=7, observers=[obs])
+            state["mode"] = swarm.mode(3)
+            return loop, result, obs
+        finally:
+            swarm.stop()
+
+    loop, result, obs = asyncio.run(main())
+    left = [e for e in obs.kinds if e["kind"] == "left_chain"]
+    assert [(e["sysid"], e["mode"]) for e in left] == [(4, "RTL")]
+    assert 4 not in result["sysids"] and 4 not in loop.iterations[-1].sysids
+    assert loop.iterations[-1].sysids == (1, 2, 3, 5, 6, 7, 8)
+    assert state["mode"] == "RTL"  # never sent GUIDED again: not by the iterations, not by the end action
+    assert result["caps_hold"]
+
+
+# ---------------------------------------------------------------------------------------------- every exit
+class _FailingPlanner:
+    """The mission's planner, raising ValueError on its ``fail_at``-th step (an iteration mid-flight)."""
+
+    def __init__(self, mission, fail_at: int) -> None:
+        from controller.optim.planner import Planner
+
+        self._p = Planner(mission)
+        self.model = self._p.model
+        self.steps = 0
+        self.fail_at = fail_at
+
+    def evaluate(self, *a, **k):
+        return self._p.evaluate(*a, **k)
+
+    def step(self, *a, **k):
+        self.steps += 1
+        if self.steps == self.fail_at:
+            raise ValueError("injected: two vehicles report one point")
+        return self._p.step(*a, **k)
+
+
+def test_planner_exception_mid_flight_holds_every_vehicle():
+    mission = _mission()
+    obs = _Events()
+
+    async def main():
+        swarm = _swarm(mission)
+        try:
+            with pytest.raises(ValueError, match="injected"):
+                await _run(swarm, mission, "pymavlink", iterations=6, observers=[obs],
+                           planner=_FailingPlanner(mission, 3))
+            z0 = np.array([swarm.position_enu_m(i)[2] for i in range(swarm.n)])
+            _sleep_vehicle_s(5.0)
+            z1 = np.array([swarm.position_enu_m(i)[2] for i in range(swarm.n)])
+            return [swarm.mode(i) for i in range(swarm.n)], [swarm.armed(i) for i in range(swarm.n)], z0, z1
+        finally:
+            swarm.stop()
+
+    modes, armed, z0, z1 = asyncio.run(main())
+    stop = [e for e in obs.kinds if e["kind"] == "safe_stop"]
+    assert len(stop) == 1 and "ValueError: injected" in stop[0]["reason"]
+    assert set(stop[0]["actions"].values()) == {"hold"}
+    assert modes == ["GUIDED"] * 8 and all(armed)
+    np.testing.assert_allclose(z1, z0, atol=0.5)  # holding, not drifting or falling
+
+
+def test_planner_exception_through_the_cli_is_exit_1_with_an_end_record(tmp_path, monkeypatch, capsys):
+    from controller.__main__ import main
+    from controller.optim import planner as planner_mod
+
+    original = planner_mod.Planner.step
+    calls = {"n": 0}
+
+    def step(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise OverflowError("injected overflow")
+        return original(self, *a, **k)
+
+    monkeypatch.setattr(planner_mod.Planner, "step", step)
+    text = (ROOT / "missions" / "paper.toml").read_text()
+    head, _, _ = text.partition("[vehicles]")
+    path = tmp_path / "m.toml"
+    path.write_text(head + '[vehicles]\nend_action = "land"\nmock_speedup = 10.0\nmock_ekf_warmup_s = 1.0\n')
+    code = main(["run", str(path), "--log", str(tmp_path / "f.jsonl"), "--out", str(tmp_path / "r.json")])
+    assert code == 1
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("skyrelay run: error: OverflowError: injected overflow")
+    records = read_flight_log(tmp_path / "f.jsonl")
+    assert records[-1]["kind"] == "end" and records[-1]["status"] == "failed"
+    stops = [r for r in records if r.get("event") == "safe_stop"]
+    assert stops and set(stops[0]["actions"].values()) == {"hold"}
+
+
+@pytest.mark.parametrize("moment", ["arming", "takeoff"])
+def test_cancel_during_arming_or_takeoff_disarms_the_grounded_and_holds_the_flying(moment):
+    mission = _mission()
+
+    async def main():
+        swarm = _swarm(mission)
+        try:
+            if moment == "arming":
+                swarm.set_faults(5, reject_commands={400: 4})  # vehicle 6 refuses to arm: the rest are up
+            obs = _Events()
+            task = asyncio.ensure_future(_run(swarm, mission, "pymavlink", iterations=3, observers=[obs]))
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline:
+                z = np.array([swarm.position_enu_m(i)[2] for i in range(swarm.n)])
+                if moment == "arming" and any(e["kind"] == "refused" for e in obs.kinds):
+                    break
+                if moment == "takeoff" and np.any((z > 1.0) & (z < 5.0)):
+                    break
+                await asyncio.sleep(0.002)
+            else:
+                pytest.fail(f"never reached {moment}")
+            task.cancel()
+            with pytest.raises(asyncio.CancelledError):
+                await task
+            z0 = np.array([swarm.position_enu_m(i)[2] for i in range(swarm.n)])
+            _sleep_vehicle_s(5.0)
+            z1 = np.array([swarm.position_enu_m(i)[2] for i in range(swarm.n)])
+            armed = [swarm.armed(i) for i in range(swarm.n)]
+            return obs, z0, z1, armed
+        finally:
+            swarm.stop()
+
+    obs, z0, z1, armed = asyncio.run(main())
+    stop = [e for e in obs.kinds if e["kind"] == "safe_stop"]
+    assert len(stop) == 1
+    takeoff_alt = mission.vehicles.takeoff_altitude_m
+    for i in range(8):
+        if armed[i]:
+            # in the air, held where it was: it does not go on climbing to the take-off altitude
+            assert z1[i] > 0.3 and z1[i] < takeoff_alt - 2.0, (i, z0[i], z1[i], stop)
+            # held, or found flying when the disarm meant for the ground was refused, then held
+            refused = [e for e in obs.kinds if e["kind"] == "disarm_refused" and e["sysid"] == i + 1]
+            assert stop[0]["actions"][str(i + 1)] == "hold" or refused
+    assert not [e for e in obs.kinds if e["kind"] in ("safe_stop_failed", "safe_stop_timeout")]
+    if moment == "arming":
+        assert not armed[5]
+    assert any(armed) or moment == "arming"
+
+
+def test_sigint_during_arming_through_the_cli(tmp_path):
+    text = (ROOT / "missions" / "paper.toml").read_text()
+    head, _, _ = text.partition("[vehicles]")
+    path = tmp_path / "m.toml"
+    path.write_text(head + '[vehicles]\nend_action = "land"\nmock_speedup = 10.0\nmock_ekf_warmup_s = 1.0\n')
+    log = tmp_path / "f.jsonl"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "controller", "run", str(path), "--log", str(log)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path, env=env)
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            if log.exists() and any(r.get("phase") == "arm_and_takeoff" for r in read_flight_log(log)):
+                break
+            time.sleep(0.005)
+        else:
+            pytest.fail("never reached arming")
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err[-2000:]
+    records = read_flight_log(log)
+    assert records[-1]["kind"] == "end" and records[-1]["status"] == "interrupted"
+    events = [r for r in records if r["kind"] == "event"]
+    stops = [r for r in events if r["event"] == "safe_stop"]
+    assert len(stops) == 1
+    assert set(stops[0]["actions"].values()) <= {"hold", "disarm", "none"}
+
+
+def test_sigterm_before_any_link_opens_still_writes_the_end_record(tmp_path):
+    path = tmp_path / "m.toml"
+    text = (ROOT / "missions" / "paper.toml").read_text()
+    head, _, _ = text.partition("[vehicles]")
+    path.write_text(head + '[vehicles]\nmock_speedup = 10.0\nmock_ekf_warmup_s = 1.0\n')
+    log = tmp_path / "f.jsonl"
+    proc = subprocess.Popen([sys.executable, "-m", "controller", "run", str(path), "--log", str(log)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not log.exists():  # opened first thing in `run`
+            time.sleep(0.001)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err[-2000:]
+    records = read_flight_log(log)
+    assert records[-1]["kind"] == "end" and records[-1]["status"] == "interrupted"
+
+
+# ---------------------------------------------------------------------------------------------- the end
+def test_failed_final_read_leaves_one_vehicle_out_of_the_measurement_and_all_land():
+    mission = _mission(end_action="land")
+    param_request_read = 20
+
+    async def main():
+        swarm = _swarm(mission)
+        try:
+            def at(k: int) -> None:
+                if k == 3:
+                    swarm.set_faults(2, ignore_messages={param_request_read})
+
+            obs = _Events(on_iteration=at)
+            loop, result = await _run(swarm, mission, "pymavlink", iterations=3, observers=[obs])
+            await asyncio.sleep(0.2)
+            return result, obs, [swarm.mode(i) for i in range(swarm.n)]
+        finally:
+            swarm.stop()
+
+    result, obs, modes = asyncio.run(main())
+    assert [e["sysid"] for e in obs.kinds if e["kind"] == "final_read_failed"] == [3]
+    assert 3 not in result["sysids"] and len(result["sysids"]) == 7
+    assert modes == ["LAND"] * 8  # including the vehicle whose read failed
+
+
+# ---------------------------------------------------------------------------------------------- health
+def test_gcs_failsafe_required_refuses_a_vehicle_without_one():
+    mission = _mission(gcs_failsafe="require")
+
+    async def main():
+        swarm = _swarm(mission)
+        try:
+            return await _run(swarm, mission, "pymavlink", iterations=1)
+        finally:
+            swarm.stop()
+
+    with pytest.raises(LinkError, match=r"vehicle \d+ .*FS_GCS_ENABLE is 0 .*gcs_failsafe is \"require\""):
+        asyncio.run(main())
+
+
+def test_commanded_speed_is_the_missions_max_speed():
+    mission = _mission()
+    mission = mission.replace(safety=dataclasses.replace(mission.safety, max_speed_m_s=4.0))
+
+    async def main():
+        swarm = _swarm(mission)
+        try:
+            await _run(swarm, mission, "pymavlink", iterations=1)
+            return [swarm.param(i, "WPNAV_SPEED") for i in range(swarm.n)], swarm.fleet.vxy_max.copy()
+        finally:
+            swarm.stop()
+
+    speeds, vxy = asyncio.run(main())
+    assert speeds == [400.0] * 8
+    np.testing.assert_allclose(vxy, 4.0)
