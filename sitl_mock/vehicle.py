@@ -385,6 +385,12 @@ class Vehicle:
         self.text(SEV_INFO, "Rebooting")
         return True
 
+    def lose_position(self, now_s: float, for_s: float) -> None:
+        """GPS and the EKF's position lost for ``for_s`` simulated seconds (0, 0 positions, EKF flags
+        without a position), as after a GPS failure; the vehicle keeps flying where it is."""
+        self.ekf_ready = False
+        self.ekf_warmup_s = now_s + for_s
+
     def set_down_armed(self, now_s: float) -> None:
         """Put the vehicle on the ground below where it is, armed in GUIDED, motors idling (a
         vehicle another GCS armed and never launched); DISARM_DELAY then counts from now."""

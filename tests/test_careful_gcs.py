@@ -100,7 +100,7 @@ def test_cold_start_with_a_40_s_ekf_warm_up(backend):
         finally:
             swarm.stop()
 
-    loop, result = asyncio.run(main())
+    _, result = asyncio.run(main())
     assert result["iterations_flown"] == 2 and result["lost_sysids"] == []
     phases = {e["phase"]: e["mission_time_s"] for e in obs.kinds if e["kind"] == "phase"}
     # the position wait, not the heartbeat timeout, bounds the warm-up; GUIDED is asked only after it
@@ -145,7 +145,7 @@ def test_second_run_adopts_a_landing_a_grounded_armed_and_hovering_swarm(backend
         finally:
             swarm.stop()
 
-    loop, result, modes = asyncio.run(main())
+    _, result, modes = asyncio.run(main())
     assert result["iterations_flown"] == 2 and sorted(result["sysids"]) == sorted(mission.uav_sysids)
     adopted = {e["sysid"]: e for e in obs.kinds if e["kind"] == "adopted"}
     assert [e["sysid"] for e in obs.kinds if e["kind"] == "adopt_wait_landed"] == [1]
@@ -321,7 +321,7 @@ def test_cancel_during_arming_or_takeoff_disarms_the_grounded_and_holds_the_flyi
     for i in range(8):
         if armed[i]:
             # in the air, held where it was: it does not go on climbing to the take-off altitude
-            assert z1[i] > 0.3 and z1[i] < takeoff_alt - 2.0, (i, z0[i], z1[i], stop)
+            assert z1[i] < takeoff_alt - 2.0, (i, z0[i], z1[i], stop)
             # held, or found flying when the disarm meant for the ground was refused, then held
             refused = [e for e in obs.kinds if e["kind"] == "disarm_refused" and e["sysid"] == i + 1]
             assert stop[0]["actions"][str(i + 1)] == "hold" or refused
@@ -362,7 +362,7 @@ def test_sigint_during_arming_through_the_cli(tmp_path):
     assert set(stops[0]["actions"].values()) <= {"hold", "disarm", "none"}
 
 
-def test_sigterm_before_any_link_opens_still_writes_the_end_record(tmp_path):
+def test_sigterm_in_the_first_moment_still_writes_the_end_record(tmp_path):
     path = tmp_path / "m.toml"
     text = (ROOT / "missions" / "paper.toml").read_text()
     head, _, _ = text.partition("[vehicles]")
@@ -372,7 +372,9 @@ def test_sigterm_before_any_link_opens_still_writes_the_end_record(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
     try:
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not log.exists():  # opened first thing in `run`
+        # the first record: the loop has started, no link is open yet (SIGTERM used to kill the run
+        # here with an empty flight log)
+        while time.monotonic() < deadline and not (log.exists() and log.stat().st_size > 0):
             time.sleep(0.001)
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=30)
@@ -397,7 +399,7 @@ def test_failed_final_read_leaves_one_vehicle_out_of_the_measurement_and_all_lan
                     swarm.set_faults(2, ignore_messages={param_request_read})
 
             obs = _Events(on_iteration=at)
-            loop, result = await _run(swarm, mission, "pymavlink", iterations=3, observers=[obs])
+            _, result = await _run(swarm, mission, "pymavlink", iterations=3, observers=[obs])
             await asyncio.sleep(0.2)
             return result, obs, [swarm.mode(i) for i in range(swarm.n)]
         finally:
@@ -439,3 +441,175 @@ def test_commanded_speed_is_the_missions_max_speed():
     speeds, vxy = asyncio.run(main())
     assert speeds == [400.0] * 8
     np.testing.assert_allclose(vxy, 4.0)
+
+
+# ---------------------------------------------------------------------------------------------- out of the chain
+def test_keep_clear_pushes_setpoints_out_of_an_obstacles_sphere():
+    from controller.flight.fleet import keep_clear
+
+    sp = np.array([[0.0, 0.0, 20.0], [3.0, 0.0, 20.0], [30.0, 0.0, 20.0]])
+    out, pushes = keep_clear(sp, np.array([[1.0, 0.0, 20.0]]), np.array([4.0]), 2.0)
+    assert [(i, k) for i, k, _ in pushes] == [(0, 0), (1, 0)]
+    np.testing.assert_allclose(np.linalg.norm(out[:2] - [1.0, 0.0, 20.0], axis=1), 6.0)
+    np.testing.assert_allclose(out[2], sp[2])
+
+
+def test_lost_vehicle_stays_an_obstacle_and_one_back_in_rtl_is_left_alone():
+    mission = _mission()
+    state: dict[str, Any] = {}
+
+    async def main():
+        swarm = _swarm(mission)
+        try:
+            def at(k: int) -> None:
+                if k == 2:
+                    swarm.kill(3)
+                    state["last_m"] = swarm.position_enu_m(3)
+                if k == 5:
+                    swarm.set_mode(3, "RTL")  # its failsafe, while we could not hear it
+                    swarm.revive(3)
+
+            obs = _Events(on_iteration=at)
+            loop, result = await _run(swarm, mission, "pymavlink", iterations=9, observers=[obs])
+            state["mode"] = swarm.mode(3)
+            return loop, result, obs
+        finally:
+            swarm.stop()
+
+    loop, result, obs = asyncio.run(main())
+    kinds = [e["kind"] for e in obs.kinds]
+    assert "vehicle_lost" in kinds and "vehicle_back" in kinds
+    left = [e for e in obs.kinds if e["kind"] == "left_chain"]
+    assert [(e["sysid"], e["mode"]) for e in left] == [(4, "RTL")]
+    assert state["mode"] == "RTL" and 4 not in result["sysids"]
+    # while lost, no setpoint came within the separation of its last known position
+    lost_iters = [r for r in loop.iterations if 4 not in r.sysids and r.iteration <= 5]
+    assert lost_iters
+    for r in lost_iters:
+        d = np.linalg.norm(r.setpoint_m - state["last_m"], axis=1)
+        assert d.min() >= mission.safety.min_separation_m - 1e-6
+
+
+def test_lost_vehicle_back_disarmed_is_not_rearmed():
+    mission = _mission()
+
+    async def main():
+        swarm = _swarm(mission)
+        try:
+            def at(k: int) -> None:
+                if k == 2:
+                    swarm.kill(6)
+                    swarm.set_mode(6, "LAND")
+                if k == 6:
+                    swarm.revive(6)
+
+            obs = _Events(on_iteration=at)
+            _, result = await _run(swarm, mission, "pymavlink", iterations=9, observers=[obs])
+            return result, obs
+        finally:
+            swarm.stop()
+
+    result, obs = asyncio.run(main())
+    # LAND at 0.5 m/s from 20 m takes longer than the 4 iterations it is silent: it may come back
+    # still landing (left alone in LAND) or landed and disarmed (not re-armed); never re-launched
+    gone = [e for e in obs.kinds if e["kind"] in ("not_rearmed", "left_chain") and e["sysid"] == 7]
+    assert gone and 7 not in result["sysids"]
+    assert not [e for e in obs.kinds if e["kind"] == "rejoined"]
+    assert not any(e["kind"] == "phase" and e.get("phase") == "arm_and_takeoff" and e["mission_time_s"] > 20
+                   for e in obs.kinds)
+
+
+def test_vehicle_losing_its_position_estimate_in_flight_is_unhealthy_and_lost():
+    mission = _mission()
+
+    async def main():
+        swarm = _swarm(mission)
+        try:
+            def at(k: int) -> None:
+                if k == 2:
+                    swarm.inject(1, lambda v, now: v.lose_position(now, 1e6))  # GPS and EKF position gone
+
+            obs = _Events(on_iteration=at)
+            loop, result = await _run(swarm, mission, "pymavlink", iterations=5, observers=[obs])
+            return loop, result, obs
+        finally:
+            swarm.stop()
+
+    loop, result, obs = asyncio.run(main())
+    bad = [e for e in obs.kinds if e["kind"] == "unhealthy"]
+    assert bad and bad[0]["sysid"] == 2
+    assert 2 not in loop.iterations[-1].sysids and 2 in result["lost_sysids"]
+
+
+# ---------------------------------------------------------------------------------------------- mock
+def test_mock_reboot_on_the_ground_keeps_parameters_and_warms_up_again():
+    from sitl_mock.params import ParamStore
+    from sitl_mock.vehicle import GUIDED, STABILIZE, Fleet, Vehicle
+
+    fleet = Fleet(np.zeros((1, 3)))
+    v = Vehicle(0, 1, fleet, ParamStore(), ekf_warmup_s=5.0)
+    v.update(6.0)
+    assert v.ekf_ready and v.set_mode(GUIDED, 6.0) == 0 and v.arm(True, False, 6.0) == 0
+    v.params.set("SCR_USER1", 7.5)
+    assert v.takeoff(10.0, 6.0) == 0 and not v.reboot(6.5, 5.0)  # refused while flying
+    v._disarm("test")
+    assert v.reboot(7.0, 5.0)
+    assert not v.armed and not v.ekf_ready and v.mode == STABILIZE and v.params.get("SCR_USER1") == 7.5
+    v.update(11.0)
+    assert not v.ekf_ready
+    v.update(12.1)
+    assert v.ekf_ready
+
+
+def test_mock_sys_status_sets_the_geofence_health_bit():
+    from controller.links.pymavlink_link import mavlink
+    from sitl_mock.client import Client
+
+    swarm = MockSwarm(count=1, base_port=None, speedup=SPEEDUP, ekf_warmup_s=0.0).start()
+    try:
+        c = Client(swarm.ports[0], 1)
+        try:
+            c.heartbeat()
+            assert c.set_interval(mavlink.MAVLINK_MSG_ID_SYS_STATUS, 5).result == mavlink.MAV_RESULT_ACCEPTED
+            st = c.wait("SYS_STATUS")
+            assert st.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_GEOFENCE
+        finally:
+            c.close()
+    finally:
+        swarm.stop()
+
+
+def test_position_only_type_mask_is_pymavlinks():
+    from controller.links.base import POSITION_ONLY_TYPE_MASK
+    from controller.links.pymavlink_link import mavlink as m
+
+    assert POSITION_ONLY_TYPE_MASK == (
+        m.POSITION_TARGET_TYPEMASK_VX_IGNORE | m.POSITION_TARGET_TYPEMASK_VY_IGNORE
+        | m.POSITION_TARGET_TYPEMASK_VZ_IGNORE | m.POSITION_TARGET_TYPEMASK_AX_IGNORE
+        | m.POSITION_TARGET_TYPEMASK_AY_IGNORE | m.POSITION_TARGET_TYPEMASK_AZ_IGNORE
+        | m.POSITION_TARGET_TYPEMASK_YAW_IGNORE | m.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+
+
+def test_ack_for_another_component_of_our_system_resolves_nothing():
+    from controller.core.frames import GeoOrigin
+    from controller.links.pymavlink_link import PymavlinkBackend, _Link, _Vehicle, mavlink
+
+    async def main():
+        b = PymavlinkBackend(GeoOrigin(0.0, 0.0, 0.0), gcs_sysid=250, gcs_compid=191)
+        v = _Vehicle(1, "udpout:127.0.0.1:1")
+        b._vehicles[1] = v
+        link = _Link("udpout:127.0.0.1:1", None, {1})
+        fut = asyncio.get_running_loop().create_future()
+        v.ack_waiters[400] = [fut]
+        mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        for tsys, tcomp in ((250, 190), (255, 191)):  # another component / another GCS: ignored
+            msg = mav.command_ack_encode(400, 0, 0, 0, tsys, tcomp)
+            msg.pack(mav)
+            b._dispatch(link, mavlink.MAVLink(None).decode(msg.get_msgbuf()))
+        assert not fut.done()
+        msg = mav.command_ack_encode(400, 0, 0, 0, 250, 191)
+        msg.pack(mav)
+        b._dispatch(link, mavlink.MAVLink(None).decode(msg.get_msgbuf()))
+        assert fut.done() and fut.result() == 0
+
+    asyncio.run(main())

@@ -82,15 +82,17 @@ def test_full_vehicle_sequence(backend, mission):
             assert ident.autopilot_name == "ardupilotmega"
             assert ident.vehicle_name == "quadrotor"
             await b.request_telemetry(1, 10.0)
-            await _wait(lambda: b.position(1) is not None, 5.0, "a position")
-            np.testing.assert_allclose(b.position(1).position_m, swarm.position_enu_m(0), atol=0.1)
-            assert b.position(1).age_s < 1.0
 
-            # before the EKF has a position estimate ArduCopter refuses and says why in STATUSTEXT
+            # before the EKF has a position estimate ArduCopter refuses and says why in STATUSTEXT,
+            # and reports lat = lon = 0 (no position for the controller)
             with pytest.raises(LinkError, match=r"vehicle 1 .*mode GUIDED refused.*requires position"):
                 await b.set_mode(1, "GUIDED")
             with pytest.raises(LinkError, match=r"vehicle 1 .*arming refused.*Need Position Estimate"):
                 await b.arm(1, timeout_s=0.3)
+            assert b.position(1) is None
+            await _wait(lambda: b.position(1) is not None, 5.0, "a position")
+            np.testing.assert_allclose(b.position(1).position_m, swarm.position_enu_m(0), atol=0.1)
+            assert b.position(1).age_s < 1.0
             # waiting out the warm-up (1.5 s wall at 10x) both are accepted
             await b.set_mode(1, "GUIDED", wait_s=5.0)
             assert any(e.kind == "refused" for e in events)

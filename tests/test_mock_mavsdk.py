@@ -77,8 +77,8 @@ async def _fly(swarm: MockSwarm) -> None:
             await tel.set_rate_position(5.0)
             pos = await _first(tel.subscribe_position(), lambda p: math.isfinite(p.latitude_deg), 10)
             lat, lon, alt = swarm.origin.enu_to_geodetic(swarm.home_enu_m(sysid - 1))
-            assert pos.latitude_deg == pytest.approx(lat, abs=1e-6)
-            assert pos.longitude_deg == pytest.approx(lon, abs=1e-6)
+            # as ArduPilot: lat = lon = 0 until GPS lock and an EKF position (checked after the warm-up)
+            assert pos.latitude_deg == 0.0 and pos.longitude_deg == 0.0
             assert pos.absolute_altitude_m == pytest.approx(alt, abs=0.05)
 
         # the relay power parameter: set, read back, used by the radio
@@ -97,6 +97,11 @@ async def _fly(swarm: MockSwarm) -> None:
 
         while swarm.clock.sim_s < WARMUP_S + 0.5:
             await asyncio.sleep(0.1)
+        for sysid, s in by_id.items():
+            pos = await _first(TelemetryAsync(s).subscribe_position(), lambda p: p.latitude_deg != 0.0, 10)
+            lat, lon, alt = swarm.origin.enu_to_geodetic(swarm.home_enu_m(sysid - 1))
+            assert pos.latitude_deg == pytest.approx(lat, abs=1e-6)
+            assert pos.longitude_deg == pytest.approx(lon, abs=1e-6)
 
         targets = {}
         for sysid, s in by_id.items():

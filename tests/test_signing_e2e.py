@@ -47,7 +47,7 @@ pytestmark = pytest.mark.timeout(120)
 def _mission_text(signing: str, links: str, heartbeat_timeout_s: float) -> str:
     """The small 2-UAV mission of ``test_bad_input`` with signing, vehicle timings and links added."""
     vehicles = (f"[vehicles]\nmock_speedup = 20.0\nmock_ekf_warmup_s = 0.5\n"
-                f"heartbeat_timeout_s = {heartbeat_timeout_s}\n{links}\n")
+                f"heartbeat_timeout_s = {heartbeat_timeout_s}\nconnect_timeout_s = {heartbeat_timeout_s}\n{links}\n")
     return BASE.replace("[vehicles]\n", signing + "\n" + vehicles)
 
 

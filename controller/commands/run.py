@@ -208,7 +208,7 @@ async def _fly(mission: Any, *, backend: str, log: Any, viz_logger: Any, max_ite
         from controller.links.keys import load_signing_key
 
         signing_key = load_signing_key(mission.signing.key_file, field="signing.key_file")
-    observers = []
+    observers: list[Any] = []
     if progress:
         observers.append(ProgressPrinter())
     if log is not None:

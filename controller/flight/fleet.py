@@ -24,10 +24,41 @@ import math
 import time
 from typing import Any
 
+import numpy as np
+from numpy.typing import NDArray
+
 from controller.flight.guard import VehicleLost
 from controller.links.base import LinkError, MissionAbort
 
-__all__ = ["FleetState"]
+__all__ = ["LOST_RADIUS_CAP_M", "FleetState", "keep_clear"]
+
+#: A lost vehicle's uncertainty (m) grows at the mission's max speed up to this radius. A lost
+#: ArduCopter in GUIDED holds its last target, and one flying its GCS failsafe climbs to RTL_ALT and
+#: leaves for home; the radius covers drift and the first seconds of a failsafe, without pushing the
+#: whole chain aside for a vehicle that is gone.
+LOST_RADIUS_CAP_M = 10.0
+#: EKF_STATUS_FLAGS bit EKF_POS_HORIZ_ABS.
+EKF_POS_HORIZ_ABS = 16
+
+
+def keep_clear(setpoints_m: NDArray[np.float64], obstacles_m: NDArray[np.float64], radii_m: NDArray[np.float64],
+               min_separation_m: float) -> tuple[NDArray[np.float64], list[tuple[int, int, float]]]:
+    """Push each setpoint out of every obstacle's sphere of ``min_separation_m + radius`` (mission ENU m).
+
+    One radial push per setpoint and obstacle (a setpoint on the obstacle's centre goes east).
+    Returns the setpoints and ``(setpoint index, obstacle index, distance before)`` per push.
+    """
+    out = np.array(setpoints_m, dtype=float, copy=True).reshape(-1, 3)
+    pushes: list[tuple[int, int, float]] = []
+    for k in range(obstacles_m.shape[0]):
+        need = float(min_separation_m) + float(radii_m[k])
+        d = out - obstacles_m[k]
+        dist = np.linalg.norm(d, axis=1)
+        for i in np.flatnonzero(dist < need):
+            direction = d[i] / dist[i] if dist[i] > 1e-9 else np.array([1.0, 0.0, 0.0])
+            pushes.append((int(i), k, float(dist[i])))
+            out[i] = obstacles_m[k] + direction * need
+    return out, pushes
 
 
 class FleetState:
@@ -70,6 +101,58 @@ class FleetState:
         if not self.active:
             raise MissionAbort("every vehicle is lost")
         ml.event("replan", chain=list(self.active), reason=f"vehicle {sysid} lost")
+
+    def check_health(self) -> None:
+        """An active vehicle whose heartbeat still arrives but whose position has stopped (older than
+        twice the heartbeat timeout) or whose EKF reports no absolute position is unhealthy: an event,
+        then the loss policy (it re-attaches when healthy again)."""
+        ml = self.ml
+        for s in list(self.active):
+            reason = self.unhealthy(s)
+            if reason is not None:
+                ml.event("unhealthy", s, reason=reason)
+                self.mark_lost(s)
+
+    def unhealthy(self, sysid: int) -> str | None:
+        """Why the vehicle cannot be flown from its telemetry now, or ``None``."""
+        ml = self.ml
+        b = ml.backend
+        st = b.state(sysid)
+        age = time.monotonic() - st.position_received_s
+        # twice the heartbeat timeout: a stalled link ages both, and is the heartbeat's to judge
+        if age > 2.0 * ml.heartbeat_timeout_wall_s:
+            return f"no position for {age * ml.time_scale:.1f} s (vehicle time) while its heartbeat arrives"
+        if st.ekf_flags and not st.ekf_flags & EKF_POS_HORIZ_ABS:
+            return f"EKF reports no absolute position (flags 0x{st.ekf_flags:04x})"
+        return None
+
+    def obstacles(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Vehicles out of the chain that may still fly: their last known positions ``(K, 3)``
+        (mission ENU m) and uncertainty radii ``(K,)`` (m).
+
+        A lost vehicle stays an obstacle until it is heard again: its radius grows at
+        ``safety.max_speed_m_s`` from its last position's time, up to :data:`LOST_RADIUS_CAP_M`. A
+        vehicle that left the chain reports its position live (radius
+        from its telemetry age) and stops being an obstacle once it is disarmed (landed).
+        """
+        ml = self.ml
+        b = ml.backend
+        speed = float(ml.mission.safety.max_speed_m_s)
+        cap = LOST_RADIUS_CAP_M
+        pos: list[NDArray[np.float64]] = []
+        radius: list[float] = []
+        now = time.monotonic()
+        for s in sorted(set(self.lost) | set(self.left)):
+            if s in self.left and not b.armed(s):
+                continue
+            tel = b.position(s)
+            if tel is None or not np.all(np.isfinite(tel.position_m)):
+                continue
+            pos.append(tel.position_m)
+            radius.append(min(cap, speed * (now - tel.received_s) * ml.time_scale))
+        if not pos:
+            return np.zeros((0, 3)), np.zeros(0)
+        return np.array(pos), np.array(radius)
 
     def check_modes(self) -> None:
         """Every active vehicle no longer in GUIDED leaves the chain (never fight the autopilot)."""
@@ -132,12 +215,17 @@ class FleetState:
         for s in sorted(self.lost):
             if s in self.reattach_tasks or s in self.ready_to_rejoin:
                 continue
-            if not ml.backend.alive(s, hb):
+            if not ml.backend.alive(s, hb) or (s not in self.left and self._was_unhealthy(s)):
                 continue
             if now - self._reattach_failed_at.get(s, -math.inf) < 5 * ml.wall(ml.cfg.control_period_s):
                 continue
             ml.event("vehicle_back", s)
             self.reattach_tasks[s] = asyncio.create_task(self._reattach(s))
+
+    def _was_unhealthy(self, sysid: int) -> bool:
+        """A vehicle lost for its health (not its heartbeat) re-attaches only once healthy again."""
+        st = self.ml.backend.state(sysid)
+        return bool(st.ekf_flags and not st.ekf_flags & EKF_POS_HORIZ_ABS)
 
     async def _reattach(self, sysid: int) -> None:
         ml = self.ml

@@ -133,5 +133,5 @@ class Guard:
             if now >= next_resend:
                 next_resend = now + resend_wall_s
                 late = np.flatnonzero(~there & live)
-                await b.goto_many([sysids[k] for k in late], targets_m[late])
+                await b.goto_many([sysids[int(k)] for k in late], targets_m[late])
             await asyncio.sleep(poll_s)

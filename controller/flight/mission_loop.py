@@ -16,8 +16,12 @@ the power parameter where it changed by more than ``power_deadband_db`` (confirm
 and wait until every vehicle is within ``arrival_tolerance_m`` of its setpoint or the control
 period has passed. The loop stops at convergence (a change of max flow below
 ``planner.epsilon_bps``) or the iteration cap, settles, measures, reads the powers back, then
-holds, lands or returns (``vehicles.end_action``). Cancellation (Ctrl-C, SIGTERM) tells every
-airborne vehicle to hold before it propagates.
+holds, lands or returns (``vehicles.end_action``). Any exception or cancellation (Ctrl-C,
+SIGTERM) first gives every vehicle this loop armed or took over the safe stop
+(:meth:`controller.flight.ending.Ending.safe_stop`), then propagates. Before any link opens the
+planner evaluates iteration 0 on the mission, so a mission ``skyrelay sim`` rejects never arms a
+vehicle. Out-of-chain vehicles that may still fly (lost, or left the chain in another mode) stay
+obstacles: each setpoint keeps ``min_separation_m`` plus their uncertainty from them.
 
 Timing: mission durations (``control_period_s``, ``heartbeat_timeout_s``, ``arm_timeout_s`` and
 the flight waits) are vehicle seconds. They become wall seconds by dividing by ``time_scale``,
@@ -47,7 +51,7 @@ from numpy.typing import NDArray
 
 from controller.core.units import w_to_dbm
 from controller.flight.ending import Ending
-from controller.flight.fleet import FleetState
+from controller.flight.fleet import FleetState, keep_clear
 from controller.flight.guard import RESEND_PERIOD_S, Guard, VehicleLost
 from controller.flight.observers import IterationRecord, MissionObserver
 from controller.flight.preflight import TELEMETRY_RATE_HZ, Preflight
@@ -194,6 +198,7 @@ class MissionLoop:
         self.fleet.rejoin()
         self.fleet.check_losses()
         self.fleet.check_modes()
+        self.fleet.check_health()
         self.fleet.start_reattach()
         # controller CPU: the loop thread's, less the receive path that runs in the same window
         cpu0, wall0, rx0 = time.thread_time(), time.monotonic(), b.receive_cpu_s
@@ -206,12 +211,20 @@ class MissionLoop:
         cpu_plan = time.thread_time()
         result = self.planner.step(measured)
         planner_cpu_s = time.thread_time() - cpu_plan
-        from controller.optim.safety import clip_setpoint
+        from controller.optim.safety import clip_setpoint, clip_to_box
 
         period = cfg.control_period_s
         setpoints, clips = clip_setpoint(measured, result.uav_positions_m, box, period)
         for text in clips:
             self.event("clip", detail=_name_vehicles(text, sysids))
+        # vehicles out of the chain that may still fly stay obstacles (last position, growing radius)
+        obstacles_m, radii_m = self.fleet.obstacles()
+        if obstacles_m.size:
+            setpoints, pushes = keep_clear(setpoints, obstacles_m, radii_m, box.min_separation_m)
+            setpoints = clip_to_box(setpoints, box)
+            for i, obstacle, d in pushes:
+                self.event("clip", detail=f"vehicle {i} (sysid {sysids[i]}): {d:.2f} m from an out-of-chain "
+                           f"vehicle's last position, pushed to {box.min_separation_m + radii_m[obstacle]:.2f} m")
         change, new_dbm = self._power_changes(sysids, setpoints, result.uav_power_w)
 
         # setpoints are fire-and-forget: this is the cost of converting, encoding and sending them all

@@ -1,14 +1,24 @@
 """Pre-flight: from closed links to every vehicle at its initial position, powers written.
 
-One job: the sequence before the first iteration of Algorithm 1:
+One job: the sequence before the first iteration of Algorithm 1, for vehicles found in any state:
 
-1. connect every link and wait for each vehicle's HEARTBEAT (a vehicle that stays silent, or a
-   link on which another system id answers, is a :class:`LinkError` naming it);
-2. request telemetry (ArduCopter streams nothing but HEARTBEAT until asked), wait for a position;
-3. GUIDED, arm (retried while ArduCopter's EKF has no position estimate, the autopilot's
-   STATUSTEXT reason shown), take off all vehicles concurrently, fly to ``mission.uav_initial_m``;
-4. read the power parameters, evaluate the flown placement (iteration 0) and write the planner's
-   initial powers.
+1. connect every link; wait up to ``connect_timeout_s`` (wall s) for each vehicle's first
+   HEARTBEAT (SITL boots only when its TCP client connects; a real autopilot takes seconds), an
+   event per vehicle heard and a progress event naming the silent ones; ArduPilot on a multirotor
+   only (GUIDED is custom mode 4 only on ArduCopter);
+2. request telemetry (ArduCopter streams nothing but HEARTBEAT until asked) and wait up to
+   ``ekf_timeout_s`` (vehicle s) for a position: ArduPilot reports 0, 0 until GPS lock and refuses
+   GUIDED and arming until its EKF has a position; the wait shows why (EKF flags, STATUSTEXT);
+3. read FS_GCS_ENABLE (``vehicles.gcs_failsafe``: warn, require or ignore) and set WPNAV_SPEED to
+   ``safety.max_speed_m_s`` (confirmed), so the vehicles fly at the speed the plan assumes;
+4. adopt each vehicle as it is, judged from EXTENDED_SYS_STATE's landed state, the armed flag, the
+   mode and the relative altitude: armed in the air in GUIDED, flown from where it is (never sent
+   NAV_TAKEOFF); in LAND or RTL, waited for until landed and disarmed (``adopt_wait_s``), or taken
+   into GUIDED with ``take_over``; in the air in any other mode (a pilot flies it), refused unless
+   ``take_over``; on the ground, armed or not: GUIDED, arm (retried while the EKF is not ready),
+   take off (each vehicle as soon as it is armed);
+5. fly to ``mission.uav_initial_m``; read the power parameters, evaluate the flown placement
+   (iteration 0) and write the planner's initial powers.
 
 Positions are mission ENU metres; durations in the mission are vehicle seconds, converted with
 :meth:`controller.flight.mission_loop.MissionLoop.wall`.

@@ -10,7 +10,10 @@ Positions crossing this interface are in the mission frame: ENU metres about
 :class:`controller.core.frames.GeoOrigin`.
 
 Two implementations exist: :mod:`controller.links.pymavlink_link` (the default) and
-:mod:`controller.links.mavsdk_link`. :func:`make_backend` picks one by name.
+:mod:`controller.links.mavsdk_link`. :func:`make_backend` picks one by name. Everything the two
+share lives here (the per-vehicle :class:`VehicleState`, the GCS identity, the retry loops and
+their one time bound, liveness, armed flag and mode): this module is longer than 500 lines for
+that reason, so neither backend keeps its own copy.
 """
 
 from __future__ import annotations
