@@ -613,3 +613,32 @@ def test_ack_for_another_component_of_our_system_resolves_nothing():
         assert fut.done() and fut.result() == 0
 
     asyncio.run(main())
+
+
+# ---------------------------------------------------------------------------------------------- links
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_unanswered_command_ends_within_the_one_documented_bound(backend):
+    """Both backends give up a command nobody answers within command_budget_s plus the slack."""
+    from controller.links.base import BUDGET_SLACK_S
+
+    mission = _mission()
+    command_long = 76
+
+    async def main():
+        swarm = _swarm(mission)
+        b = make_backend(backend, mission.origin, ack_timeout_s=0.2, retries=3, gcs_heartbeat_period_s=1.0 / SPEEDUP)
+        try:
+            await b.connect(swarm_links(swarm, mission.uav_sysids)[:1])
+            await b.wait_heartbeat(1, 10.0)
+            swarm.set_faults(0, ignore_messages={command_long})
+            t0 = time.monotonic()
+            with pytest.raises(LinkError, match=r"vehicle 1 .*(COMMAND_ACK|no answer)"):
+                await b.set_mode(1, "GUIDED")
+            return time.monotonic() - t0, b.command_budget_s
+        finally:
+            await b.close()
+            swarm.stop()
+
+    elapsed, budget = asyncio.run(main())
+    assert budget == pytest.approx(0.8)
+    assert elapsed <= budget + BUDGET_SLACK_S + 0.5, elapsed
