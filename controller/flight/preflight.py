@@ -175,8 +175,9 @@ class Preflight:
             if off and cfg.gcs_failsafe == "require":
                 raise LinkError(f"{b.describe(off[0])}: FS_GCS_ENABLE is 0 (no GCS failsafe: the vehicle would "
                                 "keep flying if this controller stopped) and vehicles.gcs_failsafe is \"require\"")
-            for s in off:
-                ml.event("warning", s, warning="FS_GCS_ENABLE is 0: no GCS failsafe on this vehicle")
+            if off:
+                ml.event("warning", sysids=off, warning="FS_GCS_ENABLE is 0: no GCS failsafe on these vehicles "
+                         "(they keep flying if this controller stops); vehicles.gcs_failsafe = \"require\" refuses")
         speed_cm_s = 100.0 * ml.mission.safety.max_speed_m_s
         await ml.guard.all(sysids, lambda s: b.set_param(s, "WPNAV_SPEED", speed_cm_s, 1))
         ml.event("speed_set", param="WPNAV_SPEED", cm_s=speed_cm_s, sysids=list(sysids))
