@@ -14,7 +14,14 @@ What a user relies on:
   the ground and holds the ones in the air (none keeps climbing to the take-off altitude);
 - one vehicle's failed final parameter read leaves it out of the measurement, and every vehicle
   still lands;
-- FS_GCS_ENABLE = 0 is refused under ``gcs_failsafe = "require"``; a non-copter is refused.
+- a lost vehicle stays an obstacle (no setpoint within the separation of its last position); one
+  that comes back in RTL is left alone, one that comes back disarmed is not re-armed; with
+  ``rejoin_after_mode_change`` a vehicle a pilot took rejoins once handed back in GUIDED;
+- a vehicle losing its position estimate in flight is an ``unhealthy`` event and is lost;
+- FS_GCS_ENABLE = 0 is refused under ``gcs_failsafe = "require"``; WPNAV_SPEED is the mission's
+  max speed; an unanswered command ends within the one documented bound on both backends; an ack
+  addressed to another component is ignored;
+- the mock: reboot on the ground keeps parameters, the SYS_STATUS geofence health bit is set.
 """
 
 from __future__ import annotations
@@ -642,3 +649,29 @@ def test_unanswered_command_ends_within_the_one_documented_bound(backend):
     elapsed, budget = asyncio.run(main())
     assert budget == pytest.approx(0.8)
     assert elapsed <= budget + BUDGET_SLACK_S + 0.5, elapsed
+
+
+def test_rejoin_after_mode_change_only_when_someone_else_restores_guided():
+    mission = _mission(rejoin_after_mode_change=True)
+
+    async def main():
+        swarm = _swarm(mission)
+        try:
+            def at(k: int) -> None:
+                if k == 2:
+                    swarm.set_mode(2, "LOITER")  # the pilot takes it
+                if k == 4:
+                    swarm.set_mode(2, "GUIDED")  # and hands it back
+
+            obs = _Events(on_iteration=at)
+            loop, result = await _run(swarm, mission, "pymavlink", iterations=8, observers=[obs])
+            return loop, result, obs
+        finally:
+            swarm.stop()
+
+    loop, result, obs = asyncio.run(main())
+    kinds = [(e["kind"], e.get("sysid")) for e in obs.kinds if e["kind"] in ("left_chain", "rejoined")]
+    assert kinds == [("left_chain", 3), ("rejoined", 3)]
+    # out of the chain while in LOITER, back in it at its chain position afterwards
+    assert any(3 not in r.sysids for r in loop.iterations)
+    assert loop.iterations[-1].sysids == mission.uav_sysids and 3 in result["sysids"]
