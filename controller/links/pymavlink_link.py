@@ -1,13 +1,14 @@
 """The default link backend: pymavlink connections driven from the asyncio event loop.
 
 One ``mavutil.mavlink_connection`` per distinct link URL (udpin/udpout/tcp/serial, spelled as
-pymavlink spells them, e.g. ``udpout:127.0.0.1:14560``), speaking MAVLink 2 as system 255,
-component 190 (MAV_COMP_ID_MISSIONPLANNER). Several vehicles may share one URL: incoming messages
-are dispatched to per-vehicle state by their source system id.
+pymavlink spells them, e.g. ``udpout:127.0.0.1:14560``), speaking MAVLink 2 as the configured
+GCS identity (system 255, component 190 by default: :data:`controller.links.base.GCS_SYSID`).
+Several vehicles may share one URL: incoming messages are dispatched to per-vehicle state by their source system id.
 
 Receiving never blocks: each connection's socket is registered with ``loop.add_reader`` and
 drained with ``recv_msg`` when readable (a 5 ms poll task stands in where there is no file
-descriptor). Acknowledgements are matched by command id and source system, PARAM_VALUE by name;
+descriptor). Acknowledgements are matched by command id and source system, and must be addressed to our
+system and component (or broadcast); PARAM_VALUE by name;
 duplicated or late packets resolve nothing twice, lost ones are retried a bounded number of times.
 
 MAVLink 2 signing and receive hardening: every connection goes through
@@ -35,7 +36,19 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
 from controller.core.frames import DEG_E7, GeoOrigin
-from controller.links.base import COPTER_MODES, Identity, LinkBackend, LinkError, StatusTextLog, split_serial
+from controller.links.base import (
+    COPTER_MODES,
+    GCS_COMPID,
+    GCS_SYSID,
+    POSITION_ONLY_TYPE_MASK,
+    Identity,
+    LinkBackend,
+    LinkError,
+    VehicleState,
+    cancel_and_wait,
+    result_name,
+    split_serial,
+)
 from controller.model.mission import VehicleLink
 
 if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":
@@ -47,16 +60,6 @@ _log = logging.getLogger(__name__)
 
 __all__ = ["GCS_COMPID", "GCS_SYSID", "POSITION_ONLY_TYPE_MASK", "PymavlinkBackend"]
 
-GCS_SYSID = 255
-GCS_COMPID = mavlink.MAV_COMP_ID_MISSIONPLANNER
-#: SET_POSITION_TARGET_* type_mask using the position only (velocity, acceleration, yaw ignored).
-POSITION_ONLY_TYPE_MASK = (
-    mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE
-    | mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE
-    | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE
-    | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
-)
-_RESULT_NAMES = {k: v.name for k, v in mavlink.enums["MAV_RESULT"].items()}
 _POLL_PERIOD_S = 0.005
 #: Most messages handled per readable event, so one flooding link cannot starve the others.
 _MAX_MESSAGES_PER_WAKEUP = 2000
@@ -68,24 +71,10 @@ def command_name(command: int) -> str:
     return entry.name if entry is not None else f"MAV_CMD {command}"
 
 
-def result_name(result: int) -> str:
-    return _RESULT_NAMES.get(result, f"MAV_RESULT {result}")
-
-
 @dataclass
-class _Vehicle:
-    """What the backend knows about one vehicle, updated by the receive path."""
+class _Vehicle(VehicleState):
+    """:class:`VehicleState` plus the futures waiting for this vehicle's acks and parameters."""
 
-    sysid: int
-    url: str
-    last_heartbeat_s: float = -math.inf
-    autopilot: int = -1
-    vehicle_type: int = -1
-    base_mode: int = 0
-    custom_mode: int = -1
-    raw_position: tuple[int, int, float] | None = None
-    position_received_s: float = -math.inf
-    statustext: StatusTextLog = field(default_factory=StatusTextLog)
     ack_waiters: dict[int, list[asyncio.Future]] = field(default_factory=dict)
     param_waiters: dict[str, list[asyncio.Future]] = field(default_factory=dict)
     heartbeat_event: asyncio.Event = field(default_factory=asyncio.Event)
@@ -110,7 +99,6 @@ class PymavlinkBackend(LinkBackend):
     def __init__(self, origin: GeoOrigin, **kwargs: Any) -> None:
         super().__init__(origin, **kwargs)
         self._links: list[_Link] = []
-        self._vehicles: dict[int, _Vehicle] = {}
         self._tasks: list[asyncio.Task] = []
         self._loop: asyncio.AbstractEventLoop | None = None
         self._t0 = time.monotonic()
@@ -152,10 +140,10 @@ class PymavlinkBackend(LinkBackend):
     def _open(self, url: str, sysids: set[int] | None = None) -> Any:
         serial = split_serial(url)
         if serial is not None:
-            conn = mavutil.mavlink_connection(serial[0], baud=serial[1], source_system=GCS_SYSID,
-                                              source_component=GCS_COMPID)
+            conn = mavutil.mavlink_connection(serial[0], baud=serial[1], source_system=self.gcs_sysid,
+                                              source_component=self.gcs_compid)
         else:
-            conn = mavutil.mavlink_connection(url, source_system=GCS_SYSID, source_component=GCS_COMPID,
+            conn = mavutil.mavlink_connection(url, source_system=self.gcs_sysid, source_component=self.gcs_compid,
                                               autoreconnect=url.startswith("tcp:"))
         from controller.links.signing import harden_connection
 
@@ -188,15 +176,8 @@ class PymavlinkBackend(LinkBackend):
         if self._closed:
             return
         self._closed = True
-        for task in self._tasks:
-            task.cancel()
-        for task in self._tasks:
-            try:
-                await task
-            except asyncio.CancelledError:
-                pass
-            except Exception as exc:  # noqa: BLE001 - a task that died before close is reported, not raised
-                self.emit("task_error", 0, task=task.get_name(), error=f"{type(exc).__name__}: {exc}")
+        for name, exc in await cancel_and_wait(self._tasks):
+            self.emit("task_error", 0, task=name, error=f"{type(exc).__name__}: {exc}")
         for link in self._links:
             if link.fd is not None and self._loop is not None:
                 self._loop.remove_reader(link.fd)
@@ -263,13 +244,15 @@ class PymavlinkBackend(LinkBackend):
         elif mtype == "GLOBAL_POSITION_INT":
             if msg.lat == 0 and msg.lon == 0:
                 return  # ArduPilot reports 0, 0 until it has a position estimate
-            v.raw_position = (msg.lat, msg.lon, msg.alt / 1000.0)
+            v.lla = (msg.lat / DEG_E7, msg.lon / DEG_E7, msg.alt / 1000.0)
+            v.relative_alt_m = msg.relative_alt / 1000.0
             v.position_received_s = now
         elif mtype == "COMMAND_ACK":
             if msg.result == mavlink.MAV_RESULT_IN_PROGRESS:
                 return  # the final ack follows
-            if getattr(msg, "target_system", 0) not in (0, GCS_SYSID):
-                return  # an ack meant for another ground station
+            if (getattr(msg, "target_system", 0) not in (0, self.gcs_sysid)
+                    or getattr(msg, "target_component", 0) not in (0, self.gcs_compid)):
+                return  # an ack meant for another ground station (or another component of ours)
             for fut in v.ack_waiters.pop(msg.command, []):
                 if not fut.done():
                     fut.set_result(msg.result)
@@ -280,6 +263,10 @@ class PymavlinkBackend(LinkBackend):
                     fut.set_result(float(msg.param_value))
         elif mtype == "STATUSTEXT":
             v.statustext.add(msg.text.rstrip("\x00"))
+        elif mtype == "EKF_STATUS_REPORT":
+            v.ekf_flags = msg.flags
+        elif mtype == "EXTENDED_SYS_STATE":
+            v.landed_state = msg.landed_state
 
     # ------------------------------------------------------------------ send path
     def _link_of(self, sysid: int) -> _Link:
@@ -287,12 +274,6 @@ class PymavlinkBackend(LinkBackend):
             if sysid in link.sysids:
                 return link
         raise LinkError(f"{self.describe(sysid)}: not connected")
-
-    def _vehicle(self, sysid: int) -> _Vehicle:
-        try:
-            return self._vehicles[sysid]
-        except KeyError:
-            raise LinkError(f"vehicle {sysid}: not in this mission's links") from None
 
     def _send(self, sysid: int, fn_name: str, *args: Any) -> None:
         """Call ``conn.mav.<fn_name>_send(*args)``; a socket error counts as a lost packet."""
@@ -373,28 +354,21 @@ class PymavlinkBackend(LinkBackend):
                 "of this computer's, which ArduPilot keeps in storage: run `signing setup` over USB again "
                 "to reset it, see docs/SECURITY.md)")
 
-    def heartbeat_age(self, sysid: int) -> float:
-        return time.monotonic() - self._vehicle(sysid).last_heartbeat_s
-
-    def armed(self, sysid: int) -> bool:
-        return bool(self._vehicle(sysid).base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+    def ekf_flags(self, sysid: int) -> int:
+        """The last EKF_STATUS_REPORT flags (EKF_STATUS_FLAGS bits)."""
+        return self._vehicle(sysid).ekf_flags
 
     # ------------------------------------------------------------------ telemetry
     async def request_telemetry(self, sysid: int, rate_hz: float) -> None:
-        # GLOBAL_POSITION_INT is the only stream the controller decodes (HEARTBEAT, acks, PARAM_VALUE
-        # and STATUSTEXT come unasked)
-        msg_id = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
-        result = await self._command(sysid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, 1e6 / rate_hz])
-        if result != mavlink.MAV_RESULT_ACCEPTED:
-            raise LinkError(f"{self.describe(sysid)}: SET_MESSAGE_INTERVAL for message {msg_id} "
-                            f"refused ({result_name(result)})")
-
-    def latest_lla(self, sysid: int) -> tuple[float, float, float, float] | None:
-        v = self._vehicle(sysid)
-        if v.raw_position is None:
-            return None
-        lat_e7, lon_e7, alt_m = v.raw_position
-        return lat_e7 / DEG_E7, lon_e7 / DEG_E7, alt_m, v.position_received_s
+        interval_us = 1e6 / rate_hz
+        for msg_id, interval in ((mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, interval_us),
+                                 (mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT, 1e6),
+                                 (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 1e6),
+                                 (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 0.5e6)):
+            result = await self._command(sysid, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, interval])
+            if result != mavlink.MAV_RESULT_ACCEPTED:
+                raise LinkError(f"{self.describe(sysid)}: SET_MESSAGE_INTERVAL for message {msg_id} "
+                                f"refused ({result_name(result)})")
 
     # ------------------------------------------------------------------ commands
     def _accepting(self, sysid: int, command: int, params: Sequence[float]
@@ -415,6 +389,11 @@ class PymavlinkBackend(LinkBackend):
     async def arm(self, sysid: int, timeout_s: float) -> None:
         attempt = self._accepting(sysid, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [1.0])
         await self.until_accepted(sysid, "arming", attempt, self._vehicle(sysid).statustext, timeout_s)
+
+    async def disarm(self, sysid: int) -> None:
+        result = await self._command(sysid, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, [0.0])
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            raise LinkError(f"{self.describe(sysid)}: disarm refused ({result_name(result)})")
 
     async def takeoff(self, sysid: int, altitude_m: float) -> None:
         v = self._vehicle(sysid)
