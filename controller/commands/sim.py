@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     """Plan the mission and write the result; progress on stderr."""
     from controller.core.errors import InputError
     from controller.model.mission import load_mission
-    from controller.optim.planner import Planner
+    from controller.optim.reuse_planner import make_planner
     from controller.record.report import result_json, write_result
 
     mission = load_mission(args.mission)
@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--out", args.out, "a file in an existing directory")
     from controller.record import viz
 
-    planner = Planner(mission)
+    planner = make_planner(mission)
     logger = viz.logger_from_args(args, mission)
 
     def progress(r: "IterationResult") -> None:

@@ -177,10 +177,10 @@ class RunOutcome:
 
 def run_spec(spec: RunSpec) -> RunOutcome:
     """Run the planner to convergence on one mission variant (what a worker executes)."""
-    from controller.optim.planner import Planner
+    from controller.optim.reuse_planner import make_planner
 
     t0 = time.perf_counter()
-    results = Planner(spec.mission).run()
+    results = make_planner(spec.mission).run()
     wall = time.perf_counter() - t0
     if not results:
         raise RuntimeError(f"planner returned no iterations for {spec.labels}")

@@ -129,9 +129,9 @@ class MissionLoop:
         self.observers = list(observers)
         self._broken_observers: set[int] = set()
         if planner is None:
-            from controller.optim.planner import Planner
+            from controller.optim.reuse_planner import make_planner
 
-            planner = Planner(mission)
+            planner = make_planner(mission)
         self.planner = planner
         self.max_iterations = int(max_iterations or mission.planner.max_iterations)
         self.chain: tuple[int, ...] = tuple(mission.uav_sysids)
@@ -533,6 +533,15 @@ class MissionLoop:
         of the setpoints (mission ENU m); the deadband saves parameter writes, but never at the
         price of a broken cap.
         """
+        # under spatial reuse the caps are slot sums (controller.optim.reuse_planner.slot_safe_commands)
+        reuse_rule = getattr(self.planner, "power_commands", None)
+        slot_rule = None if reuse_rule is None else reuse_rule(
+            setpoints_m, planned_w, dbm_to_w(np.array([self.power_dbm[s] for s in sysids])),
+            self.cfg.arrival_tolerance_m, self.cfg.power_deadband_db)
+        if slot_rule is not None:
+            send, cmd_w = slot_rule
+            cmd_dbm = np.asarray(w_to_dbm(cmd_w), dtype=float).reshape(-1)
+            return {s: float(cmd_dbm[i]) for i, s in enumerate(sysids) if send[i]}, cmd_dbm
         safe_w = self._position_tolerant_caps_w(setpoints_m)
         new_w = np.minimum(np.asarray(planned_w, dtype=float).reshape(-1), safe_w)
         new_dbm = np.asarray(w_to_dbm(new_w), dtype=float).reshape(-1)

@@ -75,6 +75,12 @@ class RadioConfig:
     ue_power_dbm: float = 20.0
     fading: str = "none"
     fading_seed: int = 0
+    #: ``"ignored"`` (the paper: every hop rate as if it had the channel all the time) or ``"shared"``
+    #: (each transmission's rate times its airtime share); see :mod:`controller.model.schedule`.
+    airtime: str = "ignored"
+    #: ``"tdma"`` (the paper) or ``"reuse"`` (hops k and k + reuse_hops share a slot).
+    schedule: str = "tdma"
+    reuse_hops: int = 2
 
     @property
     def eta_db(self) -> float:
@@ -470,7 +476,15 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Pat
         ue_power_dbm=r.number("ue_power_dbm", RadioConfig.ue_power_dbm, low=-60.0, high=60.0),
         fading=r.string("fading", RadioConfig.fading, choices=("none", "rayleigh")),
         fading_seed=r.integer("fading_seed", RadioConfig.fading_seed, low=0),
+        airtime=r.string("airtime", RadioConfig.airtime, choices=("ignored", "shared")),
+        schedule=r.string("schedule", RadioConfig.schedule, choices=("tdma", "reuse")),
+        reuse_hops=r.integer("reuse_hops", RadioConfig.reuse_hops),
     )
+    if radio.reuse_hops < 2:
+        raise r.fail("reuse_hops", radio.reuse_hops, "an integer >= 2 (with K = 1 every relay would transmit and "
+                     "receive in the same slot: half-duplex forbids it)")
+    if "reuse_hops" in r.data and radio.schedule != "reuse":
+        raise r.fail("reuse_hops", radio.reuse_hops, 'used only with radio.schedule = "reuse"')
     if radio.p_min_dbm >= radio.p_max_dbm:
         raise r.fail("p_min_dbm", radio.p_min_dbm, f"a number < radio.p_max_dbm ({radio.p_max_dbm:g})")
     r.finish()
@@ -567,6 +581,16 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Pat
         uav_weight=g.number("uav_weight", GraphConfig.uav_weight, low=0.0, low_open=True),
     )
     g.finish()
+    if graph.topology != "line":
+        if radio.schedule != "tdma":
+            raise r.fail("schedule", radio.schedule, 'radio.schedule = "tdma" with graph.topology = "mesh" '
+                         "(the slot plan schedules the chain's hops)")
+        if radio.airtime != "ignored":
+            raise r.fail("airtime", radio.airtime, 'radio.airtime = "ignored" with graph.topology = "mesh" '
+                         "(the slot plan schedules the chain's hops)")
+    if radio.schedule == "reuse" and radio.reuse_hops > count + 1:
+        raise r.fail("reuse_hops", radio.reuse_hops, f"at most N + 1 = {count + 1} (the chain's hop count; "
+                     "K = N + 1 is TDMA)")
 
     pl = root.sub("planner")
     planner = PlannerConfig(

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from controller.core.errors import InputError
 from controller.core.units import w_to_dbm
-from controller.model.radio import RadioModel
+from controller.model.reuse_radio import ScheduledRadioModel, is_scheduled, radio_model
 from controller.optim.planner import json_array, json_float, max_flow_bps
 
 if TYPE_CHECKING:
@@ -93,7 +93,8 @@ def result_json(mission: "Mission", results: Sequence["IterationResult"], conver
             "interference_dbm": entry["interference_dbm"],
             "hop_rates_bps": entry["hop_rates_bps"],
             "worst_margin_db": entry["worst_margin_db"],
-            "caps_hold": caps_hold(last.interference_w, inter.i_th_w),
+            "caps_hold": caps_hold(_per_si_interference_w(mission, last.uav_positions_m, last.uav_power_w)
+                                   if is_scheduled(mission) else last.interference_w, inter.i_th_w),
             "p_cap_dbm": entry["p_cap_dbm"],
             "total_power_w": entry["total_power_w"],
             "maxmin_total_power_w": entry["maxmin_total_power_w"],
@@ -117,6 +118,14 @@ def write_result(doc: dict[str, Any], out: str | None) -> None:
         raise InputError("--out", out, f"a writable file ({exc.strerror or exc.__class__.__name__})") from None
 
 
+def _per_si_interference_w(mission: Mission, uav_m: NDArray[np.float64], p_w: NDArray[np.float64]
+                           ) -> NDArray[np.float64]:
+    """``(slots, M)`` interference of each slot at each SI (W) under the mission's slot plan."""
+    model = ScheduledRadioModel(mission)
+    state = model.evaluate(np.asarray(uav_m, dtype=float).reshape(-1, 3), p_w)
+    return model.slot_interference_w(state)
+
+
 def evaluate_configuration(mission: Mission, uav_m: NDArray[np.float64], p_w: NDArray[np.float64]
                            ) -> dict[str, Any]:
     """Max flow, hop rates, interference and cap margins of UAVs at ``uav_m`` with powers ``p_w``.
@@ -138,10 +147,12 @@ def evaluate_configuration(mission: Mission, uav_m: NDArray[np.float64], p_w: ND
     """
     uav = np.asarray(uav_m, dtype=float).reshape(-1, 3)
     p = np.asarray(p_w, dtype=float).reshape(-1)
-    model = RadioModel(mission)
+    model = radio_model(mission)
     state = model.evaluate(uav, p)
     flow = max_flow_bps(state)
-    interference_w = model.uav_interference_w(state)
+    # under a slot plan an SI sees the sum of one slot's transmitters (the per-UAV values under TDMA)
+    interference_w = (model.slot_interference_w(state) if isinstance(model, ScheduledRadioModel)
+                      else model.uav_interference_w(state))
     worst_w = interference_w.max(axis=0) if interference_w.size else np.zeros(interference_w.shape[1])
     i_th_w = np.asarray(mission.interference.i_th_w, dtype=float)
     capped = np.isfinite(i_th_w)

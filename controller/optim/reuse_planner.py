@@ -1,0 +1,174 @@
+"""Algorithm 1 under a slot plan: the planner with shared airtime and spatial reuse.
+
+One job: :class:`SchedulePlanner` is :class:`controller.optim.planner.Planner` on the radio model of
+:mod:`controller.model.reuse_radio` (mission keys ``radio.airtime``, ``radio.schedule``,
+``radio.reuse_hops``), and :func:`make_planner` picks it when the mission leaves the paper's model
+(the paper's TDMA with airtime ignored keeps :class:`Planner` itself, so its numbers do not move).
+Positions are mission ENU metres, powers W, rates bit/s.
+
+What changes against :class:`Planner`:
+
+- **TDMA with shared airtime.** Every rate is the paper's times ``1 / (2(N+1))``; the SIRs do not
+  couple, so both power stages of :mod:`controller.optim.power` apply unchanged (their powers do not
+  depend on a common rate scale) and only the reported max-min rate is scaled.
+- **Reuse** (``C < N + 1`` classes). Stage 1 is :class:`controller.optim.reuse_power.ReusePowerAllocator`
+  (OSQP sequential convex steps on the linearized SIRs in log power, warm-started from the previous
+  tick) under the slot-sum caps. There is no stage 2: :mod:`controller.optim.chain_ipm` and its OSQP
+  fallback rely on each SIR depending on its own transmitter only, which reuse breaks, so the
+  transmitted powers are the max-min powers. The trajectory step holds the max-min powers of the
+  placement it starts from (under TDMA the caps are a max-min optimum; under reuse they are not, and
+  at the caps the interference between relays is at its worst), ``lambda2`` is reported at them,
+  and the worst interference margin is taken over the slot sums.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from controller.model.mission import Mission
+from controller.model.radio import LinkState
+from controller.model.reuse_radio import ScheduledLinkState, ScheduledRadioModel, is_scheduled
+from controller.optim.planner import IterationResult, Planner, _Allocation
+from controller.optim.reuse_power import ReusePowerAllocator, reuse_chain
+
+__all__ = ["SchedulePlanner", "make_planner", "slot_margin_db", "slot_safe_commands"]
+
+
+def make_planner(mission: Mission, **kwargs: Any) -> Planner:
+    """The planner the mission asks for: :class:`Planner` for the paper's model, else :class:`SchedulePlanner`."""
+    return SchedulePlanner(mission, **kwargs) if is_scheduled(mission) else Planner(mission, **kwargs)
+
+
+def slot_margin_db(model: ScheduledRadioModel, state: LinkState, p_w: NDArray[np.float64]) -> float:
+    """``min_m 10 log10(I_th_m / max_s slot_sum_{s,m})`` at UAV powers ``p_w`` (W); ``inf`` without caps."""
+    sums = model.slot_interference_w(state, p_w)
+    th = np.asarray(model.i_th_w, dtype=float)
+    capped = np.isfinite(th)
+    if sums.size == 0 or not capped.any():
+        return math.inf
+    worst = sums.max(axis=0)[capped]
+    with np.errstate(divide="ignore"):
+        return float(np.min(10.0 * np.log10(th[capped] / worst)))
+
+
+class SchedulePlanner(Planner):
+    """:class:`Planner` under the mission's slot plan (module docstring)."""
+
+    model: ScheduledRadioModel
+
+    def __init__(self, mission: Mission, hold_powers: str = "caps") -> None:
+        super().__init__(mission, hold_powers=hold_powers)
+        self.model = ScheduledRadioModel(mission)
+        self._reuse = ReusePowerAllocator()
+
+    def _reuse_plan(self, n_uav: int) -> bool:
+        return not self.model.plan(n_uav).is_tdma
+
+    def power_commands(self, setpoints_m: NDArray[np.float64], planned_w: NDArray[np.float64],
+                       current_w: NDArray[np.float64], tolerance_m: float, deadband_db: float
+                       ) -> tuple[NDArray[np.bool_], NDArray[np.float64]] | None:
+        """:func:`slot_safe_commands` under reuse; ``None`` under TDMA (the per-UAV rule of the mission loop)."""
+        n = np.asarray(setpoints_m).reshape(-1, 3).shape[0]
+        if not self._reuse_plan(n):
+            return None
+        return slot_safe_commands(self.model, setpoints_m, planned_w, current_w, tolerance_m, deadband_db)
+
+    def _allocate(self, state: LinkState, events: list[str]) -> _Allocation:
+        assert isinstance(state, ScheduledLinkState)
+        n = state.n_uav
+        if not self._reuse_plan(n):
+            alloc = super()._allocate(state, events)
+            # the power stages see the paper's rates; their powers do not depend on a common scale
+            return dataclasses.replace(alloc, max_min_rate_bps=alloc.max_min_rate_bps * self.model.share(n))
+        chain = reuse_chain(self.model, state, self.p_min_w)
+        res = self._reuse.max_min(chain)
+        if not res.converged:
+            events.append(f"power: reuse max-min stopped after {res.scp_iterations} steps without meeting "
+                          f"its stationarity test (min rate {res.min_rate_bps:.6g} bit/s)")
+        p = res.p_w
+        return _Allocation(p.copy(), chain.cap_w, float(np.sum(p)), p.copy(), res.min_rate_bps, math.nan,
+                           res.osqp_iterations, 0)
+
+    def hold_at(self, uav_m: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Powers (W) the trajectory step from ``uav_m`` (mission ENU m) holds: the caps, or the reuse max-min."""
+        uav = np.asarray(uav_m, dtype=float).reshape(-1, 3)
+        st = self.model.evaluate(uav, np.full(uav.shape[0], self.model.p_max_w))
+        if not self._reuse_plan(uav.shape[0]):
+            return self.model.power_caps_w(st)
+        return self._reuse.max_min(reuse_chain(self.model, st, self.p_min_w)).p_w
+
+    def step(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64] | None = None) -> IterationResult:
+        """:meth:`Planner.step`; without ``p_w`` under reuse it holds the max-min powers at ``uav_m``."""
+        uav = np.asarray(uav_m, dtype=float).reshape(-1, 3)
+        if p_w is None and uav.shape[0] and self._reuse_plan(uav.shape[0]):
+            p_w = self.hold_at(uav)
+        return super().step(uav, p_w)
+
+    def held_powers(self, result: IterationResult) -> NDArray[np.float64]:
+        if self._reuse_plan(result.uav_positions_m.shape[0]) and self.hold_powers == "caps" \
+                and result.maxmin_power_w is not None:
+            return result.maxmin_power_w
+        return super().held_powers(result)
+
+    def _result(self, iteration: int, state: LinkState, uav_m: NDArray[np.float64], alloc: _Allocation,
+                step_m: float, backtracks: int, events: list[str], at_caps: Any = None) -> IterationResult:
+        res = super()._result(iteration, state, uav_m, alloc, step_m, backtracks, events, at_caps)
+        if not self._reuse_plan(state.n_uav):
+            return res
+        held = self.objective(uav_m, alloc.maxmin_p_w, gradient=False,
+                              state=self.model.with_powers(state, alloc.maxmin_p_w))
+        return dataclasses.replace(res, lambda2=held.lambda2, objective=held.value,
+                                   worst_margin_db=slot_margin_db(self.model, state, alloc.p_w))
+
+
+def slot_safe_commands(model: ScheduledRadioModel, setpoints_m: NDArray[np.float64], planned_w: NDArray[np.float64],
+                       current_w: NDArray[np.float64], tolerance_m: float, deadband_db: float
+                       ) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
+    """The caps-in-flight rule on the slot sums: which vehicles get a new power, and every commanded power.
+
+    Each UAV's gain to each SI is grown by ``(d / (d - r))^alpha`` (a vehicle up to ``r =
+    tolerance_m`` short of its setpoint, towards the SI, mission ENU m), the planned powers (W) are
+    pulled down, the UAVs of a slot together and uniformly, until every slot sum holds at those
+    grown gains, and the deadband (dB) keeps a vehicle at ``current_w`` only while every slot it
+    transmits in still holds with it: the vehicles of a broken slot are all sent their new powers
+    (with every vehicle sent, every slot holds). Returns ``(send, commanded_w)``.
+    """
+    from controller.optim.reuse_power import _pull_back_uniform
+
+    sp = np.asarray(setpoints_m, dtype=float).reshape(-1, 3)
+    n = sp.shape[0]
+    st = model.evaluate(sp, np.full(n, model.p_max_w))
+    th = np.asarray(model.i_th_w, dtype=float)
+    planned = np.minimum(np.asarray(planned_w, dtype=float).reshape(-1), model.p_max_w)
+    current = np.asarray(current_w, dtype=float).reshape(-1)
+    if th.size == 0 or not np.isfinite(th).any():
+        new = planned
+        rows, rhs = np.zeros((0, n)), np.zeros(0)
+    else:
+        d = st.si_d_m[1:-1]
+        growth = np.power(d / np.maximum(d - tolerance_m, 1e-3), model.alpha_a2g)
+        gain = st.uav_si_gain * growth
+        capped = np.flatnonzero(np.isfinite(th))
+        slots = model.plan(n).slot_uavs
+        rows = np.array([np.where(slots[s], gain[:, m], 0.0) for s in range(slots.shape[0]) for m in capped])
+        rhs = np.array([th[m] for s in range(slots.shape[0]) for m in capped])
+        with np.errstate(divide="ignore"):
+            per_uav = np.where(gain[:, capped] > 0, th[capped][None, :] / gain[:, capped], np.inf).min(axis=1)
+        new = _pull_back_uniform(rows, rhs, np.minimum(planned, per_uav))
+    with np.errstate(divide="ignore"):
+        moved_db = np.abs(10.0 * np.log10(new / current))
+    send = ~(moved_db <= deadband_db)
+    for _ in range(n + 1):
+        cmd = np.where(send, new, current)
+        if rows.shape[0] == 0:
+            break
+        broken = rows @ cmd > rhs * (1.0 + 1e-12)
+        if not broken.any():
+            break
+        send |= np.any(rows[broken] > 0, axis=0)
+    return send, np.where(send, new, current)
