@@ -41,7 +41,7 @@ from controller.model.mission import Mission
 from controller.model.radio import LinkState, RadioModel
 from controller.model.schedule import SlotPlan, slot_plan
 
-__all__ = ["ScheduledLinkState", "ScheduledRadioModel", "radio_model", "is_scheduled"]
+__all__ = ["ScheduledLinkState", "ScheduledRadioModel", "is_scheduled", "radio_model"]
 
 
 @dataclass
@@ -149,7 +149,8 @@ class ScheduledRadioModel(RadioModel):
 
     def _with_node_powers(self, state: ScheduledLinkState, p_node: NDArray[np.float64]) -> ScheduledLinkState:
         plan = state.plan
-        intra = np.bincount(plan.pair_hop, p_node[plan.pair_tx] * state.pair_h2, minlength=state.den_base_w.shape[0])
+        intra = np.asarray(np.bincount(plan.pair_hop, p_node[plan.pair_tx] * state.pair_h2,
+                                       minlength=state.den_base_w.shape[0]), dtype=float)
         den = state.den_base_w + intra
         coef = state.h2 / den
         sir = p_node[state.topology.tx] * coef

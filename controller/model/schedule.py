@@ -42,7 +42,7 @@ from numpy.typing import NDArray
 
 from controller.core.errors import InputError
 
-__all__ = ["SCHEDULES", "AIRTIMES", "SlotPlan", "slot_plan", "validate_reuse_hops"]
+__all__ = ["AIRTIMES", "SCHEDULES", "SlotPlan", "slot_plan", "validate_reuse_hops"]
 
 SCHEDULES = ("tdma", "reuse")
 AIRTIMES = ("ignored", "shared")

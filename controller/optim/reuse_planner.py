@@ -34,7 +34,7 @@ from controller.model.mission import Mission
 from controller.model.radio import LinkState
 from controller.model.reuse_radio import ScheduledLinkState, ScheduledRadioModel, is_scheduled
 from controller.optim.planner import IterationResult, Planner, _Allocation
-from controller.optim.reuse_power import ReusePowerAllocator, reuse_chain
+from controller.optim.reuse_power import ReusePowerAllocator, pull_back, pull_back_uniform, reuse_chain
 
 __all__ = ["SchedulePlanner", "make_planner", "slot_margin_db", "slot_safe_commands"]
 
@@ -76,7 +76,8 @@ class SchedulePlanner(Planner):
         n = np.asarray(setpoints_m).reshape(-1, 3).shape[0]
         if not self._reuse_plan(n):
             return None
-        return slot_safe_commands(self.model, setpoints_m, planned_w, current_w, tolerance_m, deadband_db)
+        return slot_safe_commands(self.model, setpoints_m, planned_w, current_w, tolerance_m, deadband_db,
+                                  self.p_min_w)
 
     def _allocate(self, state: LinkState, events: list[str]) -> _Allocation:
         assert isinstance(state, ScheduledLinkState)
@@ -127,19 +128,18 @@ class SchedulePlanner(Planner):
 
 
 def slot_safe_commands(model: ScheduledRadioModel, setpoints_m: NDArray[np.float64], planned_w: NDArray[np.float64],
-                       current_w: NDArray[np.float64], tolerance_m: float, deadband_db: float
-                       ) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
+                       current_w: NDArray[np.float64], tolerance_m: float, deadband_db: float,
+                       low_w: float) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
     """The caps-in-flight rule on the slot sums: which vehicles get a new power, and every commanded power.
 
     Each UAV's gain to each SI is grown by ``(d / (d - r))^alpha`` (a vehicle up to ``r =
     tolerance_m`` short of its setpoint, towards the SI, mission ENU m), the planned powers (W) are
     pulled down, the UAVs of a slot together and uniformly, until every slot sum holds at those
-    grown gains, and the deadband (dB) keeps a vehicle at ``current_w`` only while every slot it
+    grown gains (the UAVs of a broken slot along ``P^(1-t) lo^t``, so a UAV at the radio's lowest
+    setting ``low_w`` stays there unless the caps need less), and the deadband (dB) keeps a vehicle at ``current_w`` only while every slot it
     transmits in still holds with it: the vehicles of a broken slot are all sent their new powers
     (with every vehicle sent, every slot holds). Returns ``(send, commanded_w)``.
     """
-    from controller.optim.reuse_power import _pull_back_uniform
-
     sp = np.asarray(setpoints_m, dtype=float).reshape(-1, 3)
     n = sp.shape[0]
     st = model.evaluate(sp, np.full(n, model.p_max_w))
@@ -159,7 +159,10 @@ def slot_safe_commands(model: ScheduledRadioModel, setpoints_m: NDArray[np.float
         rhs = np.array([th[m] for s in range(slots.shape[0]) for m in capped])
         with np.errstate(divide="ignore"):
             per_uav = np.where(gain[:, capped] > 0, th[capped][None, :] / gain[:, capped], np.inf).min(axis=1)
-        new = _pull_back_uniform(rows, rhs, np.minimum(planned, per_uav))
+        upper = np.minimum(planned, per_uav)
+        # the radio's lowest setting stays the floor unless the caps themselves need less (the cap wins)
+        lo = pull_back_uniform(rows, rhs, np.minimum(np.minimum(low_w, per_uav), upper))
+        new = pull_back(np.maximum(upper, lo), rows, rhs, lo)
     with np.errstate(divide="ignore"):
         moved_db = np.abs(10.0 * np.log10(new / current))
     send = ~(moved_db <= deadband_db)

@@ -49,7 +49,6 @@ the interference cap is the hard constraint and wins, as in :mod:`controller.opt
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -59,7 +58,7 @@ from numpy.typing import NDArray
 
 from controller.model.reuse_radio import ScheduledLinkState, ScheduledRadioModel
 
-__all__ = ["ReuseChain", "ReuseResult", "ReusePowerAllocator", "reuse_chain"]
+__all__ = ["ReuseChain", "ReusePowerAllocator", "ReuseResult", "pull_back", "pull_back_uniform", "reuse_chain"]
 
 _OSQP_SETTINGS = dict(verbose=False, polishing=True, eps_abs=1e-3, eps_rel=1e-3, max_iter=4000,
                       warm_starting=True, check_termination=5)
@@ -138,9 +137,13 @@ class ReuseChain:
                     and np.all(self.slot_sums_w(p_w) <= self.cap_rhs_w * (1 + rtol)))
 
 
-def _pull_back(chain: ReuseChain, p_w: NDArray[np.float64], rows: NDArray[np.float64],
-               rhs: NDArray[np.float64], lo_w: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Move the UAVs of broken rows along ``P^(1-t) lo^t`` by the least ``t`` that meets every row."""
+def pull_back(p_w: NDArray[np.float64], rows: NDArray[np.float64], rhs: NDArray[np.float64],
+              lo_w: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Move the UAVs of broken rows along ``P^(1-t) lo^t`` by the least ``t`` that meets every row.
+
+    ``rows @ P <= rhs`` are slot-sum caps (W); ``lo_w`` must meet them (:func:`pull_back_uniform`).
+    UAVs already at ``lo_w`` stay there; no power rises.
+    """
     if rows.shape[0] == 0 or np.all(rows @ p_w <= rhs):
         return p_w
     broken = (rows @ p_w) > rhs
@@ -179,14 +182,14 @@ def reuse_chain(model: ScheduledRadioModel, state: ScheduledLinkState, p_low_w: 
     cap_rows = np.array(rows).reshape(-1, n)
     cap_rhs = np.array(rhs, dtype=float)
     lo = np.minimum(float(p_low_w), cap)
-    lo = _pull_back_uniform(cap_rows, cap_rhs, lo)
+    lo = pull_back_uniform(cap_rows, cap_rhs, lo)
     return ReuseChain(n=n, kappa_bps=model.kappa_bps(n), tx=state.topology.tx,
                       h2=state.h2, den_base_w=state.den_base_w, pair_hop=plan.pair_hop, pair_tx=plan.pair_tx,
                       pair_h2=state.pair_h2, p_fixed_w=state.p_node_w.copy(), lo_w=lo, cap_w=cap,
                       cap_rows=cap_rows, cap_rhs_w=cap_rhs, n_slots=plan.n_slots)
 
 
-def _pull_back_uniform(rows: NDArray[np.float64], rhs: NDArray[np.float64], lo: NDArray[np.float64]
+def pull_back_uniform(rows: NDArray[np.float64], rhs: NDArray[np.float64], lo: NDArray[np.float64]
                        ) -> NDArray[np.float64]:
     """Lower the UAVs of every row that ``lo`` breaks, together and uniformly, until the row holds."""
     if rows.shape[0] == 0:
@@ -280,7 +283,7 @@ class _ReuseQP:
         ph = chain.pair_hop[self._pair_uav]
         pt = chain.pair_tx[self._pair_uav]
         pair_v = -chain.kappa_bps * qh[ph] * pn[pt] * chain.pair_h2[self._pair_uav] / den[ph]
-        vals = np.bincount(self._j_inv, np.concatenate([own_v, pair_v]), minlength=self._nj)
+        vals = np.asarray(np.bincount(self._j_inv, np.concatenate([own_v, pair_v]), minlength=self._nj), dtype=float)
         e = self.e
         rates = chain.kappa_bps * (np.log1p(sir[:e]) + np.log1p(sir[e:]))
         return vals, rates
@@ -370,7 +373,7 @@ class ReusePowerAllocator:
 
     def _run(self, chain: ReuseChain, qp: _ReuseQP, p0: NDArray[np.float64]) -> ReuseResult:
         lo, cap = chain.lo_w, chain.cap_w
-        p = _pull_back(chain, np.clip(p0, lo, cap), chain.cap_rows, chain.cap_rhs_w, lo)
+        p = pull_back(np.clip(p0, lo, cap), chain.cap_rows, chain.cap_rhs_w, lo)
         x_lo, x_hi = np.log(lo), np.log(cap)
         jac, rates = qp.jacobian(chain, p)
         m = float(rates.min())
@@ -400,7 +403,7 @@ class ReusePowerAllocator:
             # resolve the gain still on offer: OSQP tolerance a tenth of it (relative)
             qp.set_eps(min(_EPS_LOOSE, max(_EPS_TIGHT, 0.1 * pred / m)))
             p_new = np.clip(np.exp(x + dx), lo, cap)
-            p_new = _pull_back(chain, p_new, chain.cap_rows, chain.cap_rhs_w, lo)
+            p_new = pull_back(p_new, chain.cap_rows, chain.cap_rhs_w, lo)
             jac_new, rates_new = qp.jacobian(chain, p_new)
             m_new = float(rates_new.min())
             ratio = (m_new - m) / pred

@@ -1,0 +1,73 @@
+"""A spatial-reuse mission flown over UDP on the embedded mock swarm (issue 15).
+
+What a user relies on: the mission loop flies a reuse mission unchanged (positions and one power
+per vehicle), and every slot-sum interference cap holds at the vehicles' true final positions with
+their true power parameters, and at every iteration for the commanded powers at the setpoints.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from controller.core.units import dbm_to_w
+from controller.flight.embedded import swarm_links
+from controller.flight.mission_loop import MissionLoop
+from controller.links.base import make_backend
+from controller.model.mission import load_mission
+from controller.model.reuse_radio import ScheduledRadioModel
+from controller.optim.reuse_planner import SchedulePlanner
+from controller.record.report import evaluate_configuration
+from sitl_mock import MockSwarm
+
+ROOT = Path(__file__).resolve().parents[1]
+SPEEDUP = 10.0
+
+pytestmark = pytest.mark.timeout(180)
+
+
+def test_a_reuse_mission_flies_over_udp_with_the_slot_caps_held() -> None:
+    m = load_mission(ROOT / "missions" / "paper.toml")
+    radio = dataclasses.replace(m.radio, schedule="reuse", reuse_hops=3, airtime="shared", reference_loss="none")
+    v = dataclasses.replace(m.vehicles, mock_speedup=SPEEDUP, mock_ekf_warmup_s=1.0, end_action="hold",
+                            ack_timeout_s=0.3, retries=8)
+    # epsilon 0: fly every iteration (rates under shared airtime are a few bit/s here)
+    mission = m.replace(radio=radio, vehicles=v, planner=dataclasses.replace(m.planner, epsilon_bps=0.0))
+
+    async def main():
+        swarm = MockSwarm(mission=mission, base_port=None, speedup=SPEEDUP, ekf_warmup_s=1.0).start()
+        try:
+            b = make_backend("pymavlink", mission.origin, ack_timeout_s=v.ack_timeout_s, retries=v.retries,
+                             gcs_heartbeat_period_s=1.0 / SPEEDUP)
+            loop = MissionLoop(mission, b, swarm_links(swarm, mission.uav_sysids), time_scale=SPEEDUP,
+                               max_iterations=5)
+            result = await loop.run()
+            truth_m = np.array([swarm.position_enu_m(i) for i in range(swarm.n)])
+            truth_dbm = np.array([swarm.param(i, v.power_param) for i in range(swarm.n)])
+            return loop, result, truth_m, truth_dbm
+        finally:
+            swarm.stop()
+
+    loop, result, truth_m, truth_dbm = asyncio.run(main())
+    assert isinstance(loop.planner, SchedulePlanner)
+    assert result["iterations_flown"] == 5
+    np.testing.assert_allclose(np.array(result["readback_uav_power_dbm"]), truth_dbm, atol=1e-4)
+    model = ScheduledRadioModel(mission)
+    th = model.i_th_w
+    # the slot sums at the true final positions and the vehicles' own power parameters
+    st = model.evaluate(truth_m, dbm_to_w(truth_dbm))
+    assert np.all(model.slot_interference_w(st) <= th[None, :] * (1 + 1e-9))
+    ev = evaluate_configuration(mission, truth_m, dbm_to_w(truth_dbm))
+    assert ev["caps_hold"] and result["caps_hold"] and ev["worst_margin_db"] >= 0.0
+    assert ev["max_flow_bps"] > 0.0
+    # and at every iteration: the commanded powers at the setpoints
+    for rec in loop.iterations:
+        st = model.evaluate(rec.setpoint_m, dbm_to_w(rec.power_dbm))
+        assert np.all(model.slot_interference_w(st) <= th[None, :] * (1 + 1e-9))
+    # the reuse planner's powers differ from the per-UAV caps (they are not the TDMA answer)
+    last = loop.planner_results[-1]
+    assert np.any(last.uav_power_w < 0.99 * last.p_cap_w)
