@@ -5,7 +5,11 @@ Run ``python benchmarks/planner.py`` (not part of the tests). One JSON line per 
     {"case": "line"|"mesh", "n_uav": N, "ms_per_iteration": t, "baseline_ms_per_iteration": tb,
      "speedup": tb / t, ...}
 
-for N = 8, 64, 512 on the line topology and 8, 64 on the mesh. ``ms_per_iteration`` is the
+for N = 8, 64, 512 on the line topology and 8, 64 on the mesh, and (case ``"reuse"``) N = 8, 64,
+512 on the line under spatial reuse (``radio.schedule = "reuse"``, ``reuse_hops = 3``, shared
+airtime: :class:`controller.optim.reuse_planner.SchedulePlanner`, whose power stage is the reuse
+max-min SCP of :mod:`controller.optim.reuse_power` and which has no stage 2, so its
+``ms_per_iteration_without_min_power_stage`` is the same iteration again). ``ms_per_iteration`` is the
 product's :meth:`Planner.step` as a mission runs it (exact gradient, tridiagonal or subset
 eigensolver, k-d tree neighbour search, backtracking; OSQP max-min power stage 1; the
 least-total-power stage 2 by the chain interior-point method, which the missions enable; max
@@ -66,6 +70,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from controller.model.mission import Mission, parse_mission  # noqa: E402
 from controller.model.spectral import ObjectiveValue, fiedler_dense, node_weights, softmin  # noqa: E402
 from controller.optim.planner import Planner  # noqa: E402
+from controller.optim.reuse_planner import SchedulePlanner, make_planner  # noqa: E402
+
+#: Reuse distance of the ``reuse`` cases.
+REUSE_HOPS = 3
 
 FD_STEP_M = 1e-4
 
@@ -125,6 +133,16 @@ class BaselinePlanner(Planner):
         return ObjectiveValue(here.value, here.lambda2, here.state, g)
 
 
+class BaselineSchedulePlanner(BaselinePlanner, SchedulePlanner):
+    """:class:`BaselinePlanner`'s finite differences and dense eigensolver on the reuse model."""
+
+
+def reuse_scenario(n_uav: int, min_power_stage: bool) -> Mission:
+    """:func:`scenario` on the line under spatial reuse (``REUSE_HOPS``, shared airtime)."""
+    m = scenario(n_uav, "line", min_power_stage)
+    return m.replace(radio=dataclasses.replace(m.radio, schedule="reuse", reuse_hops=REUSE_HOPS, airtime="shared"))
+
+
 def time_step(planner: Planner, uav: NDArray[np.float64], p: NDArray[np.float64], repeats: int,
               budget_s: float, warm_up: bool = True) -> float:
     """Median wall time (ms) of ``planner.step(uav, p)`` over ``repeats`` runs (fewer if over budget)."""
@@ -168,18 +186,20 @@ def time_run(planner: Planner, uav: NDArray[np.float64], steps: int, budget_s: f
 
 
 def run_case(topology: str, n_uav: int, emit: Callable[[dict[str, Any]], None]) -> None:
-    m = scenario(n_uav, topology, min_power_stage=True)
+    reuse = topology == "reuse"
+    m = reuse_scenario(n_uav, True) if reuse else scenario(n_uav, topology, min_power_stage=True)
     steps = {8: 80, 64: 40, 512: 15}.get(n_uav, 20)
     # the product iteration as a mission runs it: trajectory step, OSQP stage 1, stage 2, max flow
-    product = Planner(m)
+    product = make_planner(m)
     t, t_max, ipm_mean, admm_mean = time_run(product, m.uav_initial_m, steps, budget_s=60.0)
-    no_stage2 = Planner(m.replace(planner=dataclasses.replace(m.planner, min_power_stage=False)))
+    no_stage2 = make_planner(m.replace(planner=dataclasses.replace(m.planner, min_power_stage=False)))
     t1, t1_max, _, _ = time_run(no_stage2, m.uav_initial_m, steps, budget_s=60.0)
     # the baseline repeats one typical step (one iteration in) from the same state: at N = 512 a
     # single one takes minutes
-    first = Planner(m).step(m.uav_initial_m)
-    base = BaselinePlanner(m)
-    tb = time_step(base, first.uav_positions_m, first.p_cap_w, {8: 20, 64: 3}.get(n_uav, 1), budget_s=60.0,
+    first = make_planner(m).step(m.uav_initial_m)
+    base = BaselineSchedulePlanner(m) if reuse else BaselinePlanner(m)
+    held = first.maxmin_power_w if reuse and first.maxmin_power_w is not None else first.p_cap_w
+    tb = time_step(base, first.uav_positions_m, held, {8: 20, 64: 3}.get(n_uav, 1), budget_s=60.0,
                    warm_up=n_uav <= 64)
     emit({"case": topology, "n_uav": n_uav, "ms_per_iteration": round(t, 3),
           "baseline_ms_per_iteration": round(tb, 3), "speedup": round(tb / t, 1),
@@ -265,8 +285,9 @@ def hold_compare(paper_path: Path, seeds: list[int], emit: Callable[[dict[str, A
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--cases", nargs="*", default=["line:8", "line:64", "line:512", "mesh:8", "mesh:64"],
-                        help="topology:N pairs (default: the five cases of the issue)")
+    parser.add_argument("--cases", nargs="*", default=["line:8", "line:64", "line:512", "mesh:8", "mesh:64",
+                                                       "reuse:8", "reuse:64", "reuse:512"],
+                        help="topology:N pairs, topology line, mesh or reuse (default: all eight cases)")
     parser.add_argument("--compare", type=int, nargs="*", metavar="SEED", default=None,
                         help="instead of timing, compare the objectives and Laplacian variants on "
                              "missions/paper.toml over these SI layout seeds (default 1..8)")

@@ -36,7 +36,10 @@ from controller.model.reuse_radio import ScheduledLinkState, ScheduledRadioModel
 from controller.optim.planner import IterationResult, Planner, _Allocation
 from controller.optim.reuse_power import ReusePowerAllocator, pull_back, pull_back_uniform, reuse_chain
 
-__all__ = ["SchedulePlanner", "make_planner", "slot_margin_db", "slot_safe_commands"]
+#: A reuse hold is taken from the last allocation when no UAV is farther than this from its positions, m.
+HOLD_REUSE_M = 2.0
+
+__all__ = ["HOLD_REUSE_M", "SchedulePlanner", "make_planner", "slot_margin_db", "slot_safe_commands"]
 
 
 def make_planner(mission: Mission, **kwargs: Any) -> Planner:
@@ -65,6 +68,8 @@ class SchedulePlanner(Planner):
         super().__init__(mission, hold_powers=hold_powers)
         self.model = ScheduledRadioModel(mission)
         self._reuse = ReusePowerAllocator()
+        #: targets (mission ENU m) and max-min powers (W) of the last reuse allocation
+        self._last_alloc: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
 
     def _reuse_plan(self, n_uav: int) -> bool:
         return not self.model.plan(n_uav).is_tdma
@@ -92,12 +97,23 @@ class SchedulePlanner(Planner):
             events.append(f"power: reuse max-min stopped after {res.scp_iterations} steps without meeting "
                           f"its stationarity test (min rate {res.min_rate_bps:.6g} bit/s)")
         p = res.p_w
+        self._last_alloc = (state.nodes_m[1:-1].copy(), p.copy())
         return _Allocation(p.copy(), chain.cap_w, float(np.sum(p)), p.copy(), res.min_rate_bps, math.nan,
                            res.osqp_iterations, 0)
 
     def hold_at(self, uav_m: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Powers (W) the trajectory step from ``uav_m`` (mission ENU m) holds: the caps, or the reuse max-min."""
+        """Powers (W) the trajectory step from ``uav_m`` (mission ENU m) holds: the caps, or the reuse max-min.
+
+        Under reuse, the last allocation's max-min powers when every UAV is within
+        :data:`HOLD_REUSE_M` of the positions they were computed for (the mission loop measures the
+        vehicles near their last targets: the hold is the optimum there, not worth a second SCP);
+        otherwise the max-min at ``uav_m``.
+        """
         uav = np.asarray(uav_m, dtype=float).reshape(-1, 3)
+        last = self._last_alloc
+        if (self._reuse_plan(uav.shape[0]) and last is not None and last[0].shape == uav.shape
+                and float(np.max(np.linalg.norm(last[0] - uav, axis=1))) <= HOLD_REUSE_M):
+            return last[1].copy()
         st = self.model.evaluate(uav, np.full(uav.shape[0], self.model.p_max_w))
         if not self._reuse_plan(uav.shape[0]):
             return self.model.power_caps_w(st)
@@ -133,12 +149,12 @@ def slot_safe_commands(model: ScheduledRadioModel, setpoints_m: NDArray[np.float
     """The caps-in-flight rule on the slot sums: which vehicles get a new power, and every commanded power.
 
     Each UAV's gain to each SI is grown by ``(d / (d - r))^alpha`` (a vehicle up to ``r =
-    tolerance_m`` short of its setpoint, towards the SI, mission ENU m), the planned powers (W) are
-    pulled down, the UAVs of a slot together and uniformly, until every slot sum holds at those
-    grown gains (the UAVs of a broken slot along ``P^(1-t) lo^t``, so a UAV at the radio's lowest
-    setting ``low_w`` stays there unless the caps need less), and the deadband (dB) keeps a vehicle at ``current_w`` only while every slot it
-    transmits in still holds with it: the vehicles of a broken slot are all sent their new powers
-    (with every vehicle sent, every slot holds). Returns ``(send, commanded_w)``.
+    tolerance_m`` short of its setpoint, towards the SI, mission ENU m); the planned powers (W) are
+    pulled down until every slot sum holds at those grown gains (the UAVs of a broken slot along
+    ``P^(1-t) lo^t``, so a UAV at the radio's lowest setting ``low_w`` stays there unless the caps
+    need less: the cap wins); and the deadband (dB) keeps a vehicle at ``current_w`` only while
+    every slot it transmits in still holds with it: the vehicles of a broken slot are all sent their
+    new powers (with every vehicle sent, every slot holds). Returns ``(send, commanded_w)``.
     """
     sp = np.asarray(setpoints_m, dtype=float).reshape(-1, 3)
     n = sp.shape[0]

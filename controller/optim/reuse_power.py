@@ -64,7 +64,7 @@ _OSQP_SETTINGS = dict(verbose=False, polishing=True, eps_abs=1e-3, eps_rel=1e-3,
                       warm_starting=True, check_termination=5)
 #: OSQP tolerance: loose while the steps promise much, then a tenth of the relative gain on offer.
 _EPS_LOOSE = 1e-3
-_EPS_TIGHT = 1e-8
+_EPS_TIGHT = 1e-6
 _USABLE = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
            osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
 _CACHE_SIZE = 4
@@ -400,8 +400,8 @@ class ReusePowerAllocator:
                     continue
                 converged = True
                 break
-            # resolve the gain still on offer: OSQP tolerance a tenth of it (relative)
-            qp.set_eps(min(_EPS_LOOSE, max(_EPS_TIGHT, 0.1 * pred / m)))
+            # resolve the gain still on offer: OSQP tolerance 0.3 of it (relative)
+            qp.set_eps(min(_EPS_LOOSE, max(_EPS_TIGHT, 0.3 * pred / m)))
             p_new = np.clip(np.exp(x + dx), lo, cap)
             p_new = pull_back(p_new, chain.cap_rows, chain.cap_rhs_w, lo)
             jac_new, rates_new = qp.jacobian(chain, p_new)
