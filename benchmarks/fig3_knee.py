@@ -15,7 +15,8 @@ relays evenly spaced on the BS-UE segment):
 - ``si_half_width_m``: the SI box's y range +-50, +-100, +-200, +-300 m (7 SIs, x range kept);
 - ``placement``: ``segment`` (the paper mission), ``raised`` (the same points 40 m higher), ``spread``
   (the segment points moved to y = +-30 m alternately);
-- ``n_uav``: 4, 8, 16 relays evenly spaced on the segment.
+- ``n_uav``: 4, 8, 16 relays evenly spaced on the segment;
+- ``combined``: the widest SI box (+-300 m) with the raised start, the two changes that lowered it.
 """
 
 from __future__ import annotations
@@ -62,6 +63,10 @@ def variants(base: Mission, layout: SiLayout) -> list[tuple[dict[str, Any], Miss
         pts = chain_initial_m(base.bs_m, base.ue_m, n, base.safety.altitude_min_m)
         out.append(({"factor": "n_uav", "si_half_width_m": 100.0, "placement": "segment", "n_uav": n},
                     base.replace(uav_initial_m=pts, uav_sysids=tuple(range(1, n + 1))), layout))
+    # the two changes that lowered the knee, together
+    wide = dataclasses.replace(layout, y_range_m=(-300.0, 300.0))
+    out.append(({"factor": "combined", "si_half_width_m": 300.0, "placement": "raised", "n_uav": 8},
+                base.replace(uav_initial_m=raised), wide))
     return out
 
 

@@ -298,3 +298,20 @@ def test_slot_safe_commands_hold_the_slot_sums_with_the_deadband() -> None:
     slots = model.plan(8).slot_uavs.astype(float)
     assert np.all(slots @ (cmd[:, None] * gains) <= model.i_th_w[None, :] * (1 + 1e-9))
     np.testing.assert_array_equal(cmd[~send], current[~send])
+
+
+def test_a_lost_vehicle_changes_the_slot_plan_without_a_new_planner() -> None:
+    m = _mission(n=8, k=3, eta="none")
+    pl = make_planner(m)
+    first = pl.step(m.uav_initial_m)
+    survivors = np.delete(first.uav_positions_m, 4, axis=0)
+    second = pl.step(survivors)
+    assert second.uav_power_w.shape == (7,) and second.hop_rates_bps.shape == (8,)
+    st = pl.model.evaluate(second.uav_positions_m, second.uav_power_w)
+    assert st.plan.n_uav == 7 and st.plan.classes == 3
+    assert np.all(pl.model.slot_interference_w(st) <= pl.model.i_th_w[None, :] * (1 + 1e-9))
+    # three survivors: K = 3 < N + 1 = 4 still reuses; two survivors: K = 3 = N + 1 is TDMA
+    assert not pl.model.plan(3).is_tdma and pl.model.plan(2).is_tdma
+    tdma = pl.step(second.uav_positions_m[[0, -1]])
+    at_caps = pl.model.evaluate(tdma.uav_positions_m, tdma.p_cap_w).chain_rates_bps.min()
+    assert tdma.max_min_rate_bps == pytest.approx(at_caps, rel=1e-6)  # the TDMA closed form, shared airtime
