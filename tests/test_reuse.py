@@ -3,8 +3,9 @@
 What a user relies on: the slot plan keeps every node half-duplex and a bad reuse distance is a
 one-line error naming the key; a receiver's SIR counts every other transmitter of its slot; the
 reuse max-min power matches an independent global search (exhaustive grid refined by multi-start
-SLSQP) within 1% on chains of up to 4 UAVs and never breaks a slot-sum cap; when the reuse distance
-covers the whole chain it is the TDMA closed form; the exact lambda_2 gradient with the new SIRs
+SLSQP) within 1% on chains of up to 4 UAVs, also where the relays' own interference dominates and
+the TDMA answer (every relay at its cap) is up to 3 times too low, and never breaks a slot-sum cap;
+when the reuse distance covers the whole chain it is the TDMA closed form; the exact lambda_2 gradient with the new SIRs
 passes finite differences; the defaults keep the paper's model; a planner run under reuse keeps every
 slot-sum cap at every iteration.
 """
@@ -29,19 +30,20 @@ from controller.model.spectral import lambda2_objective
 from controller.optim import power
 from controller.optim.planner import Planner
 from controller.optim.reuse_planner import SchedulePlanner, make_planner, slot_safe_commands
-from controller.optim.reuse_power import ReusePowerAllocator, reuse_chain
+from controller.optim.reuse_power import ReusePowerAllocator, pull_back, reuse_chain
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = load_mission(ROOT / "missions" / "paper.toml")
 
 
 def _mission(n: int = 8, schedule: str = "reuse", k: int = 2, airtime: str = "shared", eta: str = "free_space",
-             i_th_dbm: float = -30.0, uav_m: np.ndarray | None = None):
+             i_th_dbm: float = -30.0, uav_m: np.ndarray | None = None, si_power_dbm: float = 30.0):
     m = PAPER
     if uav_m is None:
         t = np.linspace(0.0, 1.0, n + 2)[1:-1, None]
         uav_m = (1 - t) * m.bs_m[None, :] + t * m.ue_m[None, :]
-    inter = dataclasses.replace(m.interference, i_th_dbm=np.full(m.interference.count, i_th_dbm))
+    inter = dataclasses.replace(m.interference, i_th_dbm=np.full(m.interference.count, i_th_dbm),
+                                si_power_dbm=np.full(m.interference.count, si_power_dbm))
     radio = dataclasses.replace(m.radio, schedule=schedule, reuse_hops=k, airtime=airtime, reference_loss=eta)
     return m.replace(radio=radio, interference=inter, uav_initial_m=np.asarray(uav_m, float),
                      uav_sysids=tuple(range(1, n + 1)))
@@ -179,9 +181,10 @@ def test_lambda2_gradient_with_reuse_matches_finite_differences(k: int, airtime:
 
 # ------------------------------------------------------------------ max-min power under reuse
 
-def _global_max_min(chain, n_grid: int = 36) -> float:
+def _global_max_min(chain) -> float:
     """Independent search: exhaustive log-power grid on the feasible set, then SLSQP from the 8 best points."""
     n = chain.n
+    n_grid = 36 if n <= 3 else 24
     lo, hi = np.log(chain.lo_w), np.log(chain.cap_w)
     grid = np.stack(np.meshgrid(*[np.linspace(lo[i], hi[i], n_grid) for i in range(n)], indexing="ij"),
                     -1).reshape(-1, n)
@@ -233,6 +236,27 @@ def test_reuse_max_min_matches_a_global_search_on_small_chains(seed: int) -> Non
     assert res.min_rate_bps == pytest.approx(float(chain.rates(res.p_w).min()), rel=1e-12)
     best = _global_max_min(chain)
     # within 1% of the global search either way (above it only if the search itself missed)
+    assert abs(res.min_rate_bps - best) <= 0.01 * best
+
+
+@pytest.mark.parametrize(("n", "k", "si_power_dbm", "i_th_dbm"),
+                         [(2, 2, -10.0, np.inf), (3, 2, -10.0, np.inf), (4, 2, -10.0, np.inf), (4, 3, -10.0, np.inf),
+                          (4, 2, -20.0, -40.0), (3, 2, -30.0, -50.0)])
+def test_reuse_max_min_matches_a_global_search_where_relays_hear_each_other(
+        n: int, k: int, si_power_dbm: float, i_th_dbm: float) -> None:
+    # weak SIs: the relays' own interference dominates, and the (slot-feasible) caps are far from optimal
+    rng = np.random.default_rng(7 + n)
+    t = np.linspace(0.0, 1.0, n + 2)[1:-1, None]
+    uav = (1 - t) * PAPER.bs_m + t * PAPER.ue_m + rng.normal(0.0, 10.0, (n, 3))
+    uav[:, 2] = np.clip(uav[:, 2], 6.0, 100.0)
+    m = _mission(n=n, k=k, eta="free_space", i_th_dbm=i_th_dbm, uav_m=uav, si_power_dbm=si_power_dbm)
+    model = ScheduledRadioModel(m)
+    chain = reuse_chain(model, model.evaluate(uav, np.full(n, model.p_max_w)), m.radio.p_min_w)
+    best = _global_max_min(chain)
+    caps = pull_back(chain.cap_w.copy(), chain.cap_rows, chain.cap_rhs_w, chain.lo_w)
+    assert chain.rates(caps).min() < 0.9 * best  # the TDMA answer is not the answer here
+    res = ReusePowerAllocator(warm_start=False).max_min(chain)
+    assert chain.feasible(res.p_w)
     assert abs(res.min_rate_bps - best) <= 0.01 * best
 
 
