@@ -23,7 +23,10 @@ current point and solves one QP with OSQP::
 
 ``grad_x ln(1 + SIR_h)`` is ``SIR/(1+SIR)`` for the transmitter and ``-SIR/(1+SIR) P_l |h_lj|^2 / den_h``
 for every interferer ``l``; the sparsity (a hop row touches its two transmitters and the UAVs of its
-two slots) depends on N and the plan only, so the OSQP problem is set up once per chain length and
+two slots within :data:`JACOBIAN_HOPS` hops of its receivers: a farther interferer's gain is below
+``(1/24)^alpha`` of a hop's, and with all of them every hop row would couple two thirds of the relays
+and OSQP's factor would be dense; the rates and caps every step is checked on are exact) depends
+on N and the plan only, so the OSQP problem is set up once per chain length and
 slot count and then only ``update()``-d and warm-started, step after step and tick after tick.
 Unlike TDMA, neither linearization is an inner approximation (``ln(1 + SIR)`` is neither convex nor
 concave in ``x`` once interference enters; the caps are convex in ``x`` so their tangent lies below
@@ -58,7 +61,8 @@ from numpy.typing import NDArray
 
 from controller.model.reuse_radio import ScheduledLinkState, ScheduledRadioModel
 
-__all__ = ["ReuseChain", "ReusePowerAllocator", "ReuseResult", "pull_back", "pull_back_uniform", "reuse_chain"]
+__all__ = ["JACOBIAN_HOPS", "ReuseChain", "ReusePowerAllocator", "ReuseResult", "pull_back", "pull_back_uniform",
+           "reuse_chain"]
 
 _OSQP_SETTINGS = dict(verbose=False, polishing=True, eps_abs=1e-3, eps_rel=1e-3, max_iter=4000,
                       warm_starting=True, check_termination=5)
@@ -68,6 +72,8 @@ _EPS_TIGHT = 1e-6
 _USABLE = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
            osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
 _CACHE_SIZE = 4
+#: Interferers within this many hops of a receiver enter the QP's Jacobian (all of them up to N = 23).
+JACOBIAN_HOPS = 24
 
 
 @dataclass(frozen=True)
@@ -89,9 +95,14 @@ class ReuseChain:
     lo_w, cap_w:
         ``(N,)`` bounds; ``cap_w`` is ``min(P_max, min_m I_th_m / |h_im|^2)``.
     cap_rows:
-        ``(R, N)`` coefficients ``|h_im|^2`` of the UAVs of slot ``s`` for each capped (slot, SI) pair.
+        ``(R, N)`` coefficients ``|h_im|^2`` of the UAVs of slot ``s`` for each capped (slot, SI) pair
+        that can bind (the rows the per-UAV caps already imply are left out: exact).
     cap_rhs_w:
         ``(R,)`` the thresholds ``I_th_m`` of those rows.
+    n_slots:
+        Slots of the plan.
+    cap_ids:
+        ``slot * M + SI`` of each row (the OSQP problem is cached per set of rows).
     """
 
     n: int
@@ -108,6 +119,7 @@ class ReuseChain:
     cap_rows: NDArray[np.float64]
     cap_rhs_w: NDArray[np.float64]
     n_slots: int = 0
+    cap_ids: tuple[int, ...] = ()
 
     def node_powers(self, p_w: NDArray[np.float64]) -> NDArray[np.float64]:
         out = self.p_fixed_w.copy()
@@ -171,14 +183,19 @@ def reuse_chain(model: ScheduledRadioModel, state: ScheduledLinkState, p_low_w: 
         with np.errstate(divide="ignore"):
             cap = np.minimum(cap, np.where(g > 0, th[None, :] / g, np.inf).min(axis=1))
     capped = np.flatnonzero(np.isfinite(th))
-    rows, rhs = [], []
+    rows, rhs, ids = [], [], []
     for s in range(plan.n_slots):
         members = plan.slot_uavs[s]
         if not members.any():
             continue
         for m in capped:
-            rows.append(np.where(members, g[:, m], 0.0))
-            rhs.append(th[m])
+            row = np.where(members, g[:, m], 0.0)
+            # a row the per-UAV caps already imply (every member at its cap keeps the sum within
+            # I_th) can never bind: leaving it out is exact and keeps OSQP's factor sparse
+            if float(row @ cap) > th[m]:
+                rows.append(row)
+                rhs.append(th[m])
+                ids.append(s * th.size + int(m))
     cap_rows = np.array(rows).reshape(-1, n)
     cap_rhs = np.array(rhs, dtype=float)
     lo = np.minimum(float(p_low_w), cap)
@@ -186,7 +203,7 @@ def reuse_chain(model: ScheduledRadioModel, state: ScheduledLinkState, p_low_w: 
     return ReuseChain(n=n, kappa_bps=model.kappa_bps(n), tx=state.topology.tx,
                       h2=state.h2, den_base_w=state.den_base_w, pair_hop=plan.pair_hop, pair_tx=plan.pair_tx,
                       pair_h2=state.pair_h2, p_fixed_w=state.p_node_w.copy(), lo_w=lo, cap_w=cap,
-                      cap_rows=cap_rows, cap_rhs_w=cap_rhs, n_slots=plan.n_slots)
+                      cap_rows=cap_rows, cap_rhs_w=cap_rhs, n_slots=plan.n_slots, cap_ids=tuple(ids))
 
 
 def pull_back_uniform(rows: NDArray[np.float64], rhs: NDArray[np.float64], lo: NDArray[np.float64]
@@ -237,7 +254,11 @@ class _ReuseQP:
         n, e = chain.n, chain.n + 1
         hop_row = np.concatenate([np.arange(e), np.arange(e)])
         own = (chain.tx >= 1) & (chain.tx <= n)
-        pair_uav = (chain.pair_tx >= 1) & (chain.pair_tx <= n)
+        # interferers farther than JACOBIAN_HOPS hops from the receiver are left out of the QP's
+        # Jacobian (their gain is below (1/JACOBIAN_HOPS)^alpha of a hop's): it keeps the rows banded
+        rx = np.concatenate([np.arange(1, e + 1), np.arange(e)])
+        near = np.abs(chain.pair_tx - rx[chain.pair_hop]) <= JACOBIAN_HOPS
+        pair_uav = (chain.pair_tx >= 1) & (chain.pair_tx <= n) & near
         # Jacobian entries (row = hop, col = UAV): own transmitters, then interferers
         j_row = np.concatenate([hop_row[own], hop_row[chain.pair_hop[pair_uav]]])
         j_col = np.concatenate([chain.tx[own] - 1, chain.pair_tx[pair_uav] - 1])
@@ -339,7 +360,7 @@ class ReusePowerAllocator:
     _last: dict[int, NDArray[np.float64]] = field(default_factory=dict, init=False, repr=False)
 
     def _qp(self, chain: ReuseChain) -> _ReuseQP:
-        key = (chain.n, chain.pair_hop.shape[0], chain.cap_rows.shape[0], chain.n_slots)
+        key = (chain.n, chain.pair_hop.shape[0], chain.n_slots, *chain.cap_ids)
         qp = self._qps.get(key)
         if qp is None:
             if len(self._qps) >= _CACHE_SIZE:
