@@ -38,7 +38,8 @@ them), so every step is checked on the true problem:
   grows or shrinks the trust radius ``Delta`` (nepers of power), the classic trust-region rule.
 
 It stops when the QP promises less than ``rtol`` of the min rate (a stationary point of the
-linearized max-min) or the trust radius falls below ``1e-9``. The answer is a local optimum;
+linearized max-min, with the Jacobian cutoff above beyond 23 relays) or the trust radius falls
+below ``1e-9``. The answer is a local optimum;
 ``tests/test_reuse.py`` checks it against an independent global search (an exhaustive grid refined by
 multi-start SLSQP) on chains of up to 4 UAVs, and against the TDMA closed form when the reuse distance
 covers the whole chain. A cold start runs from two points (every UAV at its per-UAV cap pulled into
