@@ -94,14 +94,18 @@ def describe(m: Mission, uav: np.ndarray, p_w: np.ndarray | None) -> dict[str, A
         tdma = model.plan(n).is_tdma
         p_w = chain.cap_w.copy() if tdma else ReusePowerAllocator(warm_start=False).max_min(chain).p_w
     st = model.with_powers(st, p_w)
-    sums = chain.slot_sums_w(p_w)
-    margin = (float(np.min(10 * np.log10(chain.cap_rhs_w / sums))) if sums.size else math.inf)
+    # every (slot, capped SI) sum, also those the optimizer leaves out because the per-UAV caps imply them
+    th = model.i_th_w
+    capped = np.isfinite(th)
+    sums = model.slot_interference_w(st, p_w)[np.any(model.plan(n).slot_uavs, axis=1)][:, capped]
+    th_c = np.broadcast_to(th[capped], sums.shape)
+    margin = float(np.min(10 * np.log10(th_c / sums))) if sums.size else math.inf
     rel = 10 * np.log10(p_w / chain.cap_w)
     paper = RadioModel(m.replace(radio=dataclasses.replace(m.radio, airtime="ignored", schedule="tdma")))
     paper_rate = float(paper.evaluate(uav, chain.cap_w).chain_rates_bps.min())
     return {"rate_bps": float(st.chain_rates_bps.min()), "paper_rate_bps": paper_rate,
             "bottleneck_hop": int(np.argmin(st.chain_rates_bps)),
-            "binding_slot_caps": int(np.sum(sums >= chain.cap_rhs_w * (1 - 1e-6))),
+            "binding_slot_caps": int(np.sum(sums >= th_c * (1 - 1e-6))),
             "uavs_at_cap": int(np.sum(rel >= -0.01)), "uavs_backed_off_db1": int(np.sum(rel < -1.0)),
             "worst_margin_db": margin, "median_power_dbm": float(np.median(w_to_dbm(p_w)))}
 
