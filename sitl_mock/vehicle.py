@@ -335,11 +335,14 @@ class Vehicle:
             return f"Mode change to {name} failed: no DO_LAND_START"
         # ArduCopter's source skips the checks while disarmed (``ignore_checks = !armed``), but SITL
         # master was observed refusing GUIDED "requires position" before the EKF had a position,
-        # armed or not (shared/notes/ardupilot-sitl.md): the mock follows the observation.
-        if mode in _NEEDS_POSITION and not self.ekf_ready:
+        # disarmed (shared/notes/ardupilot-sitl.md): the mock follows the observation for GUIDED,
+        # the mode the observation is about, and the source for the others.
+        if mode == GUIDED and not self.ekf_ready:
             return f"Mode change to {name} failed: requires position"
         if not self.armed:
             return None
+        if mode in _NEEDS_POSITION and not self.ekf_ready:
+            return f"Mode change to {name} failed: requires position"
         if mode == AUTO and not cmds:
             return failed  # ModeAuto::init needs a mission
         if mode == AUTO and not self.flying and cmds[0] != _NAV_TAKEOFF:

@@ -302,9 +302,11 @@ def test_arducopter_modes_and_refusals() -> None:
     n = MODE_NUMBERS
     assert sorted(n.values()) == [0, 1, 2, 3, 4, 5, 6, 7, 9, 11, 13, 14, 15, 16, 17, 18, 19, 20, 21, 22, 23, 24,
                                   25, 27, 28]
-    # disarmed, without a position estimate: ArduCopter ignores the checks (ignore_checks = !armed)
+    # disarmed, without a position estimate: ArduCopter's source ignores the checks (ignore_checks =
+    # !armed), but SITL was observed refusing GUIDED (shared/notes/ardupilot-sitl.md)
     v = _vehicle(ekf_ready=False)
-    for name in ("GUIDED", "LOITER", "POSHOLD", "CIRCLE", "AUTO", "BRAKE", "ALT_HOLD", "ACRO", "SPORT", "DRIFT"):
+    assert v.set_mode(n["GUIDED"], 0.0) == 4 and "requires position" in v.texts[-1][1]
+    for name in ("LOITER", "POSHOLD", "CIRCLE", "AUTO", "BRAKE", "ALT_HOLD", "ACRO", "SPORT", "DRIFT"):
         assert v.set_mode(n[name], 0.0) == 0, name
     # modes that cannot start at all
     for name, text in (("FOLLOW", "FOLLOW failed: init failed"), ("FLOWHOLD", "init failed"),

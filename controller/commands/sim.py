@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     from controller.commands.checks import check_outputs, in_mission_terms
     from controller.core.errors import InputError
     from controller.model.mission import load_mission
-    from controller.optim.planner import Planner
+    from controller.optim.reuse_planner import make_planner
     from controller.record.report import result_json, write_result
 
     mission = load_mission(args.mission)
@@ -50,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     from controller.record import viz
 
     try:
-        planner = Planner(mission)
+        planner = make_planner(mission)
     except InputError as err:
         raise in_mission_terms(err, mission.source) from None
     logger = viz.logger_from_args(args, mission)
