@@ -1,8 +1,9 @@
 """``skyrelay mock``: run a mock ArduCopter swarm on UDP until Ctrl-C or SIGTERM.
 
 Vehicle ``i`` (system id ``i + 1``, or the mission's ``uavs.sysids``) listens on
-``127.0.0.1:(base_port + i)`` and answers whoever last sent it a valid packet; ``--gcs`` also
-streams every vehicle's traffic to one address, as SITL's ``--out``. Every bad argument is one
+``127.0.0.1:(base_port + i)`` and streams to every address that sent it a valid packet (one MAVLink
+channel each, see :mod:`sitl_mock.swarm`); ``--gcs`` also streams every vehicle's traffic to one
+address, as SITL's ``--out``. Every bad argument is one
 :class:`~controller.core.errors.InputError` line and exit code 2. The signing key is never printed.
 Top-level imports are light: the swarm (numpy, pymavlink) loads only when the command runs.
 """

@@ -141,6 +141,8 @@ class VehicleEndpoint:
         self.bad_frames = 0
         self.handler_errors = 0
         self.sent = 0
+        #: (sysid, compid, frame) of the authenticated HEARTBEATs in the last datagram received
+        self.heard_heartbeats: list[tuple[int, int, bytes]] = []
         # set log_rx to count what clients send (by type, command and requested message id) in
         # seen_types: how the MAVSDK connect sequence in the docs was found
         self.seen_types: dict[str, int] = {}
@@ -216,6 +218,7 @@ class VehicleEndpoint:
         dec.expected_length = mavlink.HEADER_LEN_V1 + 2
         dec.have_prefix_error = False
         accepted = False
+        self.heard_heartbeats = []
         guard = len(data) + 2
         while dec.buf_len() > 0 and guard > 0:
             guard -= 1
@@ -243,6 +246,10 @@ class VehicleEndpoint:
             try:
                 if self.handle(msg) and authenticated:
                     accepted = True
+                    if msg.get_msgId() == M.MAVLINK_MSG_ID_HEARTBEAT:
+                        # for the swarm's routing between channels (ArduPilot forwards heartbeats)
+                        self.heard_heartbeats.append((msg.get_srcSystem(), msg.get_srcComponent(),
+                                                      bytes(msg.get_msgbuf())))
             except Exception:
                 # a frame with a valid CRC but unusable field values (NaN where an integer belongs...)
                 self.handler_errors += 1

@@ -7,10 +7,16 @@ single ``selectors`` loop that (1) steps the shared flight model in fixed 20 ms 
 (3) sends the telemetry that is due according to the vectorized stream table, and (4) applies the
 injected faults (loss, latency, duplication, kill) to traffic in both directions.
 
-A vehicle replies to the address that last sent it an accepted packet (a frame that parsed, was
-addressed to it or broadcast, and passed signing when a key is set) and, if a GCS address is set,
-also streams there, as SITL's ``--out``. Geodetic positions are computed for all vehicles at once
-per physics step through the mission's :class:`~controller.core.frames.GeoOrigin`.
+Each address that sends a vehicle an accepted packet (a frame that parsed, was addressed to it or
+broadcast, and passed signing when a key is set) becomes one of its MAVLink channels, as a ground
+station on one of ArduPilot's telemetry ports: the vehicle streams to every channel and answers a
+request on the channel it came from (at most :data:`MAX_CHANNELS`; one silent for
+:data:`CHANNEL_IDLE_S` gives its place to a new address) and, if a GCS address is set, also
+streams there, as SITL's ``--out``. A GCS HEARTBEAT heard on one channel is forwarded to the
+others, except to channels where that system and component id has been heard (ArduPilot's
+``MAVLink_routing::handle_heartbeat``), so two ground stations with different ids see each other.
+Geodetic positions are computed for all vehicles at once per physics step through the mission's
+:class:`~controller.core.frames.GeoOrigin`.
 
 Homes: with a mission, vehicle ``i`` starts on the ground (``z = 0`` of the mission ENU frame)
 under ``mission.uav_initial_m[i]``'s x, y, and the mission origin is the geodetic origin. Without one,
@@ -58,6 +64,13 @@ MAX_DATAGRAMS_PER_TURN = 1024
 #: bounded share of the vehicle's time and a GCS sending a few packets per turn is never crowded
 #: out (``benchmarks/flood.py`` measures it).
 MAX_PARSED_PER_SOURCE_PER_TURN = 8
+#: MAVLink channels one vehicle's port keeps (one per ground-station address, as ArduPilot has one
+#: channel per telemetry port); a datagram from a further address is dropped unparsed, counted
+#: in ``channel_dropped``...
+MAX_CHANNELS = 8
+#: ...unless the longest-silent channel has had nothing authenticated for this long (wall s): it is
+#: closed for the newcomer (a channel stays open while no one needs its place).
+CHANNEL_IDLE_S = 5.0
 
 
 def _bind_udp(host: str, port: int) -> socket.socket:
@@ -195,6 +208,14 @@ class MockSwarm:
             self.links.append(link)
         self._rng = random.Random(seed)
         self._peers: list[tuple[str, int] | None] = [None] * n
+        #: per vehicle: channel address -> wall time of its last accepted packet
+        self._channels: list[dict[tuple[str, int], float]] = [{} for _ in range(n)]
+        #: per vehicle: (sysid, compid) of a heartbeat -> the channel addresses it was heard on
+        self._routes: list[dict[tuple[int, int], set[tuple[str, int]]]] = [{} for _ in range(n)]
+        #: per vehicle: datagrams dropped because every channel was taken by another address
+        self.channel_dropped = [0] * n
+        #: per vehicle: (address, frames) answers queued for the end of the loop turn
+        self._replies: list[list[tuple[tuple[str, int], list[bytes]]]] = [[] for _ in range(n)]
         #: per vehicle: datagrams dropped unparsed because their source exceeded its share of a turn
         self.flood_dropped = [0] * n
         self._socks: list[socket.socket] = []
@@ -409,6 +430,9 @@ class MockSwarm:
             except OSError:
                 # ICMP port unreachable from an earlier send, reported on this socket: harmless
                 continue
+            if not self._admit(i, addr):
+                self.channel_dropped[i] += 1
+                continue
             count = parsed.get(addr, 0)
             if count >= MAX_PARSED_PER_SOURCE_PER_TURN:
                 self.flood_dropped[i] += 1
@@ -423,9 +447,49 @@ class MockSwarm:
                     continue
             self._deliver(i, data, addr)
 
+    def _admit(self, i: int, addr: tuple[str, int]) -> bool:
+        """Whether a datagram from ``addr`` may be parsed: its channel is open, or one is free (the
+        longest-silent channel is closed for it once silent for :data:`CHANNEL_IDLE_S`)."""
+        chans = self._channels[i]
+        if addr in chans or addr == self.gcs or len(chans) < MAX_CHANNELS:
+            return True
+        oldest = min(chans, key=chans.__getitem__)
+        if chans[oldest] > time.monotonic() - CHANNEL_IDLE_S:
+            return False
+        del chans[oldest]
+        for known in self._routes[i].values():
+            known.discard(oldest)
+        return True
+
+    def _dests(self, i: int) -> list[tuple[str, int]]:
+        """Every channel of vehicle ``i`` (streams, STATUSTEXT, heartbeats go to all of them)."""
+        dests = list(self._channels[i])
+        if self.gcs is not None and self.gcs not in dests:
+            dests.append(self.gcs)
+        return dests
+
     def _deliver(self, i: int, data: bytes, addr: tuple[str, int]) -> None:
-        if self.links[i].receive(data):
-            self._peers[i] = addr
+        link = self.links[i]
+        pending, link.out = link.out, []
+        accepted = link.receive(data)
+        replies, link.out = link.out, pending
+        if not accepted:
+            link.out.extend(replies)  # to every channel, as before
+            return
+        self._peers[i] = addr
+        if addr != self.gcs:
+            self._channels[i][addr] = time.monotonic()
+        if replies:  # as ArduPilot, answers go back on the channel the request came from (sent at the
+            # end of the turn, as the rest: an answer within the read would invite the next request
+            # into the same read, and the per-source bound would take it for a flood)
+            self._replies[i].append((addr, replies))
+        for sysid, compid, frame in link.heard_heartbeats:
+            # ArduPilot's handle_heartbeat: to every other channel where this sender is not known
+            known = self._routes[i].setdefault((sysid, compid), set())
+            known.add(addr)
+            for d in self._dests(i):
+                if d not in known:
+                    self._sendto(i, frame, d)
 
     def _delay(self, due: float, direction: str, i: int, data: bytes, addr: tuple[str, int]) -> None:
         self._counter += 1
@@ -445,10 +509,10 @@ class MockSwarm:
         rows, cols = self.streams.take_due(now_s)
         if not rows.size:
             return
-        links, peers, gcs = self.links, self._peers, self.gcs
+        links, gcs = self.links, self.gcs
         for i, c in zip(rows.tolist(), cols.tolist(), strict=True):
             link = links[i]
-            if (peers[i] is None and gcs is None) or link.faults.killed:
+            if (not self._channels[i] and gcs is None) or link.faults.killed:
                 continue  # nobody listening: do not spend the encoding
             try:
                 link.telemetry(STREAM_MSG_IDS[c])
@@ -459,36 +523,40 @@ class MockSwarm:
 
     def _flush(self) -> None:
         for i, link in enumerate(self.links):
+            if self._replies[i]:
+                replies, self._replies[i] = self._replies[i], []
+                for addr, frames in replies:
+                    self._send_out(i, frames, [addr])
             out = link.out
             if not out:
                 continue
             link.out = []
-            peer = self._peers[i]
-            dests = [d for d in (peer, self.gcs) if d is not None]
-            if self.gcs is not None and peer == self.gcs:
-                dests = [peer]
-            f = link.faults
-            if not dests or f.killed:
-                continue
-            if not f.active:
-                sock = self._socks[i]
-                for data in out:
-                    for d in dests:
-                        try:
-                            sock.sendto(data, d)
-                        except OSError:
-                            pass
-                continue
+            self._send_out(i, out, self._dests(i))
+
+    def _send_out(self, i: int, out: list[bytes], dests: list[tuple[str, int]]) -> None:
+        """Send vehicle ``i``'s frames to ``dests``, through its injected faults."""
+        f = self.links[i].faults
+        if not dests or f.killed:
+            return
+        if not f.active:
+            sock = self._socks[i]
             for data in out:
                 for d in dests:
-                    copies = 2 if f.duplicate_prob > 0 and self._rng.random() < f.duplicate_prob else 1
-                    for _ in range(copies):
-                        if f.drop_prob > 0 and self._rng.random() < f.drop_prob:
-                            continue
-                        if f.latency_s > 0:
-                            self._delay(time.monotonic() + f.latency_s, "out", i, data, d)
-                        else:
-                            self._sendto(i, data, d)
+                    try:
+                        sock.sendto(data, d)
+                    except OSError:
+                        pass
+            return
+        for data in out:
+            for d in dests:
+                copies = 2 if f.duplicate_prob > 0 and self._rng.random() < f.duplicate_prob else 1
+                for _ in range(copies):
+                    if f.drop_prob > 0 and self._rng.random() < f.drop_prob:
+                        continue
+                    if f.latency_s > 0:
+                        self._delay(time.monotonic() + f.latency_s, "out", i, data, d)
+                    else:
+                        self._sendto(i, data, d)
 
     def _sendto(self, i: int, data: bytes, addr: tuple[str, int]) -> None:
         try:

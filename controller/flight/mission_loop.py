@@ -310,8 +310,10 @@ class MissionLoop:
         if bad:
             raise LinkError(f"{b.describe(bad[0].sysid)}: autopilot is {bad[0].autopilot_name}, expected "
                             "ArduPilot (ArduCopter modes and parameters are used)")
+        self._refuse_if_controlled(sysids)
         self.event("phase", phase="request_telemetry")
         await self._all(sysids, lambda s: b.request_telemetry(s, TELEMETRY_RATE_HZ))
+        self._refuse_if_controlled(sysids)  # a routed heartbeat may have arrived meanwhile
         self.event("phase", phase="guided")
         # GUIDED, like arming, is refused until the EKF has a position estimate: same bound
         await self._all(sysids, lambda s: b.set_mode(s, "GUIDED", wait_s=self.wall(cfg.arm_timeout_s)))
@@ -340,6 +342,28 @@ class MissionLoop:
         initial = self.planner.evaluate(measured, iteration=0)
         self.planner_results.append(initial)
         await self._write_powers(sysids, measured, initial.uav_power_w)
+
+    def _refuse_if_controlled(self, sysids: Sequence[int]) -> None:
+        """``vehicles.other_gcs = "refuse"``: before the first mode change or arming, refuse a swarm
+        that another ground station already flies (a vehicle armed before this controller commanded
+        it, or another station's heartbeat routed to a link): :class:`MissionAbort`, nothing held."""
+        if self.cfg.other_gcs != "refuse":
+            return
+        armed = [s for s in sysids if self.backend.armed(s)]
+        if not armed and self._other_gcs is None:
+            return
+        if self._other_gcs is not None:
+            other = f"system id {self._other_gcs.detail.get('other_sysid')}"
+        else:
+            # ArduPilot forwards a GCS heartbeat only to links where that system/component id has
+            # not been seen: a station with this controller's ids (255/190) stays invisible
+            other = "its system id not seen: it uses this controller's ids, 255/190"
+        which = ", ".join(map(str, armed)) if armed else ", ".join(map(str, sysids))
+        state = "already armed" if armed else "on a link with another ground station"
+        self.event("refused_controlled", vehicles=armed or list(sysids), other=other)
+        raise MissionAbort(f"vehicles {which} {state}: another ground station ({other}) is flying them; "
+                           "refusing to command them (vehicles.other_gcs = \"refuse\"); nothing was sent "
+                           "but GCS heartbeats and telemetry requests")
 
     async def _lift(self, sysids: Sequence[int]) -> None:
         """Arm and take off to ``takeoff_altitude_m``, each vehicle on its own, then wait for the climb.

@@ -1,0 +1,155 @@
+"""Two ground stations on one swarm, over real UDP on 127.0.0.1 (issue 13).
+
+- the mock routes a GCS HEARTBEAT from one channel to the others, as ArduPilot's
+  ``MAVLink_routing::handle_heartbeat`` does (not to a channel where that system and component id
+  was heard), so a controller sees another station with another system id as an ``other_gcs`` event;
+- a second controller pointed at a swarm another controller is flying refuses it before any mode
+  change or arming (``vehicles.other_gcs = "refuse"``, the default), and the first controller's
+  flight completes untouched.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as M
+
+from controller.links.base import MissionAbort, make_backend
+from controller.model.mission import VehicleLink
+from sitl_mock.swarm import MockSwarm
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def _udp() -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    s.settimeout(0.05)
+    return s
+
+
+def _gcs_heartbeat(mav: Any) -> bytes:
+    return mav.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(mav)
+
+
+def _heard(s: socket.socket, seconds: float) -> set[tuple[int, int]]:
+    """(sysid, compid) of every GCS heartbeat arriving on ``s`` within ``seconds``."""
+    seen: set[tuple[int, int]] = set()
+    end = time.monotonic() + seconds
+    parser = M.MAVLink(None)
+    while time.monotonic() < end:
+        try:
+            msgs = parser.parse_buffer(s.recv(4096)) or []
+        except (TimeoutError, M.MAVError):
+            continue
+        seen.update((m.get_srcSystem(), m.get_srcComponent()) for m in msgs
+                    if m.get_type() == "HEARTBEAT" and m.type == M.MAV_TYPE_GCS)
+    return seen
+
+
+def test_the_mock_routes_gcs_heartbeats_between_channels_as_ardupilot() -> None:
+    sw = MockSwarm(count=1, base_port=None, speedup=5.0, ekf_warmup_s=0.0).start()
+    a, b, c = _udp(), _udp(), _udp()
+    dest = ("127.0.0.1", sw.ports[0])
+    mav_a = M.MAVLink(None, srcSystem=200, srcComponent=190)
+    mav_b = M.MAVLink(None, srcSystem=255, srcComponent=190)
+    mav_c = M.MAVLink(None, srcSystem=255, srcComponent=190)
+    try:
+        for _ in range(3):
+            for s, mav in ((a, mav_a), (b, mav_b), (c, mav_c)):
+                s.sendto(_gcs_heartbeat(mav), dest)
+            time.sleep(0.05)
+        for s, mav in ((a, mav_a), (b, mav_b), (c, mav_c)):
+            s.sendto(_gcs_heartbeat(mav), dest)
+        heard = {name: _heard(s, 0.4) for name, s in (("a", a), ("b", b), ("c", c))}
+        # 200 reaches both others; 255/190 reaches 200 only: it is a known source on b's and c's channels
+        assert heard["b"] == {(200, 190)} and heard["c"] == {(200, 190)}
+        assert heard["a"] == {(255, 190)}
+    finally:
+        for s in (a, b, c):
+            s.close()
+        sw.stop()
+
+
+def test_a_controller_sees_another_gcs_through_the_mock() -> None:
+    from controller.core.frames import GeoOrigin
+
+    sw = MockSwarm(count=1, base_port=None, speedup=5.0, ekf_warmup_s=0.0).start()
+    other = _udp()
+    mav = M.MAVLink(None, srcSystem=200, srcComponent=190)
+
+    async def scenario() -> list[Any]:
+        events: list[Any] = []
+        backend = make_backend("pymavlink", GeoOrigin(35.7275, -78.6960, 100.0), ack_timeout_s=0.3, retries=1,
+                               gcs_heartbeat_period_s=0.1)
+        backend.on_event = events.append
+        await backend.connect([VehicleLink(f"udpout:127.0.0.1:{sw.ports[0]}", 1)])
+        try:
+            await backend.wait_heartbeat(1, 3.0)
+            for _ in range(5):
+                other.sendto(_gcs_heartbeat(mav), ("127.0.0.1", sw.ports[0]))
+                await asyncio.sleep(0.1)
+        finally:
+            await backend.close()
+        return events
+
+    try:
+        events = asyncio.run(scenario())
+    finally:
+        other.close()
+        sw.stop()
+    seen = [e for e in events if e.kind == "other_gcs"]
+    assert len(seen) == 1 and seen[0].detail["other_sysid"] == 200 and seen[0].sysid == 1
+
+
+def test_a_second_controller_refuses_a_swarm_another_one_flies(tmp_path: Path) -> None:
+    """Two MissionLoops, one mock swarm, the same links: the second stands down before it changes
+    a mode or arms (one MissionAbort line naming the vehicles), the first flies all its iterations
+    with no vehicle lost. Before the refusal, the second took the vehicles' telemetry and commanded
+    them as its own."""
+    from test_bad_input import BASE
+
+    from controller.flight.embedded import swarm_links
+    from controller.flight.mission_loop import MissionLoop
+    from controller.model.mission import load_mission
+
+    path = tmp_path / "m.toml"
+    path.write_text(BASE.replace("[vehicles]\n", "[vehicles]\nmock_ekf_warmup_s = 0.5\n")
+                    .replace("max_iterations = 3", "max_iterations = 6"), encoding="utf-8")
+    mission = load_mission(path)
+    assert mission.vehicles.other_gcs == "refuse"  # the default
+
+    async def main() -> tuple[dict[str, Any], str, MissionLoop, MissionLoop]:
+        swarm = MockSwarm(mission=mission, base_port=None, speedup=20.0, ekf_warmup_s=0.5).start()
+        try:
+            links = swarm_links(swarm, mission.uav_sysids)
+
+            def loop() -> MissionLoop:
+                b = make_backend("pymavlink", mission.origin, ack_timeout_s=0.3, retries=5,
+                                 gcs_heartbeat_period_s=0.05)
+                return MissionLoop(mission, b, links, time_scale=20.0)
+
+            first, second = loop(), loop()
+            flight = asyncio.create_task(first.run())
+            while not first.iterations and not flight.done():
+                await asyncio.sleep(0.02)
+            assert not flight.done(), "the first flight ended before the second controller started"
+            with pytest.raises(MissionAbort) as info:
+                await second.run()
+            return await flight, str(info.value), first, second
+        finally:
+            swarm.stop()
+
+    result, line, first, second = asyncio.run(main())
+    sysids = ", ".join(map(str, mission.uav_sysids))
+    assert f"vehicles {sysids} already armed" in line and "refusing" in line and "\n" not in line
+    phases = [e.get("phase") for e in second.events if e["kind"] == "phase"]
+    assert "guided" not in phases and "arm_and_takeoff" not in phases
+    assert [e for e in second.events if e["kind"] == "refused_controlled"]
+    assert result["iterations_flown"] == 6
+    assert not [e for e in first.events if e["kind"] in ("vehicle_lost", "safe_stop")]
