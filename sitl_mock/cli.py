@@ -33,6 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mission", metavar="MISSION.toml",
                         help="mission file: origin, initial positions (vehicles start on the ground below them)")
     parser.add_argument("--gcs", metavar="HOST:PORT", help="also stream every vehicle to this address (as SITL --out)")
+    parser.add_argument("--channels", metavar="N", default="8",
+                        help="ground-station addresses each vehicle's port keeps as MAVLink channels "
+                             "(default 8; 1: one SITL serial port, locked to the first peer)")
     parser.add_argument("--ekf-warmup", metavar="S", default=str(DEFAULT_EKF_WARMUP_S),
                         help=f"simulated seconds until the EKF has a position and arming is allowed "
                              f"(default {DEFAULT_EKF_WARMUP_S:g}, as ArduCopter SITL)")
@@ -121,6 +124,7 @@ def run(args: argparse.Namespace) -> int:
     speedup = _number("--speedup", args.speedup, low=0.0, high=100.0, low_open=True)
     warmup = _number("--ekf-warmup", args.ekf_warmup, low=0.0, high=3600.0)
     home = parse_home(args.home) if args.home is not None else None
+    channels = _integer("--channels", getattr(args, "channels", "8"), 1, 64)
     gcs = None
     if args.gcs is not None:
         host, port = parse_hostport(args.gcs)
@@ -141,7 +145,8 @@ def run(args: argparse.Namespace) -> int:
     from sitl_mock.swarm import MockSwarm
 
     swarm = MockSwarm(count=n, base_port=base_port, speedup=speedup, home=home, mission=mission, gcs=gcs,
-                      ekf_warmup_s=warmup, signing_key=key, per_vehicle_keys=args.per_vehicle_keys)
+                      ekf_warmup_s=warmup, signing_key=key, per_vehicle_keys=args.per_vehicle_keys,
+                      max_channels=channels)
     try:
         swarm.bind()
     except OSError as err:

@@ -139,6 +139,10 @@ class MockSwarm:
         :func:`controller.links.keys.vehicle_key` of it and its system id.
     per_vehicle_keys:
         Derive one key per vehicle from ``signing_key`` (default: the mission's ``signing.keys``).
+    max_channels:
+        Ground-station addresses a vehicle's port keeps as channels. 1 is one SITL serial port: the
+        first address that sends an accepted packet is the peer, everyone else is dropped unparsed
+        until it has been silent for :data:`CHANNEL_IDLE_S`.
     host:
         Address the vehicles bind.
     spacing_m:
@@ -154,7 +158,7 @@ class MockSwarm:
                  gcs: tuple[str, int] | None = None,
                  ekf_warmup_s: float = 40.0, signing_key: bytes | None = None, host: str = "127.0.0.1",
                  spacing_m: float = 3.0, seed: int = 0, sysids: Sequence[int] | None = None,
-                 per_vehicle_keys: bool | None = None) -> None:
+                 per_vehicle_keys: bool | None = None, max_channels: int = MAX_CHANNELS) -> None:
         if mission is not None:
             origin: GeoOrigin = mission.origin
             n = mission.n_uav if count is None else int(count)
@@ -214,6 +218,9 @@ class MockSwarm:
         self._routes: list[dict[tuple[int, int], set[tuple[str, int]]]] = [{} for _ in range(n)]
         #: per vehicle: datagrams dropped because every channel was taken by another address
         self.channel_dropped = [0] * n
+        if not 1 <= int(max_channels) <= 64:
+            raise ValueError("max_channels must be in [1, 64]")
+        self.max_channels = int(max_channels)
         #: per vehicle: (address, frames) answers queued for the end of the loop turn
         self._replies: list[list[tuple[tuple[str, int], list[bytes]]]] = [[] for _ in range(n)]
         #: per vehicle: datagrams dropped unparsed because their source exceeded its share of a turn
@@ -451,7 +458,7 @@ class MockSwarm:
         """Whether a datagram from ``addr`` may be parsed: its channel is open, or one is free (the
         longest-silent channel is closed for it once silent for :data:`CHANNEL_IDLE_S`)."""
         chans = self._channels[i]
-        if addr in chans or addr == self.gcs or len(chans) < MAX_CHANNELS:
+        if addr in chans or addr == self.gcs or len(chans) < self.max_channels:
             return True
         oldest = min(chans, key=chans.__getitem__)
         if chans[oldest] > time.monotonic() - CHANNEL_IDLE_S:

@@ -5,7 +5,9 @@
   was heard), so a controller sees another station with another system id as an ``other_gcs`` event;
 - a second controller pointed at a swarm another controller is flying refuses it before any mode
   change or arming (``vehicles.other_gcs = "refuse"``, the default), and the first controller's
-  flight completes untouched.
+  flight completes untouched;
+- with one channel per port (``skyrelay mock --channels 1``, one SITL serial port) a vehicle port
+  keeps its first peer and drops, and counts, every other address while that peer is alive.
 """
 
 from __future__ import annotations
@@ -153,3 +155,44 @@ def test_a_second_controller_refuses_a_swarm_another_one_flies(tmp_path: Path) -
     assert [e for e in second.events if e["kind"] == "refused_controlled"]
     assert result["iterations_flown"] == 6
     assert not [e for e in first.events if e["kind"] in ("vehicle_lost", "safe_stop")]
+
+
+def test_one_channel_locks_a_vehicle_port_to_its_first_peer() -> None:
+    """``max_channels = 1`` (``skyrelay mock --channels 1``), one SITL serial port: the first address
+    that sends an accepted packet keeps the vehicle; a second one is dropped unparsed (counted) and
+    hears nothing while the first is alive, and takes over only after the first fell silent."""
+    from sitl_mock import swarm as swarm_mod
+
+    sw = MockSwarm(count=1, base_port=None, speedup=5.0, ekf_warmup_s=0.0, max_channels=1).start()
+    first, second = _udp(), _udp()
+    dest = ("127.0.0.1", sw.ports[0])
+    mav = M.MAVLink(None, srcSystem=255, srcComponent=190)
+    try:
+        first.sendto(_gcs_heartbeat(mav), dest)
+        assert _wait_recv(first)
+        for _ in range(5):
+            second.sendto(mav.param_request_read_encode(1, 1, b"SYSID_THISMAV", -1).pack(mav), dest)
+            first.sendto(_gcs_heartbeat(mav), dest)
+            time.sleep(0.05)
+        assert not _wait_recv(second, 0.3), "a second address was heard on a locked port"
+        assert sw.channel_dropped[0] == 5 and list(sw._channels[0]) == [first.getsockname()]
+        assert _wait_recv(first)
+        sw._channels[0][first.getsockname()] -= swarm_mod.CHANNEL_IDLE_S + 1  # the first fell silent
+        second.sendto(_gcs_heartbeat(mav), dest)
+        assert _wait_recv(second), "the port stayed locked to a silent peer"
+        assert list(sw._channels[0]) == [second.getsockname()]
+    finally:
+        first.close()
+        second.close()
+        sw.stop()
+
+
+def _wait_recv(s: socket.socket, seconds: float = 1.0) -> bool:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        try:
+            if s.recv(4096):
+                return True
+        except TimeoutError:
+            continue
+    return False
