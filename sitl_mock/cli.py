@@ -35,7 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gcs", metavar="HOST:PORT", help="also stream every vehicle to this address (as SITL --out)")
     parser.add_argument("--channels", metavar="N", default="8",
                         help="ground-station addresses each vehicle's port keeps as MAVLink channels "
-                             "(default 8; 1: one SITL serial port, locked to the first peer)")
+                             "(default 8; 1: one SITL serial port, locked to the first peer; "
+                             "0 with --gcs: hear only the --gcs address, as SITL's --out)")
     parser.add_argument("--ekf-warmup", metavar="S", default=str(DEFAULT_EKF_WARMUP_S),
                         help=f"simulated seconds until the EKF has a position and arming is allowed "
                              f"(default {DEFAULT_EKF_WARMUP_S:g}, as ArduCopter SITL)")
@@ -124,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
     speedup = _number("--speedup", args.speedup, low=0.0, high=100.0, low_open=True)
     warmup = _number("--ekf-warmup", args.ekf_warmup, low=0.0, high=3600.0)
     home = parse_home(args.home) if args.home is not None else None
-    channels = _integer("--channels", getattr(args, "channels", "8"), 1, 64)
+    channels = _integer("--channels", getattr(args, "channels", "8"), 0, 64)
     gcs = None
     if args.gcs is not None:
         host, port = parse_hostport(args.gcs)
@@ -132,6 +133,8 @@ def run(args: argparse.Namespace) -> int:
             gcs = (socket.gethostbyname(host), port)
         except OSError:
             raise InputError("--gcs", args.gcs, "a resolvable HOST:PORT") from None
+    if channels == 0 and gcs is None:
+        raise InputError("--channels", "0", "an integer in [1, 64], or 0 with --gcs HOST:PORT")
     key = None
     if args.signing_key is not None or (mission is not None and mission.signing.key_file is not None):
         from controller.links.keys import load_signing_key

@@ -142,7 +142,8 @@ class MockSwarm:
     max_channels:
         Ground-station addresses a vehicle's port keeps as channels. 1 is one SITL serial port: the
         first address that sends an accepted packet is the peer, everyone else is dropped unparsed
-        until it has been silent for :data:`CHANNEL_IDLE_S`.
+        until it has been silent for :data:`CHANNEL_IDLE_S`. 0 (with ``gcs``) is SITL's ``--out``
+        alone: only datagrams from the ``gcs`` address are heard.
     host:
         Address the vehicles bind.
     spacing_m:
@@ -218,8 +219,8 @@ class MockSwarm:
         self._routes: list[dict[tuple[int, int], set[tuple[str, int]]]] = [{} for _ in range(n)]
         #: per vehicle: datagrams dropped because every channel was taken by another address
         self.channel_dropped = [0] * n
-        if not 1 <= int(max_channels) <= 64:
-            raise ValueError("max_channels must be in [1, 64]")
+        if not 0 <= int(max_channels) <= 64 or (int(max_channels) == 0 and gcs is None):
+            raise ValueError("max_channels must be in [1, 64], or 0 with a gcs address")
         self.max_channels = int(max_channels)
         #: per vehicle: (address, frames) answers queued for the end of the loop turn
         self._replies: list[list[tuple[tuple[str, int], list[bytes]]]] = [[] for _ in range(n)]
@@ -460,6 +461,8 @@ class MockSwarm:
         chans = self._channels[i]
         if addr in chans or addr == self.gcs or len(chans) < self.max_channels:
             return True
+        if not chans:
+            return False  # max_channels 0: only the gcs address is heard
         oldest = min(chans, key=chans.__getitem__)
         if chans[oldest] > time.monotonic() - CHANNEL_IDLE_S:
             return False

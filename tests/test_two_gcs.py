@@ -196,3 +196,39 @@ def _wait_recv(s: socket.socket, seconds: float = 1.0) -> bool:
         except TimeoutError:
             continue
     return False
+
+
+def test_mock_with_only_a_gcs_address_hears_only_that_peer() -> None:
+    """``skyrelay mock --gcs HOST:PORT --channels 0`` is SITL's ``--out`` alone (a ``udpclient``
+    socket connect()ed to one peer): the GCS address is answered, everyone else dropped and counted."""
+    gcs, stranger = _udp(), _udp()
+    sw = MockSwarm(count=1, base_port=None, speedup=5.0, ekf_warmup_s=0.0, gcs=gcs.getsockname(),
+                   max_channels=0).start()
+    dest = ("127.0.0.1", sw.ports[0])
+    mav = M.MAVLink(None, srcSystem=255, srcComponent=190)
+    ask = mav.param_request_read_encode(1, 1, b"SYSID_THISMAV", -1).pack(mav)
+    parser = M.MAVLink(None)
+
+    def answered(s: socket.socket, seconds: float) -> bool:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            try:
+                if any(m.get_type() == "PARAM_VALUE" for m in parser.parse_buffer(s.recv(4096)) or []):
+                    return True
+            except (TimeoutError, M.MAVError):
+                continue
+        return False
+
+    try:
+        for _ in range(3):
+            stranger.sendto(ask, dest)
+        assert not _wait_recv(stranger, 0.3), "a stranger was answered"
+        assert sw.channel_dropped[0] == 3 and not sw._channels[0]
+        gcs.sendto(ask, dest)
+        assert answered(gcs, 2.0)
+    finally:
+        gcs.close()
+        stranger.close()
+        sw.stop()
+    with pytest.raises(ValueError, match="0 with a gcs"):
+        MockSwarm(count=1, base_port=None, max_channels=0)

@@ -358,10 +358,11 @@ class MissionLoop:
             # ArduPilot forwards a GCS heartbeat only to links where that system/component id has
             # not been seen: a station with this controller's ids (255/190) stays invisible
             other = "its system id not seen: it uses this controller's ids, 255/190"
-        which = ", ".join(map(str, armed)) if armed else ", ".join(map(str, sysids))
+        named = armed or list(sysids)
+        which = f"vehicle{'s' if len(named) > 1 else ''} {', '.join(map(str, named))}"
         state = "already armed" if armed else "on a link with another ground station"
-        self.event("refused_controlled", vehicles=armed or list(sysids), other=other)
-        raise MissionAbort(f"vehicles {which} {state}: another ground station ({other}) is flying them; "
+        self.event("refused_controlled", vehicles=named, other=other)
+        raise MissionAbort(f"{which} {state}: another ground station ({other}) is flying them; "
                            "refusing to command them (vehicles.other_gcs = \"refuse\"); nothing was sent "
                            "but GCS heartbeats and telemetry requests")
 
