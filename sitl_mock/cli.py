@@ -1,8 +1,9 @@
 """``skyrelay mock``: run a mock ArduCopter swarm on UDP until Ctrl-C or SIGTERM.
 
 Vehicle ``i`` (system id ``i + 1``, or the mission's ``uavs.sysids``) listens on
-``127.0.0.1:(base_port + i)`` and answers whoever last sent it a valid packet; ``--gcs`` also
-streams every vehicle's traffic to one address, as SITL's ``--out``. Every bad argument is one
+``127.0.0.1:(base_port + i)`` and streams to every address that sent it a valid packet (one MAVLink
+channel each, see :mod:`sitl_mock.swarm`); ``--gcs`` also streams every vehicle's traffic to one
+address, as SITL's ``--out``. Every bad argument is one
 :class:`~controller.core.errors.InputError` line and exit code 2. The signing key is never printed.
 Top-level imports are light: the swarm (numpy, pymavlink) loads only when the command runs.
 """
@@ -32,6 +33,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mission", metavar="MISSION.toml",
                         help="mission file: origin, initial positions (vehicles start on the ground below them)")
     parser.add_argument("--gcs", metavar="HOST:PORT", help="also stream every vehicle to this address (as SITL --out)")
+    parser.add_argument("--channels", metavar="N", default="8",
+                        help="ground-station addresses each vehicle's port keeps as MAVLink channels "
+                             "(default 8; 1: one SITL serial port, locked to the first peer; "
+                             "0 with --gcs: hear only the --gcs address, as SITL's --out)")
     parser.add_argument("--ekf-warmup", metavar="S", default=str(DEFAULT_EKF_WARMUP_S),
                         help=f"simulated seconds until the EKF has a position and arming is allowed "
                              f"(default {DEFAULT_EKF_WARMUP_S:g}, as ArduCopter SITL)")
@@ -120,6 +125,7 @@ def run(args: argparse.Namespace) -> int:
     speedup = _number("--speedup", args.speedup, low=0.0, high=100.0, low_open=True)
     warmup = _number("--ekf-warmup", args.ekf_warmup, low=0.0, high=3600.0)
     home = parse_home(args.home) if args.home is not None else None
+    channels = _integer("--channels", getattr(args, "channels", "8"), 0, 64)
     gcs = None
     if args.gcs is not None:
         host, port = parse_hostport(args.gcs)
@@ -127,6 +133,8 @@ def run(args: argparse.Namespace) -> int:
             gcs = (socket.gethostbyname(host), port)
         except OSError:
             raise InputError("--gcs", args.gcs, "a resolvable HOST:PORT") from None
+    if channels == 0 and gcs is None:
+        raise InputError("--channels", "0", "an integer in [1, 64], or 0 with --gcs HOST:PORT")
     key = None
     if args.signing_key is not None or (mission is not None and mission.signing.key_file is not None):
         from controller.links.keys import load_signing_key
@@ -140,7 +148,8 @@ def run(args: argparse.Namespace) -> int:
     from sitl_mock.swarm import MockSwarm
 
     swarm = MockSwarm(count=n, base_port=base_port, speedup=speedup, home=home, mission=mission, gcs=gcs,
-                      ekf_warmup_s=warmup, signing_key=key, per_vehicle_keys=args.per_vehicle_keys)
+                      ekf_warmup_s=warmup, signing_key=key, per_vehicle_keys=args.per_vehicle_keys,
+                      max_channels=channels)
     try:
         swarm.bind()
     except OSError as err:

@@ -196,6 +196,27 @@ class MissionLoop:
         self.event(ev.kind, ev.sysid, **dict(ev.detail), **(
             {"policy": self.cfg.other_gcs} if ev.kind == "other_gcs" else {}))
 
+    def refuse_if_controlled(self, sysids: Sequence[int]) -> None:
+        """``vehicles.other_gcs = "refuse"`` (the default): before the first mode change or arming,
+        refuse a swarm on whose links another ground station was seen: :class:`MissionAbort`,
+        nothing held, nothing commanded.
+
+        ArduPilot forwards a GCS heartbeat to every other link except those where that system and
+        component id was already heard (``MAVLink_routing.cpp``), so a station with *this*
+        controller's ids stays invisible and its vehicles look like a swarm left by an earlier run,
+        which pre-flight adopts (issue 12's second run). Two controllers on one swarm are told apart
+        only by distinct ``vehicles.gcs_sysid``: give each its own.
+        """
+        if self.cfg.other_gcs != "refuse" or self._other_gcs is None:
+            return
+        other = f"system id {self._other_gcs.detail.get('other_sysid')}"
+        named = list(sysids)
+        which = f"vehicle{'s' if len(named) > 1 else ''} {', '.join(map(str, named))}"
+        self.event("refused_controlled", vehicles=named, other=other)
+        raise MissionAbort(f"{which} on a link with another ground station ({other}): refusing to command "
+                           "them (vehicles.other_gcs = \"refuse\"); nothing was sent but GCS heartbeats and "
+                           "telemetry requests")
+
     def _check_other_gcs(self) -> None:
         """Abort under ``vehicles.other_gcs = "abort"`` once a link has shown another ground station."""
         if self._other_gcs is not None and self.cfg.other_gcs == "abort":

@@ -109,8 +109,10 @@ class Preflight:
         ml.event("phase", phase="connect", links=len(ml.links))
         await b.connect(ml.links)
         await self.first_contact(sysids)
+        ml.refuse_if_controlled(sysids)
         ml.event("phase", phase="request_telemetry")
         await ml.guard.all(sysids, self.request_telemetry)
+        ml.refuse_if_controlled(sysids)  # a routed heartbeat may have arrived meanwhile
         ml.event("phase", phase="wait_position")
         await self.wait_positions(sysids, ml.wall(cfg.ekf_timeout_s), progress=True)
         await self.check_parameters(sysids)
