@@ -204,7 +204,8 @@ def test_a_step_without_powers_holds_the_caps_at_the_measured_positions(objectiv
 
 
 def test_run_raises_the_flow_and_stops_by_the_rule() -> None:
-    m = paper(max_iterations=200)
+    # the paper rule: every model iteration is a flown one, so the stopping test shows in the results
+    m = paper(max_iterations=200, step_rule="paper")
     pl = Planner(m)
     seen: list[int] = []
     results = pl.run(progress=lambda r: seen.append(r.iteration))
@@ -336,3 +337,63 @@ def test_clip_setpoint_limits_speed_and_box_and_says_so() -> None:
     assert any("vehicles 0 and 1: separation 1.00 m raised to 2 m" in e for e in events2)
     with pytest.raises(ValueError):
         clip_setpoint(cur, tgt[:2], box, 1.0)
+
+
+# ------------------------------------------------------------------------------------ step rules
+REFERENCE = Path(__file__).resolve().parent / "data" / "paper_rule_reference.json"
+
+
+def test_the_paper_rule_reproduces_the_run_from_before_the_step_rules_to_the_last_digit() -> None:
+    ref = json.loads(REFERENCE.read_text(encoding="utf-8"))
+    results = Planner(paper(step_rule="paper")).run()
+    assert [r.max_flow_bps for r in results] == ref["history_max_flow_bps"]
+    assert [r.lambda2 for r in results] == ref["history_lambda2"]
+    last = results[-1].to_json()
+    assert last["uav_positions_m"] == ref["uav_positions_m"] and last["uav_power_dbm"] == ref["uav_power_dbm"]
+    assert results[-1].iteration == ref["iterations"]
+
+
+def test_lookahead_flies_the_paper_trajectory_in_fewer_iterations_within_the_reach() -> None:
+    slow = Planner(paper(step_rule="paper"))
+    paper_run = slow.run()
+    fast = Planner(paper(step_rule="lookahead"))
+    run = fast.run()
+    # the same model trajectory, sampled: the final placement, powers and flow are the paper rule's
+    assert run[-1].max_flow_bps == paper_run[-1].max_flow_bps
+    np.testing.assert_array_equal(run[-1].uav_positions_m, paper_run[-1].uav_positions_m)
+    np.testing.assert_array_equal(run[-1].uav_power_w, paper_run[-1].uav_power_w)
+    assert fast.converged and sum(fast.flown_model_iterations) == len(paper_run) - 1
+    # every flown target is a paper-rule iterate within one control period's reach of the last one
+    by_flow = {r.max_flow_bps: r for r in paper_run}
+    reach = fast.reach_m
+    assert reach == 20.0
+    for before, after in zip(run[:-1], run[1:], strict=True):
+        moved = float(np.max(np.linalg.norm(after.uav_positions_m - before.uav_positions_m, axis=1)))
+        assert moved <= reach * (1 + 1e-12) and after.step_m == pytest.approx(moved, rel=1e-12)
+        np.testing.assert_array_equal(by_flow[after.max_flow_bps].uav_positions_m, after.uav_positions_m)
+
+    def to_95(results: list[IterationResult]) -> int:
+        return next(r.iteration for r in results if r.max_flow_bps >= 0.95 * results[-1].max_flow_bps)
+
+    assert 3 * to_95(run) <= to_95(paper_run) and 3 * (len(run) - 1) <= len(paper_run) - 1
+    periods, travel = fast.flight_clock_s(run)
+    assert periods[-1] == 2.0 * (len(run) - 1) and 0.0 < travel[-1] <= periods[-1]
+    slow_periods, slow_travel = slow.flight_clock_s(paper_run)
+    assert slow_periods[-1] == 2.0 * (len(paper_run) - 1) and travel[-1] < slow_travel[-1]
+
+
+def test_advance_plans_ahead_from_measured_positions_and_the_paper_rule_takes_one_step() -> None:
+    m = paper()
+    fast = Planner(m)
+    res = fast.advance(m.uav_initial_m)
+    assert fast.last_model_iterations > 1
+    assert 0.0 < res.step_m <= fast.reach_m * (1 + 1e-12)
+    # the lookahead's model iterations are the paper rule's steps from the same positions
+    slow = Planner(paper(step_rule="paper"))
+    step = slow.step(m.uav_initial_m)
+    for _ in range(fast.last_model_iterations - 1):
+        step = slow.step(step.uav_positions_m, slow.held_powers(step))
+    np.testing.assert_array_equal(step.uav_positions_m, res.uav_positions_m)
+    assert step.max_flow_bps == res.max_flow_bps
+    one = Planner(paper(step_rule="paper"))
+    assert one.advance(m.uav_initial_m).step_m <= m.planner.max_step_m + 1e-9 and one.last_model_iterations == 1

@@ -79,7 +79,8 @@ def test_sim_writes_null_for_infinite_thresholds(tmp_path: Path) -> None:
     doc = json.loads(raw)
     assert doc["i_th_dbm"] == [None] * 7
     assert doc["worst_margin_db"] is None
-    assert doc["iterations"] == 3
+    # the cap counts model iterations; the default rule flies fewer
+    assert doc["model_iterations"] == 3 and doc["iterations"] == doc["flown_iterations"] <= 3
 
 
 def test_sim_rejects_a_bad_mission_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -12,7 +12,13 @@ has no infinity)::
      "history": [{"iteration", "max_flow_bps", "lambda2", "uav_positions_m", "uav_power_dbm", ...}],
      ... extras: "initial_max_flow_bps", "hop_rates_bps", "worst_margin_db", "caps_hold",
      "p_cap_dbm", "total_power_w", "maxmin_total_power_w", "laplacian", "topology", "objective",
-     "mode", "converged", "mission", "frame", "origin"}
+     "mode", "converged", "mission", "frame", "origin",
+     flight time (last, so the keys above are those of the paper rule's document): "step_rule",
+     "flown_iterations", "model_iterations", "model_iterations_per_flown", "control_period_s",
+     "max_speed_m_s", "reach_m", "flight_time_s", "travel_time_s", "iterations_to_95", "time_to_95_s"}
+
+The closing line on stderr gives the flown and planned iterations and the flight time
+(:func:`flight_summary`).
 """
 
 from __future__ import annotations
@@ -20,12 +26,12 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from controller.optim.planner import IterationResult
+    from controller.optim.planner import IterationResult, Planner
 
-__all__ = ["add_arguments", "run", "progress_line"]
+__all__ = ["add_arguments", "run", "progress_line", "flight_summary"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -73,8 +79,38 @@ def run(args: argparse.Namespace) -> int:
             logger.close()
     last = results[-1]
     converged = planner.converged
-    write_result(result_json(mission, results, converged=converged), args.out)
+    doc = result_json(mission, results, converged=converged)
+    doc.update(flight_summary(planner, results))
+    write_result(doc, args.out)
     initial = results[0].max_flow_bps
-    print(f"max flow {initial:.1f} -> {last.max_flow_bps:.1f} bit/s in {last.iteration} iterations"
+    print(f"max flow {initial:.1f} -> {last.max_flow_bps:.1f} bit/s in {last.iteration} flown iterations "
+          f"({doc['model_iterations']} planned, step rule {doc['step_rule']}), flight time "
+          f"{doc['flight_time_s']:.1f} s at {doc['control_period_s']:g} s per control period"
           f"{'' if converged else ' (iteration cap)'}", file=sys.stderr)
     return 0
+
+
+def flight_summary(planner: "Planner", results: "list[IterationResult]") -> dict[str, Any]:
+    """The result JSON's flight-time keys (appended after ``history``; the other keys are unchanged).
+
+    ``flight_time_s`` counts a control period per flown iteration (more for a move beyond one
+    period's reach), ``travel_time_s`` the lower bound of every move at ``max_speed_m_s``
+    (:meth:`Planner.flight_clock_s`); ``time_to_95_s`` and ``iterations_to_95`` are the first
+    flown iteration whose max flow reaches 95% of the final one.
+    """
+    periods, travel = planner.flight_clock_s(results)
+    final = results[-1].max_flow_bps
+    k95 = next(k for k, r in enumerate(results) if r.max_flow_bps >= 0.95 * final)
+    return {
+        "step_rule": planner.step_rule,
+        "flown_iterations": int(results[-1].iteration),
+        "model_iterations": int(sum(planner.flown_model_iterations)),
+        "model_iterations_per_flown": [int(k) for k in planner.flown_model_iterations],
+        "control_period_s": float(planner.mission.vehicles.control_period_s),
+        "max_speed_m_s": float(planner.mission.safety.max_speed_m_s),
+        "reach_m": planner.reach_m,
+        "flight_time_s": float(periods[-1]),
+        "travel_time_s": float(travel[-1]),
+        "iterations_to_95": int(results[k95].iteration),
+        "time_to_95_s": float(periods[k95]),
+    }

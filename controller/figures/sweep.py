@@ -176,11 +176,20 @@ class RunOutcome:
 
 
 def run_spec(spec: RunSpec) -> RunOutcome:
-    """Run the planner to convergence on one mission variant (what a worker executes)."""
+    """Run the planner to convergence on one mission variant (what a worker executes).
+
+    Always under the paper's step rule (``planner.step_rule = "paper"``, one model iteration per
+    iteration): the figures reproduce the paper's Algorithm 1, whose Fig. 2 counts its iterations;
+    the default ``"lookahead"`` rule ends at the same placement in fewer flown iterations
+    (docs/RESULTS.md, "Mission time").
+    """
     from controller.optim.planner import Planner
 
+    mission = spec.mission
+    if mission.planner.step_rule != "paper":
+        mission = mission.replace(planner=dataclasses.replace(mission.planner, step_rule="paper"))
     t0 = time.perf_counter()
-    results = Planner(spec.mission).run()
+    results = Planner(mission).run()
     wall = time.perf_counter() - t0
     if not results:
         raise RuntimeError(f"planner returned no iterations for {spec.labels}")

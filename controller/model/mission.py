@@ -48,6 +48,10 @@ __all__ = [
 
 SPEED_OF_LIGHT_M_S = 299_792_458.0
 PLANE_MODES = ("3d", "xy", "xz", "yz")
+#: ``planner.step_rule``: one model iteration per flown one (``"paper"``, Algorithm 1 as written) or
+#: model iterations planned ahead within one control period's reach (``"lookahead"``, the default;
+#: :mod:`controller.optim.planner`).
+STEP_RULES = ("paper", "lookahead")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -160,7 +164,10 @@ class GraphConfig:
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    """Algorithm 1 settings. ``mode`` restricts motion to 3D or one plane (xy, xz, yz)."""
+    """Algorithm 1 settings. ``mode`` restricts motion to 3D or one plane (xy, xz, yz).
+
+    ``step_rule`` (:data:`STEP_RULES`) says how many model iterations one flown iteration takes.
+    """
 
     objective: str = "lambda2"
     mode: str = "3d"
@@ -169,6 +176,7 @@ class PlannerConfig:
     epsilon_bps: float = 1.0
     min_power_stage: bool = True
     softmin_temperature_bps: float = 1000.0
+    step_rule: str = "lookahead"
 
 
 @dataclass(frozen=True)
@@ -578,6 +586,7 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Pat
         min_power_stage=pl.boolean("min_power_stage", PlannerConfig.min_power_stage),
         softmin_temperature_bps=pl.number("softmin_temperature_bps", PlannerConfig.softmin_temperature_bps,
                                           low=0.0, low_open=True),
+        step_rule=pl.string("step_rule", PlannerConfig.step_rule, choices=STEP_RULES),
     )
     pl.finish()
 

@@ -75,6 +75,7 @@ survivors in chain order); per-N structures (topology, exponents, fading draws) 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -85,14 +86,14 @@ from numpy.typing import NDArray
 from controller.core.errors import InputError
 from controller.core.units import w_to_dbm
 from controller.model import maxflow
-from controller.model.mission import Mission
+from controller.model.mission import STEP_RULES, Mission
 from controller.model.radio import LinkState, RadioModel
 from controller.model.spectral import ObjectiveValue, lambda2_objective, softmin_objective
 from controller.optim import power
 from controller.optim.safety import project
 
-__all__ = ["MAX_BACKTRACKS", "STAGE1_RTOL", "HOLD_POWERS", "IterationResult", "Planner", "max_flow_bps",
-           "json_float", "json_array"]
+__all__ = ["MAX_BACKTRACKS", "STAGE1_RTOL", "HOLD_POWERS", "STEP_RULES", "LOOKAHEAD_MAX_ITERATIONS",
+           "IterationResult", "Planner", "max_flow_bps", "json_float", "json_array"]
 
 #: Halvings of the step length before a trajectory step is rejected (5 m / 2^12 is about 1 mm).
 MAX_BACKTRACKS = 12
@@ -102,6 +103,24 @@ STAGE1_RTOL = 1.0e-6
 
 #: Which powers :meth:`Planner.run` holds fixed during the trajectory step (see the module docstring).
 HOLD_POWERS = ("caps", "max_min", "min_power")
+
+#: Model iterations one flown iteration of the ``"lookahead"`` rule may plan at most (the reach of
+#: one control period usually ends the lookahead first: 4 to 10 steps of 5 m within 20 m).
+LOOKAHEAD_MAX_ITERATIONS = 32
+
+#: Relative slack of the reach test (rounding of a displacement exactly at the reach).
+_REACH_RTOL = 1e-12
+
+#: Which model iterate within the reach a flown ``"lookahead"`` iteration flies to: the last one
+#: (the default: the model trajectory is the paper rule's) or the one of highest max flow
+#: (a candidate kept to repeat the comparison, ``python benchmarks/mission_time.py --candidates``).
+_LOOKAHEAD_PICKS = ("last", "best")
+
+
+def _max_displacement(a_m: NDArray[np.float64], b_m: NDArray[np.float64]) -> float:
+    """Largest per-UAV distance between two ``(N, 3)`` placements (mission ENU m)."""
+    d = np.asarray(a_m, dtype=float) - np.asarray(b_m, dtype=float)
+    return float(np.sqrt(np.max(np.einsum("ij,ij->i", d, d)))) if d.size else 0.0
 
 _PLANE_FROZEN_AXIS = {"3d": None, "xy": 2, "xz": 1, "yz": 0}
 
@@ -271,10 +290,20 @@ class Planner:
         :data:`STAGE1_RTOL` (relative); zero unless the solver fails.
     """
 
-    def __init__(self, mission: Mission, hold_powers: str = "caps") -> None:
+    def __init__(self, mission: Mission, hold_powers: str = "caps", lookahead_pick: str = "last") -> None:
         if hold_powers not in HOLD_POWERS:
             raise InputError("hold_powers", hold_powers, f"one of {', '.join(HOLD_POWERS)}")
+        if lookahead_pick not in _LOOKAHEAD_PICKS:
+            raise InputError("lookahead_pick", lookahead_pick, f"one of {', '.join(_LOOKAHEAD_PICKS)}")
         self.hold_powers = hold_powers
+        self.lookahead_pick = lookahead_pick
+        self.step_rule = mission.planner.step_rule
+        #: Model iterations behind each flown iteration of the last :meth:`run` (all 1 under ``"paper"``).
+        self.flown_model_iterations: list[int] = []
+        #: Model iterations behind the last :meth:`advance`.
+        self.last_model_iterations = 0
+        # a model step computed beyond the reach, kept for the flown iteration that starts where it did
+        self._pending: tuple[NDArray[np.float64], NDArray[np.float64] | None, IterationResult] | None = None
         self.stage1_mismatches = 0
         self.mission = mission
         self.config = mission.planner
@@ -498,18 +527,138 @@ class Planner:
             return result.uav_power_w
         return result.p_cap_w
 
+    # ------------------------------------------------------------------ step rules
+    @property
+    def reach_m(self) -> float:
+        """How far a UAV flies in one control period at the mission's speed, m.
+
+        ``safety.max_speed_m_s * vehicles.control_period_s``: the distance the mission loop's
+        ``clip_setpoint`` lets a setpoint move a vehicle per period.
+        """
+        return float(self.box.max_speed_m_s) * float(self.mission.vehicles.control_period_s)
+
+    def flight_clock_s(self, results: list[IterationResult]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Mission time (s) at the end of each of ``results`` (a :meth:`run`'s list), two ways.
+
+        Returns
+        -------
+        periods_s, travel_s
+            ``periods_s``: each flown iteration costs ``vehicles.control_period_s`` times
+            ``max(1, ceil(step_m / reach_m))`` (the mission loop plans once per control period and
+            a setpoint moves a vehicle at most :attr:`reach_m` per period; with ArduPilot's default
+            ``WPNAV_ACCEL`` of 2.5 m/s^2 a move of 5 m already takes about 2.8 s, more than the
+            default 2 s period). ``travel_s``: the lower bound ``step_m / max_speed_m_s`` per
+            iteration (no acceleration, no wait). Iteration-0 entries and iterations that move
+            nothing cost 0 in both.
+        """
+        period = float(self.mission.vehicles.control_period_s)
+        speed = float(self.box.max_speed_m_s)
+        reach = self.reach_m
+        periods = np.zeros(len(results))
+        travel = np.zeros(len(results))
+        for k, r in enumerate(results):
+            prev_p = periods[k - 1] if k else 0.0
+            prev_t = travel[k - 1] if k else 0.0
+            moves = r.iteration > 0 and r.step_m > 0.0
+            periods[k] = prev_p + (period * max(1, math.ceil(r.step_m / reach * (1.0 - _REACH_RTOL))) if moves else 0.0)
+            travel[k] = prev_t + (r.step_m / speed if moves else 0.0)
+        return periods, travel
+
+    def _model_step(self, uav: NDArray[np.float64], p: NDArray[np.float64] | None) -> IterationResult:
+        """:meth:`step`, or the step already computed from exactly these positions and powers."""
+        pend, self._pending = self._pending, None
+        if pend is not None and np.array_equal(pend[0], uav) and (
+                (p is None and pend[1] is None) or (p is not None and pend[1] is not None
+                                                    and np.array_equal(pend[1], p))):
+            return pend[2]
+        return self.step(uav, p)
+
+    def _plan_ahead(self, uav: NDArray[np.float64], p: NDArray[np.float64] | None, prev: IterationResult | None,
+                    stalled: int, budget: int) -> tuple[IterationResult, int, int, bool, list[str]]:
+        """Model iterations from ``uav`` while every UAV stays within :attr:`reach_m` of it.
+
+        The iterations are those of the paper rule (:meth:`step` holding :meth:`held_powers`), with
+        its stopping test (``stalled`` consecutive stalls so far, against ``prev``). The first
+        model iterate beyond the reach is kept for the next flown iteration (:meth:`_model_step`),
+        so a run flies the paper rule's model trajectory, sampled once per control period.
+
+        Returns
+        -------
+        chosen, n_model, stalled, converged, events
+            The iterate to fly to, the model iterations taken, the stall count after them, whether
+            the stopping test fired, and the events of every model iteration.
+        """
+        start = uav
+        reach = self.reach_m * (1.0 + _REACH_RTOL)
+        eps = float(self.config.epsilon_bps)
+        inner: list[IterationResult] = []
+        events: list[str] = []
+        converged = False
+        pos, held, last = uav, p, prev
+        while len(inner) < budget:
+            res = self._model_step(pos, held)
+            if inner and _max_displacement(res.uav_positions_m, start) > reach:
+                self._pending = (pos, held, res)
+                break
+            inner.append(res)
+            events.extend(res.events)
+            if last is not None and abs(res.max_flow_bps - last.max_flow_bps) <= eps:
+                stalled += 1
+                if stalled >= 2 or res.step_m == 0.0:
+                    converged = True
+                    break
+            else:
+                stalled = 0
+            last = res
+            pos, held = res.uav_positions_m, self.held_powers(res)
+        chosen = inner[-1]
+        if self.lookahead_pick == "best" and not converged:
+            k = max(range(len(inner)), key=lambda j: (inner[j].max_flow_bps, j))
+            if k != len(inner) - 1:
+                chosen, self._pending, stalled = inner[k], None, 0
+        return chosen, len(inner), stalled, converged, events
+
+    def advance(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64] | None = None) -> IterationResult:
+        """One flown iteration under ``planner.step_rule`` from the given (measured) positions (mission ENU m).
+
+        ``"paper"``: one :meth:`step`. ``"lookahead"``: model iterations (:meth:`step`, each from
+        the previous one's targets) while every UAV stays within :attr:`reach_m` of ``uav_m``,
+        at most :data:`LOOKAHEAD_MAX_ITERATIONS`, stopping early at the paper's stopping test;
+        the result is the last model iterate within the reach, with ``step_m`` its largest
+        displacement from ``uav_m`` and the events of every model iteration.
+        :attr:`last_model_iterations` says how many model iterations it took.
+        """
+        if self.step_rule == "paper":
+            self.last_model_iterations = 1
+            return self.step(uav_m, p_w)
+        uav = np.asarray(uav_m, dtype=float).reshape(-1, 3)
+        p = None if p_w is None else np.asarray(p_w, dtype=float).reshape(-1)
+        chosen, k, _, _, events = self._plan_ahead(uav, p, None, 0, LOOKAHEAD_MAX_ITERATIONS)
+        self.last_model_iterations = k
+        return dataclasses.replace(chosen, step_m=_max_displacement(chosen.uav_positions_m, uav),
+                                   events=tuple(events))
+
     def run(self, progress: Callable[[IterationResult], None] | None = None) -> list[IterationResult]:
         """Iterate from ``mission.uav_initial_m`` to convergence (see the module docstring).
 
-        Returns the iteration-0 evaluation of the initial placement followed by iterations 1..k;
-        ``progress`` is called with each, in order.
+        Returns the iteration-0 evaluation of the initial placement followed by the flown
+        iterations 1..k; ``progress`` is called with each, in order. Under ``"lookahead"`` a flown
+        iteration is the last model iterate within :attr:`reach_m` of the previous one (its
+        ``step_m`` the largest displacement, its events those of all its model iterations), the
+        stopping test runs on the model iterations, and ``planner.max_iterations`` caps the model
+        iterations, so the run ends where the paper rule's does; :attr:`flown_model_iterations`
+        says how many model iterations each flown one took.
         """
         self._iteration = 0
         self.converged = False
         self.stage1_mismatches = 0
+        self.flown_model_iterations = []
+        self._pending = None
         results = [self.evaluate(self.mission.uav_initial_m, iteration=0)]
         if progress is not None:
             progress(results[0])
+        if self.step_rule != "paper":
+            return self._run_lookahead(results, progress)
         eps = float(self.config.epsilon_bps)
         stalled = 0
         while len(results) <= self.config.max_iterations:
@@ -518,6 +667,7 @@ class Planner:
             results.append(res)
             if progress is not None:
                 progress(res)
+            self.flown_model_iterations.append(1)
             if abs(res.max_flow_bps - prev.max_flow_bps) <= eps:
                 stalled += 1
                 if stalled >= 2 or res.step_m == 0.0:
@@ -525,4 +675,29 @@ class Planner:
                     break
             else:
                 stalled = 0
+        return results
+
+    def _run_lookahead(self, results: list[IterationResult],
+                       progress: Callable[[IterationResult], None] | None) -> list[IterationResult]:
+        """:meth:`run` under the ``"lookahead"`` rule, after the iteration-0 entry."""
+        prev = results[0]
+        stalled = 0
+        n_model = 0
+        cap = int(self.config.max_iterations)
+        while n_model < cap:
+            start = prev.uav_positions_m
+            chosen, k, stalled, converged, events = self._plan_ahead(
+                start, self.held_powers(prev), prev, stalled, min(LOOKAHEAD_MAX_ITERATIONS, cap - n_model))
+            n_model += k
+            self.flown_model_iterations.append(k)
+            res = dataclasses.replace(chosen, iteration=len(results),
+                                      step_m=_max_displacement(chosen.uav_positions_m, start), events=tuple(events))
+            results.append(res)
+            if progress is not None:
+                progress(res)
+            prev = res
+            if converged:
+                self.converged = True
+                break
+        self._pending = None
         return results
