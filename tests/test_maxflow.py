@@ -82,10 +82,31 @@ def test_huge_dynamic_range_is_refined_to_exact() -> None:
     cap[2, 3] = cap[3, 2] = 1e9
     cap[0, 3] = cap[3, 0] = 1e-3
     cap[1, 3] = cap[3, 1] = 0.5
-    res = mesh_max_flow(cap)
     # min cut {0, 1}: 1e9 (1-2) + 0.5 (1-3) + 1e-3 (0-3); float64 resolves 1e-7 at 1e9
+    res = mesh_max_flow(cap, small_nodes=0)  # scipy's int32 solves alone
     assert abs(res.flow_bps - (1e9 + 0.5 + 1e-3)) <= 1e-6
     assert res.rounds >= 2
+    small = mesh_max_flow(cap)  # the float kernel: one solve
+    assert abs(small.flow_bps - (1e9 + 0.5 + 1e-3)) <= 1e-6 and small.rounds == 1
+    assert_feasible_flow(cap, small.flow_matrix_bps, 0, 3, small.flow_bps)
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_the_small_graph_kernel_agrees_with_scipy(seed: int) -> None:
+    rng = np.random.default_rng(1000 + seed)
+    n = int(rng.integers(2, 40))
+    cap = random_mesh(rng, n, decades=float(rng.choice([1.0, 4.0, 9.0])))
+    if seed % 3 == 0:  # directed capacities too
+        cap = cap * 10.0 ** rng.uniform(-1, 1, cap.shape)
+        np.fill_diagonal(cap, 0.0)
+    ours = mesh_max_flow(cap)
+    ref = mesh_max_flow(cap, small_nodes=0)
+    assert ours.rounds == 1  # the kernel closed the gap itself, scipy did not run
+    assert ours.flow_bps == pytest.approx(ref.flow_bps, rel=1e-12, abs=1e-12)
+    assert ours.cut_bps == pytest.approx(ref.cut_bps, rel=1e-12, abs=1e-12)
+    assert ours.gap_bps <= 1e-12 * max(ours.flow_bps, 1.0)
+    assert ours.source_side[0] and not ours.source_side[n - 1]
+    assert_feasible_flow(cap, ours.flow_matrix_bps, 0, n - 1, ours.flow_bps)
 
 
 def test_line_case_agrees_everywhere() -> None:

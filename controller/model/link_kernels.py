@@ -30,7 +30,7 @@ import numpy as np
 from numba import types as _nt
 from numpy.typing import NDArray
 
-__all__ = ["sigmoid", "dense_pairs", "hop_rates", "link_state", "rate_vjp"]
+__all__ = ["sigmoid", "dense_pairs", "hop_rates", "link_state", "rate_vjp", "power_caps"]
 
 _f = _nt.float64
 _i = _nt.int64
@@ -85,7 +85,7 @@ def hop_rates(p_node_w: NDArray[np.float64], tx: NDArray[np.intp], coef: NDArray
         rates_out[e] = half_b_over_ln2 * (math.log1p(sir_out[e]) + math.log1p(sir_out[n_edges + e]))
 
 
-@numba.njit(_nt.Tuple((_cube, _mat, _mat, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec))(
+@numba.njit(_nt.Tuple((_mat, _mat, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec))(
     _mat, _vec, _ivec, _ivec, _vec, _vec, _f, _mat, _vec, _mat, _f,
     _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f, _f, _f), **_OPTS)
 def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, si_power_w, g2_si,  # type: ignore[no-untyped-def]
@@ -93,31 +93,33 @@ def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, s
                floor_w, half_b_over_ln2):
     """Every link quantity of one configuration (``RadioModel.evaluate``'s arithmetic).
 
-    Returns ``(si_diff_m, si_d_m, si_h2, interference_rx_w, safety_sum_w, d_m, h2, u_hop, den_w,
-    coef, sir, rates_bps)``, the :class:`~controller.model.radio.LinkState` fields of the same names.
-    ``floor_w`` is added to every SIR denominator (``radio.SAFETY_TOL_W``).
+    Returns ``(si_d_m, si_h2, interference_rx_w, safety_sum_w, d_m, h2, u_hop, den_w, coef, sir,
+    rates_bps)``, the :class:`~controller.model.radio.LinkState` fields of the same names.
+    ``floor_w`` is added to every SIR denominator (``radio.SAFETY_TOL_W``). The node-SI loop is the
+    one ``O(N M)`` part; it writes two ``(N+2, M)`` arrays and nothing per axis (:func:`rate_vjp`
+    forms the node-minus-SI vectors again), so at N = 4096, M = 448 it is bound by ``d ** -alpha``
+    rather than by memory traffic.
     """
     n = nodes_m.shape[0]
     m = si_m.shape[0]
     n_hops = tx.shape[0]
     # SI interference at every primary node (the SIs are ground nodes: A2G)
-    si_diff = np.empty((n, m, 3))
     si_d = np.empty((n, m))
     si_h2 = np.empty((n, m))
     interference = np.zeros(n)
     for a in range(n):
+        xa, ya, za = nodes_m[a, 0], nodes_m[a, 1], nodes_m[a, 2]
+        acc = 0.0
         for s in range(m):
-            dx = nodes_m[a, 0] - si_m[s, 0]
-            dy = nodes_m[a, 1] - si_m[s, 1]
-            dz = nodes_m[a, 2] - si_m[s, 2]
-            si_diff[a, s, 0] = dx
-            si_diff[a, s, 1] = dy
-            si_diff[a, s, 2] = dz
+            dx = xa - si_m[s, 0]
+            dy = ya - si_m[s, 1]
+            dz = za - si_m[s, 2]
             d = math.sqrt(dx * dx + dy * dy + dz * dz)
             si_d[a, s] = d
             g = g2_si[a, s] * gain_scale * d ** (-alpha_a2g)
             si_h2[a, s] = g
-            interference[a] += g * si_power_w[s]
+            acc += g * si_power_w[s]
+        interference[a] = acc
     # safety sum over the neighbour pairs within the cutoff
     safety = np.zeros(n)
     for k in range(pair_i.shape[0]):
@@ -144,13 +146,13 @@ def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, s
     sir = np.empty(n_hops)
     rates = np.empty(n_hops // 2)
     hop_rates(p_node_w, tx, coef, half_b_over_ln2, sir, rates)
-    return si_diff, si_d, si_h2, interference, safety, d_hop, h2, u_hop, den, coef, sir, rates
+    return si_d, si_h2, interference, safety, d_hop, h2, u_hop, den, coef, sir, rates
 
 
-@numba.njit(_mat(_vec, _mat, _ivec, _ivec, _vec, _vec, _vec, _vec, _vec, _vec, _mat, _mat, _cube, _f,
+@numba.njit(_mat(_vec, _mat, _ivec, _ivec, _vec, _vec, _vec, _vec, _vec, _vec, _mat, _mat, _mat, _f,
                  _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f), **_OPTS)
 def rate_vjp(g_edge, nodes_m, tx, rx, alpha_hop, sir, den_w, d_m, u_hop, si_power_w, si_h2, si_d_m,  # type: ignore[no-untyped-def]
-             si_diff_m, alpha_a2g, pair_i, pair_j, pair_d_m, chi_w, zeta, kappa, ln_y0, r_int_m,
+             si_m, alpha_a2g, pair_i, pair_j, pair_d_m, chi_w, zeta, kappa, ln_y0, r_int_m,
              half_b_over_ln2):
     """``(n, 3)`` ``sum_e g_e d a_e / d r_node`` for every node (``RadioModel.rate_vjp``'s arithmetic).
 
@@ -181,7 +183,7 @@ def rate_vjp(g_edge, nodes_m, tx, rx, alpha_hop, sir, den_w, d_m, u_hop, si_powe
         for s_ in range(si_power_w.shape[0]):
             c = -c_node[a] * si_power_w[s_] * si_h2[a, s_] * (-alpha_a2g) / (si_d_m[a, s_] * si_d_m[a, s_])
             for ax in range(3):
-                grad[a, ax] += c * si_diff_m[a, s_, ax]
+                grad[a, ax] += c * (nodes_m[a, ax] - si_m[s_, ax])
     if pair_i.shape[0] == 0:
         return grad
     # safety sum: every pair (p, q) within the cutoff, with p and with q as the receiver
@@ -207,3 +209,22 @@ def rate_vjp(g_edge, nodes_m, tx, rx, alpha_hop, sir, den_w, d_m, u_hop, si_powe
                 grad[j, ax] += v
                 grad[i, ax] -= v
     return grad
+
+
+@numba.njit(_vec(_mat, _vec, _f), **_OPTS)
+def power_caps(uav_si_gain, i_th_w, p_max_w):  # type: ignore[no-untyped-def]
+    """``(N,)`` ``min(P_max, min_m I_th_m / |h_im|^2)`` (``RadioModel.power_caps_w``'s arithmetic), W.
+
+    ``uav_si_gain`` is ``(N, M)``; one pass with no ``(N, M)`` temporary. A zero gain gives an
+    infinite quotient, as numpy's division does.
+    """
+    n, m = uav_si_gain.shape
+    caps = np.empty(n)
+    for i in range(n):
+        c = p_max_w
+        for s in range(m):
+            q = i_th_w[s] / uav_si_gain[i, s]
+            if q < c:
+                c = q
+        caps[i] = c
+    return caps

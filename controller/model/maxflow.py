@@ -7,7 +7,10 @@ indexing"): ``0 = BS, 1..N = UAVs in chain order, N+1 = UE``.
 - Line topology: the flow is the minimum hop rate and the bottleneck is that hop
   (:func:`line_max_flow`).
 - Mesh (all pairs, undirected links of capacity ``a_ij = a_ji`` usable in either direction, each
-  modelled as two opposite arcs): :func:`mesh_max_flow` runs ``scipy.sparse.csgraph.maximum_flow``
+  modelled as two opposite arcs): up to :data:`SMALL_MESH_NODES` nodes, :func:`mesh_max_flow` first
+  runs its own shortest-augmenting-path kernel in float64 (:func:`_dense_augment`: the planner's
+  10-node mesh cost more in scipy's sparse-matrix set-up than in the solve) and returns it when its
+  cut closes the gap to ``rtol``; otherwise, and on larger graphs, ``scipy.sparse.csgraph.maximum_flow``
   (Dinic) on integer capacities. scipy computes in int32 (it silently wraps int64 input), so the
   rates are scaled by ``s = (2^31 - 1) / (2 U)`` where ``U`` is an upper bound on the flow (the
   smaller of the capacity leaving the source and entering the sink), arc capacities are clipped
@@ -28,16 +31,29 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
+import numba
 import numpy as np
 import scipy.sparse as sp
+from numba import types as _nt
 from numpy.typing import ArrayLike, NDArray
 from scipy.sparse.csgraph import maximum_flow
 
 from controller.core.errors import InputError
 
-__all__ = ["LineFlow", "MeshFlow", "line_max_flow", "mesh_max_flow", "min_cut_edges", "cut_capacity_bps"]
+__all__ = ["LineFlow", "MeshFlow", "SMALL_MESH_NODES", "line_max_flow", "mesh_max_flow", "min_cut_edges",
+           "cut_capacity_bps"]
 
 _INT32_MAX = 2**31 - 1
+
+#: Up to this many nodes :func:`mesh_max_flow` runs its own dense augmenting-path kernel in
+#: floating point (:func:`_dense_augment`) before any scipy call.
+SMALL_MESH_NODES = 64
+
+#: An arc counts as saturated when its residual is at most this fraction of its own scale
+#: ``max(capacity, |flow|)`` (float rounding of ``capacity - flow``, not a tolerance of the model).
+_RESIDUAL_RTOL = 1e-12
 
 
 @dataclass(frozen=True)
@@ -145,8 +161,55 @@ def _int_max_flow(residual: NDArray[np.float64], source: int, sink: int, bound: 
     return flow_i / scale, side
 
 
+@numba.njit(_nt.Tuple((_nt.float64[:, ::1], _nt.boolean[::1]))(_nt.float64[:, ::1], _nt.int64, _nt.int64, _nt.float64),
+            cache=True, error_model="numpy")
+def _dense_augment(cap, source, sink, rtol):  # type: ignore[no-untyped-def]
+    """Shortest augmenting paths (Edmonds-Karp) on a dense ``(n, n)`` capacity matrix, in float64.
+
+    Returns the antisymmetric net flow ``F`` (``F[u, v] <= cap[u, v]`` up to one rounding) and the
+    nodes reachable from the source in the final residual network (the source side of a minimum
+    cut). An arc ``u -> v`` is open while ``cap[u, v] - F[u, v] > rtol * max(cap[u, v], |F[u, v]|)``.
+    Every augmentation saturates an arc of a shortest path, so there are at most ``O(n E)`` of them.
+    """
+    n = cap.shape[0]
+    flow = np.zeros((n, n))
+    parent = np.empty(n, dtype=np.int64)
+    queue = np.empty(n, dtype=np.int64)
+    while True:
+        parent[:] = -1
+        parent[source] = source
+        head, tail = 0, 1
+        queue[0] = source
+        while head < tail and parent[sink] < 0:
+            u = queue[head]
+            head += 1
+            for v in range(n):
+                if parent[v] < 0:
+                    r = cap[u, v] - flow[u, v]
+                    if r > rtol * max(cap[u, v], abs(flow[u, v])) and r > 0.0:
+                        parent[v] = u
+                        queue[tail] = v
+                        tail += 1
+        if parent[sink] < 0:
+            break
+        b = math.inf
+        v = sink
+        while v != source:
+            u = parent[v]
+            b = min(b, cap[u, v] - flow[u, v])
+            v = u
+        v = sink
+        while v != source:
+            u = parent[v]
+            flow[u, v] += b
+            flow[v, u] -= b
+            v = u
+    return flow, parent >= 0
+
+
 def mesh_max_flow(
-    capacity_bps: ArrayLike, source: int = 0, sink: int | None = None, rtol: float = 1e-12, max_rounds: int = 4
+    capacity_bps: ArrayLike, source: int = 0, sink: int | None = None, rtol: float = 1e-12, max_rounds: int = 4,
+    small_nodes: int = SMALL_MESH_NODES,
 ) -> MeshFlow:
     """Max flow from ``source`` (default the BS, node 0) to ``sink`` (default the UE, node n-1).
 
@@ -161,10 +224,20 @@ def mesh_max_flow(
         Stop refining once ``gap_bps <= rtol * flow_bps``.
     max_rounds:
         At most this many integer solves.
+    small_nodes:
+        Graphs of at most this many nodes try the float kernel first (0: scipy alone).
     """
     n = np.shape(capacity_bps)[0] if np.ndim(capacity_bps) == 2 else 0
     sink = n - 1 if sink is None else sink
     c = _check_capacity(capacity_bps, source, sink)
+    if n <= small_nodes:
+        # small graphs: one float augmenting-path solve, certified by its cut; the scaled integer
+        # solves below run only if the gap were not closed
+        flow_m, side_s = _dense_augment(np.ascontiguousarray(c), source, sink, _RESIDUAL_RTOL)
+        value = float(flow_m[source].sum())
+        cut_s = cut_capacity_bps(c, side_s)
+        if not side_s[sink] and max(cut_s - value, 0.0) <= rtol * max(value, 0.0):
+            return MeshFlow(value, flow_m, side_s, cut_s, max(cut_s - value, 0.0), 1)
     net = np.zeros_like(c)
     side = np.zeros(n, dtype=bool)
     side[source] = True

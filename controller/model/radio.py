@@ -202,8 +202,8 @@ class LinkState:
         ``(N+2,)`` ``chi sum_{k != j} u(d_jk / r_int)`` at each node, W (truncated at the cutoff).
     pair_i, pair_j, pair_d_m:
         Unordered node pairs within the safety cutoff and their distances.
-    si_diff_m, si_d_m, si_h2:
-        ``(N+2, M, 3)`` node-minus-SI vectors, ``(N+2, M)`` distances and gains node <-> SI.
+    si_d_m, si_h2:
+        ``(N+2, M)`` distances and gains node <-> SI.
     """
 
     topology: Topology
@@ -221,7 +221,6 @@ class LinkState:
     pair_i: NDArray[np.intp]
     pair_j: NDArray[np.intp]
     pair_d_m: NDArray[np.float64]
-    si_diff_m: NDArray[np.float64]
     si_d_m: NDArray[np.float64]
     si_h2: NDArray[np.float64]
 
@@ -307,6 +306,7 @@ class RadioModel:
         self.si_m = np.ascontiguousarray(np.asarray(mission.interference.si_m, dtype=float).reshape(-1, 3))
         self.si_power_w = np.ascontiguousarray(mission.interference.si_power_w, dtype=float)
         self.i_th_w = np.asarray(mission.interference.i_th_w, dtype=float)
+        self._i_th_c = np.ascontiguousarray(self.i_th_w, dtype=float)
         self.fading = r.fading if fading is None else fading
         if self.fading not in ("none", "rayleigh"):
             raise ValueError(f"unknown fading {self.fading!r}")
@@ -388,7 +388,7 @@ class RadioModel:
         nodes = self.nodes(uav)
         p_node = self.node_powers(p_w)
         pi, pj, pd = self._pairs(s, nodes)
-        (si_diff, si_d, si_h2, interference, safety, d, h2, u_hop, den, coef, sir,
+        (si_d, si_h2, interference, safety, d, h2, u_hop, den, coef, sir,
          rates) = link_kernels.link_state(
             nodes, p_node, s.topology.tx, s.topology.rx, s.alpha_hop, s.g2_hop, self.gain_scale,
             self.si_m, self.si_power_w, s.g2_si, self.alpha_a2g, pi, pj, pd, self.chi_w, self.zeta,
@@ -396,7 +396,7 @@ class RadioModel:
         return LinkState(
             topology=s.topology, nodes_m=nodes, p_node_w=p_node, d_m=d, h2=h2, u_hop=u_hop, den_w=den,
             coef=coef, sir=sir, rates_bps=rates, interference_rx_w=interference, safety_sum_w=safety,
-            pair_i=pi, pair_j=pj, pair_d_m=pd, si_diff_m=si_diff, si_d_m=si_d, si_h2=si_h2,
+            pair_i=pi, pair_j=pj, pair_d_m=pd, si_d_m=si_d, si_h2=si_h2,
         )
 
     def with_powers(self, state: LinkState, p_w: NDArray[np.float64]) -> LinkState:
@@ -414,12 +414,11 @@ class RadioModel:
 
     def power_caps_w(self, state: LinkState) -> NDArray[np.float64]:
         """``(N,)`` ``p_cap_w = min(P_max, min_m I_th_m / |h_im|^2)`` (``eqn:joint_opt_4``, ``_5``), W."""
-        caps = np.full(state.n_uav, self.p_max_w)
-        if self.si_m.shape[0]:
-            with np.errstate(divide="ignore"):
-                per_si = self.i_th_w[None, :] / state.uav_si_gain
-            caps = np.minimum(caps, per_si.min(axis=1))
-        return caps
+        if not self.si_m.shape[0]:
+            return np.full(state.n_uav, self.p_max_w)
+        # one compiled pass over (N, M): the numpy version's (N, M) quotient cost more than the
+        # rest of a line iteration at N = 4096 (python benchmarks/planner.py)
+        return link_kernels.power_caps(np.ascontiguousarray(state.uav_si_gain), self._i_th_c, self.p_max_w)
 
     # ------------------------------------------------------------------ exact derivatives
     def rate_vjp(self, state: LinkState, g_edge: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -446,7 +445,7 @@ class RadioModel:
         s = self.structure(topo.n_uav)
         grad = link_kernels.rate_vjp(
             g, state.nodes_m, topo.tx, topo.rx, s.alpha_hop, state.sir, state.den_w, state.d_m,
-            state.u_hop, self.si_power_w, state.si_h2, state.si_d_m, state.si_diff_m, self.alpha_a2g,
+            state.u_hop, self.si_power_w, state.si_h2, state.si_d_m, self.si_m, self.alpha_a2g,
             state.pair_i, state.pair_j, state.pair_d_m, self.chi_w, self.zeta, self.kappa, self._ln_y0,
             self.r_int_m, self._half_b_over_ln2)
         return grad[1:-1]

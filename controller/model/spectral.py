@@ -31,8 +31,8 @@ UAV within a few ``r_int`` of ``p`` or ``q`` changes ``a_pq`` (:meth:`RadioModel
 
 Eigensolvers: the line topology's matrix is tridiagonal (the LAPACK bisection and inverse iteration
 of ``scipy.linalg.eigh_tridiagonal`` with ``select='i', select_range=(1, 1)``, O(N) per
-eigenpair); the mesh is dense
-(``scipy.linalg.eigh`` with ``subset_by_index=[1, 1]``). :func:`fiedler_dense` (full
+eigenpair); the mesh is dense (LAPACK ``dsyevr`` for the second eigenpair, what
+``scipy.linalg.eigh`` with ``subset_by_index=[1, 1]`` runs), both called directly. :func:`fiedler_dense` (full
 ``numpy.linalg.eigh``) is the reference for tests and the benchmark baseline only. The perturbation
 formula needs a simple ``lambda_2``; a repeated one has no gradient (only a subdifferential), and the
 planner's backtracking test then still guards every step.
@@ -127,8 +127,52 @@ def _tridiagonal_second(diag: NDArray[np.float64], off: NDArray[np.float64]) -> 
     return Fiedler(float(vals[0]), vecs[:, 0])
 
 
+_SYEVR = scipy.linalg.lapack.dsyevr
+_SYEVR_LWORK = scipy.linalg.lapack.dsyevr_lwork
+_lwork: dict[int, tuple[int, int]] = {}
+
+
+def _dense_second(m: NDArray[np.float64]) -> Fiedler:
+    """Second-smallest eigenpair of a dense symmetric matrix.
+
+    LAPACK ``dsyevr`` with ``range='I', il = iu = 2``, the very call ``scipy.linalg.eigh(m,
+    subset_by_index=[1, 1])`` makes (its default driver), made directly with the workspace sizes
+    cached per n: the wrapper's checks cost several times the solve at n = 10. A LAPACK complaint
+    falls back to the wrapper, which raises the proper error.
+    """
+    n = m.shape[0]
+    lw = _lwork.get(n)
+    if lw is None:
+        lw = _lwork[n] = tuple(int(x) for x in _SYEVR_LWORK(n, lower=0)[:2])  # type: ignore[assignment]
+    w, v, found, _, info = _SYEVR(m, compute_v=1, range="I", lower=0, il=2, iu=2, lwork=lw[0], liwork=lw[1])
+    if info == 0 and found == 1:
+        return Fiedler(float(w[0]), v[:, 0].copy())
+    vals, vecs = scipy.linalg.eigh(m, subset_by_index=[1, 1], check_finite=False)
+    return Fiedler(float(vals[0]), vecs[:, 0])
+
+
+# The last (rates, weights, variant, topology kind) and its eigenpair: a planner iteration asks for
+# lambda_2 at its new placement and caps, and the next one's gradient at exactly the same point.
+_last: tuple[NDArray[np.float64], NDArray[np.float64], str, str, Fiedler] | None = None
+
+
 def fiedler(rates: NDArray[np.float64], topo: Topology, weights: NDArray[np.float64], variant: str) -> Fiedler:
-    """``lambda_2`` and Fiedler vector using the structure: tridiagonal on the line, dense subset on the mesh."""
+    """``lambda_2`` and Fiedler vector using the structure: tridiagonal on the line, dense subset on the mesh.
+
+    The last call's answer is kept: the same rates, weights, variant and topology kind (compared
+    exactly) return the same :class:`Fiedler` (treat its vector as read-only).
+    """
+    global _last
+    hit = _last
+    if (hit is not None and hit[2] == variant and hit[3] == topo.kind and np.array_equal(hit[0], rates)
+            and np.array_equal(hit[1], weights)):
+        return hit[4]
+    f = _fiedler(rates, topo, weights, variant)
+    _last = (np.array(rates, dtype=float), np.array(weights, dtype=float), variant, topo.kind, f)
+    return f
+
+
+def _fiedler(rates: NDArray[np.float64], topo: Topology, weights: NDArray[np.float64], variant: str) -> Fiedler:
     if topo.kind == "line":
         beta = _degrees(rates, topo)
         if variant == "weighted":
@@ -140,9 +184,7 @@ def fiedler(rates: NDArray[np.float64], topo: Topology, weights: NDArray[np.floa
         else:
             raise ValueError(f"unknown Laplacian variant {variant!r}")
         return _tridiagonal_second(diag, off)
-    m = laplacian_dense(rates, topo, weights, variant)
-    vals, vecs = scipy.linalg.eigh(m, subset_by_index=[1, 1], check_finite=False)
-    return Fiedler(float(vals[0]), vecs[:, 0])
+    return _dense_second(laplacian_dense(rates, topo, weights, variant))
 
 
 def fiedler_dense(rates: NDArray[np.float64], topo: Topology, weights: NDArray[np.float64], variant: str) -> Fiedler:

@@ -92,8 +92,8 @@ from controller.model.spectral import ObjectiveValue, lambda2_objective, softmin
 from controller.optim import power
 from controller.optim.safety import project
 
-__all__ = ["MAX_BACKTRACKS", "STAGE1_RTOL", "HOLD_POWERS", "STEP_RULES", "LOOKAHEAD_MAX_ITERATIONS",
-           "IterationResult", "Planner", "max_flow_bps", "json_float", "json_array"]
+__all__ = ["MAX_BACKTRACKS", "STAGE1_RTOL", "STAGE1_OSQP_MAX_UAVS", "HOLD_POWERS", "STEP_RULES", "LOOKAHEAD_MAX_ITERATIONS",
+           "LOOKAHEAD_PICKS", "LOOKAHEAD_GOOD_FRACTION", "IterationResult", "Planner", "max_flow_bps", "json_float", "json_array"]
 
 #: Halvings of the step length before a trajectory step is rejected (5 m / 2^12 is about 1 mm).
 MAX_BACKTRACKS = 12
@@ -101,20 +101,30 @@ MAX_BACKTRACKS = 12
 #: Largest relative miss of the OSQP max-min value against the TDMA closed form that is not a bug.
 STAGE1_RTOL = 1.0e-6
 
+#: Above this many UAVs stage 1 is the closed form alone (every UAV at its cap, the TDMA optimum),
+#: not OSQP cross-checked by it: at N = 4096 the OSQP solve took 0.27 s of a 0.47 s iteration
+#: (``python benchmarks/planner.py --cases line:4096``, cProfile), while the closed form is one pass
+#: over the hops. Up to here (every mission and figure so far) nothing changes.
+STAGE1_OSQP_MAX_UAVS = 512
+
 #: Which powers :meth:`Planner.run` holds fixed during the trajectory step (see the module docstring).
 HOLD_POWERS = ("caps", "max_min", "min_power")
 
-#: Model iterations one flown iteration of the ``"lookahead"`` rule may plan at most (the reach of
-#: one control period usually ends the lookahead first: 4 to 10 steps of 5 m within 20 m).
-LOOKAHEAD_MAX_ITERATIONS = 32
+#: Model iterations :meth:`Planner.advance` plans ahead at most under ``"lookahead"`` (fewer at its
+#: stopping test); at N = 8 one takes about 1 ms (``python benchmarks/planner.py``).
+LOOKAHEAD_MAX_ITERATIONS = 64
 
 #: Relative slack of the reach test (rounding of a displacement exactly at the reach).
 _REACH_RTOL = 1e-12
 
-#: Which model iterate within the reach a flown ``"lookahead"`` iteration flies to: the last one
-#: (the default: the model trajectory is the paper rule's) or the one of highest max flow
-#: (a candidate kept to repeat the comparison, ``python benchmarks/mission_time.py --candidates``).
-_LOOKAHEAD_PICKS = ("last", "best")
+#: How a ``"lookahead"`` run picks the model iterates it flies to (:meth:`Planner._waypoints`); the
+#: first is the default, the others are the candidates it was measured against
+#: (``python benchmarks/mission_time.py --candidates``).
+LOOKAHEAD_PICKS = ("good_first", "min_flights", "furthest", "first_exit", "best")
+
+#: The ``"good_first"`` pick flies first to a model iterate of at least this fraction of the plan's
+#: final max flow (the issue's "95% of the final flow"), then on to the final iterate.
+LOOKAHEAD_GOOD_FRACTION = 0.95
 
 
 def _max_displacement(a_m: NDArray[np.float64], b_m: NDArray[np.float64]) -> float:
@@ -290,20 +300,20 @@ class Planner:
         :data:`STAGE1_RTOL` (relative); zero unless the solver fails.
     """
 
-    def __init__(self, mission: Mission, hold_powers: str = "caps", lookahead_pick: str = "last") -> None:
+    def __init__(self, mission: Mission, hold_powers: str = "caps", lookahead_pick: str = "good_first") -> None:
         if hold_powers not in HOLD_POWERS:
             raise InputError("hold_powers", hold_powers, f"one of {', '.join(HOLD_POWERS)}")
-        if lookahead_pick not in _LOOKAHEAD_PICKS:
-            raise InputError("lookahead_pick", lookahead_pick, f"one of {', '.join(_LOOKAHEAD_PICKS)}")
+        if lookahead_pick not in LOOKAHEAD_PICKS:
+            raise InputError("lookahead_pick", lookahead_pick, f"one of {', '.join(LOOKAHEAD_PICKS)}")
         self.hold_powers = hold_powers
         self.lookahead_pick = lookahead_pick
         self.step_rule = mission.planner.step_rule
         #: Model iterations behind each flown iteration of the last :meth:`run` (all 1 under ``"paper"``).
         self.flown_model_iterations: list[int] = []
-        #: Model iterations behind the last :meth:`advance`.
+        #: Model iterations leading to the target of the last :meth:`advance`, and planned by it.
         self.last_model_iterations = 0
-        # a model step computed beyond the reach, kept for the flown iteration that starts where it did
-        self._pending: tuple[NDArray[np.float64], NDArray[np.float64] | None, IterationResult] | None = None
+        self.last_planned_iterations = 0
+        self._geometry: LinkState | None = None
         self.stage1_mismatches = 0
         self.mission = mission
         self.config = mission.planner
@@ -346,14 +356,17 @@ class Planner:
         solver = self._power
         bs_w, ue_w = self.model.bs_power_w, self.model.ue_power_w
         args = (state.chain_coef_fwd, state.chain_coef_bwd, bs_w, ue_w, self.p_min_w, caps)
+        r_closed = float(power.chain_hop_rates_bps(caps, state.chain_coef_fwd, state.chain_coef_bwd, bs_w, ue_w,
+                                                   self.model.bandwidth_hz).min())
+        if caps.shape[0] > STAGE1_OSQP_MAX_UAVS:
+            # beyond the solver's cross-check range the closed form is stage 1 (module docstring)
+            return self._stage2(args, caps, caps.copy(), r_closed, 0.0, 0, events)
         # Stage 1: OSQP sequential convex steps, warm-started by the allocator from the previous
         # iteration's stage-1 log powers clipped to the new caps (the caps move with the UAVs).
         first = solver.max_min(*args)
         # Cross-check against the closed form (every UAV at its cap): under TDMA it is the optimum,
         # so a miss is a solver bug. It is counted (stage1_mismatches; the tests and the benchmark
         # require zero on the paper scenario), reported as an event and the better allocation kept.
-        r_closed = float(power.chain_hop_rates_bps(caps, state.chain_coef_fwd, state.chain_coef_bwd, bs_w, ue_w,
-                                                   self.model.bandwidth_hz).min())
         rel_err = abs(r_closed - first.min_rate_bps) / r_closed if r_closed > 0 else 0.0
         p1, r_star = first.p_w, first.min_rate_bps
         if rel_err > STAGE1_RTOL:
@@ -362,8 +375,17 @@ class Planner:
                           f"gives {r_closed:.9g} bit/s (relative miss {rel_err:.2e}); using the closed form")
             if r_closed > first.min_rate_bps:
                 p1, r_star = caps.copy(), r_closed
+        return self._stage2(args, caps, p1, r_star, rel_err, first.osqp_iterations, events)
+
+    def _stage2(self, args: tuple[Any, ...], caps: NDArray[np.float64], p1: NDArray[np.float64], r_star: float,
+                rel_err: float, iterations: int, events: list[str]) -> _Allocation:
+        """The transmitted powers from stage 1's allocation ``p1`` (W) and value ``r_star`` (bit/s).
+
+        The caps on the mesh; stage 2 (least total power at ``r_star (1 - MIN_POWER_RATE_SLACK)``)
+        on the line if enabled; else ``p1``. ``args`` are stage 1's allocator arguments.
+        """
+        solver = self._power
         p = p1
-        iterations = first.osqp_iterations
         ipm_iterations = 0
         if self.graph.topology == "mesh":
             # Every link rate is non-decreasing in every power (TDMA), so the caps maximize the mesh
@@ -503,17 +525,27 @@ class Planner:
         if uav.shape[0] == 0:
             raise ValueError("no UAV positions: the planner needs at least one relay")
         start: LinkState | None = None
+        # the last step's accepted state, if this step starts exactly where it ended (a run, or a
+        # lookahead): its geometry holds, only SIRs and rates change with the powers (TDMA), and
+        # with_powers gives them bit for bit as an evaluation would
+        known = self._geometry
+        if known is not None and not (known.n_uav == uav.shape[0] and np.array_equal(known.nodes_m[1:-1], uav)):
+            known = None
         if p_w is None:
             # the caps depend on the positions alone; under TDMA only SIRs and rates change with
             # the powers, so the state at the caps follows from this one without a second evaluation
-            at_max = self.model.evaluate(uav, np.full(uav.shape[0], self.model.p_max_w))
+            at_max = known if known is not None else self.model.evaluate(
+                uav, np.full(uav.shape[0], self.model.p_max_w))
             p = self.model.power_caps_w(at_max)
             start = self.model.with_powers(at_max, p)
         else:
             p = np.asarray(p_w, dtype=float).reshape(-1)
+            if known is not None and p.shape[0] == uav.shape[0]:
+                start = self.model.with_powers(known, p)
         if p.shape[0] != uav.shape[0]:
             raise ValueError(f"{uav.shape[0]} UAV positions but {p.shape[0]} powers")
         new_uav, moved, backtracks, events, there = self.trajectory_step(uav, p, start)
+        self._geometry = there.state
         alloc = self._allocate(there.state, events)
         self._iteration += 1
         at_caps = there if np.array_equal(alloc.p_cap_w, p) else None
@@ -564,79 +596,122 @@ class Planner:
             travel[k] = prev_t + (r.step_m / speed if moves else 0.0)
         return periods, travel
 
-    def _model_step(self, uav: NDArray[np.float64], p: NDArray[np.float64] | None) -> IterationResult:
-        """:meth:`step`, or the step already computed from exactly these positions and powers."""
-        pend, self._pending = self._pending, None
-        if pend is not None and np.array_equal(pend[0], uav) and (
-                (p is None and pend[1] is None) or (p is not None and pend[1] is not None
-                                                    and np.array_equal(pend[1], p))):
-            return pend[2]
-        return self.step(uav, p)
+    def _plan_model(self, uav: NDArray[np.float64], p: NDArray[np.float64] | None, prev: IterationResult | None,
+                    stalled: int, budget: int) -> tuple[list[IterationResult], bool]:
+        """Up to ``budget`` model iterations of the paper rule from ``uav`` (mission ENU m), holding ``p``.
 
-    def _plan_ahead(self, uav: NDArray[np.float64], p: NDArray[np.float64] | None, prev: IterationResult | None,
-                    stalled: int, budget: int) -> tuple[IterationResult, int, int, bool, list[str]]:
-        """Model iterations from ``uav`` while every UAV stays within :attr:`reach_m` of it.
-
-        The iterations are those of the paper rule (:meth:`step` holding :meth:`held_powers`), with
-        its stopping test (``stalled`` consecutive stalls so far, against ``prev``). The first
-        model iterate beyond the reach is kept for the next flown iteration (:meth:`_model_step`),
-        so a run flies the paper rule's model trajectory, sampled once per control period.
-
-        Returns
-        -------
-        chosen, n_model, stalled, converged, events
-            The iterate to fly to, the model iterations taken, the stall count after them, whether
-            the stopping test fired, and the events of every model iteration.
+        Each is :meth:`step` from the previous one's targets holding :meth:`held_powers`, with the
+        paper rule's stopping test (``stalled`` consecutive stalls so far, against ``prev``):
+        exactly the iterations :meth:`run` makes under ``"paper"``. Returns them and whether the
+        stopping test fired.
         """
-        start = uav
-        reach = self.reach_m * (1.0 + _REACH_RTOL)
         eps = float(self.config.epsilon_bps)
-        inner: list[IterationResult] = []
-        events: list[str] = []
-        converged = False
+        plan: list[IterationResult] = []
         pos, held, last = uav, p, prev
-        while len(inner) < budget:
-            res = self._model_step(pos, held)
-            if inner and _max_displacement(res.uav_positions_m, start) > reach:
-                self._pending = (pos, held, res)
-                break
-            inner.append(res)
-            events.extend(res.events)
+        while len(plan) < budget:
+            res = self.step(pos, held)
+            plan.append(res)
             if last is not None and abs(res.max_flow_bps - last.max_flow_bps) <= eps:
                 stalled += 1
                 if stalled >= 2 or res.step_m == 0.0:
-                    converged = True
-                    break
+                    return plan, True
             else:
                 stalled = 0
             last = res
             pos, held = res.uav_positions_m, self.held_powers(res)
-        chosen = inner[-1]
-        if self.lookahead_pick == "best" and not converged:
-            k = max(range(len(inner)), key=lambda j: (inner[j].max_flow_bps, j))
-            if k != len(inner) - 1:
-                chosen, self._pending, stalled = inner[k], None, 0
-        return chosen, len(inner), stalled, converged, events
+        return plan, False
+
+    def _waypoints(self, start_m: NDArray[np.float64], plan: list[IterationResult]) -> list[int]:
+        """Which model iterates of ``plan`` to fly to, in order: indices ``1..len(plan)`` (0 is ``start_m``).
+
+        A flight goes from one waypoint to a later model iterate within :attr:`reach_m` of it
+        (every UAV); the next iterate is always allowed, for ``max(1, ceil(d / reach))`` periods.
+        ``lookahead_pick``: ``"good_first"`` (the default): the fewest flights to an iterate of at
+        least :data:`LOOKAHEAD_GOOD_FRACTION` of the plan's final max flow (among those, the one
+        with the fewest flights left to the end, then the highest flow), then the fewest flights on
+        to the final iterate. ``"min_flights"``: the fewest flights to the final iterate (shortest
+        paths over the iterates). Along a fewest-flights path each flight goes to the highest max
+        flow that keeps the count (ties: the later iterate). ``"furthest"``: the latest iterate within the reach; ``"first_exit"``: the last iterate
+        before the plan first leaves the reach; ``"best"``: the highest max flow within the reach.
+        """
+        x = np.stack([np.asarray(start_m, dtype=float).reshape(-1, 3)] + [r.uav_positions_m for r in plan])
+        flows = np.array([math.nan] + [r.max_flow_bps for r in plan])
+        n = len(plan)
+        reach = self.reach_m * (1.0 + _REACH_RTOL)
+        weights: list[NDArray[np.float64]] = []
+        for i in range(n):
+            d = x[i + 1:] - x[i]
+            dist = np.sqrt(np.max(np.einsum("tij,tij->ti", d, d), axis=1))
+            w = np.where(dist <= reach, 1.0, math.inf)
+            w[0] = max(1.0, math.ceil(dist[0] / reach))
+            weights.append(w)
+        def fewest_to(target: int) -> NDArray[np.float64]:
+            # fewest flights from every iterate up to ``target`` to it (backwards over the DAG)
+            cost = np.full(n + 1, math.inf)
+            cost[target] = 0.0
+            for i in range(target - 1, -1, -1):
+                cost[i] = float(np.min(weights[i][: target - i] + cost[i + 1: target + 1]))
+            return cost
+
+        def follow(i: int, target: int, cost: NDArray[np.float64]) -> list[int]:
+            # a fewest-flights path from i to target, each flight to the highest flow that keeps it
+            path: list[int] = []
+            while i < target:
+                cand = np.flatnonzero(weights[i][: target - i] + cost[i + 1: target + 1] == cost[i])
+                f = flows[i + 1 + cand]
+                i = i + 1 + int(cand[f == np.max(f)][-1])
+                path.append(i)
+            return path
+
+        pick = self.lookahead_pick
+        to_end = fewest_to(n)
+        if pick == "min_flights":
+            return follow(0, n, to_end)
+        if pick == "good_first":
+            reached = np.full(n + 1, math.inf)
+            reached[0] = 0.0
+            for i in range(n):
+                reached[i + 1:] = np.minimum(reached[i + 1:], reached[i] + weights[i])
+            good = [j for j in range(1, n + 1) if flows[j] >= LOOKAHEAD_GOOD_FRACTION * flows[n]]
+            g = min(good, key=lambda j: (reached[j], to_end[j], -flows[j]))
+            return follow(0, g, fewest_to(g)) + follow(g, n, to_end)
+        out: list[int] = []
+        i = 0
+        while i < n:
+            ok = np.isfinite(weights[i])
+            if pick == "first_exit":
+                exits = np.flatnonzero(~ok)
+                ok[exits[0] if exits.size else n:] = False
+                ok[0] = True
+            cand = np.flatnonzero(ok)
+            if pick == "best":
+                f = flows[i + 1 + cand]
+                cand = cand[f == np.max(f)]
+            i = i + 1 + int(cand[-1])
+            out.append(i)
+        return out
 
     def advance(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64] | None = None) -> IterationResult:
         """One flown iteration under ``planner.step_rule`` from the given (measured) positions (mission ENU m).
 
-        ``"paper"``: one :meth:`step`. ``"lookahead"``: model iterations (:meth:`step`, each from
-        the previous one's targets) while every UAV stays within :attr:`reach_m` of ``uav_m``,
-        at most :data:`LOOKAHEAD_MAX_ITERATIONS`, stopping early at the paper's stopping test;
-        the result is the last model iterate within the reach, with ``step_m`` its largest
-        displacement from ``uav_m`` and the events of every model iteration.
-        :attr:`last_model_iterations` says how many model iterations it took.
+        ``"paper"``: one :meth:`step`. ``"lookahead"``: up to :data:`LOOKAHEAD_MAX_ITERATIONS`
+        model iterations of the paper rule from ``uav_m`` (:meth:`_plan_model`, stopping early at
+        its stopping test), then the first waypoint of :meth:`_waypoints` over them; the result is
+        that model iterate with ``step_m`` its largest displacement from ``uav_m`` and the events of
+        the model iterations up to it. :attr:`last_model_iterations` says how many model
+        iterations lead to it, :attr:`last_planned_iterations` how many were planned.
         """
         if self.step_rule == "paper":
-            self.last_model_iterations = 1
+            self.last_model_iterations = self.last_planned_iterations = 1
             return self.step(uav_m, p_w)
         uav = np.asarray(uav_m, dtype=float).reshape(-1, 3)
         p = None if p_w is None else np.asarray(p_w, dtype=float).reshape(-1)
-        chosen, k, _, _, events = self._plan_ahead(uav, p, None, 0, LOOKAHEAD_MAX_ITERATIONS)
-        self.last_model_iterations = k
+        plan, _ = self._plan_model(uav, p, None, 0, LOOKAHEAD_MAX_ITERATIONS)
+        j = self._waypoints(uav, plan)[0]
+        self.last_model_iterations, self.last_planned_iterations = j, len(plan)
+        chosen = plan[j - 1]
         return dataclasses.replace(chosen, step_m=_max_displacement(chosen.uav_positions_m, uav),
-                                   events=tuple(events))
+                                   events=tuple(e for r in plan[:j] for e in r.events))
 
     def run(self, progress: Callable[[IterationResult], None] | None = None) -> list[IterationResult]:
         """Iterate from ``mission.uav_initial_m`` to convergence (see the module docstring).
@@ -653,7 +728,6 @@ class Planner:
         self.converged = False
         self.stage1_mismatches = 0
         self.flown_model_iterations = []
-        self._pending = None
         results = [self.evaluate(self.mission.uav_initial_m, iteration=0)]
         if progress is not None:
             progress(results[0])
@@ -679,25 +753,24 @@ class Planner:
 
     def _run_lookahead(self, results: list[IterationResult],
                        progress: Callable[[IterationResult], None] | None) -> list[IterationResult]:
-        """:meth:`run` under the ``"lookahead"`` rule, after the iteration-0 entry."""
-        prev = results[0]
-        stalled = 0
-        n_model = 0
-        cap = int(self.config.max_iterations)
-        while n_model < cap:
-            start = prev.uav_positions_m
-            chosen, k, stalled, converged, events = self._plan_ahead(
-                start, self.held_powers(prev), prev, stalled, min(LOOKAHEAD_MAX_ITERATIONS, cap - n_model))
-            n_model += k
-            self.flown_model_iterations.append(k)
+        """:meth:`run` under the ``"lookahead"`` rule, after the iteration-0 entry.
+
+        The model iterations are planned to the stopping test or ``planner.max_iterations``
+        (the paper rule's run, iteration for iteration), then flown through :meth:`_waypoints`.
+        With the targets fed back as positions (what ``skyrelay sim`` assumes), re-planning from
+        each waypoint as :meth:`advance` does would repeat the same model iterations.
+        """
+        plan, self.converged = self._plan_model(results[0].uav_positions_m, self.held_powers(results[0]),
+                                                results[0], 0, int(self.config.max_iterations))
+        before, at = results[0], 0
+        for j in self._waypoints(before.uav_positions_m, plan):
+            chosen = plan[j - 1]
             res = dataclasses.replace(chosen, iteration=len(results),
-                                      step_m=_max_displacement(chosen.uav_positions_m, start), events=tuple(events))
+                                      step_m=_max_displacement(chosen.uav_positions_m, before.uav_positions_m),
+                                      events=tuple(e for r in plan[at:j] for e in r.events))
+            self.flown_model_iterations.append(j - at)
             results.append(res)
             if progress is not None:
                 progress(res)
-            prev = res
-            if converged:
-                self.converged = True
-                break
-        self._pending = None
+            before, at = res, j
         return results

@@ -1,0 +1,118 @@
+"""Mission time to a good placement: the paper's step rule against the default, side by side.
+
+Run ``nice python benchmarks/mission_time.py`` (not part of the tests). For the paper mission
+(``missions/paper.toml``; its SI layout is seed 1) and the SI layouts redrawn with seeds 2..8 (the
+mission's ``interference.layout`` box, as ``skyrelay figures`` draws them), under both readings of
+the reference loss eta (``radio.reference_loss = "free_space" | "none"``), it runs
+:meth:`Planner.run` with ``planner.step_rule = "paper"`` and with the default rule and prints one
+JSON line per run::
+
+    {"layout": 1..8, "reading": "free_space"|"none", "rule": "paper"|"default", "step_rule": ...,
+     "time_to_95_s": ..., "iterations_to_95": ..., "final_flow_bps": ...,
+     "travel_time_to_95_s": ..., "flown_iterations": ..., "model_iterations": ..., "flight_time_s": ...}
+
+then one summary line per reading and one overall: the ratio of the default's time to 95% to the
+paper rule's (mean and worst case over the layouts) and the ratio of their final flows (mean and
+worst case). ``time_to_95_s`` is the mission time (:meth:`Planner.flight_clock_s`: one control
+period per flown iteration, ``vehicles.control_period_s = 2 s``) until the first flown iteration
+whose max flow reaches 95% of that run's final max flow; ``iterations_to_95`` that iteration's
+number; ``travel_time_to_95_s`` the same with every move at ``max_speed_m_s`` and no wait (a lower
+bound that ignores acceleration and the control period). Simulated seconds, not wall time.
+
+``--candidates`` adds the other ways of picking the model iterates to fly to
+(``Planner(lookahead_pick=...)``, :data:`controller.optim.planner.LOOKAHEAD_PICKS`), the
+comparison behind the default; ``--layouts`` and ``--readings`` restrict the grid.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import statistics
+import sys
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from controller.figures.sweep import read_layout  # noqa: E402
+from controller.model.mission import InterferenceConfig, Mission, PlannerConfig, load_mission, si_layout  # noqa: E402
+from controller.optim.planner import LOOKAHEAD_PICKS, Planner  # noqa: E402
+
+PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper.toml"
+
+
+def layout_mission(base: Mission, seed: int) -> Mission:
+    """The paper mission with its SI layout redrawn with ``seed`` in the mission's layout box."""
+    box = read_layout(PAPER)
+    if seed == box.seed:
+        return base
+    inter = base.interference
+    si = si_layout(inter.count, seed, box.x_range_m, box.y_range_m, box.altitude_m)
+    return base.replace(interference=InterferenceConfig(si_m=si, si_power_dbm=inter.si_power_dbm,
+                                                        i_th_dbm=inter.i_th_dbm))
+
+
+def measure(mission: Mission, step_rule: str, pick: str = "good_first") -> dict[str, Any]:
+    """One planner run under ``step_rule``: time and iterations to 95% of its final flow."""
+    m = mission.replace(planner=dataclasses.replace(mission.planner, step_rule=step_rule))
+    planner = Planner(m, lookahead_pick=pick)
+    results = planner.run()
+    periods, travel = planner.flight_clock_s(results)
+    final = results[-1].max_flow_bps
+    k = next(i for i, r in enumerate(results) if r.max_flow_bps >= 0.95 * final)
+    return {"time_to_95_s": float(periods[k]), "iterations_to_95": int(results[k].iteration),
+            "final_flow_bps": round(float(final), 6), "travel_time_to_95_s": round(float(travel[k]), 3),
+            "flown_iterations": int(results[-1].iteration),
+            "model_iterations": int(sum(planner.flown_model_iterations)),
+            "flight_time_s": float(periods[-1]), "converged": bool(planner.converged)}
+
+
+def summarize(rows: list[dict[str, Any]], rule: str, label: str) -> dict[str, Any]:
+    """Ratios ``rule`` / paper of time to 95% and of final flow over the layouts in ``rows``."""
+    paper = {(r["layout"], r["reading"]): r for r in rows if r["rule"] == "paper"}
+    time_ratio, flow_ratio = [], []
+    for r in rows:
+        if r["rule"] != rule:
+            continue
+        p = paper[(r["layout"], r["reading"])]
+        time_ratio.append(r["time_to_95_s"] / p["time_to_95_s"] if p["time_to_95_s"] > 0 else 0.0)
+        flow_ratio.append(r["final_flow_bps"] / p["final_flow_bps"] if p["final_flow_bps"] > 0 else 1.0)
+    return {"summary": label, "rule": rule, "runs": len(time_ratio),
+            "time_to_95_ratio_mean": round(statistics.mean(time_ratio), 4),
+            "time_to_95_ratio_worst": round(max(time_ratio), 4),
+            "final_flow_ratio_mean": round(statistics.mean(flow_ratio), 6),
+            "final_flow_ratio_worst": round(min(flow_ratio), 6),
+            "target_met": max(time_ratio) <= 1.0 / 3.0 and min(flow_ratio) >= 1.0}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--layouts", type=int, nargs="*", default=list(range(1, 9)), help="SI layout seeds (1 = the paper mission)")
+    parser.add_argument("--readings", nargs="*", default=["free_space", "none"], choices=["free_space", "none"])
+    parser.add_argument("--candidates", action="store_true", help="also run the best-flow lookahead variant")
+    args = parser.parse_args(argv)
+    base = load_mission(PAPER)
+    default_rule = PlannerConfig.step_rule
+    rules: list[tuple[str, str, str]] = [("paper", "paper", "good_first"), ("default", default_rule, "good_first")]
+    if args.candidates:
+        rules += [(f"lookahead_{pick}", "lookahead", pick) for pick in LOOKAHEAD_PICKS[1:]]
+    rows: list[dict[str, Any]] = []
+    for reading in args.readings:
+        radio = dataclasses.replace(base.radio, reference_loss=reading)
+        for seed in args.layouts:
+            m = layout_mission(base, seed).replace(radio=radio)
+            for label, rule, pick in rules:
+                row = {"layout": seed, "reading": reading, "rule": label, "step_rule": rule, **measure(m, rule, pick)}
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+    for label, _, _ in rules[1:]:
+        for reading in args.readings:
+            print(json.dumps(summarize([r for r in rows if r["reading"] == reading], label, reading)), flush=True)
+        print(json.dumps(summarize(rows, label, "all")), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
