@@ -5,13 +5,18 @@ Run ``python benchmarks/planner.py`` (not part of the tests). One JSON line per 
     {"case": "line"|"mesh", "n_uav": N, "ms_per_iteration": t, "baseline_ms_per_iteration": tb,
      "speedup": tb / t, ...}
 
-for N = 8, 64, 512 on the line topology and 8, 64 on the mesh. ``ms_per_iteration`` is the
-product's :meth:`Planner.step` as a mission runs it (exact gradient, tridiagonal or subset
-eigensolver, k-d tree neighbour search, backtracking; OSQP max-min power stage 1; the
-least-total-power stage 2 by the chain interior-point method, which the missions enable; max
-flow): the median over consecutive steps along the planner's own run, so the power stages' warm
-starts see real moves
+for N = 8, 64, 512, 4096, 16384 on the line topology and 8, 64 on the mesh. ``ms_per_iteration``
+is the product's :meth:`Planner.step` as :meth:`Planner.run` and the lookahead step rule make it
+(exact gradient, tridiagonal or subset eigensolver, k-d tree neighbour search, backtracking; OSQP
+max-min power stage 1, the closed form above ``STAGE1_OSQP_MAX_UAVS``; the least-total-power
+stage 2 by the chain interior-point method, which the missions enable; max flow): the median over
+consecutive steps along the planner's own run, each starting where the last one ended, so the
+power stages' warm starts see real moves and the step reuses the last one's geometry
 (``max_ms_per_iteration`` is the slowest step, usually the first ones, where the UAVs move most).
+``ms_per_iteration_from_measured_positions`` is the same step without that reuse, as the mission
+loop's first step of each control period runs from measured positions. ``target_ms`` and
+``target_met`` are issue 16's targets (line N = 4096: 50 ms; mesh N = 8: 0.5 ms) for
+``ms_per_iteration``. Above N = 512 only the product is timed (no baseline, no stage-2-off run).
 ``ms_per_iteration_without_min_power_stage`` is the same with ``planner.min_power_stage = false``
 (on the mesh the two differ only by noise: the mesh transmits the caps and runs no stage 2).
 The baseline is the same iteration (stage 2 included) with the gradient by central finite
@@ -65,7 +70,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from controller.model.mission import Mission, parse_mission  # noqa: E402
 from controller.model.spectral import ObjectiveValue, fiedler_dense, node_weights, softmin  # noqa: E402
-from controller.optim.planner import Planner  # noqa: E402
+from controller.optim.planner import STAGE1_OSQP_MAX_UAVS, Planner  # noqa: E402
 
 FD_STEP_M = 1e-4
 
@@ -167,12 +172,51 @@ def time_run(planner: Planner, uav: NDArray[np.float64], steps: int, budget_s: f
     return 1e3 * statistics.median(times), 1e3 * max(times), statistics.mean(ipm), statistics.mean(admm)
 
 
+#: The issue's targets (ms per planner iteration): line N = 4096 and mesh N = 8.
+TARGET_MS = {("line", 4096): 50.0, ("mesh", 8): 0.5}
+
+#: Above this N only the product path is timed (one finite-difference iteration would take hours).
+PRODUCT_ONLY_ABOVE = 512
+
+
+def time_fresh(planner: Planner, uav: NDArray[np.float64], steps: int, budget_s: float) -> float:
+    """Median wall time (ms) of ``Planner.step`` from positions it has not just produced.
+
+    The mission loop's first step of a control period starts from measured positions, so the
+    planner's reuse of the last step's geometry (:meth:`Planner.step`) does not apply; forgetting
+    it before each step times that case along the same run.
+    """
+    res = planner.step(uav)
+    times: list[float] = []
+    start = time.perf_counter()
+    for _ in range(steps):
+        planner._geometry = None  # as if the positions were measured, not planned
+        t0 = time.perf_counter()
+        res = planner.step(res.uav_positions_m)
+        times.append(time.perf_counter() - t0)
+        if time.perf_counter() - start > budget_s:
+            break
+    return 1e3 * statistics.median(times)
+
+
 def run_case(topology: str, n_uav: int, emit: Callable[[dict[str, Any]], None]) -> None:
     m = scenario(n_uav, topology, min_power_stage=True)
-    steps = {8: 80, 64: 40, 512: 15}.get(n_uav, 20)
-    # the product iteration as a mission runs it: trajectory step, OSQP stage 1, stage 2, max flow
+    steps = {8: 80, 64: 40, 512: 15, 4096: 8, 16384: 4}.get(n_uav, 20)
+    # the product iteration as a run or a lookahead makes it: trajectory step, stage 1, stage 2, max flow
     product = Planner(m)
     t, t_max, ipm_mean, admm_mean = time_run(product, m.uav_initial_m, steps, budget_s=60.0)
+    fresh = time_fresh(Planner(m), m.uav_initial_m, steps, budget_s=60.0)
+    target = TARGET_MS.get((topology, n_uav))
+    extra: dict[str, Any] = {} if target is None else {"target_ms": target, "target_met": t <= target}
+    if n_uav > PRODUCT_ONLY_ABOVE:
+        emit({"case": topology, "n_uav": n_uav, "ms_per_iteration": round(t, 3),
+              "ms_per_iteration_from_measured_positions": round(fresh, 3), **extra,
+              "max_ms_per_iteration": round(t_max, 3), "min_power_stage": True,
+              "stage1": "closed form" if n_uav > STAGE1_OSQP_MAX_UAVS else "osqp",
+              "stage2_ipm_iterations_mean": round(ipm_mean, 1), "osqp_iterations_mean": round(admm_mean, 1),
+              "stage1_mismatches": product.stage1_mismatches, "n_si": m.interference.count,
+              "load_avg_1min": round(os.getloadavg()[0], 2)})
+        return
     no_stage2 = Planner(m.replace(planner=dataclasses.replace(m.planner, min_power_stage=False)))
     t1, t1_max, _, _ = time_run(no_stage2, m.uav_initial_m, steps, budget_s=60.0)
     # the baseline repeats one typical step (one iteration in) from the same state: at N = 512 a
@@ -182,6 +226,7 @@ def run_case(topology: str, n_uav: int, emit: Callable[[dict[str, Any]], None]) 
     tb = time_step(base, first.uav_positions_m, first.p_cap_w, {8: 20, 64: 3}.get(n_uav, 1), budget_s=60.0,
                    warm_up=n_uav <= 64)
     emit({"case": topology, "n_uav": n_uav, "ms_per_iteration": round(t, 3),
+          "ms_per_iteration_from_measured_positions": round(fresh, 3), **extra,
           "baseline_ms_per_iteration": round(tb, 3), "speedup": round(tb / t, 1),
           "max_ms_per_iteration": round(t_max, 3),
           "ms_per_iteration_without_min_power_stage": round(t1, 3),
@@ -265,8 +310,9 @@ def hold_compare(paper_path: Path, seeds: list[int], emit: Callable[[dict[str, A
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--cases", nargs="*", default=["line:8", "line:64", "line:512", "mesh:8", "mesh:64"],
-                        help="topology:N pairs (default: the five cases of the issue)")
+    parser.add_argument("--cases", nargs="*",
+                        default=["line:8", "line:64", "line:512", "line:4096", "line:16384", "mesh:8", "mesh:64"],
+                        help="topology:N pairs (default: the seven cases of the issues)")
     parser.add_argument("--compare", type=int, nargs="*", metavar="SEED", default=None,
                         help="instead of timing, compare the objectives and Laplacian variants on "
                              "missions/paper.toml over these SI layout seeds (default 1..8)")

@@ -128,6 +128,8 @@ MISSION_CASES = [
                  id="bool-for-integer"),
     pytest.param("[planner]\n", "[planner]\nmax_iteration = 4\n", "planner.max_iteration", "4",
                  id="unknown-key"),
+    pytest.param("[planner]\n", '[planner]\nstep_rule = "fast"\n', "planner.step_rule", "fast",
+                 id="unknown-step-rule"),
     pytest.param("[planner]\n", "[planer]\nmax_iterations = 4\n[planner]\n", "planer", "max_iterations",
                  id="unknown-table"),
     pytest.param("[vehicles]\n", '[vehicles]\nlinks = [{ url = "udpout:127.0.0.1", sysid = 1 },'

@@ -28,7 +28,7 @@ PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper.toml"
 @pytest.fixture(scope="module")
 def mission() -> Mission:
     m = load_mission(PAPER)
-    return m.replace(planner=dataclasses.replace(m.planner, max_iterations=6))
+    return m.replace(planner=dataclasses.replace(m.planner, max_iterations=6, step_rule="paper"))
 
 
 @pytest.fixture(scope="module")

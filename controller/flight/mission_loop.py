@@ -11,7 +11,9 @@ Sequence (:meth:`MissionLoop.run`):
 3. GUIDED, arm (retried while ArduCopter's EKF has no position estimate, the autopilot's
    STATUSTEXT reason shown), take off all vehicles concurrently, fly to ``mission.uav_initial_m``;
 4. per iteration: read positions from telemetry (never from the plan), run
-   ``planner.step(measured_m, current_p_w)``, clip each target with
+   ``planner.advance(measured_m)`` (one flown iteration of ``planner.step_rule``: one model step
+   under ``"paper"``, the model iterations planned ahead within one control period's reach under
+   ``"lookahead"``), clip each target with
    :func:`controller.optim.safety.clip_setpoint` (clips logged as events), send the setpoints, write the
    power parameter where it changed by more than ``power_deadband_db`` (confirmed by read-back),
    and wait until every vehicle is within ``arrival_tolerance_m`` of its setpoint or the control
@@ -484,7 +486,7 @@ class MissionLoop:
         # cap: Planner.step's default, what Planner.run passes); the powers the vehicles transmit
         # (min-power stage, deadband) are an output of the iteration, not the step's input.
         cpu_plan = time.thread_time()
-        result = self.planner.step(measured)
+        result = self.planner.advance(measured)
         planner_cpu_s = time.thread_time() - cpu_plan
         from controller.optim.safety import clip_setpoint
 
@@ -648,8 +650,12 @@ class MissionLoop:
             index = {s: i for i, s in enumerate(last.sysids)}
             keep = [s for s in sysids if s in index]
             final_sp = np.array([last.setpoint_m[index[s]] for s in keep]).reshape(-1, 3)
-            await self._wait_arrival(keep, final_sp, self.wall(2 * cfg.control_period_s),
-                                     0.5 * cfg.arrival_tolerance_m)
+            # two periods, and twice the time the farthest vehicle needs at full speed (a lookahead
+            # setpoint can be a whole period's reach away, and a vehicle accelerates to that speed)
+            here, _ = b.positions(keep)
+            far_m = float(np.max(np.linalg.norm(here - final_sp, axis=1))) if keep else 0.0
+            settle_s = 2 * cfg.control_period_s + 2.0 * far_m / float(self.mission.safety.max_speed_m_s)
+            await self._wait_arrival(keep, final_sp, self.wall(settle_s), 0.5 * cfg.arrival_tolerance_m)
         read = self._split_failures(await self._each(
             sysids, lambda s: b.get_param(s, cfg.power_param, cfg.power_param_component)))
         sysids = [s for s in sysids if s in read]

@@ -314,6 +314,7 @@ class Planner:
         self.last_model_iterations = 0
         self.last_planned_iterations = 0
         self._geometry: LinkState | None = None
+        self._geometry_caps: NDArray[np.float64] | None = None
         self.stage1_mismatches = 0
         self.mission = mission
         self.config = mission.planner
@@ -534,9 +535,12 @@ class Planner:
         if p_w is None:
             # the caps depend on the positions alone; under TDMA only SIRs and rates change with
             # the powers, so the state at the caps follows from this one without a second evaluation
-            at_max = known if known is not None else self.model.evaluate(
-                uav, np.full(uav.shape[0], self.model.p_max_w))
-            p = self.model.power_caps_w(at_max)
+            if known is not None and self._geometry_caps is not None:
+                p, at_max = self._geometry_caps, known
+            else:
+                at_max = known if known is not None else self.model.evaluate(
+                    uav, np.full(uav.shape[0], self.model.p_max_w))
+                p = self.model.power_caps_w(at_max)
             start = self.model.with_powers(at_max, p)
         else:
             p = np.asarray(p_w, dtype=float).reshape(-1)
@@ -545,8 +549,9 @@ class Planner:
         if p.shape[0] != uav.shape[0]:
             raise ValueError(f"{uav.shape[0]} UAV positions but {p.shape[0]} powers")
         new_uav, moved, backtracks, events, there = self.trajectory_step(uav, p, start)
-        self._geometry = there.state
+        self._geometry, self._geometry_caps = there.state, None
         alloc = self._allocate(there.state, events)
+        self._geometry_caps = alloc.p_cap_w  # the caps at there.state's positions
         self._iteration += 1
         at_caps = there if np.array_equal(alloc.p_cap_w, p) else None
         return self._result(self._iteration, there.state, new_uav, alloc, moved, backtracks, events, at_caps)
