@@ -1,5 +1,10 @@
 """Algorithm 1 of the paper: alternate a trajectory step and the power allocation until the flow settles.
 
+(Length: about 700 lines and a ``Planner`` class of about 420, over the project's 500 and 300:
+the class is one algorithm, its model iteration and the step rules that sequence model iterations
+into flown ones share its state (warm starts, the last geometry), and this docstring carries the
+measurements behind its defaults; the step rules' geometry is in :mod:`controller.optim.lookahead`.)
+
 One job: from UAV positions (mission ENU metres, chain order) and powers (W), compute the next
 targets and powers, and report the iteration (:class:`IterationResult`). ``skyrelay sim`` runs the
 loop on the model alone; the mission loop calls :meth:`Planner.step` once per control period with
@@ -68,6 +73,19 @@ objective still rises), the test must hold on two consecutive iterations, unless
 rejected outright (nothing moved, so every later iteration would repeat it) which stops at once.
 ``planner.max_iterations`` caps the loop.
 
+Step rules (``planner.step_rule``): a *model* iteration is one :meth:`Planner.step`; a *flown*
+iteration is what the vehicles fly in one control period (:meth:`Planner.advance`, which the
+mission loop calls, and :meth:`Planner.run`). ``"paper"``: one model iteration per flown one.
+``"lookahead"`` (the default): the paper rule's model iterations are planned ahead (each from the
+previous one's targets, holding its caps, with the stopping test above) and the vehicles fly to a
+subsequence of them, each within :attr:`Planner.reach_m` (``max_speed_m_s * control_period_s``)
+of the last, chosen by :meth:`Planner._waypoints`: the fewest flights to an iterate with
+:data:`LOOKAHEAD_GOOD_FRACTION` of the plan's final flow, then the fewest to its end. The model
+trajectory is the paper rule's, so :meth:`run` ends at the same placement, powers and flow in
+fewer flown iterations (``python benchmarks/mission_time.py``: the comparison, and the candidate
+picks of :data:`LOOKAHEAD_PICKS`, in docs/RESULTS.md "Mission time"). A step that starts exactly
+where the last one ended reuses its geometry and caps (bit for bit what an evaluation gives).
+
 The UAV count may change between calls (a vehicle lost mid-mission: the mission loop passes the
 survivors in chain order); per-N structures (topology, exponents, fading draws) are cached by
 :class:`controller.model.radio.RadioModel` and rebuilt on the first call with a new N.
@@ -89,7 +107,8 @@ from controller.model import maxflow
 from controller.model.mission import STEP_RULES, Mission
 from controller.model.radio import LinkState, RadioModel
 from controller.model.spectral import ObjectiveValue, lambda2_objective, softmin_objective
-from controller.optim import power
+from controller.optim import lookahead, power
+from controller.optim.lookahead import LOOKAHEAD_GOOD_FRACTION, LOOKAHEAD_PICKS, max_displacement_m
 from controller.optim.safety import project
 
 __all__ = ["MAX_BACKTRACKS", "STAGE1_RTOL", "STAGE1_OSQP_MAX_UAVS", "HOLD_POWERS", "STEP_RULES", "LOOKAHEAD_MAX_ITERATIONS",
@@ -114,23 +133,9 @@ HOLD_POWERS = ("caps", "max_min", "min_power")
 #: stopping test); at N = 8 one takes about 1 ms (``python benchmarks/planner.py``).
 LOOKAHEAD_MAX_ITERATIONS = 64
 
-#: Relative slack of the reach test (rounding of a displacement exactly at the reach).
-_REACH_RTOL = 1e-12
-
-#: How a ``"lookahead"`` run picks the model iterates it flies to (:meth:`Planner._waypoints`); the
-#: first is the default, the others are the candidates it was measured against
-#: (``python benchmarks/mission_time.py --candidates``).
-LOOKAHEAD_PICKS = ("good_first", "min_flights", "furthest", "first_exit", "best")
-
-#: The ``"good_first"`` pick flies first to a model iterate of at least this fraction of the plan's
-#: final max flow (the issue's "95% of the final flow"), then on to the final iterate.
-LOOKAHEAD_GOOD_FRACTION = 0.95
 
 
-def _max_displacement(a_m: NDArray[np.float64], b_m: NDArray[np.float64]) -> float:
-    """Largest per-UAV distance between two ``(N, 3)`` placements (mission ENU m)."""
-    d = np.asarray(a_m, dtype=float) - np.asarray(b_m, dtype=float)
-    return float(np.sqrt(np.max(np.einsum("ij,ij->i", d, d)))) if d.size else 0.0
+
 
 _PLANE_FROZEN_AXIS = {"3d": None, "xy": 2, "xz": 1, "yz": 0}
 
@@ -577,29 +582,11 @@ class Planner:
     def flight_clock_s(self, results: list[IterationResult]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Mission time (s) at the end of each of ``results`` (a :meth:`run`'s list), two ways.
 
-        Returns
-        -------
-        periods_s, travel_s
-            ``periods_s``: each flown iteration costs ``vehicles.control_period_s`` times
-            ``max(1, ceil(step_m / reach_m))`` (the mission loop plans once per control period and
-            a setpoint moves a vehicle at most :attr:`reach_m` per period; with ArduPilot's default
-            ``WPNAV_ACCEL`` of 2.5 m/s^2 a move of 5 m already takes about 2.8 s, more than the
-            default 2 s period). ``travel_s``: the lower bound ``step_m / max_speed_m_s`` per
-            iteration (no acceleration, no wait). Iteration-0 entries and iterations that move
-            nothing cost 0 in both.
+        :func:`controller.optim.lookahead.flight_clock_s` at the mission's control period and speed.
         """
-        period = float(self.mission.vehicles.control_period_s)
-        speed = float(self.box.max_speed_m_s)
-        reach = self.reach_m
-        periods = np.zeros(len(results))
-        travel = np.zeros(len(results))
-        for k, r in enumerate(results):
-            prev_p = periods[k - 1] if k else 0.0
-            prev_t = travel[k - 1] if k else 0.0
-            moves = r.iteration > 0 and r.step_m > 0.0
-            periods[k] = prev_p + (period * max(1, math.ceil(r.step_m / reach * (1.0 - _REACH_RTOL))) if moves else 0.0)
-            travel[k] = prev_t + (r.step_m / speed if moves else 0.0)
-        return periods, travel
+        return lookahead.flight_clock_s([r.step_m if r.iteration > 0 else 0.0 for r in results],
+                                        float(self.mission.vehicles.control_period_s),
+                                        float(self.box.max_speed_m_s))
 
     def _plan_model(self, uav: NDArray[np.float64], p: NDArray[np.float64] | None, prev: IterationResult | None,
                     stalled: int, budget: int) -> tuple[list[IterationResult], bool]:
@@ -627,74 +614,13 @@ class Planner:
         return plan, False
 
     def _waypoints(self, start_m: NDArray[np.float64], plan: list[IterationResult]) -> list[int]:
-        """Which model iterates of ``plan`` to fly to, in order: indices ``1..len(plan)`` (0 is ``start_m``).
+        """Which model iterates of ``plan`` to fly to (indices ``1..len(plan)``; 0 is ``start_m``).
 
-        A flight goes from one waypoint to a later model iterate within :attr:`reach_m` of it
-        (every UAV); the next iterate is always allowed, for ``max(1, ceil(d / reach))`` periods.
-        ``lookahead_pick``: ``"good_first"`` (the default): the fewest flights to an iterate of at
-        least :data:`LOOKAHEAD_GOOD_FRACTION` of the plan's final max flow (among those, the one
-        with the fewest flights left to the end, then the highest flow), then the fewest flights on
-        to the final iterate. ``"min_flights"``: the fewest flights to the final iterate (shortest
-        paths over the iterates). Along a fewest-flights path each flight goes to the highest max
-        flow that keeps the count (ties: the later iterate). ``"furthest"``: the latest iterate within the reach; ``"first_exit"``: the last iterate
-        before the plan first leaves the reach; ``"best"``: the highest max flow within the reach.
+        :func:`controller.optim.lookahead.waypoints` with this planner's reach and ``lookahead_pick``.
         """
         x = np.stack([np.asarray(start_m, dtype=float).reshape(-1, 3)] + [r.uav_positions_m for r in plan])
         flows = np.array([math.nan] + [r.max_flow_bps for r in plan])
-        n = len(plan)
-        reach = self.reach_m * (1.0 + _REACH_RTOL)
-        weights: list[NDArray[np.float64]] = []
-        for i in range(n):
-            d = x[i + 1:] - x[i]
-            dist = np.sqrt(np.max(np.einsum("tij,tij->ti", d, d), axis=1))
-            w = np.where(dist <= reach, 1.0, math.inf)
-            w[0] = max(1.0, math.ceil(dist[0] / reach))
-            weights.append(w)
-        def fewest_to(target: int) -> NDArray[np.float64]:
-            # fewest flights from every iterate up to ``target`` to it (backwards over the DAG)
-            cost = np.full(n + 1, math.inf)
-            cost[target] = 0.0
-            for i in range(target - 1, -1, -1):
-                cost[i] = float(np.min(weights[i][: target - i] + cost[i + 1: target + 1]))
-            return cost
-
-        def follow(i: int, target: int, cost: NDArray[np.float64]) -> list[int]:
-            # a fewest-flights path from i to target, each flight to the highest flow that keeps it
-            path: list[int] = []
-            while i < target:
-                cand = np.flatnonzero(weights[i][: target - i] + cost[i + 1: target + 1] == cost[i])
-                f = flows[i + 1 + cand]
-                i = i + 1 + int(cand[f == np.max(f)][-1])
-                path.append(i)
-            return path
-
-        pick = self.lookahead_pick
-        to_end = fewest_to(n)
-        if pick == "min_flights":
-            return follow(0, n, to_end)
-        if pick == "good_first":
-            reached = np.full(n + 1, math.inf)
-            reached[0] = 0.0
-            for i in range(n):
-                reached[i + 1:] = np.minimum(reached[i + 1:], reached[i] + weights[i])
-            good = [j for j in range(1, n + 1) if flows[j] >= LOOKAHEAD_GOOD_FRACTION * flows[n]]
-            g = min(good, key=lambda j: (reached[j], to_end[j], -flows[j]))
-            return follow(0, g, fewest_to(g)) + follow(g, n, to_end)
-        out: list[int] = []
-        i = 0
-        while i < n:
-            ok = np.isfinite(weights[i])
-            if pick == "first_exit":
-                exits = np.flatnonzero(~ok)
-                ok[exits[0] if exits.size else n:] = False
-                ok[0] = True
-            cand = np.flatnonzero(ok)
-            if pick == "best":
-                f = flows[i + 1 + cand]
-                cand = cand[f == np.max(f)]
-            i = i + 1 + int(cand[-1])
-            out.append(i)
-        return out
+        return lookahead.waypoints(x, flows, self.reach_m, self.lookahead_pick)
 
     def advance(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64] | None = None) -> IterationResult:
         """One flown iteration under ``planner.step_rule`` from the given (measured) positions (mission ENU m).
@@ -715,7 +641,7 @@ class Planner:
         j = self._waypoints(uav, plan)[0]
         self.last_model_iterations, self.last_planned_iterations = j, len(plan)
         chosen = plan[j - 1]
-        return dataclasses.replace(chosen, step_m=_max_displacement(chosen.uav_positions_m, uav),
+        return dataclasses.replace(chosen, step_m=max_displacement_m(chosen.uav_positions_m, uav),
                                    events=tuple(e for r in plan[:j] for e in r.events))
 
     def run(self, progress: Callable[[IterationResult], None] | None = None) -> list[IterationResult]:
@@ -771,7 +697,7 @@ class Planner:
         for j in self._waypoints(before.uav_positions_m, plan):
             chosen = plan[j - 1]
             res = dataclasses.replace(chosen, iteration=len(results),
-                                      step_m=_max_displacement(chosen.uav_positions_m, before.uav_positions_m),
+                                      step_m=max_displacement_m(chosen.uav_positions_m, before.uav_positions_m),
                                       events=tuple(e for r in plan[at:j] for e in r.events))
             self.flown_model_iterations.append(j - at)
             results.append(res)
