@@ -32,7 +32,8 @@ UAV within a few ``r_int`` of ``p`` or ``q`` changes ``a_pq`` (:meth:`RadioModel
 Eigensolvers: the line topology's matrix is tridiagonal (the LAPACK bisection and inverse iteration
 of ``scipy.linalg.eigh_tridiagonal`` with ``select='i', select_range=(1, 1)``, O(N) per
 eigenpair); the mesh is dense (LAPACK ``dsyevr`` for the second eigenpair, what
-``scipy.linalg.eigh`` with ``subset_by_index=[1, 1]`` runs), both called directly. :func:`fiedler_dense` (full
+``scipy.linalg.eigh`` with ``subset_by_index=[1, 1]`` runs), both called directly, and up to
+:data:`SMALL_MESH_NODES` nodes built and diagonalized by compiled Jacobi rotations. :func:`fiedler_dense` (full
 ``numpy.linalg.eigh``) is the reference for tests and the benchmark baseline only. The perturbation
 formula needs a simple ``lambda_2``; a repeated one has no gradient (only a subdifferential), and the
 planner's backtracking test then still guards every step.
@@ -43,8 +44,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import scipy.linalg
+from numba import types as _nt
 from numpy.typing import NDArray
 
 from controller.model.mission import GraphConfig
@@ -151,6 +154,78 @@ def _dense_second(m: NDArray[np.float64]) -> Fiedler:
     return Fiedler(float(vals[0]), vecs[:, 0])
 
 
+#: Up to this many nodes the mesh's eigenpair comes from :func:`_small_mesh_second` (compiled
+#: matrix build and Jacobi rotations) instead of LAPACK through Python.
+SMALL_MESH_NODES = 16
+
+
+@numba.njit(_nt.Tuple((_nt.float64, _nt.float64[::1]))(_nt.float64[::1], _nt.intp[:, ::1], _nt.float64[::1],
+                                                        _nt.boolean), cache=True, error_model="numpy")
+def _small_mesh_second(rates, edges, weights, normalized):  # type: ignore[no-untyped-def]
+    """Second-smallest eigenpair of the mesh's ``M`` (:func:`laplacian_dense`) for a few nodes.
+
+    Builds ``M`` and diagonalizes it by cyclic Jacobi rotations (Golub and Van Loan, Sec. 8.5) until
+    the off-diagonal mass is below ``1e-30`` of the total (eigenvalues to a few ulp of ``||M||``);
+    about ten sweeps at 10 nodes, a few microseconds, where LAPACK's set-up through Python costs
+    tens.
+    """
+    n = weights.shape[0]
+    a = np.zeros((n, n))
+    for e in range(edges.shape[0]):
+        a[edges[e, 0], edges[e, 1]] = rates[e]
+        a[edges[e, 1], edges[e, 0]] = rates[e]
+    beta = np.zeros(n)
+    for i in range(n):
+        for j in range(n):
+            beta[i] += a[i, j]
+    sc = np.empty(n)
+    for i in range(n):
+        sc[i] = 1.0 / math.sqrt(weights[i] * beta[i]) if normalized else 1.0 / math.sqrt(weights[i])
+    m = np.empty((n, n))
+    total = 0.0
+    for i in range(n):
+        for j in range(n):
+            lij = (beta[i] if i == j else 0.0) - a[i, j]
+            m[i, j] = sc[i] * lij * sc[j]
+            total += m[i, j] * m[i, j]
+    v = np.eye(n)
+    for _sweep in range(64):
+        off = 0.0
+        for p in range(n):
+            for q in range(p + 1, n):
+                off += m[p, q] * m[p, q]
+        if off <= 1e-30 * total:
+            break
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                apq = m[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (m[q, q] - m[p, p]) / (2.0 * apq)
+                t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                if theta < 0.0:
+                    t = -t
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                s = t * c
+                for k in range(n):
+                    mkp, mkq = m[k, p], m[k, q]
+                    m[k, p] = c * mkp - s * mkq
+                    m[k, q] = s * mkp + c * mkq
+                for k in range(n):
+                    mpk, mqk = m[p, k], m[q, k]
+                    m[p, k] = c * mpk - s * mqk
+                    m[q, k] = s * mpk + c * mqk
+                for k in range(n):
+                    vkp, vkq = v[k, p], v[k, q]
+                    v[k, p] = c * vkp - s * vkq
+                    v[k, q] = s * vkp + c * vkq
+    eig = np.empty(n)
+    for i in range(n):
+        eig[i] = m[i, i]
+    k = np.argsort(eig)[1]
+    return eig[k], v[:, k].copy()
+
+
 # The last (rates, weights, variant, topology kind) and its eigenpair: a planner iteration asks for
 # lambda_2 at its new placement and caps, and the next one's gradient at exactly the same point.
 _last: tuple[NDArray[np.float64], NDArray[np.float64], str, str, Fiedler] | None = None
@@ -184,6 +259,12 @@ def _fiedler(rates: NDArray[np.float64], topo: Topology, weights: NDArray[np.flo
         else:
             raise ValueError(f"unknown Laplacian variant {variant!r}")
         return _tridiagonal_second(diag, off)
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown Laplacian variant {variant!r}")
+    if topo.n_nodes <= SMALL_MESH_NODES:
+        lam, vec = _small_mesh_second(np.ascontiguousarray(rates, dtype=float), topo.edges,
+                                      np.ascontiguousarray(weights, dtype=float), variant == "normalized")
+        return Fiedler(float(lam), vec)
     return _dense_second(laplacian_dense(rates, topo, weights, variant))
 
 
