@@ -74,8 +74,9 @@ def relative_error(exact: np.ndarray, fd: np.ndarray) -> float:
 
 
 @pytest.mark.parametrize("variant", ["weighted", "normalized"])
-@pytest.mark.parametrize("topology,n_uav", [("line", 8), ("line", 150), ("mesh", 8), ("mesh", 20)])
+@pytest.mark.parametrize("topology,n_uav", [("line", 8), ("line", 150), ("mesh", 8), ("mesh", 14), ("mesh", 20)])
 def test_lambda2_matches_dense_eigh(topology: str, n_uav: int, variant: str) -> None:
+    # mesh 8 and 14 (10, 16 nodes): the compiled Jacobi path; mesh 20: LAPACK dsyevr; line: tridiagonal
     m = mission(topology, variant, n_uav)
     model = RadioModel(m)
     rng = np.random.default_rng(n_uav)
