@@ -231,3 +231,27 @@ def test_rate_vjp_rejects_edge_weights_of_the_wrong_length() -> None:
     state = model.evaluate(m.uav_initial_m, np.full(8, 0.1))
     with pytest.raises(ValueError, match="8 edge weights for 9 edges"):
         model.rate_vjp(state, np.ones(8))
+
+
+@pytest.mark.parametrize("i_th_dbm", [-30.0, [-40.0, -30.0, -35.0, -20.0, -30.0, -50.0, -30.0], np.inf])
+def test_power_caps_equal_the_per_si_minimum_bit_for_bit(i_th_dbm: Any) -> None:
+    """The caps ``min(P_max, min_m I_th_m / |h_im|^2)``: one I_th for all SIs uses each UAV's largest
+    SI gain from the evaluation, several use the compiled per-SI pass; both equal numpy's minimum."""
+    import dataclasses as dc
+
+    from controller.model.mission import InterferenceConfig
+
+    m = load_mission(PAPER)
+    inter = m.interference
+    m = m.replace(interference=InterferenceConfig(si_m=inter.si_m, si_power_dbm=inter.si_power_dbm,
+                                                  i_th_dbm=np.broadcast_to(np.asarray(i_th_dbm, float),
+                                                                           (inter.count,)).copy()))
+    model = RadioModel(m)
+    rng = np.random.default_rng(4)
+    uav = m.uav_initial_m + rng.normal(0.0, 20.0, m.uav_initial_m.shape)
+    state = model.evaluate(uav, np.full(8, 0.1))
+    with np.errstate(divide="ignore"):
+        ref = np.minimum(model.p_max_w, (model.i_th_w[None, :] / state.uav_si_gain).min(axis=1))
+    np.testing.assert_array_equal(model.power_caps_w(state), ref)
+    np.testing.assert_array_equal(model.power_caps_w(dc.replace(state, si_gain_max=None)), ref)
+    np.testing.assert_array_equal(state.si_gain_max, state.si_h2.max(axis=1))

@@ -85,7 +85,7 @@ def hop_rates(p_node_w: NDArray[np.float64], tx: NDArray[np.intp], coef: NDArray
         rates_out[e] = half_b_over_ln2 * (math.log1p(sir_out[e]) + math.log1p(sir_out[n_edges + e]))
 
 
-@numba.njit(_nt.Tuple((_mat, _mat, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec))(
+@numba.njit(_nt.Tuple((_mat, _mat, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec))(
     _mat, _vec, _ivec, _ivec, _vec, _vec, _f, _mat, _vec, _mat, _f,
     _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f, _f, _f), **_OPTS)
 def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, si_power_w, g2_si,  # type: ignore[no-untyped-def]
@@ -93,8 +93,9 @@ def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, s
                floor_w, half_b_over_ln2):
     """Every link quantity of one configuration (``RadioModel.evaluate``'s arithmetic).
 
-    Returns ``(si_d_m, si_h2, interference_rx_w, safety_sum_w, d_m, h2, u_hop, den_w, coef, sir,
-    rates_bps)``, the :class:`~controller.model.radio.LinkState` fields of the same names.
+    Returns ``(si_d_m, si_h2, si_gain_max, interference_rx_w, safety_sum_w, d_m, h2, u_hop, den_w,
+    coef, sir, rates_bps)``, the :class:`~controller.model.radio.LinkState` fields of the same names
+    (``si_gain_max``: each node's largest gain to an SI, 0 without SIs).
     ``floor_w`` is added to every SIR denominator (``radio.SAFETY_TOL_W``). The node-SI loop is the
     one ``O(N M)`` part; it writes two ``(N+2, M)`` arrays and nothing per axis (:func:`rate_vjp`
     forms the node-minus-SI vectors again), so at N = 4096, M = 448 it is bound by ``d ** -alpha``
@@ -106,10 +107,12 @@ def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, s
     # SI interference at every primary node (the SIs are ground nodes: A2G)
     si_d = np.empty((n, m))
     si_h2 = np.empty((n, m))
+    si_gain_max = np.zeros(n)
     interference = np.zeros(n)
     for a in range(n):
         xa, ya, za = nodes_m[a, 0], nodes_m[a, 1], nodes_m[a, 2]
         acc = 0.0
+        top = 0.0
         for s in range(m):
             dx = xa - si_m[s, 0]
             dy = ya - si_m[s, 1]
@@ -119,7 +122,10 @@ def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, s
             g = g2_si[a, s] * gain_scale * d ** (-alpha_a2g)
             si_h2[a, s] = g
             acc += g * si_power_w[s]
+            if g > top:
+                top = g
         interference[a] = acc
+        si_gain_max[a] = top
     # safety sum over the neighbour pairs within the cutoff
     safety = np.zeros(n)
     for k in range(pair_i.shape[0]):
@@ -146,7 +152,7 @@ def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, s
     sir = np.empty(n_hops)
     rates = np.empty(n_hops // 2)
     hop_rates(p_node_w, tx, coef, half_b_over_ln2, sir, rates)
-    return si_d, si_h2, interference, safety, d_hop, h2, u_hop, den, coef, sir, rates
+    return si_d, si_h2, si_gain_max, interference, safety, d_hop, h2, u_hop, den, coef, sir, rates
 
 
 @numba.njit(_mat(_vec, _mat, _ivec, _ivec, _vec, _vec, _vec, _vec, _vec, _vec, _mat, _mat, _mat, _f,

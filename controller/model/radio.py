@@ -204,6 +204,8 @@ class LinkState:
         Unordered node pairs within the safety cutoff and their distances.
     si_d_m, si_h2:
         ``(N+2, M)`` distances and gains node <-> SI.
+    si_gain_max:
+        ``(N+2,)`` each node's largest gain to an SI (``si_h2.max(axis=1)``; 0 without SIs).
     """
 
     topology: Topology
@@ -223,6 +225,7 @@ class LinkState:
     pair_d_m: NDArray[np.float64]
     si_d_m: NDArray[np.float64]
     si_h2: NDArray[np.float64]
+    si_gain_max: NDArray[np.float64] | None = None
 
     @property
     def n_uav(self) -> int:
@@ -307,6 +310,8 @@ class RadioModel:
         self.si_power_w = np.ascontiguousarray(mission.interference.si_power_w, dtype=float)
         self.i_th_w = np.asarray(mission.interference.i_th_w, dtype=float)
         self._i_th_c = np.ascontiguousarray(self.i_th_w, dtype=float)
+        uniform = self.i_th_w.size > 0 and bool(np.all(self.i_th_w == self.i_th_w[0])) and self.i_th_w[0] > 0
+        self._i_th_uniform: float | None = float(self.i_th_w[0]) if uniform else None
         self.fading = r.fading if fading is None else fading
         if self.fading not in ("none", "rayleigh"):
             raise ValueError(f"unknown fading {self.fading!r}")
@@ -388,7 +393,7 @@ class RadioModel:
         nodes = self.nodes(uav)
         p_node = self.node_powers(p_w)
         pi, pj, pd = self._pairs(s, nodes)
-        (si_d, si_h2, interference, safety, d, h2, u_hop, den, coef, sir,
+        (si_d, si_h2, si_max, interference, safety, d, h2, u_hop, den, coef, sir,
          rates) = link_kernels.link_state(
             nodes, p_node, s.topology.tx, s.topology.rx, s.alpha_hop, s.g2_hop, self.gain_scale,
             self.si_m, self.si_power_w, s.g2_si, self.alpha_a2g, pi, pj, pd, self.chi_w, self.zeta,
@@ -396,7 +401,7 @@ class RadioModel:
         return LinkState(
             topology=s.topology, nodes_m=nodes, p_node_w=p_node, d_m=d, h2=h2, u_hop=u_hop, den_w=den,
             coef=coef, sir=sir, rates_bps=rates, interference_rx_w=interference, safety_sum_w=safety,
-            pair_i=pi, pair_j=pj, pair_d_m=pd, si_d_m=si_d, si_h2=si_h2,
+            pair_i=pi, pair_j=pj, pair_d_m=pd, si_d_m=si_d, si_h2=si_h2, si_gain_max=si_max,
         )
 
     def with_powers(self, state: LinkState, p_w: NDArray[np.float64]) -> LinkState:
@@ -416,6 +421,12 @@ class RadioModel:
         """``(N,)`` ``p_cap_w = min(P_max, min_m I_th_m / |h_im|^2)`` (``eqn:joint_opt_4``, ``_5``), W."""
         if not self.si_m.shape[0]:
             return np.full(state.n_uav, self.p_max_w)
+        if self._i_th_uniform is not None and state.si_gain_max is not None:
+            # one I_th for every SI: the binding SI is the one of largest gain, and since a rounded
+            # quotient is monotone in its divisor, I_th / max_m |h_im|^2 equals min_m I_th / |h_im|^2
+            # bit for bit (no (N, M) pass; the gains' maxima come from the evaluation)
+            with np.errstate(divide="ignore"):
+                return np.minimum(self.p_max_w, self._i_th_uniform / state.si_gain_max[1:-1])
         # one compiled pass over (N, M): the numpy version's (N, M) quotient cost more than the
         # rest of a line iteration at N = 4096 (python benchmarks/planner.py)
         return link_kernels.power_caps(np.ascontiguousarray(state.uav_si_gain), self._i_th_c, self.p_max_w)
