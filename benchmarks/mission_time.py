@@ -36,9 +36,9 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from controller.figures.sweep import read_layout  # noqa: E402
-from controller.model.mission import InterferenceConfig, Mission, PlannerConfig, load_mission, si_layout  # noqa: E402
-from controller.optim.planner import LOOKAHEAD_PICKS, Planner  # noqa: E402
+from controller.figures.sweep import read_layout
+from controller.model.mission import InterferenceConfig, Mission, PlannerConfig, load_mission, si_layout
+from controller.optim.planner import LOOKAHEAD_PICKS, Planner
 
 PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper.toml"
 
@@ -89,9 +89,10 @@ def summarize(rows: list[dict[str, Any]], rule: str, label: str) -> dict[str, An
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--layouts", type=int, nargs="*", default=list(range(1, 9)), help="SI layout seeds (1 = the paper mission)")
+    parser.add_argument("--layouts", type=int, nargs="*", default=list(range(1, 9)),
+                        help="SI layout seeds (1 = the paper mission)")
     parser.add_argument("--readings", nargs="*", default=["free_space", "none"], choices=["free_space", "none"])
-    parser.add_argument("--candidates", action="store_true", help="also run the best-flow lookahead variant")
+    parser.add_argument("--candidates", action="store_true", help="also run the other lookahead picks")
     args = parser.parse_args(argv)
     base = load_mission(PAPER)
     default_rule = PlannerConfig.step_rule

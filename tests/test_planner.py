@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 from pathlib import Path
 
@@ -367,7 +368,7 @@ def test_lookahead_flies_the_paper_trajectory_in_fewer_iterations_within_the_rea
     by_flow = {r.max_flow_bps: r for r in paper_run}
     reach = fast.reach_m
     assert reach == 20.0
-    for before, after in zip(run[:-1], run[1:], strict=True):
+    for before, after in itertools.pairwise(run):
         moved = float(np.max(np.linalg.norm(after.uav_positions_m - before.uav_positions_m, axis=1)))
         assert moved <= reach * (1 + 1e-12) and after.step_m == pytest.approx(moved, rel=1e-12)
         np.testing.assert_array_equal(by_flow[after.max_flow_bps].uav_positions_m, after.uav_positions_m)

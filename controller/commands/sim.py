@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from controller.optim.planner import IterationResult, Planner
 
-__all__ = ["add_arguments", "run", "progress_line", "flight_summary"]
+__all__ = ["add_arguments", "flight_summary", "progress_line", "run"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -44,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     viz.add_arguments(parser)
 
 
-def progress_line(res: "IterationResult") -> str:
+def progress_line(res: IterationResult) -> str:
     """One line per iteration: iteration, max flow, lambda_2, worst interference margin."""
     margin = "none" if res.worst_margin_db == float("inf") else f"{res.worst_margin_db:.1f} dB"
     return (f"iteration {res.iteration:3d}: max flow {res.max_flow_bps:10.1f} bit/s, "
@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     planner = Planner(mission)
     logger = viz.logger_from_args(args, mission)
 
-    def progress(r: "IterationResult") -> None:
+    def progress(r: IterationResult) -> None:
         print(progress_line(r), file=sys.stderr, flush=True)
         if logger is not None:
             logger.log_iteration(r)
@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def flight_summary(planner: "Planner", results: "list[IterationResult]") -> dict[str, Any]:
+def flight_summary(planner: Planner, results: list[IterationResult]) -> dict[str, Any]:
     """The result JSON's flight-time keys (appended after ``history``; the other keys are unchanged).
 
     ``flight_time_s`` counts a control period per flown iteration (more for a move beyond one

@@ -29,9 +29,8 @@ unique) ``d flow / d a_ij`` is 1 for the pairs straddling the cut and 0 elsewher
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import numba
 import numpy as np
@@ -42,8 +41,15 @@ from scipy.sparse.csgraph import maximum_flow
 
 from controller.core.errors import InputError
 
-__all__ = ["LineFlow", "MeshFlow", "SMALL_MESH_NODES", "line_max_flow", "mesh_max_flow", "min_cut_edges",
-           "cut_capacity_bps"]
+__all__ = [
+    "SMALL_MESH_NODES",
+    "LineFlow",
+    "MeshFlow",
+    "cut_capacity_bps",
+    "line_max_flow",
+    "mesh_max_flow",
+    "min_cut_edges",
+]
 
 _INT32_MAX = 2**31 - 1
 

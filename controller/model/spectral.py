@@ -146,7 +146,8 @@ def _dense_second(m: NDArray[np.float64]) -> Fiedler:
     n = m.shape[0]
     lw = _lwork.get(n)
     if lw is None:
-        lw = _lwork[n] = tuple(int(x) for x in _SYEVR_LWORK(n, lower=0)[:2])  # type: ignore[assignment]
+        query = _SYEVR_LWORK(n, lower=0)
+        lw = _lwork[n] = (int(query[0]), int(query[1]))
     w, v, found, _, info = _SYEVR(m, compute_v=1, range="I", lower=0, il=2, iu=2, lwork=lw[0], liwork=lw[1])
     if info == 0 and found == 1:
         return Fiedler(float(w[0]), v[:, 0].copy())

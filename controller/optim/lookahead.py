@@ -34,8 +34,14 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["LOOKAHEAD_PICKS", "LOOKAHEAD_GOOD_FRACTION", "REACH_RTOL", "max_displacement_m", "waypoints",
-           "flight_clock_s"]
+__all__ = [
+    "LOOKAHEAD_GOOD_FRACTION",
+    "LOOKAHEAD_PICKS",
+    "REACH_RTOL",
+    "flight_clock_s",
+    "max_displacement_m",
+    "waypoints",
+]
 
 #: The ways of picking the placements to fly to; the first is the default.
 LOOKAHEAD_PICKS = ("good_first", "min_flights", "furthest", "first_exit", "best")

@@ -111,8 +111,21 @@ from controller.optim import lookahead, power
 from controller.optim.lookahead import LOOKAHEAD_GOOD_FRACTION, LOOKAHEAD_PICKS, max_displacement_m
 from controller.optim.safety import project
 
-__all__ = ["MAX_BACKTRACKS", "STAGE1_RTOL", "STAGE1_OSQP_MAX_UAVS", "HOLD_POWERS", "STEP_RULES", "LOOKAHEAD_MAX_ITERATIONS",
-           "LOOKAHEAD_PICKS", "LOOKAHEAD_GOOD_FRACTION", "IterationResult", "Planner", "max_flow_bps", "json_float", "json_array"]
+__all__ = [
+    "HOLD_POWERS",
+    "LOOKAHEAD_GOOD_FRACTION",
+    "LOOKAHEAD_MAX_ITERATIONS",
+    "LOOKAHEAD_PICKS",
+    "MAX_BACKTRACKS",
+    "STAGE1_OSQP_MAX_UAVS",
+    "STAGE1_RTOL",
+    "STEP_RULES",
+    "IterationResult",
+    "Planner",
+    "json_array",
+    "json_float",
+    "max_flow_bps",
+]
 
 #: Halvings of the step length before a trajectory step is rejected (5 m / 2^12 is about 1 mm).
 MAX_BACKTRACKS = 12
