@@ -20,10 +20,9 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 from typing import Any
 
-__all__ = ["add_arguments", "run", "EXIT_LINK_FAILURE", "EXIT_INTERRUPTED"]
+__all__ = ["EXIT_INTERRUPTED", "EXIT_LINK_FAILURE", "add_arguments", "run"]
 
 EXIT_LINK_FAILURE = 1
 EXIT_INTERRUPTED = 130
@@ -47,17 +46,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     viz.add_arguments(parser)
 
 
-def _check_out(path: str | None) -> Path | None:
-    from controller.core.errors import InputError
-
-    if path is None:
-        return None
-    p = Path(path)
-    if not p.parent.exists():
-        raise InputError("--out", path, "a file in an existing directory")
-    return p
-
-
 def run(args: argparse.Namespace) -> int:
     """Fly the mission; progress lines on stderr, the result JSON to ``--out`` or stdout."""
     import asyncio
@@ -66,12 +54,12 @@ def run(args: argparse.Namespace) -> int:
     from controller.links.base import LinkError, MissionAbort
     from controller.model.mission import load_mission
     from controller.record.flight_log import FlightLog, to_jsonable
-    from controller.record.report import write_result
+    from controller.record.report import check_out, write_result
 
     mission = load_mission(args.mission)
     if args.max_iterations is not None and args.max_iterations < 1:
         raise InputError("--max-iterations", args.max_iterations, "an integer >= 1")
-    _check_out(args.out)  # before flying: a bad --out must not cost a whole mission
+    check_out(args.out)  # before flying: a bad --out must not cost a whole mission
     signing_key = None
     if args.signing_key is not None:
         from controller.links.keys import load_signing_key
@@ -129,15 +117,15 @@ async def fly(mission: Any, *, backend: str = "pymavlink", log: Any = None, viz_
     import controller.optim.planner  # noqa: F401
     from controller.flight.embedded import embedded_swarm
     from controller.flight.mission_loop import MissionLoop
-    from controller.flight.observers import FlightLogObserver, ProgressPrinter
+    from controller.flight.observers import FlightLogObserver, MissionObserver, ProgressPrinter, RerunMissionObserver
     from controller.links.base import make_backend
-    from controller.record import viz
 
     if signing_key is None and mission.signing.key_file is not None:
         from controller.links.keys import load_signing_key
 
         signing_key = load_signing_key(mission.signing.key_file, field="signing.key_file")
     task = asyncio.current_task()
+    assert task is not None  # called from a coroutine run by asyncio.run
     loop = asyncio.get_running_loop()
     installed = []
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -146,13 +134,13 @@ async def fly(mission: Any, *, backend: str = "pymavlink", log: Any = None, viz_
             installed.append(sig)
         except (NotImplementedError, RuntimeError, ValueError):
             pass  # not the main thread (tests) or no signal support: Ctrl-C still raises
-    observers = []
+    observers: list[MissionObserver] = []
     if progress:
         observers.append(ProgressPrinter())
     if log is not None:
         observers.append(FlightLogObserver(log))
     if viz_logger is not None:
-        observers.append(viz.RerunMissionObserver(viz_logger))
+        observers.append(RerunMissionObserver(viz_logger))
     try:
         async with embedded_swarm(mission, signing_key=signing_key) as (links, time_scale):
             link_backend = make_backend(

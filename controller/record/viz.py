@@ -13,8 +13,13 @@ the SDK's global recording, so tests and sweeps can hold several at once). The r
   with the rate; the bottleneck hop is drawn thicker and labelled ``bottleneck``;
 - ``metrics/max_flow_bps``, ``metrics/lambda2``, ``power/<sysid>_dbm`` and ``interference/<k>_dbm``
   (received interference and, when finite, the cap ``I_th`` as a second series) as Scalars;
+- ``power/cap_dbm``: the UAVs' power cap ``radio.p_max_dbm`` as a reference line beside their powers;
 - two timelines: ``iteration`` (sequence) and ``time`` (seconds: mission time when the caller gives
   it, otherwise wall-clock seconds since the logger was opened).
+
+Every recording carries the designed layout of :mod:`controller.record.blueprint` as its default
+blueprint, in the ``.rrd`` and in a spawned viewer alike (a viewer whose user rearranged it keeps
+the user's layout until reset, as rerun treats any default blueprint).
 
 The interference an SI receives is the largest over the UAVs of ``P_i |h_im|^2``: under TDMA one
 relay transmits at a time, so the worst slot is what the co-existing receiver sees and what the
@@ -40,9 +45,10 @@ import argparse
 import math
 import time
 import uuid
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol, Sequence
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -50,9 +56,18 @@ from numpy.typing import NDArray
 from controller.core.errors import InputError
 from controller.core.units import format_rate, w_to_dbm
 from controller.model.mission import Mission
+from controller.record.blueprint import REFERENCE_RGB as _REFERENCE_RGB
+from controller.record.blueprint import mission_blueprint
 
-__all__ = ["RerunLogger", "RerunMissionObserver", "IterationLike", "RrdContents", "add_arguments",
-           "logger_from_args", "hop_colors", "read_rrd"]
+__all__ = [
+    "IterationLike",
+    "RerunLogger",
+    "RrdContents",
+    "add_arguments",
+    "hop_colors",
+    "logger_from_args",
+    "read_rrd",
+]
 
 APPLICATION_ID = "skyrelay"
 
@@ -61,17 +76,26 @@ _RATE_STOPS = np.array([[215, 48, 39], [252, 174, 97], [254, 224, 139], [166, 21
 _BOTTLENECK_RGB = (230, 0, 230)
 _BS_RGB, _UE_RGB, _SI_RGB, _UAV_RGB = (40, 90, 230), (20, 170, 60), (220, 40, 40), (250, 170, 20)
 
-
 class IterationLike(Protocol):
-    """What the logger reads from a planner iteration (``controller.optim.planner.IterationResult``)."""
+    """What the logger reads from a planner iteration (``controller.optim.planner.IterationResult``).
 
-    iteration: int
-    uav_positions_m: NDArray[np.float64]
-    uav_power_dbm: NDArray[np.float64]
-    max_flow_bps: float
-    lambda2: float
-    hop_rates_bps: NDArray[np.float64]
-    interference_w: NDArray[np.float64]
+    Read-only properties, so a frozen dataclass (or any object with these attributes) satisfies it.
+    """
+
+    @property
+    def iteration(self) -> int: ...
+    @property
+    def uav_positions_m(self) -> NDArray[np.float64]: ...
+    @property
+    def uav_power_dbm(self) -> NDArray[np.float64]: ...
+    @property
+    def max_flow_bps(self) -> float: ...
+    @property
+    def lambda2(self) -> float: ...
+    @property
+    def hop_rates_bps(self) -> NDArray[np.float64]: ...
+    @property
+    def interference_w(self) -> NDArray[np.float64]: ...
 
 
 def hop_colors(hop_rates_bps: NDArray[np.float64]) -> NDArray[np.uint8]:
@@ -280,7 +304,7 @@ class RerunLogger:
             self.recording.spawn(connect=False)
             sinks.append(rr.GrpcSink())
         if sinks:
-            self.recording.set_sinks(*sinks)
+            self.recording.set_sinks(*sinks, default_blueprint=mission_blueprint(mission))
         elif memory:
             # held so the in-memory sink lives as long as the logger (the benchmark measures it)
             self._memory = self.recording.memory_recording()
@@ -307,15 +331,17 @@ class RerunLogger:
         ue_kind = "aerial" if m.ue_aerial else "ground"
         rec.log("world/ue", rr.Points3D([m.ue_m], labels=[f"UE ({ue_kind})"], colors=[_UE_RGB], radii=[2.0]),
                 static=True)
-        for k, (si, th) in enumerate(zip(m.interference.si_m, self._i_th_dbm)):
+        for k, (si, th) in enumerate(zip(m.interference.si_m, self._i_th_dbm, strict=True)):
             rec.log(f"world/si/{k}",
                     rr.Points3D([si], labels=[f"SI {k}  cap {self._cap_text(th)}"], colors=[_SI_RGB], radii=[1.5]),
                     rr.AnyValues(i_th_dbm=float(th),
                                  si_power_dbm=float(np.asarray(m.interference.si_power_dbm).reshape(-1)[k])),
                     static=True)
             names = ["received"] + (["I_th"] if math.isfinite(th) else [])
-            colors = [_SI_RGB] + ([(120, 120, 120)] if math.isfinite(th) else [])
-            rec.log(f"interference/{k}_dbm", rr.SeriesLines(names=names, colors=colors), static=True)
+            colors = [_SI_RGB] + ([_REFERENCE_RGB] if math.isfinite(th) else [])
+            widths = [2.0] + ([1.0] if math.isfinite(th) else [])
+            rec.log(f"interference/{k}_dbm", rr.SeriesLines(names=[f"SI {k} {n}" for n in names], colors=colors,
+                                                            widths=widths), static=True)
         box = m.safety
         lo = np.array([box.geofence_min_m[0], box.geofence_min_m[1], box.altitude_min_m])
         hi = np.array([box.geofence_max_m[0], box.geofence_max_m[1], box.altitude_max_m])
@@ -325,6 +351,8 @@ class RerunLogger:
         rec.log("metrics/lambda2", rr.SeriesLines(names=["lambda_2"]), static=True)
         for sid in self._sysids:
             rec.log(f"power/{sid}_dbm", rr.SeriesLines(names=[f"UAV {sid} power (dBm)"]), static=True)
+        rec.log("power/cap_dbm", rr.SeriesLines(names=["cap p_max"], colors=[_REFERENCE_RGB], widths=[1.0]),
+                static=True)
 
     @staticmethod
     def _cap_text(th_dbm: float) -> str:
@@ -360,7 +388,7 @@ class RerunLogger:
         if targets.shape[0] != len(ids):
             raise InputError("IterationResult.uav_positions_m", targets.shape, f"({len(ids)}, 3): one per sysid")
         pos = targets if measured_m is None else np.array(measured_m, dtype=float).reshape(len(ids), 3)
-        for sid, p in zip(ids, pos):
+        for sid, p in zip(ids, pos, strict=True):
             self._trail.setdefault(sid, []).append(p)
         interf = np.asarray(result.interference_w, dtype=float).reshape(len(ids), -1)
         with np.errstate(divide="ignore"):
@@ -405,13 +433,15 @@ class RerunLogger:
                          columns=[_column(scalars, "scalar", [r.max_flow_bps for r in rows])])
         rec.send_columns("metrics/lambda2", indexes=idx,
                          columns=[_column(scalars, "scalar", [r.lambda2 for r in rows])])
+        rec.send_columns("power/cap_dbm", indexes=idx,
+                         columns=[_column(scalars, "scalar", np.full(t, float(m.radio.p_max_dbm)))])
 
         for sid in dict.fromkeys(s for r in rows for s in r.sysids):
             sel = [r for r in rows if sid in r.sysids]
             where = [r.sysids.index(sid) for r in sel]
             n_sel = len(sel)
-            pw = np.array([r.power_dbm[i] for r, i in zip(sel, where)])
-            pos = np.array([r.positions_m[i] for r, i in zip(sel, where)])
+            pw = np.array([r.power_dbm[i] for r, i in zip(sel, where, strict=True)])
+            pos = np.array([r.positions_m[i] for r, i in zip(sel, where, strict=True)])
             trail = np.asarray(self._trail[sid])                     # (L, 3)
             ix = idx if n_sel == t else index(sel)   # the common case: the UAV is in every row
             rec.send_columns(f"power/{sid}_dbm", indexes=ix, columns=[_column(scalars, "scalar", pw)])
@@ -426,7 +456,7 @@ class RerunLogger:
                          _column(_descriptor("Points3D", "labels"), "text", [f"UAV {sid}  {x:.1f} dBm" for x in pw]),
                          _trail_column(trail, np.array([r.trail_len[sid] for r in sel]))])
             if all(r.targets_m is not None for r in sel):
-                tgt = np.array([r.targets_m[i] for r, i in zip(sel, where)])  # type: ignore[index]
+                tgt = np.array([r.targets_m[i] for r, i in zip(sel, where, strict=True)])  # type: ignore[index]
                 if sid not in self._styled_targets:
                     self._styled_targets.add(sid)
                     rec.log(f"world/uav/{sid}/target", rr.Points3D.from_fields(colors=[_UAV_RGB], radii=[0.5]),
@@ -447,7 +477,7 @@ class RerunLogger:
 
         # hop k joins node k and k+1 with 0 = BS, 1..n = UAVs in chain order, n+1 = UE
         hops = np.array([r.hop_rates_bps.shape[0] for r in rows])
-        for r, h in zip(rows, hops):
+        for r, h in zip(rows, hops, strict=True):
             if h != r.positions_m.shape[0] + 1:
                 raise InputError("IterationResult.hop_rates_bps", (h,),
                                  f"({r.positions_m.shape[0] + 1},) chain hop rates")
@@ -491,42 +521,11 @@ class RerunLogger:
         self.recording.disconnect()
         self._closed = True
 
-    def __enter__(self) -> "RerunLogger":
+    def __enter__(self) -> RerunLogger:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-class RerunMissionObserver:
-    """A :class:`controller.flight.mission_loop.MissionObserver` that logs a flown mission to rerun.
-
-    It passes each iteration's chain of system ids (so a
-    lost vehicle drops out of the right entity) and the measured positions (the UAV entities
-    show where the vehicles are; the planner targets go to ``world/uav/<sysid>/target``), and it
-    writes the loop's events to ``events``. The loop looks hooks up by name, so no import of the
-    loop is needed here.
-    """
-
-    def __init__(self, logger: RerunLogger) -> None:
-        self.logger = logger
-
-    def on_start(self, mission: Mission, sysids: Sequence[int], backend: str) -> None:
-        self.logger.log_event(f"mission {mission.name} starts over {backend}: UAVs {list(sysids)}", time_s=0.0)
-
-    def on_event(self, event: dict[str, Any]) -> None:
-        detail = ", ".join(f"{k}={v}" for k, v in event.items() if k not in ("kind", "mission_time_s"))
-        self.logger.log_event(f"{event.get('kind', 'event')}: {detail}", time_s=event.get("mission_time_s"))
-
-    def on_iteration(self, record: Any, result: IterationLike) -> None:
-        self.logger.log_iteration(result, time_s=float(record.mission_time_s), sysids=tuple(record.sysids),
-                                  measured_m=np.asarray(record.measured_m, dtype=float))
-
-    def on_finish(self, result: dict[str, Any]) -> None:
-        self.logger.flush()
-
-    def close(self) -> None:
-        self.logger.close()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -584,6 +583,7 @@ def read_rrd(path: str | Path) -> RrdContents:
 
     Meant for checks and small scripts (skyrelay recordings are small), not as a viewer.
     """
+    import pyarrow as pa
     from rerun.chunk import RrdReader
 
     static: dict[str, dict[str, list[Any]]] = {}
@@ -595,6 +595,7 @@ def read_rrd(path: str | Path) -> RrdContents:
             if name in ("rerun.controls.RowId", "log_time"):
                 continue
             col = batch.column(name)
-            values = col.cast("int64").to_pylist() if name == "time" else col.to_pylist()
+            values = col.cast(pa.int64()).to_pylist() if name == "time" else col.to_pylist()
             cols.setdefault(name, []).extend(values)
     return RrdContents(static=static, temporal=temporal)
+
