@@ -214,6 +214,8 @@ class Telemetry:
     def _tx_global_position_int(self) -> None:
         i = self.i
         lat, lon, alt = self.geo()[i].tolist()
+        if not self.v.ekf_ready:
+            lat = lon = 0.0  # ArduPilot reports 0, 0 until GPS lock and a position estimate
         vx, vy, vz = self.v.fleet.vel_m_s[i].tolist()
         self.send(self.enc.global_position_int_encode(
             self.time_boot_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000)),

@@ -317,10 +317,11 @@ class Vehicle:
     def _mode_refusal(self, mode: int) -> str | None:
         """Why ArduCopter's ``Copter::set_mode`` would refuse ``mode`` now (its STATUSTEXT), or None.
 
-        As in ArduCopter, the checks apply while armed only (``ignore_checks = !armed``), except the
-        modes that cannot start at all: FOLLOW without FOLL_ENABLE, SMART_RTL without a recorded
-        path (it records from arming), FLOWHOLD without an optical flow sensor, TURTLE without
-        reversible motors, AUTO_RTL without a DO_LAND_START in the mission.
+        The checks apply while armed only (``ignore_checks = !armed``), except the position check
+        (observed on SITL while disarmed too, see below) and the modes that cannot start at all:
+        FOLLOW without FOLL_ENABLE, SMART_RTL without a recorded path (it records from arming),
+        FLOWHOLD without an optical flow sensor, TURTLE without reversible motors, AUTO_RTL without
+        a DO_LAND_START in the mission.
         """
         name = _TEXT_NAMES[mode]
         cmds = self.mission_commands
@@ -332,10 +333,13 @@ class Vehicle:
             return failed
         if mode == AUTO_RTL and _DO_LAND_START not in cmds:
             return f"Mode change to {name} failed: no DO_LAND_START"
-        if not self.armed:
-            return None
+        # ArduCopter's source skips the checks while disarmed (``ignore_checks = !armed``), but SITL
+        # master was observed refusing GUIDED "requires position" before the EKF had a position,
+        # armed or not (shared/notes/ardupilot-sitl.md): the mock follows the observation.
         if mode in _NEEDS_POSITION and not self.ekf_ready:
             return f"Mode change to {name} failed: requires position"
+        if not self.armed:
+            return None
         if mode == AUTO and not cmds:
             return failed  # ModeAuto::init needs a mission
         if mode == AUTO and not self.flying and cmds[0] != _NAV_TAKEOFF:
@@ -419,6 +423,42 @@ class Vehicle:
             return ACCEPTED if speed_m_s == -1 else FAILED
         self.fleet.vxy_max[self.index] = speed_m_s
         return ACCEPTED
+
+    # ---------------------------------------------------------------- fault injection
+    def reboot(self, now_s: float, warmup_s: float) -> bool:
+        """Reboot on the ground: disarmed, STABILIZE, EKF warming up again for ``warmup_s``
+        simulated seconds; parameters kept. Refused (False) while flying, as ArduPilot does."""
+        if self.flying:
+            return False
+        if self.armed:
+            self._disarm("reboot")
+        self.mode = STABILIZE
+        self.ekf_ready = False
+        self.ekf_warmup_s = now_s + warmup_s
+        self.target_set = False
+        self.gcs_seen = self.gcs_failsafe = False
+        self.text(SEV_INFO, "Rebooting")
+        return True
+
+    def lose_position(self, now_s: float, for_s: float) -> None:
+        """GPS and the EKF's position lost for ``for_s`` simulated seconds (0, 0 positions, EKF flags
+        without a position), as after a GPS failure; the vehicle keeps flying where it is."""
+        self.ekf_ready = False
+        self.ekf_warmup_s = now_s + for_s
+
+    def set_down_armed(self, now_s: float) -> None:
+        """Put the vehicle on the ground below where it is, armed in GUIDED, motors idling (a
+        vehicle another GCS armed and never launched); DISARM_DELAY then counts from now."""
+        f, i = self.fleet, self.index
+        f.pos_m[i, 2] = self.home_m[2]
+        f.vel_m_s[i] = 0.0
+        f.armed[i] = True
+        self.mode = GUIDED
+        self.flying = False
+        self.touchdown_s = None
+        self.rtl_phase = ""
+        self.armed_on_ground_s = now_s
+        self._hold()
 
     # ---------------------------------------------------------------- RTL
     def _start_rtl(self, now_s: float) -> None:

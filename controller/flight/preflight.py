@@ -1,0 +1,311 @@
+"""Pre-flight: from closed links to every vehicle at its initial position, powers written.
+
+One job: the sequence before the first iteration of Algorithm 1, for vehicles found in any state:
+
+1. connect every link; wait up to ``connect_timeout_s`` (wall s) for each vehicle's first
+   HEARTBEAT (SITL boots only when its TCP client connects; a real autopilot takes seconds), an
+   event per vehicle heard and a progress event naming the silent ones; ArduPilot on a multirotor
+   only (GUIDED is custom mode 4 only on ArduCopter);
+2. request telemetry (ArduCopter streams nothing but HEARTBEAT until asked) and wait up to
+   ``ekf_timeout_s`` (vehicle s) for a position: ArduPilot reports 0, 0 until GPS lock and refuses
+   GUIDED and arming until its EKF has a position; the wait shows why (EKF flags, STATUSTEXT);
+3. read FS_GCS_ENABLE (``vehicles.gcs_failsafe``: warn, require or ignore) and set WPNAV_SPEED to
+   ``safety.max_speed_m_s`` (confirmed), so the vehicles fly at the speed the plan assumes;
+4. adopt each vehicle as it is, judged from EXTENDED_SYS_STATE's landed state, the armed flag, the
+   mode and the relative altitude: armed in the air in GUIDED, flown from where it is (never sent
+   NAV_TAKEOFF); in LAND or RTL, waited for until landed and disarmed (``adopt_wait_s``), or taken
+   into GUIDED with ``take_over``; in the air in any other mode (a pilot flies it), refused unless
+   ``take_over``; on the ground, armed or not: GUIDED, arm (retried while the EKF is not ready),
+   take off (each vehicle as soon as it is armed);
+5. fly to ``mission.uav_initial_m``; read the power parameters, evaluate the flown placement
+   (iteration 0) and write the planner's initial powers.
+
+Positions are mission ENU metres; durations in the mission are vehicle seconds, converted with
+:meth:`controller.flight.mission_loop.MissionLoop.wall`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from controller.core.units import dbm_to_w
+from controller.links.base import COPTER_TYPES, MAV_AUTOPILOT_ARDUPILOTMEGA, Identity, LinkError
+from controller.record.report import evaluate_configuration
+
+__all__ = ["FLIGHT_ALLOWANCE_S", "FLIGHT_S_PER_M", "TELEMETRY_RATE_HZ", "Preflight"]
+
+#: Telemetry rate requested from every vehicle, vehicle Hz.
+TELEMETRY_RATE_HZ = 10.0
+#: Vehicle seconds allowed per metre of flight to the initial positions and per metre of climb,
+#: on top of a fixed allowance: ArduCopter's default WPNAV speeds are 5 m/s across, 2.5 m/s up.
+FLIGHT_S_PER_M = 1.0
+FLIGHT_ALLOWANCE_S = 30.0
+#: Wall seconds between progress events while waiting for first contact or a position.
+PROGRESS_PERIOD_S = 5.0
+#: Relative altitude (m above home) above which an armed vehicle without a landed state flies.
+AIRBORNE_ALT_M = 1.0
+#: Relative altitude (m) below which a vehicle whose landed state says ON_GROUND is on the ground.
+GROUND_ALT_M = 0.3
+#: MAV_LANDED_STATE values.
+LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 1, 2, 3, 4
+#: EKF_STATUS_FLAGS bit EKF_POS_HORIZ_ABS: the EKF has an absolute horizontal position.
+EKF_POS_HORIZ_ABS = 16
+
+
+class Preflight:
+    """The pre-flight sequence of one mission loop ``ml`` (see the module docstring)."""
+
+    def __init__(self, ml: Any) -> None:
+        self.ml = ml
+
+    async def request_telemetry(self, sysid: int) -> None:
+        await self.ml.backend.request_telemetry(sysid, TELEMETRY_RATE_HZ)
+
+    async def wait_positions(self, sysids: Sequence[int], timeout_wall_s: float, *, progress: bool = False) -> None:
+        """Wait until every vehicle reports a position estimate (ArduPilot sends 0, 0 until GPS lock
+        and its EKF has a position); :class:`LinkError` naming the others and why, as far as they say."""
+        ml = self.ml
+        deadline = time.monotonic() + timeout_wall_s
+        next_progress = time.monotonic() + PROGRESS_PERIOD_S
+        while True:
+            pos, _ = ml.backend.positions(sysids)
+            missing = [s for s, p in zip(sysids, pos, strict=True) if not np.all(np.isfinite(p))]
+            if not missing:
+                return
+            now = time.monotonic()
+            if now >= deadline:
+                names = "; ".join(f"{ml.backend.describe(s)} ({self.no_position_reason(s)})" for s in missing)
+                raise LinkError(f"no position estimate within {timeout_wall_s * ml.time_scale:g} s (vehicle time; "
+                                f"vehicles.ekf_timeout_s): {names}")
+            if progress and now >= next_progress:
+                next_progress = now + PROGRESS_PERIOD_S
+                for s in missing:
+                    ml.event("waiting_position", s, reason=self.no_position_reason(s))
+            await asyncio.sleep(min(0.05, timeout_wall_s / 20))
+
+    def no_position_reason(self, sysid: int) -> str:
+        """What the vehicle says about its missing position: EKF flags, the last STATUSTEXT."""
+        st = self.ml.backend.state(sysid)
+        parts = []
+        if st.ekf_flags and not st.ekf_flags & EKF_POS_HORIZ_ABS:
+            parts.append(f"EKF has no absolute position (flags 0x{st.ekf_flags:04x})")
+        elif st.position_received_s == -math.inf:
+            parts.append("no GLOBAL_POSITION_INT with a position yet (0, 0 before GPS lock)")
+        text = st.statustext.latest(-math.inf)
+        if text:
+            parts.append(f"last STATUSTEXT: {text}")
+        return "; ".join(parts) or "no reason reported"
+
+    async def run(self) -> None:
+        ml = self.ml
+        b, cfg = ml.backend, ml.cfg
+        sysids = list(ml.chain)
+        ml.event("phase", phase="connect", links=len(ml.links))
+        await b.connect(ml.links)
+        await self.first_contact(sysids)
+        ml.event("phase", phase="request_telemetry")
+        await ml.guard.all(sysids, self.request_telemetry)
+        ml.event("phase", phase="wait_position")
+        await self.wait_positions(sysids, ml.wall(cfg.ekf_timeout_s), progress=True)
+        await self.check_parameters(sysids)
+        await self.bring_up(sysids)
+        await self.fly_to_initial(sysids)
+        read = await ml.guard.all(sysids, lambda s: b.get_param(s, cfg.power_param, cfg.power_param_component))
+        ml.power_dbm.update({s: float(v) for s, v in read.items()})
+        # iteration 0: the placement as flown, with the powers the vehicles have (measured) and
+        # with the planner's optimal powers (the sim result's initial_max_flow_bps)
+        measured, _ = b.positions(sysids)
+        p_dbm = np.array([ml.power_dbm[s] for s in sysids])
+        ml.initial_evaluation = evaluate_configuration(
+            ml.mission, measured, np.asarray(dbm_to_w(p_dbm), dtype=float).reshape(-1))
+        ml.initial_evaluation["uav_positions_m"] = measured
+        ml.initial_evaluation["uav_power_dbm"] = p_dbm
+        # Algorithm 1 starts from the optimal powers of the initial placement, as skyrelay sim
+        initial = ml.planner.evaluate(measured, iteration=0)
+        ml.planner_results.append(initial)
+        await ml._write_powers(sysids, measured, initial.uav_power_w)
+
+    async def first_contact(self, sysids: Sequence[int]) -> None:
+        """Wait up to ``connect_timeout_s`` (wall s) for every vehicle's first HEARTBEAT, an event per
+        vehicle heard and a progress event naming the silent ones every :data:`PROGRESS_PERIOD_S`;
+        then check each is ArduPilot on a multirotor."""
+        ml = self.ml
+        b = ml.backend
+        # Finding a vehicle is a link matter (sockets, discovery, a booting autopilot): wall time.
+        timeout = max(ml.cfg.connect_timeout_s, ml.heartbeat_timeout_wall_s)
+        ml.event("phase", phase="wait_heartbeat", timeout_s=timeout)
+
+        async def one(s: int) -> Identity:
+            ident = await b.wait_heartbeat(s, timeout)
+            ml.event("first_contact", s, autopilot=ident.autopilot_name, vehicle=ident.vehicle_name,
+                     mode=b.mode_name(s), armed=b.armed(s))
+            return ident
+
+        waiting = asyncio.ensure_future(ml.guard.all(sysids, one))
+        started = time.monotonic()
+        while not waiting.done():
+            await asyncio.wait([waiting], timeout=PROGRESS_PERIOD_S)
+            silent = [s for s in sysids if not math.isfinite(b.heartbeat_age(s))]
+            if silent and not waiting.done():
+                ml.event("waiting_heartbeat", sysids=silent, waited_s=round(time.monotonic() - started, 1),
+                         timeout_s=timeout)
+        idents = waiting.result()
+        for ident in idents.values():
+            if ident.autopilot != MAV_AUTOPILOT_ARDUPILOTMEGA:
+                raise LinkError(f"{b.describe(ident.sysid)}: autopilot is {ident.autopilot_name}, expected "
+                                "ArduPilot (ArduCopter modes and parameters are used)")
+            if ident.vehicle_type not in COPTER_TYPES:
+                raise LinkError(f"{b.describe(ident.sysid)}: vehicle type is {ident.vehicle_name}, expected a "
+                                "multirotor flying ArduCopter (GUIDED is mode 4 only on ArduCopter)")
+
+    async def check_parameters(self, sysids: Sequence[int]) -> None:
+        """FS_GCS_ENABLE by ``vehicles.gcs_failsafe``; the commanded speed set to ``safety.max_speed_m_s``
+        (WPNAV_SPEED, cm/s, confirmed by read-back) so the vehicles fly at the speed the plan assumes."""
+        ml = self.ml
+        b, cfg = ml.backend, ml.cfg
+        if cfg.gcs_failsafe != "ignore":
+            fs = await ml.guard.all(sysids, lambda s: b.get_param(s, "FS_GCS_ENABLE", 1))
+            off = sorted(s for s, v in fs.items() if float(v) == 0.0)
+            if off and cfg.gcs_failsafe == "require":
+                raise LinkError(f"{b.describe(off[0])}: FS_GCS_ENABLE is 0 (no GCS failsafe: the vehicle would "
+                                "keep flying if this controller stopped) and vehicles.gcs_failsafe is \"require\"")
+            if off:
+                ml.event("warning", sysids=off, warning="FS_GCS_ENABLE is 0: no GCS failsafe on these vehicles "
+                         "(they keep flying if this controller stops); vehicles.gcs_failsafe = \"require\" refuses")
+        speed_cm_s = 100.0 * ml.mission.safety.max_speed_m_s
+        await ml.guard.all(sysids, lambda s: b.set_param(s, "WPNAV_SPEED", speed_cm_s, 1))
+        ml.event("speed_set", param="WPNAV_SPEED", cm_s=speed_cm_s, sysids=list(sysids))
+
+    # ------------------------------------------------------------------ adoption
+    def airborne(self, sysid: int) -> bool:
+        """Whether the vehicle flies: armed, and EXTENDED_SYS_STATE says in the air (taking off,
+        landing) or it is more than :data:`AIRBORNE_ALT_M` above home (or its altitude is unknown)."""
+        b = self.ml.backend
+        if not b.armed(sysid):
+            return False
+        st = b.state(sysid)
+        # in doubt it flies: NAV_TAKEOFF or a disarm must never reach a vehicle in the air, and the
+        # landed state streams slower than the position (it may still say ON_GROUND at lift-off)
+        if st.landed_state in (LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING):
+            return True
+        return not (st.relative_alt_m <= AIRBORNE_ALT_M)
+
+    def on_ground(self, sysid: int) -> bool:
+        """Whether the vehicle is surely on the ground: the landed state and the altitude agree."""
+        st = self.ml.backend.state(sysid)
+        return st.landed_state == LANDED_ON_GROUND and bool(st.relative_alt_m <= GROUND_ALT_M)
+
+    async def bring_up(self, sysids: Sequence[int]) -> None:
+        """Adopt every vehicle in the state it is found in (see the module docstring), then take off
+        those on the ground."""
+        ml = self.ml
+        b, cfg = ml.backend, ml.cfg
+        ml.event("phase", phase="adopt")
+        # the landed state streams at 2 Hz: give it a moment before judging who flies
+        deadline = time.monotonic() + ml.wall(1.5)
+        while any(not b.state(s).landed_state for s in sysids) and time.monotonic() < deadline:
+            await asyncio.sleep(ml.poll_s)
+        to_launch: list[int] = []
+
+        async def adopt(s: int) -> None:
+            mode = b.mode_name(s)
+            if self.airborne(s) and mode in ("LAND", "RTL") and not cfg.take_over:
+                ml.event("adopt_wait_landed", s, mode=mode, relative_alt_m=round(b.state(s).relative_alt_m, 2))
+                await self.wait_landed(s, mode)
+            if self.airborne(s):
+                if mode != "GUIDED":
+                    if not cfg.take_over:
+                        raise LinkError(f"{b.describe(s)}: flying in {mode} (a pilot, a failsafe or another GCS "
+                                        "has it): not taken over; vehicles.take_over = true takes it")
+                    await b.set_mode(s, "GUIDED")
+                ml.controlled.add(s)
+                ml.event("adopted", s, state="airborne", mode=mode)
+                return
+            ml.event("adopted", s, state="on_ground", armed=b.armed(s), mode=b.mode_name(s))
+            # GUIDED, like arming, is refused until the EKF has a position estimate: same bound
+            await b.set_mode(s, "GUIDED", wait_s=ml.wall(cfg.arm_timeout_s))
+            to_launch.append(s)
+
+        await ml.guard.all(sysids, adopt)
+        if to_launch:
+            await self.lift([s for s in sysids if s in to_launch])
+
+    async def wait_landed(self, sysid: int, mode: str) -> None:
+        """Wait up to ``adopt_wait_s`` (vehicle s) for a vehicle in LAND or RTL to land and disarm."""
+        ml = self.ml
+        b = ml.backend
+        deadline = time.monotonic() + ml.wall(ml.cfg.adopt_wait_s)
+        while b.armed(sysid):
+            if time.monotonic() >= deadline:
+                raise LinkError(f"{b.describe(sysid)}: still armed in {b.mode_name(sysid)} after "
+                                f"{ml.cfg.adopt_wait_s:g} s (vehicle time) waiting for it to land; "
+                                "vehicles.adopt_wait_s or vehicles.take_over decide")
+            await asyncio.sleep(ml.poll_s)
+        ml.event("landed", sysid, mode=b.mode_name(sysid))
+
+    async def fly_to_initial(self, sysids: Sequence[int]) -> None:
+        """Fly every vehicle to its ``mission.uav_initial_m`` (mission ENU m), bounded in time."""
+        ml = self.ml
+        b = ml.backend
+        ml.event("phase", phase="fly_to_initial")
+        index = {s: k for k, s in enumerate(ml.chain)}
+        tgt = np.asarray(ml.mission.uav_initial_m, dtype=float)[[index[s] for s in sysids]]
+        await b.goto_many(sysids, tgt)
+        pos, _ = b.positions(sysids)
+        dist = float(np.max(np.linalg.norm(pos - tgt, axis=1)))
+        bound = ml.wall(FLIGHT_ALLOWANCE_S + FLIGHT_S_PER_M * dist)
+        if not await ml.wait_arrival(sysids, tgt, bound, ml.cfg.arrival_tolerance_m):
+            raise LinkError(f"vehicles did not reach their initial positions within "
+                            f"{bound * ml.time_scale:.0f} s (vehicle time)")
+
+    async def lift(self, sysids: Sequence[int]) -> None:
+        """Arm and take off to ``takeoff_altitude_m``, each vehicle on its own, then wait for the climb.
+
+        Each vehicle takes off as soon as it is armed: ArduCopter disarms a vehicle left armed on
+        the ground for ``DISARM_DELAY`` (10 s), which waiting for the slowest vehicle's arming
+        could exceed.
+        """
+        ml = self.ml
+        b, cfg, alt = ml.backend, ml.cfg, ml.cfg.takeoff_altitude_m
+        ml.event("phase", phase="arm_and_takeoff", altitude_m=alt)
+        ground, _ = b.positions(sysids)
+        ground_z = {s: float(ground[k, 2]) for k, s in enumerate(sysids)}
+
+        async def arm_and_takeoff(s: int) -> None:
+            for attempt in range(3):
+                ml.arming.add(s)
+                await b.arm(s, ml.wall(cfg.arm_timeout_s))
+                ml.controlled.add(s)
+                try:
+                    await b.takeoff(s, alt)
+                    return
+                except LinkError as exc:
+                    # NAV_TAKEOFF is not idempotent: when its ack is lost the retry is refused as
+                    # the vehicle already climbs. A climb in telemetry is the real acceptance.
+                    await asyncio.sleep(ml.wall(1.0))
+                    tel = b.position(s)
+                    if tel is not None and tel.position_m[2] > ground_z[s] + 0.3:
+                        ml.event("takeoff_ack_lost", s, error=str(exc))
+                        return
+                    if b.armed(s) or attempt == 2:
+                        raise
+                    ml.event("disarmed_before_takeoff", s, error=str(exc))
+
+        await ml.guard.all(sysids, arm_and_takeoff)
+        target_z = ground[:, 2] + alt
+        deadline = time.monotonic() + ml.wall(FLIGHT_ALLOWANCE_S + FLIGHT_S_PER_M * alt)
+        while True:
+            pos, _ = b.positions(sysids)
+            if np.all(pos[:, 2] >= target_z - max(cfg.arrival_tolerance_m, 0.05 * alt)):
+                return
+            if time.monotonic() >= deadline:
+                low = [b.describe(s) for s, z, t in zip(sysids, pos[:, 2], target_z, strict=True)
+                       if not z >= t - 1.0]
+                raise LinkError(f"take-off to {alt:g} m not reached: {', '.join(low)}")
+            await asyncio.sleep(ml.poll_s)
