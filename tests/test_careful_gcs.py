@@ -59,7 +59,9 @@ def _mission(**vehicles: Any):
     base = {"mock_speedup": SPEEDUP, "mock_ekf_warmup_s": 1.0, "end_action": "hold", "ack_timeout_s": 0.3,
             "retries": 8}
     v = dataclasses.replace(m.vehicles, **{**base, **vehicles})
-    return m.replace(vehicles=v)
+    # the scenarios count flown iterations (a loss at the 2nd, a return at the 5th): one model step
+    # each, as the paper rule flies them (the default lookahead converges in a handful)
+    return m.replace(vehicles=v, planner=dataclasses.replace(m.planner, step_rule="paper"))
 
 
 class _Events(MissionObserver):
@@ -234,6 +236,9 @@ class _FailingPlanner:
         if self.steps == self.fail_at:
             raise ValueError("injected: two vehicles report one point")
         return self._p.step(*a, **k)
+
+    def advance(self, *a, **k):  # the mission loop's call: one flown iteration
+        return self.step(*a, **k)
 
 
 def test_planner_exception_mid_flight_holds_every_vehicle():
