@@ -192,13 +192,13 @@ def run_spec(spec: RunSpec) -> RunOutcome:
     the default ``"lookahead"`` rule ends at the same placement in fewer flown iterations
     (docs/RESULTS.md, "Mission time").
     """
-    from controller.optim.planner import Planner
+    from controller.optim.reuse_planner import make_planner
 
     mission = spec.mission
     if mission.planner.step_rule != "paper":
         mission = mission.replace(planner=dataclasses.replace(mission.planner, step_rule="paper"))
     t0 = time.perf_counter()
-    results = Planner(mission).run()
+    results = make_planner(mission).run()
     wall = time.perf_counter() - t0
     if not results:
         raise RuntimeError(f"planner returned no iterations for {spec.labels}")

@@ -225,7 +225,7 @@ class LinkState:
     pair_d_m: NDArray[np.float64]
     si_d_m: NDArray[np.float64]
     si_h2: NDArray[np.float64]
-    si_gain_max: NDArray[np.float64] | None = None
+    si_gain_max: NDArray[np.float64] | None
 
     @property
     def n_uav(self) -> int:
