@@ -103,8 +103,12 @@ class Ending:
             index = {s: i for i, s in enumerate(last.sysids)}
             keep = [s for s in sysids if s in index]
             final_sp = np.array([last.setpoint_m[index[s]] for s in keep]).reshape(-1, 3)
-            await ml.wait_arrival(keep, final_sp, ml.wall(2 * cfg.control_period_s),
-                                     0.5 * cfg.arrival_tolerance_m)
+            # two periods, and twice the time the farthest vehicle needs at full speed (a lookahead
+            # setpoint can be a whole period's reach away, and a vehicle accelerates to that speed)
+            here, _ = b.positions(keep)
+            far_m = float(np.max(np.linalg.norm(here - final_sp, axis=1))) if keep else 0.0
+            settle_s = 2 * cfg.control_period_s + 2.0 * far_m / float(ml.mission.safety.max_speed_m_s)
+            await ml.wait_arrival(keep, final_sp, ml.wall(settle_s), 0.5 * cfg.arrival_tolerance_m)
         results = await ml.guard.each(sysids, lambda s: b.get_param(s, cfg.power_param, cfg.power_param_component))
         # one vehicle's failed read leaves it out of the measurement, never out of the end action
         read: dict[int, Any] = {}

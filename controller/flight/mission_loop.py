@@ -10,7 +10,9 @@ on one asyncio event loop, closing the loop of Algorithm 1 on telemetry. The par
 - this module: the iterations and the end.
 
 Per iteration (:meth:`MissionLoop._iteration`): read positions from telemetry (never from the
-plan), run ``planner.step(measured_m)``, clip each target with
+plan), run ``planner.advance(measured_m)`` (one flown iteration of ``planner.step_rule``: one
+model step under ``"paper"``, the model iterations planned ahead within one control period's
+reach under ``"lookahead"``), clip each target with
 :func:`controller.optim.safety.clip_setpoint` (clips logged as events), send the setpoints, write
 the power parameter where it changed by more than ``power_deadband_db`` (confirmed by read-back),
 and wait until every vehicle is within ``arrival_tolerance_m`` of its setpoint or the control
@@ -243,7 +245,7 @@ class MissionLoop:
         # cap: Planner.step's default, what Planner.run passes); the powers the vehicles transmit
         # (min-power stage, deadband) are an output of the iteration, not the step's input.
         cpu_plan = time.thread_time()
-        result = self.planner.step(measured)
+        result = self.planner.advance(measured)
         planner_cpu_s = time.thread_time() - cpu_plan
         from controller.optim.safety import clip_setpoint, clip_to_box
 

@@ -61,6 +61,10 @@ MAX_UAVS = 255
 #: Least distance between a UAV's initial position and any other node (BS, UE, SI, UAV), metres.
 MIN_NODE_DISTANCE_M = 0.1
 PLANE_MODES = ("3d", "xy", "xz", "yz")
+#: ``planner.step_rule``: one model iteration per flown one (``"paper"``, Algorithm 1 as written) or
+#: model iterations planned ahead within one control period's reach (``"lookahead"``, the default;
+#: :mod:`controller.optim.planner`).
+STEP_RULES = ("paper", "lookahead")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -179,7 +183,10 @@ class GraphConfig:
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    """Algorithm 1 settings. ``mode`` restricts motion to 3D or one plane (xy, xz, yz)."""
+    """Algorithm 1 settings. ``mode`` restricts motion to 3D or one plane (xy, xz, yz).
+
+    ``step_rule`` (:data:`STEP_RULES`) says how many model iterations one flown iteration takes.
+    """
 
     objective: str = "lambda2"
     mode: str = "3d"
@@ -188,6 +195,7 @@ class PlannerConfig:
     epsilon_bps: float = 1.0
     min_power_stage: bool = True
     softmin_temperature_bps: float = 1000.0
+    step_rule: str = "lookahead"
 
 
 @dataclass(frozen=True)
@@ -707,6 +715,7 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Pat
         min_power_stage=pl.boolean("min_power_stage", PlannerConfig.min_power_stage),
         softmin_temperature_bps=pl.number("softmin_temperature_bps", PlannerConfig.softmin_temperature_bps,
                                           low=0.0, low_open=True, high=1e12),
+        step_rule=pl.string("step_rule", PlannerConfig.step_rule, choices=STEP_RULES),
     )
     pl.finish()
 

@@ -31,8 +31,9 @@ UAV within a few ``r_int`` of ``p`` or ``q`` changes ``a_pq`` (:meth:`RadioModel
 
 Eigensolvers: the line topology's matrix is tridiagonal (the LAPACK bisection and inverse iteration
 of ``scipy.linalg.eigh_tridiagonal`` with ``select='i', select_range=(1, 1)``, O(N) per
-eigenpair); the mesh is dense
-(``scipy.linalg.eigh`` with ``subset_by_index=[1, 1]``). :func:`fiedler_dense` (full
+eigenpair); the mesh is dense (LAPACK ``dsyevr`` for the second eigenpair, what
+``scipy.linalg.eigh`` with ``subset_by_index=[1, 1]`` runs), both called directly, and up to
+:data:`SMALL_MESH_NODES` nodes built and diagonalized by compiled Jacobi rotations. :func:`fiedler_dense` (full
 ``numpy.linalg.eigh``) is the reference for tests and the benchmark baseline only. The perturbation
 formula needs a simple ``lambda_2``; a repeated one has no gradient (only a subdifferential), and the
 planner's backtracking test then still guards every step.
@@ -43,8 +44,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import scipy.linalg
+from numba import types as _nt
 from numpy.typing import NDArray
 
 from controller.model.mission import GraphConfig
@@ -129,8 +132,125 @@ def _tridiagonal_second(diag: NDArray[np.float64], off: NDArray[np.float64]) -> 
     return Fiedler(float(vals[0]), np.asarray(vecs[:, 0], dtype=np.float64))
 
 
+_SYEVR = scipy.linalg.lapack.dsyevr
+_SYEVR_LWORK = scipy.linalg.lapack.dsyevr_lwork
+_lwork: dict[int, tuple[int, int]] = {}
+
+
+def _dense_second(m: NDArray[np.float64]) -> Fiedler:
+    """Second-smallest eigenpair of a dense symmetric matrix.
+
+    LAPACK ``dsyevr`` with ``range='I', il = iu = 2``, the very call ``scipy.linalg.eigh(m,
+    subset_by_index=[1, 1])`` makes (its default driver), made directly with the workspace sizes
+    cached per n: the wrapper's checks cost several times the solve at n = 10. A LAPACK complaint
+    falls back to the wrapper, which raises the proper error.
+    """
+    n = m.shape[0]
+    lw = _lwork.get(n)
+    if lw is None:
+        query = _SYEVR_LWORK(n, lower=0)
+        lw = _lwork[n] = (int(query[0]), int(query[1]))
+    w, v, found, _, info = _SYEVR(m, compute_v=1, range="I", lower=0, il=2, iu=2, lwork=lw[0], liwork=lw[1])
+    if info == 0 and found == 1:
+        return Fiedler(float(w[0]), v[:, 0].copy())
+    vals, vecs = scipy.linalg.eigh(m, subset_by_index=[1, 1], check_finite=False)
+    return Fiedler(float(vals[0]), np.asarray(vecs[:, 0], dtype=np.float64))
+
+
+#: Up to this many nodes the mesh's eigenpair comes from :func:`_small_mesh_second` (compiled
+#: matrix build and Jacobi rotations) instead of LAPACK through Python.
+SMALL_MESH_NODES = 16
+
+
+@numba.njit(_nt.Tuple((_nt.float64, _nt.float64[::1]))(_nt.float64[::1], _nt.intp[:, ::1], _nt.float64[::1],
+                                                        _nt.boolean), cache=True, error_model="numpy")
+def _small_mesh_second(rates, edges, weights, normalized):  # type: ignore[no-untyped-def]
+    """Second-smallest eigenpair of the mesh's ``M`` (:func:`laplacian_dense`) for a few nodes.
+
+    Builds ``M`` and diagonalizes it by cyclic Jacobi rotations (Golub and Van Loan, Sec. 8.5) until
+    the off-diagonal mass is below ``1e-30`` of the total (eigenvalues to a few ulp of ``||M||``);
+    about ten sweeps at 10 nodes, a few microseconds, where LAPACK's set-up through Python costs
+    tens.
+    """
+    n = weights.shape[0]
+    a = np.zeros((n, n))
+    for e in range(edges.shape[0]):
+        a[edges[e, 0], edges[e, 1]] = rates[e]
+        a[edges[e, 1], edges[e, 0]] = rates[e]
+    beta = np.zeros(n)
+    for i in range(n):
+        for j in range(n):
+            beta[i] += a[i, j]
+    sc = np.empty(n)
+    for i in range(n):
+        sc[i] = 1.0 / math.sqrt(weights[i] * beta[i]) if normalized else 1.0 / math.sqrt(weights[i])
+    m = np.empty((n, n))
+    total = 0.0
+    for i in range(n):
+        for j in range(n):
+            lij = (beta[i] if i == j else 0.0) - a[i, j]
+            m[i, j] = sc[i] * lij * sc[j]
+            total += m[i, j] * m[i, j]
+    v = np.eye(n)
+    for _sweep in range(64):
+        off = 0.0
+        for p in range(n):
+            for q in range(p + 1, n):
+                off += m[p, q] * m[p, q]
+        if off <= 1e-30 * total:
+            break
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                apq = m[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (m[q, q] - m[p, p]) / (2.0 * apq)
+                t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                if theta < 0.0:
+                    t = -t
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                s = t * c
+                for k in range(n):
+                    mkp, mkq = m[k, p], m[k, q]
+                    m[k, p] = c * mkp - s * mkq
+                    m[k, q] = s * mkp + c * mkq
+                for k in range(n):
+                    mpk, mqk = m[p, k], m[q, k]
+                    m[p, k] = c * mpk - s * mqk
+                    m[q, k] = s * mpk + c * mqk
+                for k in range(n):
+                    vkp, vkq = v[k, p], v[k, q]
+                    v[k, p] = c * vkp - s * vkq
+                    v[k, q] = s * vkp + c * vkq
+    eig = np.empty(n)
+    for i in range(n):
+        eig[i] = m[i, i]
+    k = np.argsort(eig)[1]
+    return eig[k], v[:, k].copy()
+
+
+# The last (rates, weights, variant, topology kind) and its eigenpair: a planner iteration asks for
+# lambda_2 at its new placement and caps, and the next one's gradient at exactly the same point.
+_last: tuple[NDArray[np.float64], NDArray[np.float64], str, str, Fiedler] | None = None
+
+
 def fiedler(rates: NDArray[np.float64], topo: Topology, weights: NDArray[np.float64], variant: str) -> Fiedler:
-    """``lambda_2`` and Fiedler vector using the structure: tridiagonal on the line, dense subset on the mesh."""
+    """``lambda_2`` and Fiedler vector using the structure: tridiagonal on the line, dense subset on the mesh.
+
+    The last call's answer is kept: the same rates, weights, variant and topology kind (compared
+    exactly) return the same :class:`Fiedler` (treat its vector as read-only).
+    """
+    global _last
+    hit = _last
+    if (hit is not None and hit[2] == variant and hit[3] == topo.kind and np.array_equal(hit[0], rates)
+            and np.array_equal(hit[1], weights)):
+        return hit[4]
+    f = _fiedler(rates, topo, weights, variant)
+    _last = (np.array(rates, dtype=float), np.array(weights, dtype=float), variant, topo.kind, f)
+    return f
+
+
+def _fiedler(rates: NDArray[np.float64], topo: Topology, weights: NDArray[np.float64], variant: str) -> Fiedler:
     if topo.kind == "line":
         beta = _degrees(rates, topo)
         if variant == "weighted":
@@ -142,9 +262,13 @@ def fiedler(rates: NDArray[np.float64], topo: Topology, weights: NDArray[np.floa
         else:
             raise ValueError(f"unknown Laplacian variant {variant!r}")
         return _tridiagonal_second(diag, off)
-    m = laplacian_dense(rates, topo, weights, variant)
-    vals, vecs = scipy.linalg.eigh(m, subset_by_index=[1, 1], check_finite=False)
-    return Fiedler(float(vals[0]), np.asarray(vecs[:, 0], dtype=np.float64))
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown Laplacian variant {variant!r}")
+    if topo.n_nodes <= SMALL_MESH_NODES:
+        lam, vec = _small_mesh_second(np.ascontiguousarray(rates, dtype=float), topo.edges,
+                                      np.ascontiguousarray(weights, dtype=float), variant == "normalized")
+        return Fiedler(float(lam), vec)
+    return _dense_second(laplacian_dense(rates, topo, weights, variant))
 
 
 def fiedler_dense(rates: NDArray[np.float64], topo: Topology, weights: NDArray[np.float64], variant: str) -> Fiedler:

@@ -1,5 +1,10 @@
 """Algorithm 1 of the paper: alternate a trajectory step and the power allocation until the flow settles.
 
+(Length: about 700 lines and a ``Planner`` class of about 420, over the project's 500 and 300:
+the class is one algorithm, its model iteration and the step rules that sequence model iterations
+into flown ones share its state (warm starts, the last geometry), and this docstring carries the
+measurements behind its defaults; the step rules' geometry is in :mod:`controller.optim.lookahead`.)
+
 One job: from UAV positions (mission ENU metres, chain order) and powers (W), compute the next
 targets and powers, and report the iteration (:class:`IterationResult`). ``skyrelay sim`` runs the
 loop on the model alone; the mission loop calls :meth:`Planner.step` once per control period with
@@ -68,6 +73,19 @@ objective still rises), the test must hold on two consecutive iterations, unless
 rejected outright (nothing moved, so every later iteration would repeat it) which stops at once.
 ``planner.max_iterations`` caps the loop.
 
+Step rules (``planner.step_rule``): a *model* iteration is one :meth:`Planner.step`; a *flown*
+iteration is what the vehicles fly in one control period (:meth:`Planner.advance`, which the
+mission loop calls, and :meth:`Planner.run`). ``"paper"``: one model iteration per flown one.
+``"lookahead"`` (the default): the paper rule's model iterations are planned ahead (each from the
+previous one's targets, holding its caps, with the stopping test above) and the vehicles fly to a
+subsequence of them, each within :attr:`Planner.reach_m` (``max_speed_m_s * control_period_s``)
+of the last, chosen by :meth:`Planner._waypoints`: the fewest flights to an iterate with
+:data:`LOOKAHEAD_GOOD_FRACTION` of the plan's final flow, then the fewest to its end. The model
+trajectory is the paper rule's, so :meth:`run` ends at the same placement, powers and flow in
+fewer flown iterations (``python benchmarks/mission_time.py``: the comparison, and the candidate
+picks of :data:`LOOKAHEAD_PICKS`, in docs/RESULTS.md "Mission time"). A step that starts exactly
+where the last one ended reuses its geometry and caps (bit for bit what an evaluation gives).
+
 The UAV count may change between calls (a vehicle lost mid-mission: the mission loop passes the
 survivors in chain order); per-N structures (topology, exponents, fading draws) are cached by
 :class:`controller.model.radio.RadioModel` and rebuilt on the first call with a new N.
@@ -75,6 +93,7 @@ survivors in chain order); per-N structures (topology, exponents, fading draws) 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -86,18 +105,24 @@ from numpy.typing import NDArray
 from controller.core.errors import InputError
 from controller.core.units import w_to_dbm
 from controller.model import maxflow
-from controller.model.mission import Mission
+from controller.model.mission import STEP_RULES, Mission
 from controller.model.radio import LinkState, RadioModel
 from controller.model.spectral import ObjectiveValue, lambda2_objective, softmin_objective
-from controller.optim import power
+from controller.optim import lookahead, power
 from controller.optim.chain_rates import chain_hop_rates_bps
 from controller.optim.least_power import FEAS_RTOL
+from controller.optim.lookahead import LOOKAHEAD_GOOD_FRACTION, LOOKAHEAD_PICKS, max_displacement_m
 from controller.optim.safety import project
 
 __all__ = [
     "HOLD_POWERS",
+    "LOOKAHEAD_GOOD_FRACTION",
+    "LOOKAHEAD_MAX_ITERATIONS",
+    "LOOKAHEAD_PICKS",
     "MAX_BACKTRACKS",
+    "STAGE1_OSQP_MAX_UAVS",
     "STAGE1_RTOL",
+    "STEP_RULES",
     "IterationResult",
     "Planner",
     "json_array",
@@ -111,8 +136,22 @@ MAX_BACKTRACKS = 12
 #: Largest relative miss of the OSQP max-min value against the TDMA closed form that is not a bug.
 STAGE1_RTOL = 1.0e-6
 
+#: Above this many UAVs stage 1 is the closed form alone (every UAV at its cap, the TDMA optimum),
+#: not OSQP cross-checked by it: at N = 4096 the OSQP solve took 0.27 s of a 0.47 s iteration
+#: (``python benchmarks/planner.py --cases line:4096``, cProfile), while the closed form is one pass
+#: over the hops. Up to here (every mission and figure so far) nothing changes.
+STAGE1_OSQP_MAX_UAVS = 512
+
 #: Which powers :meth:`Planner.run` holds fixed during the trajectory step (see the module docstring).
 HOLD_POWERS = ("caps", "max_min", "min_power")
+
+#: Model iterations :meth:`Planner.advance` plans ahead at most under ``"lookahead"`` (fewer at its
+#: stopping test); at N = 8 one takes about 1 ms (``python benchmarks/planner.py``).
+LOOKAHEAD_MAX_ITERATIONS = 64
+
+
+
+
 
 _PLANE_FROZEN_AXIS = {"3d": None, "xy": 2, "xz": 1, "yz": 0}
 
@@ -142,6 +181,10 @@ def max_flow_bps(state: LinkState) -> float:
     cap[i, j] = state.rates_bps
     cap[j, i] = state.rates_bps
     return float(maxflow.mesh_max_flow(cap, source=0, sink=n - 1).flow_bps)
+
+
+#: The power stages' chain arguments: c_fwd (1/W), c_bwd (1/W), BS and UE power (W), lowest setting (W), caps (W).
+_Stage1Args = tuple[NDArray[np.float64], NDArray[np.float64], float, float, float, NDArray[np.float64]]
 
 
 @dataclass(frozen=True)
@@ -282,10 +325,21 @@ class Planner:
         :data:`STAGE1_RTOL` (relative); zero unless the solver fails.
     """
 
-    def __init__(self, mission: Mission, hold_powers: str = "caps") -> None:
+    def __init__(self, mission: Mission, hold_powers: str = "caps", lookahead_pick: str = "good_first") -> None:
         if hold_powers not in HOLD_POWERS:
             raise InputError("hold_powers", hold_powers, f"one of {', '.join(HOLD_POWERS)}")
+        if lookahead_pick not in LOOKAHEAD_PICKS:
+            raise InputError("lookahead_pick", lookahead_pick, f"one of {', '.join(LOOKAHEAD_PICKS)}")
         self.hold_powers = hold_powers
+        self.lookahead_pick = lookahead_pick
+        self.step_rule = mission.planner.step_rule
+        #: Model iterations behind each flown iteration of the last :meth:`run` (all 1 under ``"paper"``).
+        self.flown_model_iterations: list[int] = []
+        #: Model iterations leading to the target of the last :meth:`advance`, and planned by it.
+        self.last_model_iterations = 0
+        self.last_planned_iterations = 0
+        self._geometry: LinkState | None = None
+        self._geometry_caps: NDArray[np.float64] | None = None
         self.stage1_mismatches = 0
         self.mission = mission
         self.config = mission.planner
@@ -317,14 +371,17 @@ class Planner:
         solver = self._power
         bs_w, ue_w = self.model.bs_power_w, self.model.ue_power_w
         args = (state.chain_coef_fwd, state.chain_coef_bwd, bs_w, ue_w, self.p_min_w, caps)
+        r_closed = float(chain_hop_rates_bps(caps, state.chain_coef_fwd, state.chain_coef_bwd, bs_w, ue_w,
+                                             self.model.bandwidth_hz).min())
+        if caps.shape[0] > STAGE1_OSQP_MAX_UAVS:
+            # beyond the solver's cross-check range the closed form is stage 1 (module docstring)
+            return self._stage2(args, caps, caps.copy(), r_closed, 0.0, 0, events)
         # Stage 1: OSQP sequential convex steps, warm-started by the allocator from the previous
         # iteration's stage-1 log powers clipped to the new caps (the caps move with the UAVs).
         first = solver.max_min(*args)
         # Cross-check against the closed form (every UAV at its cap): under TDMA it is the optimum,
         # so a miss is a solver bug. It is counted (stage1_mismatches; the tests and the benchmark
         # require zero on the paper scenario), reported as an event and the better allocation kept.
-        r_closed = float(chain_hop_rates_bps(caps, state.chain_coef_fwd, state.chain_coef_bwd, bs_w, ue_w,
-                                             self.model.bandwidth_hz).min())
         rel_err = abs(r_closed - first.min_rate_bps) / r_closed if r_closed > 0 else 0.0
         p1, r_star = first.p_w, first.min_rate_bps
         if rel_err > STAGE1_RTOL:
@@ -333,8 +390,17 @@ class Planner:
                           f"gives {r_closed:.9g} bit/s (relative miss {rel_err:.2e}); using the closed form")
             if r_closed > first.min_rate_bps:
                 p1, r_star = caps.copy(), r_closed
+        return self._stage2(args, caps, p1, r_star, rel_err, first.osqp_iterations, events)
+
+    def _stage2(self, args: _Stage1Args, caps: NDArray[np.float64], p1: NDArray[np.float64], r_star: float,
+                rel_err: float, iterations: int, events: list[str]) -> _Allocation:
+        """The transmitted powers from stage 1's allocation ``p1`` (W) and value ``r_star`` (bit/s).
+
+        The caps on the mesh; stage 2 (least total power at ``r_star (1 - MIN_POWER_RATE_SLACK)``)
+        on the line if enabled; else ``p1``. ``args`` are stage 1's allocator arguments.
+        """
+        solver = self._power
         p = p1
-        iterations = first.osqp_iterations
         ipm_iterations = 0
         if self.graph.topology == "mesh":
             # Every link rate is non-decreasing in every power (TDMA), so the caps maximize the mesh
@@ -475,18 +541,32 @@ class Planner:
         if uav.shape[0] == 0:
             raise ValueError("no UAV positions: the planner needs at least one relay")
         start: LinkState | None = None
+        # the last step's accepted state, if this step starts exactly where it ended (a run, or a
+        # lookahead): its geometry holds, only SIRs and rates change with the powers (TDMA), and
+        # with_powers gives them bit for bit as an evaluation would
+        known = self._geometry
+        if known is not None and not (known.n_uav == uav.shape[0] and np.array_equal(known.nodes_m[1:-1], uav)):
+            known = None
         if p_w is None:
             # the caps depend on the positions alone; under TDMA only SIRs and rates change with
             # the powers, so the state at the caps follows from this one without a second evaluation
-            at_max = self.model.evaluate(uav, np.full(uav.shape[0], self.model.p_max_w))
-            p = self.model.power_caps_w(at_max)
+            if known is not None and self._geometry_caps is not None:
+                p, at_max = self._geometry_caps, known
+            else:
+                at_max = known if known is not None else self.model.evaluate(
+                    uav, np.full(uav.shape[0], self.model.p_max_w))
+                p = self.model.power_caps_w(at_max)
             start = self.model.with_powers(at_max, p)
         else:
             p = np.asarray(p_w, dtype=float).reshape(-1)
+            if known is not None and p.shape[0] == uav.shape[0]:
+                start = self.model.with_powers(known, p)
         if p.shape[0] != uav.shape[0]:
             raise ValueError(f"{uav.shape[0]} UAV positions but {p.shape[0]} powers")
         new_uav, moved, backtracks, events, there = self.trajectory_step(uav, p, start)
+        self._geometry, self._geometry_caps = there.state, None
         alloc = self._allocate(there.state, events)
+        self._geometry_caps = alloc.p_cap_w  # the caps at there.state's positions
         self._iteration += 1
         at_caps = there if np.array_equal(alloc.p_cap_w, p) else None
         return self._result(self._iteration, there.state, new_uav, alloc, moved, backtracks, events, at_caps)
@@ -499,18 +579,101 @@ class Planner:
             return result.uav_power_w
         return result.p_cap_w
 
+    # ------------------------------------------------------------------ step rules
+    @property
+    def reach_m(self) -> float:
+        """How far a UAV flies in one control period at the mission's speed, m.
+
+        ``safety.max_speed_m_s * vehicles.control_period_s``: the distance the mission loop's
+        ``clip_setpoint`` lets a setpoint move a vehicle per period.
+        """
+        return float(self.box.max_speed_m_s) * float(self.mission.vehicles.control_period_s)
+
+    def flight_clock_s(self, results: list[IterationResult]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Mission time (s) at the end of each of ``results`` (a :meth:`run`'s list), two ways.
+
+        :func:`controller.optim.lookahead.flight_clock_s` at the mission's control period and speed.
+        """
+        return lookahead.flight_clock_s([r.step_m if r.iteration > 0 else 0.0 for r in results],
+                                        float(self.mission.vehicles.control_period_s),
+                                        float(self.box.max_speed_m_s))
+
+    def _plan_model(self, uav: NDArray[np.float64], p: NDArray[np.float64] | None, prev: IterationResult | None,
+                    stalled: int, budget: int) -> tuple[list[IterationResult], bool]:
+        """Up to ``budget`` model iterations of the paper rule from ``uav`` (mission ENU m), holding ``p``.
+
+        Each is :meth:`step` from the previous one's targets holding :meth:`held_powers`, with the
+        paper rule's stopping test (``stalled`` consecutive stalls so far, against ``prev``):
+        exactly the iterations :meth:`run` makes under ``"paper"``. Returns them and whether the
+        stopping test fired.
+        """
+        eps = float(self.config.epsilon_bps)
+        plan: list[IterationResult] = []
+        pos, held, last = uav, p, prev
+        while len(plan) < budget:
+            res = self.step(pos, held)
+            plan.append(res)
+            if last is not None and abs(res.max_flow_bps - last.max_flow_bps) <= eps:
+                stalled += 1
+                if stalled >= 2 or res.step_m == 0.0:
+                    return plan, True
+            else:
+                stalled = 0
+            last = res
+            pos, held = res.uav_positions_m, self.held_powers(res)
+        return plan, False
+
+    def _waypoints(self, start_m: NDArray[np.float64], plan: list[IterationResult]) -> list[int]:
+        """Which model iterates of ``plan`` to fly to (indices ``1..len(plan)``; 0 is ``start_m``).
+
+        :func:`controller.optim.lookahead.waypoints` with this planner's reach and ``lookahead_pick``.
+        """
+        x = np.stack([np.asarray(start_m, dtype=float).reshape(-1, 3)] + [r.uav_positions_m for r in plan])
+        flows = np.array([math.nan] + [r.max_flow_bps for r in plan])
+        return lookahead.waypoints(x, flows, self.reach_m, self.lookahead_pick)
+
+    def advance(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64] | None = None) -> IterationResult:
+        """One flown iteration under ``planner.step_rule`` from the given (measured) positions (mission ENU m).
+
+        ``"paper"``: one :meth:`step`. ``"lookahead"``: up to :data:`LOOKAHEAD_MAX_ITERATIONS`
+        model iterations of the paper rule from ``uav_m`` (:meth:`_plan_model`, stopping early at
+        its stopping test), then the first waypoint of :meth:`_waypoints` over them; the result is
+        that model iterate with ``step_m`` its largest displacement from ``uav_m`` and the events of
+        the model iterations up to it. :attr:`last_model_iterations` says how many model
+        iterations lead to it, :attr:`last_planned_iterations` how many were planned.
+        """
+        if self.step_rule == "paper":
+            self.last_model_iterations = self.last_planned_iterations = 1
+            return self.step(uav_m, p_w)
+        uav = np.asarray(uav_m, dtype=float).reshape(-1, 3)
+        p = None if p_w is None else np.asarray(p_w, dtype=float).reshape(-1)
+        plan, _ = self._plan_model(uav, p, None, 0, LOOKAHEAD_MAX_ITERATIONS)
+        j = self._waypoints(uav, plan)[0]
+        self.last_model_iterations, self.last_planned_iterations = j, len(plan)
+        chosen = plan[j - 1]
+        return dataclasses.replace(chosen, step_m=max_displacement_m(chosen.uav_positions_m, uav),
+                                   events=tuple(e for r in plan[:j] for e in r.events))
+
     def run(self, progress: Callable[[IterationResult], None] | None = None) -> list[IterationResult]:
         """Iterate from ``mission.uav_initial_m`` to convergence (see the module docstring).
 
-        Returns the iteration-0 evaluation of the initial placement followed by iterations 1..k;
-        ``progress`` is called with each, in order.
+        Returns the iteration-0 evaluation of the initial placement followed by the flown
+        iterations 1..k; ``progress`` is called with each, in order. Under ``"lookahead"`` a flown
+        iteration is the last model iterate within :attr:`reach_m` of the previous one (its
+        ``step_m`` the largest displacement, its events those of all its model iterations), the
+        stopping test runs on the model iterations, and ``planner.max_iterations`` caps the model
+        iterations, so the run ends where the paper rule's does; :attr:`flown_model_iterations`
+        says how many model iterations each flown one took.
         """
         self._iteration = 0
         self.converged = False
         self.stage1_mismatches = 0
+        self.flown_model_iterations = []
         results = [self.evaluate(self.mission.uav_initial_m, iteration=0)]
         if progress is not None:
             progress(results[0])
+        if self.step_rule != "paper":
+            return self._run_lookahead(results, progress)
         eps = float(self.config.epsilon_bps)
         stalled = 0
         while len(results) <= self.config.max_iterations:
@@ -519,6 +682,7 @@ class Planner:
             results.append(res)
             if progress is not None:
                 progress(res)
+            self.flown_model_iterations.append(1)
             if abs(res.max_flow_bps - prev.max_flow_bps) <= eps:
                 stalled += 1
                 if stalled >= 2 or res.step_m == 0.0:
@@ -526,4 +690,28 @@ class Planner:
                     break
             else:
                 stalled = 0
+        return results
+
+    def _run_lookahead(self, results: list[IterationResult],
+                       progress: Callable[[IterationResult], None] | None) -> list[IterationResult]:
+        """:meth:`run` under the ``"lookahead"`` rule, after the iteration-0 entry.
+
+        The model iterations are planned to the stopping test or ``planner.max_iterations``
+        (the paper rule's run, iteration for iteration), then flown through :meth:`_waypoints`.
+        With the targets fed back as positions (what ``skyrelay sim`` assumes), re-planning from
+        each waypoint as :meth:`advance` does would repeat the same model iterations.
+        """
+        plan, self.converged = self._plan_model(results[0].uav_positions_m, self.held_powers(results[0]),
+                                                results[0], 0, int(self.config.max_iterations))
+        before, at = results[0], 0
+        for j in self._waypoints(before.uav_positions_m, plan):
+            chosen = plan[j - 1]
+            res = dataclasses.replace(chosen, iteration=len(results),
+                                      step_m=max_displacement_m(chosen.uav_positions_m, before.uav_positions_m),
+                                      events=tuple(e for r in plan[at:j] for e in r.events))
+            self.flown_model_iterations.append(j - at)
+            results.append(res)
+            if progress is not None:
+                progress(res)
+            before, at = res, j
         return results
