@@ -23,12 +23,12 @@ from controller.record.blueprint import (
     VIEW_SCENE,
     read_blueprint,
 )
+from controller.record.rrd_read import read_rrd
 from controller.record.viz import (
     RerunLogger,
     add_arguments,
     hop_colors,
     logger_from_args,
-    read_rrd,
 )
 
 PAPER = Path(__file__).resolve().parents[1] / "missions" / "paper.toml"

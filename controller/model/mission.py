@@ -1,5 +1,9 @@
 """The mission file: a TOML description of one relay mission, validated into a :class:`Mission`.
 
+This module is over 500 lines because it is the format itself: the section dataclasses and the one
+:func:`parse_mission` that fills them key by key in file order; the typed key reader and the TOML
+guards are in :mod:`controller.model.mission_schema`.
+
 The format is documented in ``docs/MISSION_FORMAT.md``; ``missions/paper.toml`` is the paper's
 Table I scenario. Every value is checked on load, and the first bad one is reported as an
 :class:`~controller.core.errors.InputError` naming the file, the dotted key, the value and what was
@@ -31,6 +35,15 @@ from controller.core.errors import InputError
 from controller.core.files import MAX_MISSION_BYTES, read_user_text
 from controller.core.frames import GeoOrigin
 from controller.core.units import dbm_to_w
+from controller.model.mission_schema import (
+    MAX_EXTENT_M,
+    MAX_INTEGER_DIGITS,
+    MAX_TOML_NESTING,
+    Table,
+    check_link_url,
+    scalar_or_list,
+    toml_nesting,
+)
 
 __all__ = [
     "GraphConfig",
@@ -49,10 +62,6 @@ __all__ = [
 ]
 
 SPEED_OF_LIGHT_M_S = 299_792_458.0
-#: Largest |coordinate| of any mission position, geofence corner or SI box, metres (mission ENU).
-#: 100 km keeps every derived quantity in range: the mock's GLOBAL_INT fields (int32 degE7 and
-#: millimetres), path gains (no underflow to zero at 20 dBm) and the planner's rates.
-MAX_EXTENT_M = 100_000.0
 #: Altitudes (z of positions, safety bounds) lie in [MIN_ALTITUDE_M, MAX_ALTITUDE_M], mission ENU m.
 MIN_ALTITUDE_M = -1_000.0
 MAX_ALTITUDE_M = 10_000.0
@@ -293,179 +302,6 @@ class Mission:
         return dataclasses.replace(self, **changes)
 
 
-# ----------------------------------------------------------------------------------------------
-# Validation helpers: each names the dotted key and what was expected.
-# ----------------------------------------------------------------------------------------------
-
-_MISSING = object()
-
-
-class _Table:
-    """A TOML table being read, remembering its dotted path and which keys were consumed."""
-
-    def __init__(self, source: str, path: str, data: Any) -> None:
-        self.source = source
-        self.path = path
-        if not isinstance(data, dict):
-            raise InputError(self._where(""), data, "a table")
-        self.data: dict[str, Any] = data
-        self.used: set[str] = set()
-
-    def _where(self, key: str) -> str:
-        dotted = f"{self.path}.{key}" if self.path and key else (self.path or key)
-        return f"{self.source}: {dotted}"
-
-    def fail(self, key: str, value: Any, expected: str) -> InputError:
-        return InputError(self._where(key), value, expected)
-
-    def raw(self, key: str, default: Any = _MISSING) -> Any:
-        self.used.add(key)
-        if key in self.data:
-            return self.data[key]
-        if default is _MISSING:
-            raise InputError(self._where(key), "<missing>", "a value (the key is required)")
-        return default
-
-    def sub(self, key: str, required: bool = False) -> _Table:
-        value = self.raw(key, _MISSING if required else {})
-        return _Table(self.source, f"{self.path}.{key}" if self.path else key, value)
-
-    def number(
-        self,
-        key: str,
-        default: Any = _MISSING,
-        *,
-        low: float | None = None,
-        high: float | None = None,
-        low_open: bool = False,
-        allow_inf: bool = False,
-    ) -> float:
-        value = self.raw(key, default)
-        return _check_number(self, key, value, low, high, low_open, allow_inf)
-
-    def integer(self, key: str, default: Any = _MISSING, *, low: int | None = None,
-                high: int | None = None) -> int:
-        value = self.raw(key, default)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise self.fail(key, value, _range_text("an integer", low, high, False))
-        if (low is not None and value < low) or (high is not None and value > high):
-            raise self.fail(key, value, _range_text("an integer", low, high, False))
-        return value
-
-    def boolean(self, key: str, default: Any = _MISSING) -> bool:
-        value = self.raw(key, default)
-        if not isinstance(value, bool):
-            raise self.fail(key, value, "true or false")
-        return value
-
-    def string(self, key: str, default: Any = _MISSING, *, choices: Sequence[str] | None = None) -> str:
-        value = self.raw(key, default)
-        if not isinstance(value, str) or (choices is not None and value not in choices):
-            expected = "one of " + ", ".join(f'"{c}"' for c in choices) if choices else "a string"
-            raise self.fail(key, value, expected)
-        return value
-
-    def vector(self, key: str, length: int, default: Any = _MISSING) -> NDArray[np.float64]:
-        value = self.raw(key, default)
-        return _check_vector(self, key, value, length)
-
-    def points(self, key: str, default: Any = _MISSING) -> NDArray[np.float64]:
-        value = self.raw(key, default)
-        if not isinstance(value, list):
-            raise self.fail(key, value, "a list of [x, y, z] points in metres")
-        out = np.zeros((len(value), 3))
-        for i, item in enumerate(value):
-            out[i] = _check_vector(self, f"{key}[{i}]", item, 3)
-        return out
-
-    def finish(self) -> None:
-        extra = sorted(set(self.data) - self.used)
-        if extra:
-            raise self.fail(extra[0], self.data[extra[0]], "no such key here (check the spelling)")
-
-
-def _bound_text(x: float) -> str:
-    return str(x) if isinstance(x, int) else f"{x:g}"
-
-
-def _range_text(kind: str, low: float | None, high: float | None, low_open: bool) -> str:
-    if low is not None and high is not None:
-        return f"{kind} in {'(' if low_open else '['}{_bound_text(low)}, {_bound_text(high)}]"
-    if low is not None:
-        return f"{kind} {'>' if low_open else '>='} {_bound_text(low)}"
-    if high is not None:
-        return f"{kind} <= {_bound_text(high)}"
-    return kind
-
-
-def _check_number(t: _Table, key: str, value: Any, low: float | None, high: float | None,
-                  low_open: bool, allow_inf: bool) -> float:
-    expected = _range_text("a finite number", low, high, low_open)
-    if allow_inf:
-        expected += " (or inf for none)"
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise t.fail(key, value, expected)
-    try:
-        x = float(value)
-    except OverflowError:  # an integer beyond the float range: no range here admits it
-        raise t.fail(key, value, expected) from None
-    if math.isnan(x) or (math.isinf(x) and not (allow_inf and x > 0)):
-        raise t.fail(key, value, expected)
-    if math.isinf(x):
-        return x
-    if low is not None and (x < low or (low_open and x == low)):
-        raise t.fail(key, value, expected)
-    if high is not None and x > high:
-        raise t.fail(key, value, expected)
-    return x
-
-
-def _check_vector(t: _Table, key: str, value: Any, length: int, limit: float = MAX_EXTENT_M
-                  ) -> NDArray[np.float64]:
-    expected = f"a list of {length} finite numbers in [-{limit:g}, {limit:g}] m"
-    if not isinstance(value, list) or len(value) != length:
-        raise t.fail(key, value, expected)
-    for v in value:
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise t.fail(key, value, expected)
-        try:
-            x = float(v)
-        except OverflowError:
-            raise t.fail(key, value, expected) from None
-        if not (math.isfinite(x) and abs(x) <= limit):
-            raise t.fail(key, value, expected)
-    return np.asarray(value, dtype=float)
-
-
-#: Network link schemes of a vehicle URL (pymavlink's spelling; the MAVSDK backend maps them).
-LINK_SCHEMES = ("udpin", "udpout", "udp", "tcp", "tcpin")
-_LINK_URL_EXPECTED = ("udpin:HOST:PORT, udpout:HOST:PORT, udp:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT "
-                      "(PORT 1..65535) or a serial device such as /dev/ttyUSB0:57600")
-
-
-def _check_link_url(t: _Table, url: str) -> str:
-    """A vehicle link URL as the backends open it: ``scheme:host:port`` or a serial device."""
-    if url.startswith("/") or url.upper().startswith("COM"):
-        device, sep, baud = url.replace(",", ":").rpartition(":")
-        if sep and not (baud.isdigit() and 0 < int(baud) <= 10_000_000 and device):
-            raise t.fail("url", url, _LINK_URL_EXPECTED)
-        return url
-    parts = url.split(":")
-    if (len(parts) != 3 or parts[0] not in LINK_SCHEMES or not parts[1] or any(c.isspace() for c in parts[1])
-            or not parts[2].isdigit() or not 1 <= int(parts[2]) <= 65535):
-        raise t.fail("url", url, _LINK_URL_EXPECTED)
-    return url
-
-
-def _scalar_or_list(t: _Table, key: str, count: int, default: Any, *, allow_inf: bool,
-                    low: float | None = None, high: float | None = None) -> NDArray[np.float64]:
-    value = t.raw(key, default)
-    if isinstance(value, list):
-        if len(value) != count:
-            raise t.fail(key, value, f"one number, or a list of {count} (one per SI)")
-        return np.array([_check_number(t, f"{key}[{i}]", v, low, high, False, allow_inf)
-                         for i, v in enumerate(value)])
-    return np.full(count, _check_number(t, key, value, low, high, False, allow_inf))
 
 
 def si_layout(count: int, seed: int, x_range_m: Sequence[float] | NDArray[np.float64],
@@ -492,7 +328,7 @@ def load_mission(path: str | Path) -> Mission:
     p = Path(path)
     source = str(path)
     text = read_user_text(p, "mission file", MAX_MISSION_BYTES, "TOML file")
-    depth = _toml_nesting(text)
+    depth = toml_nesting(text)
     if depth > MAX_TOML_NESTING:
         raise InputError(f"{source}: TOML nesting", f"{depth} levels", f"at most {MAX_TOML_NESTING} nested arrays "
                          "or inline tables")
@@ -503,58 +339,16 @@ def load_mission(path: str | Path) -> Mission:
     except ValueError as exc:  # Python's integer-to-string limit: an integer of thousands of digits
         raise InputError(f"{source}: TOML value", str(exc).split(";")[0], "numbers of at most "
                          f"{MAX_INTEGER_DIGITS} digits") from None
-    except RecursionError:  # belt and braces: _toml_nesting should have caught it
+    except RecursionError:  # belt and braces: toml_nesting should have caught it
         raise InputError(f"{source}: TOML nesting", "too deep", f"at most {MAX_TOML_NESTING} levels") from None
     return parse_mission(data, source=source, base_dir=p.parent)
 
 
-#: Deepest nesting of arrays and inline tables accepted in a mission file (the format needs 3).
-MAX_TOML_NESTING = 32
-#: Longest integer accepted anywhere in a mission (digits); larger ones are refused by value.
-MAX_INTEGER_DIGITS = 20
-
-
-def _toml_nesting(text: str) -> int:
-    """The deepest nesting of ``[`` and ``{`` in TOML ``text``, outside strings and comments.
-
-    A linear scan, not a parser: table headers count as one or two levels, which is far below
-    :data:`MAX_TOML_NESTING`; an unterminated string ends the scan (tomllib then reports it).
-    """
-    depth = deepest = 0
-    i, n = 0, len(text)
-    while i < n:
-        c = text[i]
-        if c in "[{":
-            depth += 1
-            deepest = max(deepest, depth)
-        elif c in "]}":
-            depth = max(0, depth - 1)
-        elif c == "#":
-            j = text.find("\n", i)
-            i = n if j < 0 else j
-            continue
-        elif c in "\"'":
-            triple = text.startswith(c * 3, i)
-            quote = c * 3 if triple else c
-            j = i + len(quote)
-            while j < n:
-                if c == '"' and text[j] == "\\":
-                    j += 2
-                    continue
-                if text.startswith(quote, j):
-                    break
-                if not triple and text[j] == "\n":
-                    break
-                j += 1
-            i = j + len(quote)
-            continue
-        i += 1
-    return deepest
 
 
 def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Path | None = None) -> Mission:
     """Validate an already-parsed TOML document (a dict) into a :class:`Mission`."""
-    root = _Table(source, "", data)
+    root = Table(source, "", data)
 
     m = root.sub("mission", required=True)
     name = m.string("name", "mission")
@@ -646,8 +440,8 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Pat
     else:
         si_m = i.points("si_m")
     m_si = si_m.shape[0]
-    si_power_dbm = _scalar_or_list(i, "si_power_dbm", m_si, 30.0, allow_inf=False, low=-100.0, high=90.0)
-    i_th_dbm = _scalar_or_list(i, "i_th_dbm", m_si, -30.0, allow_inf=True, low=-200.0, high=90.0)
+    si_power_dbm = scalar_or_list(i, "si_power_dbm", m_si, 30.0, allow_inf=False, low=-100.0, high=90.0)
+    i_th_dbm = scalar_or_list(i, "i_th_dbm", m_si, -30.0, allow_inf=True, low=-200.0, high=90.0)
     for k, th in enumerate(i_th_dbm):
         if math.isfinite(th) and th >= radio.p_max_dbm:
             key = "i_th_dbm" if not isinstance(i.data.get("i_th_dbm"), list) else f"i_th_dbm[{k}]"
@@ -725,8 +519,8 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Pat
         raise v.fail("links", links_raw, "a list of {url = ..., sysid = ...} tables")
     links = []
     for k, item in enumerate(links_raw):
-        lt = _Table(source, f"vehicles.links[{k}]", item)
-        links.append(VehicleLink(url=_check_link_url(lt, lt.string("url")),
+        lt = Table(source, f"vehicles.links[{k}]", item)
+        links.append(VehicleLink(url=check_link_url(lt, lt.string("url")),
                                  sysid=lt.integer("sysid", low=1, high=255)))
         lt.finish()
     if links:

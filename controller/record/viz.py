@@ -58,15 +58,14 @@ from controller.core.units import format_rate, w_to_dbm
 from controller.model.mission import Mission
 from controller.record.blueprint import REFERENCE_RGB as _REFERENCE_RGB
 from controller.record.blueprint import mission_blueprint
+from controller.record.rerun_columns import column, descriptor, strip_column, trail_column
 
 __all__ = [
     "IterationLike",
     "RerunLogger",
-    "RrdContents",
     "add_arguments",
     "hop_colors",
     "logger_from_args",
-    "read_rrd",
 ]
 
 APPLICATION_ID = "skyrelay"
@@ -125,102 +124,6 @@ def hop_colors(hop_rates_bps: NDArray[np.float64]) -> NDArray[np.uint8]:
     return out[0] if rates.ndim == 1 else out
 
 
-class _Arrow:
-    """A component batch that is already an arrow array, for ``rr.ComponentColumn``.
-
-    rerun's ``Archetype.columns()`` builds every column through its per-call archetype machinery
-    (about half a millisecond a call, and a strip at a time for line strips); a flush makes some
-    forty such columns, so the logger builds the arrays itself, vectorized, with the arrow types
-    rerun's own component batches report (asked once, so they follow the SDK version).
-    """
-
-    def __init__(self, descriptor: Any, array: Any) -> None:
-        self._descriptor = descriptor
-        self._array = array
-
-    def component_descriptor(self) -> Any:
-        return self._descriptor
-
-    def as_arrow_array(self) -> Any:
-        return self._array
-
-
-_ARROW_TYPES: dict[str, Any] = {}
-
-
-def _arrow_type(kind: str) -> Any:
-    """The arrow type of one rerun component batch kind (``position``, ``strip``, ``scalar``, ...)."""
-    if kind not in _ARROW_TYPES:
-        import rerun as rr
-
-        c = rr.components
-        sample = {"position": lambda: c.Position3DBatch(np.zeros((1, 3))),
-                  "strip": lambda: c.LineStrip3DBatch([np.zeros((2, 3))]),
-                  "scalar": lambda: c.ScalarBatch([0.0]),
-                  "text": lambda: c.TextBatch(["x"]),
-                  "color": lambda: c.ColorBatch([(0, 0, 0)]),
-                  "radius": lambda: c.RadiusBatch([1.0])}[kind]
-        _ARROW_TYPES[kind] = sample().as_arrow_array().type
-    return _ARROW_TYPES[kind]
-
-
-def _vec3_array(points_m: NDArray[np.float64]) -> Any:
-    import pyarrow as pa
-
-    flat = pa.array(np.ascontiguousarray(points_m, dtype=np.float32).reshape(-1), type=pa.float32())
-    return pa.FixedSizeListArray.from_arrays(flat, 3).cast(_arrow_type("position"))
-
-
-def _column(descriptor: Any, kind: str, values: Any, lengths: NDArray[np.int64] | None = None) -> Any:
-    """One ``rr.ComponentColumn`` from plain values, rows of ``lengths`` items (default one each).
-
-    ``kind``: ``position`` (``(K, 3)`` mission ENU m), ``scalar``, ``text``, ``color`` (``(K, 3)``
-    uint8 RGB), ``radius``.
-    """
-    import pyarrow as pa
-    import rerun as rr
-
-    if kind == "position":
-        arr = _vec3_array(values)
-    elif kind == "color":
-        rgb = np.asarray(values, dtype=np.uint32).reshape(-1, 3)
-        packed = (rgb[:, 0] << 24) | (rgb[:, 1] << 16) | (rgb[:, 2] << 8) | np.uint32(255)
-        arr = pa.array(packed, type=pa.uint32()).cast(_arrow_type("color"))
-    elif kind == "text":
-        arr = pa.array(list(values), type=pa.string()).cast(_arrow_type("text"))
-    else:
-        dtype = np.float64 if kind == "scalar" else np.float32
-        arr = pa.array(np.asarray(values, dtype=dtype).reshape(-1)).cast(_arrow_type(kind))
-    n = len(arr)
-    return rr.ComponentColumn(descriptor, _Arrow(descriptor, arr),
-                              lengths=np.ones(n, dtype=np.int64) if lengths is None else lengths)
-
-
-def _strip_column(points_m: NDArray[np.float64], strip_offsets: NDArray[np.int64],
-                  strips_per_row: NDArray[np.int64]) -> Any:
-    """A LineStrips3D ``strips`` column: strip ``k`` is ``points_m[offsets[k]:offsets[k+1]]``."""
-    import pyarrow as pa
-    import rerun as rr
-
-    arr = pa.ListArray.from_arrays(pa.array(strip_offsets.astype(np.int32), type=pa.int32()),
-                                   _vec3_array(points_m)).cast(_arrow_type("strip"))
-    desc = _descriptor("LineStrips3D", "strips")
-    return rr.ComponentColumn(desc, _Arrow(desc, arr), lengths=strips_per_row)
-
-
-_DESCRIPTORS: dict[tuple[str, str], Any] = {}
-
-
-def _descriptor(archetype: str, component: str) -> Any:
-    """``rr.<archetype>.descriptor_<component>()``, cached."""
-    key = (archetype, component)
-    if key not in _DESCRIPTORS:
-        import rerun as rr
-
-        _DESCRIPTORS[key] = getattr(getattr(rr, archetype), f"descriptor_{component}")()
-    return _DESCRIPTORS[key]
-
-
 @dataclass
 class _Row:
     """One logged iteration, as the arrays the flush turns into columns."""
@@ -236,14 +139,6 @@ class _Row:
     hop_rates_bps: NDArray[np.float64]        # (n + 1,)
     si_interference_dbm: NDArray[np.float64]  # (M,)
     trail_len: dict[int, int]                 # sysid -> length of its trajectory so far
-
-
-def _trail_column(trail_m: NDArray[np.float64], lengths: NDArray[np.int64]) -> Any:
-    """One strip per row: the first ``lengths[r]`` points of ``trail_m`` (``(L, 3)``, mission ENU m)."""
-    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-    idx = np.arange(int(lengths.sum())) - np.repeat(starts, lengths)
-    return _strip_column(trail_m[idx], np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64),
-                         np.ones(len(lengths), dtype=np.int64))
 
 
 class RerunLogger:
@@ -428,13 +323,13 @@ class RerunLogger:
 
         idx = index(rows)
         t = len(rows)
-        scalars = _descriptor("Scalars", "scalars")
+        scalars = descriptor("Scalars", "scalars")
         rec.send_columns("metrics/max_flow_bps", indexes=idx,
-                         columns=[_column(scalars, "scalar", [r.max_flow_bps for r in rows])])
+                         columns=[column(scalars, "scalar", [r.max_flow_bps for r in rows])])
         rec.send_columns("metrics/lambda2", indexes=idx,
-                         columns=[_column(scalars, "scalar", [r.lambda2 for r in rows])])
+                         columns=[column(scalars, "scalar", [r.lambda2 for r in rows])])
         rec.send_columns("power/cap_dbm", indexes=idx,
-                         columns=[_column(scalars, "scalar", np.full(t, float(m.radio.p_max_dbm)))])
+                         columns=[column(scalars, "scalar", np.full(t, float(m.radio.p_max_dbm)))])
 
         for sid in dict.fromkeys(s for r in rows for s in r.sysids):
             sel = [r for r in rows if sid in r.sysids]
@@ -444,7 +339,7 @@ class RerunLogger:
             pos = np.array([r.positions_m[i] for r, i in zip(sel, where, strict=True)])
             trail = np.asarray(self._trail[sid])                     # (L, 3)
             ix = idx if n_sel == t else index(sel)   # the common case: the UAV is in every row
-            rec.send_columns(f"power/{sid}_dbm", indexes=ix, columns=[_column(scalars, "scalar", pw)])
+            rec.send_columns(f"power/{sid}_dbm", indexes=ix, columns=[column(scalars, "scalar", pw)])
             if sid not in self._styled:
                 # constant styling goes in once, as static data, instead of into every row
                 self._styled.add(sid)
@@ -452,9 +347,9 @@ class RerunLogger:
                         rr.LineStrips3D.from_fields(colors=[_UAV_RGB], radii=[0.3]), static=True)
             rec.send_columns(
                 f"world/uav/{sid}", indexes=ix,
-                columns=[_column(_descriptor("Points3D", "positions"), "position", pos),
-                         _column(_descriptor("Points3D", "labels"), "text", [f"UAV {sid}  {x:.1f} dBm" for x in pw]),
-                         _trail_column(trail, np.array([r.trail_len[sid] for r in sel]))])
+                columns=[column(descriptor("Points3D", "positions"), "position", pos),
+                         column(descriptor("Points3D", "labels"), "text", [f"UAV {sid}  {x:.1f} dBm" for x in pw]),
+                         trail_column(trail, np.array([r.trail_len[sid] for r in sel]))])
             if all(r.targets_m is not None for r in sel):
                 tgt = np.array([r.targets_m[i] for r, i in zip(sel, where, strict=True)])  # type: ignore[index]
                 if sid not in self._styled_targets:
@@ -462,15 +357,15 @@ class RerunLogger:
                     rec.log(f"world/uav/{sid}/target", rr.Points3D.from_fields(colors=[_UAV_RGB], radii=[0.5]),
                             static=True)
                 rec.send_columns(f"world/uav/{sid}/target", indexes=ix,
-                                 columns=[_column(_descriptor("Points3D", "positions"), "position", tgt)])
+                                 columns=[column(descriptor("Points3D", "positions"), "position", tgt)])
 
         si_dbm = np.stack([r.si_interference_dbm for r in rows])    # (T, M)
         for k, th in enumerate(self._i_th_dbm):
             recv = si_dbm[:, k]
             if math.isfinite(th):
-                scal = _column(scalars, "scalar", np.column_stack([recv, np.full(t, th)]), np.full(t, 2))
+                scal = column(scalars, "scalar", np.column_stack([recv, np.full(t, th)]), np.full(t, 2))
             else:
-                scal = _column(scalars, "scalar", recv)
+                scal = column(scalars, "scalar", recv)
             rec.send_columns(f"interference/{k}_dbm", indexes=idx, columns=[scal])
             rec.send_columns(f"world/si/{k}", indexes=idx,
                              columns=rr.AnyValues.columns(interference_dbm=recv, margin_db=th - recv))
@@ -507,10 +402,10 @@ class RerunLogger:
         for k in starts + bott:
             labels[k] = "bottleneck " + labels[k]
         rec.send_columns("world/links", indexes=idx,
-                         columns=[_strip_column(seg, np.arange(0, 2 * seg.shape[0] + 1, 2, dtype=np.int64), hops),
-                                  _column(_descriptor("LineStrips3D", "colors"), "color", colors, hops),
-                                  _column(_descriptor("LineStrips3D", "radii"), "radius", radii, hops),
-                                  _column(_descriptor("LineStrips3D", "labels"), "text", labels, hops)])
+                         columns=[strip_column(seg, np.arange(0, 2 * seg.shape[0] + 1, 2, dtype=np.int64), hops),
+                                  column(descriptor("LineStrips3D", "colors"), "color", colors, hops),
+                                  column(descriptor("LineStrips3D", "radii"), "radius", radii, hops),
+                                  column(descriptor("LineStrips3D", "labels"), "text", labels, hops)])
 
     def close(self) -> None:
         """Flush, then finish the recording so the ``.rrd`` file is complete (rr.script_teardown's role)."""
@@ -551,51 +446,3 @@ def logger_from_args(args: argparse.Namespace, mission: Mission) -> RerunLogger 
     if rrd is not None and rrd.suffix != ".rrd":
         raise InputError("--rrd", str(rrd), "a file name ending in .rrd")
     return RerunLogger(mission, rrd_path=rrd, spawn=spawn)
-
-
-@dataclass
-class RrdContents:
-    """A saved recording read back: ``static[entity][column]`` and ``temporal[entity][column]``.
-
-    Temporal columns of one entity are concatenated over its chunks in file order; ``iteration``
-    holds the sequence index of every row and ``time`` its duration in nanoseconds.
-    """
-
-    static: dict[str, dict[str, list[Any]]]
-    temporal: dict[str, dict[str, list[Any]]]
-
-    @property
-    def entities(self) -> list[str]:
-        """Every entity path in the recording, sorted."""
-        return sorted(set(self.static) | set(self.temporal))
-
-    def at_iteration(self, entity: str, column: str, iteration: int) -> Any:
-        """The value a temporal column holds at one ``iteration`` (the last row logged there)."""
-        cols = self.temporal[entity]
-        rows = [k for k, it in enumerate(cols["iteration"]) if it == iteration]
-        if not rows:
-            raise KeyError(f"{entity}: no row at iteration {iteration}")
-        return cols[column][rows[-1]]
-
-
-def read_rrd(path: str | Path) -> RrdContents:
-    """Read a saved ``.rrd`` back with rerun's own reader (:class:`rerun.chunk.RrdReader`).
-
-    Meant for checks and small scripts (skyrelay recordings are small), not as a viewer.
-    """
-    import pyarrow as pa
-    from rerun.chunk import RrdReader
-
-    static: dict[str, dict[str, list[Any]]] = {}
-    temporal: dict[str, dict[str, list[Any]]] = {}
-    for chunk in RrdReader(Path(path)).stream():
-        batch = chunk.to_record_batch()
-        cols = (static if chunk.is_static else temporal).setdefault(chunk.entity_path, {})
-        for name in batch.schema.names:
-            if name in ("rerun.controls.RowId", "log_time"):
-                continue
-            col = batch.column(name)
-            values = col.cast(pa.int64()).to_pylist() if name == "time" else col.to_pylist()
-            cols.setdefault(name, []).extend(values)
-    return RrdContents(static=static, temporal=temporal)
-
