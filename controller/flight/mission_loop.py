@@ -1,5 +1,9 @@
 """Fly a relay mission over MAVLink: the closed control loop, from pre-flight to the end action.
 
+MissionLoop is one class of about 330 lines because the iterations, the power writes and the end all
+read and update one run's state (the fleet, the last plan, the observers, the clock); its pre-flight,
+fleet, guard and ending parts are in preflight.py, fleet.py, guard.py and ending.py.
+
 One job: drive every vehicle of a mission through a :class:`~controller.links.base.LinkBackend`
 on one asyncio event loop, closing the loop of Algorithm 1 on telemetry. The parts:
 

@@ -1,5 +1,9 @@
 """The small interface every MAVLink link backend implements, and the types it speaks.
 
+LinkBackend is one class of about 300 lines, and this module over 500, because it is the whole interface
+both backends implement: the abstract operations with their contracts, plus the per-vehicle state,
+retry, parameter-confirm and telemetry helpers the two backends share instead of each having its own.
+
 The mission loop (:mod:`controller.flight.mission_loop`) talks to vehicles only through
 :class:`LinkBackend`: per-vehicle operations addressed by MAVLink system id, all ``async``, each
 with an explicit timeout and a bounded number of retries, so that one slow or lost vehicle times

@@ -1,5 +1,10 @@
 """The MAVSDK link backend: MAVSDK 4.x's native binding, one ``Mavsdk`` instance for every vehicle.
 
+MavsdkBackend is one class of about 420 lines, and this module over 500, because every operation goes
+through the one ``Mavsdk`` instance, its own call threads (``_blocking``, ``_bounded``) and the
+per-system subscriptions that all methods share; what it shares with the pymavlink backend is in
+:class:`~controller.links.base.LinkBackend`.
+
 One ``Mavsdk`` configured as a ground station (the configured GCS identity, system 255 and
 component 190 by default, as the pymavlink backend) gets one ``add_any_connection`` per link
 URL; the mission's pymavlink-style URLs are converted by :func:`mavsdk_url` (``udpout:127.0.0.1:14560`` -> ``udpout://127.0.0.1:14560``).

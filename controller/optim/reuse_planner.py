@@ -33,7 +33,8 @@ from numpy.typing import NDArray
 from controller.model.mission import Mission
 from controller.model.radio import LinkState
 from controller.model.reuse_radio import ScheduledLinkState, ScheduledRadioModel, is_scheduled
-from controller.optim.planner import IterationResult, Planner, _Allocation
+from controller.optim.iteration import Allocation, IterationResult
+from controller.optim.planner import Planner
 from controller.optim.reuse_power import ReusePowerAllocator, pull_back, pull_back_uniform, reuse_chain
 
 #: A reuse hold is taken from the last allocation when no UAV is farther than this from its positions, m.
@@ -84,7 +85,7 @@ class SchedulePlanner(Planner):
         return slot_safe_commands(self.model, setpoints_m, planned_w, current_w, tolerance_m, deadband_db,
                                   self.p_min_w)
 
-    def _allocate(self, state: LinkState, events: list[str]) -> _Allocation:
+    def _allocate(self, state: LinkState, events: list[str]) -> Allocation:
         assert isinstance(state, ScheduledLinkState)
         n = state.n_uav
         if not self._reuse_plan(n):
@@ -98,7 +99,7 @@ class SchedulePlanner(Planner):
                           f"its stationarity test (min rate {res.min_rate_bps:.6g} bit/s)")
         p = res.p_w
         self._last_alloc = (state.nodes_m[1:-1].copy(), p.copy())
-        return _Allocation(p.copy(), chain.cap_w, float(np.sum(p)), p.copy(), res.min_rate_bps, math.nan,
+        return Allocation(p.copy(), chain.cap_w, float(np.sum(p)), p.copy(), res.min_rate_bps, math.nan,
                            res.osqp_iterations, 0)
 
     def hold_at(self, uav_m: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -132,7 +133,7 @@ class SchedulePlanner(Planner):
             return result.maxmin_power_w
         return super().held_powers(result)
 
-    def _result(self, iteration: int, state: LinkState, uav_m: NDArray[np.float64], alloc: _Allocation,
+    def _result(self, iteration: int, state: LinkState, uav_m: NDArray[np.float64], alloc: Allocation,
                 step_m: float, backtracks: int, events: list[str], at_caps: Any = None) -> IterationResult:
         res = super()._result(iteration, state, uav_m, alloc, step_m, backtracks, events, at_caps)
         if not self._reuse_plan(state.n_uav):

@@ -27,9 +27,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller.core.errors import InputError
+from controller.core.jsonable import json_array, json_float
 from controller.core.units import w_to_dbm
 from controller.model.reuse_radio import ScheduledRadioModel, is_scheduled, radio_model
-from controller.optim.planner import json_array, json_float, max_flow_bps
+from controller.optim.planner import max_flow_bps
 
 if TYPE_CHECKING:
     from controller.model.mission import Mission
