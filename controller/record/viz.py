@@ -76,7 +76,7 @@ _BOTTLENECK_RGB = (230, 0, 230)
 _BS_RGB, _UE_RGB, _SI_RGB, _UAV_RGB = (40, 90, 230), (20, 170, 60), (220, 40, 40), (250, 170, 20)
 
 class IterationLike(Protocol):
-    """What the logger reads from a planner iteration (``controller.optim.planner.IterationResult``).
+    """What the logger reads from a planner iteration (``controller.optim.iteration.IterationResult``).
 
     Read-only properties, so a frozen dataclass (or any object with these attributes) satisfies it.
     """
