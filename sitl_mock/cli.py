@@ -151,5 +151,7 @@ def run(args: argparse.Namespace) -> int:
         swarm.close()
         for s, h in previous.items():
             signal.signal(s, h)
+    if swarm.monitor is not None:
+        print(f"skyrelay mock: {swarm.monitor.summary_line()}", flush=True)
     print("skyrelay mock: stopped", flush=True)
     return 0

@@ -34,6 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller.core.frames import GeoOrigin
+from sitl_mock.monitor import CapMonitor
 from sitl_mock.params import ParamStore
 from sitl_mock.protocol import STREAM_MSG_IDS, Clock, StreamTable, VehicleLink
 from sitl_mock.vehicle import PHYSICS_DT_S, Fleet, Vehicle
@@ -154,6 +155,7 @@ class MockSwarm:
         self.origin = origin
         self.gcs = gcs
         self.clock = Clock(0.0, time.time(), self.speedup)
+        self._ekf_warmup_s = float(ekf_warmup_s)
         self.fleet = Fleet(home_m)
         self.streams = StreamTable(n)
         self._geo = origin.enu_to_geodetic(self.fleet.pos_m)
@@ -186,6 +188,9 @@ class MockSwarm:
         self.errors = 0
         #: the exception that ended the loop, if one did; :meth:`stop` re-raises it
         self.failure: BaseException | None = None
+        #: the interference monitor (true positions and powers at every physics step; mission only)
+        self.monitor: CapMonitor | None = (CapMonitor(mission, self.fleet, self.vehicles)
+                                           if mission is not None else None)
 
     # ------------------------------------------------------------------ public API
     @property
@@ -292,6 +297,32 @@ class MockSwarm:
         """Resume vehicle ``i``'s traffic after :meth:`kill`."""
         self.links[i].faults.killed = False
 
+    def restart(self, i: int) -> None:
+        """Reboot vehicle ``i`` on the ground at its home: disarmed, STABILIZE, every parameter
+        at its default (the radio at its boot power), telemetry streams off, the EKF warming up
+        again. Its traffic is cut until :meth:`revive` (a reboot takes the link down)."""
+        veh, f = self.vehicles[i], self.fleet
+        self.links[i].faults.killed = True
+        f.armed[i] = False
+        f.kind[i] = 0
+        f.pos_m[i] = f.home_m[i]
+        f.vel_m_s[i] = 0.0
+        f.target_pos_m[i] = f.home_m[i]
+        for _, spec, _ in list(veh.params.items()):
+            if spec.alias_of is None and spec.name != "MAV_SYSID":
+                veh.params.set(spec.name, spec.default)
+        now = self.clock.sim_s
+        veh.mode, veh.flying, veh.ekf_ready, veh.rtl_phase = 0, False, False, ""
+        veh.touchdown_s = veh.armed_on_ground_s = None
+        veh.ekf_warmup_s = now + self._ekf_warmup_s
+        veh.target_set = False
+        for c, msg_id in enumerate(STREAM_MSG_IDS):
+            if msg_id != 0:  # HEARTBEAT streams from boot
+                self.streams.interval_s[i, c] = np.inf
+                self.streams.next_due_s[i, c] = np.inf
+        if self.monitor is not None:
+            self.monitor.restart(i)
+
     def geo(self) -> NDArray[np.float64]:
         """(N, 3) lat_deg, lon_deg, alt_m AMSL of every vehicle, computed once per physics step."""
         if self._geo_step != self._step:
@@ -314,6 +345,7 @@ class MockSwarm:
         phys_s = sim0
         speedup = self.speedup
         fleet, links, vehicles, streams = self.fleet, self.links, self.vehicles, self.streams
+        monitor = self.monitor
         logic_step = 0
         try:
             while not self._stop.is_set():
@@ -326,6 +358,8 @@ class MockSwarm:
                     steps = MAX_STEPS_PER_TURN
                 for _ in range(steps):
                     fleet.step(PHYSICS_DT_S)
+                    if monitor is not None:
+                        monitor.tick(PHYSICS_DT_S)
                     phys_s += PHYSICS_DT_S
                     self._step += 1
                     logic_step += 1

@@ -11,8 +11,11 @@ written and flushed record by record; default ``flight.jsonl``), ``--backend pym
 (override ``planner.max_iterations``), ``--signing-key FILE`` (MAVLink 2 signing key, else the
 mission's ``signing.key_file``; the key is never logged).
 
-Exit codes: 0 success; 1 a vehicle or link failed (one line naming it) or the mission was aborted
-by its loss policy; 2 bad input (mission file, options); 130 interrupted (Ctrl-C or SIGTERM: every
+Exit codes: 0 success; 1 a vehicle or link failed (one line naming it), the mission was aborted
+by its loss policy or stopped before take-off because no power keeps a cap on a vehicle's path
+(:class:`~controller.flight.power_policy.PathCapError`), or a sample of the controller's own
+telemetry broke an interference cap by more than its tolerance (one line naming the SI, the vehicle
+and the phase; see :mod:`controller.flight.cap_watch`: the result JSON is written first); 2 bad input (mission file, options); 130 interrupted (Ctrl-C or SIGTERM: every
 airborne vehicle is told to hold first and the logs are flushed).
 """
 
@@ -26,6 +29,8 @@ from typing import Any
 __all__ = ["add_arguments", "run", "EXIT_LINK_FAILURE", "EXIT_INTERRUPTED"]
 
 EXIT_LINK_FAILURE = 1
+#: A telemetry sample of the flight broke an interference cap by more than its tolerance.
+EXIT_CAP_BROKEN = 1
 EXIT_INTERRUPTED = 130
 
 
@@ -100,7 +105,20 @@ def run(args: argparse.Namespace) -> int:
     print(f"max flow {_flow(result.get('initial_max_flow_bps'))} -> {_flow(result.get('max_flow_bps'))} "
           f"(measured) in {result['iterations_flown']} iterations, {len(result['sysids'])} vehicles, "
           f"{'converged' if result.get('converged') else 'iteration cap'}", file=sys.stderr)
+    caps = result.get("caps_in_flight") or {}
+    if not caps.get("caps_hold", True):
+        print(f"skyrelay run: error: {_breach_line(caps)}", file=sys.stderr)
+        return EXIT_CAP_BROKEN
     return 0
+
+
+def _breach_line(caps: dict[str, Any]) -> str:
+    b = caps.get("worst_breach") or {}
+    where = f", iteration {b['iteration']}" if b.get("iteration") is not None else ""
+    return (f"interference cap broken in flight (controller telemetry): SI {b.get('si')} by vehicle {b.get('sysid')} "
+            f"during {b.get('phase')}{where}, margin {b.get('margin_db', float('nan')):.2f} dB "
+            f"beyond the tolerance {b.get('tolerance_db', float('nan')):.3f} dB ({caps.get('tolerance')}); "
+            f"{caps.get('breaches')} sample(s)")
 
 
 def _flow(x: Any) -> str:

@@ -54,7 +54,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller.core.units import dbm_to_w, w_to_dbm
+from controller.flight.cap_watch import CapWatch
 from controller.flight.observers import IterationRecord, MissionObserver
+from controller.flight.power_policy import PowerPolicy
 from controller.links.base import MAV_AUTOPILOT_ARDUPILOTMEGA, LinkBackend, LinkError, LinkEvent, MissionAbort
 from controller.model.mission import Mission, VehicleLink
 from controller.record.report import evaluate_configuration
@@ -149,6 +151,11 @@ class MissionLoop:
         self._airborne = False
         self._t0 = time.monotonic()
         self._iteration_events: list[dict[str, Any]] = []
+        #: the interference caps on the whole path: the power-write policy and the telemetry check
+        self.power = PowerPolicy(mission)
+        self.cap_watch = CapWatch(mission)
+        self.ground_m: dict[int, NDArray[np.float64]] = {}
+        self._legs: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
         backend.on_event = self._on_link_event
 
     # ------------------------------------------------------------------ time
@@ -259,7 +266,8 @@ class MissionLoop:
             await asyncio.sleep(min(0.05, timeout_wall_s / 20))
 
     async def _wait_arrival(self, sysids: Sequence[int], targets_m: NDArray[np.float64],
-                            timeout_wall_s: float, tolerance_m: float) -> bool:
+                            timeout_wall_s: float, tolerance_m: float,
+                            on_poll: Callable[[NDArray[np.float64]], None] | None = None) -> bool:
         """Wait until every live vehicle is within ``tolerance_m`` of its target (mission ENU m).
 
         Setpoints are fire-and-forget, so a vehicle not there yet gets its setpoint again every
@@ -274,6 +282,8 @@ class MissionLoop:
         hb = self.heartbeat_timeout_wall_s
         while True:
             pos, _ = self.backend.positions(sysids)
+            if on_poll is not None:
+                on_poll(pos)
             dist = np.linalg.norm(pos - targets_m, axis=1)
             live = np.array([self.backend.alive(s, hb) for s in sysids], dtype=bool)
             there = dist <= tolerance_m
@@ -303,20 +313,27 @@ class MissionLoop:
         if bad:
             raise LinkError(f"{b.describe(bad[0].sysid)}: autopilot is {bad[0].autopilot_name}, expected "
                             "ArduPilot (ArduCopter modes and parameters are used)")
+        # the radio is on from boot: its lowest setting before anything else (power_policy)
+        await self._write_lowest_power(sysids, strict=True)
         self.event("phase", phase="request_telemetry")
         await self._all(sysids, lambda s: b.request_telemetry(s, TELEMETRY_RATE_HZ))
         self.event("phase", phase="guided")
         # GUIDED, like arming, is refused until the EKF has a position estimate: same bound
         await self._all(sysids, lambda s: b.set_mode(s, "GUIDED", wait_s=self.wall(cfg.arm_timeout_s)))
         await self._wait_positions(sysids, self.heartbeat_timeout_wall_s)
+        tgt = np.asarray(self.mission.uav_initial_m, dtype=float)  # chain order, as sysids
+        await self._write_path_powers(sysids, tgt)
+        self._watch("ground", sysids)
         await self._lift(sysids)
         self.event("phase", phase="fly_to_initial")
-        tgt = np.asarray(self.mission.uav_initial_m, dtype=float)  # chain order, as sysids
-        await b.goto_many(sysids, tgt)
         pos, _ = b.positions(sysids)
+        for k, s in enumerate(sysids):
+            self._legs[s] = (pos[k].copy(), tgt[k].copy())
+        await b.goto_many(sysids, tgt)
         dist = float(np.max(np.linalg.norm(pos - tgt, axis=1)))
         bound = self.wall(_FLIGHT_ALLOWANCE_S + _FLIGHT_S_PER_M * dist)
-        if not await self._wait_arrival(sysids, tgt, bound, cfg.arrival_tolerance_m):
+        if not await self._wait_arrival(sysids, tgt, bound, cfg.arrival_tolerance_m,
+                                        on_poll=lambda p: self._watch("transit", sysids, p)):
             raise LinkError(f"vehicles did not reach their initial positions within "
                             f"{bound * self.time_scale:.0f} s (vehicle time)")
         read = await self._all(sysids, lambda s: b.get_param(s, cfg.power_param, cfg.power_param_component))
@@ -345,6 +362,10 @@ class MissionLoop:
         self.event("phase", phase="arm_and_takeoff", altitude_m=alt)
         ground, _ = b.positions(sysids)
         ground_z = {s: float(ground[k, 2]) for k, s in enumerate(sysids)}
+        for k, s in enumerate(sysids):
+            top = ground[k].copy()
+            top[2] += alt
+            self._legs[s] = (ground[k].copy(), top)
 
         async def arm_and_takeoff(s: int) -> None:
             for attempt in range(3):
@@ -371,6 +392,7 @@ class MissionLoop:
         poll = max(0.002, min(0.05, self.wall(self.cfg.control_period_s) / _POLLS_PER_PERIOD))
         while True:
             pos, _ = b.positions(sysids)
+            self._watch("takeoff", sysids, pos)
             if np.all(pos[:, 2] >= target_z - max(self.cfg.arrival_tolerance_m, 0.05 * alt)):
                 return
             if time.monotonic() >= deadline:
@@ -422,7 +444,13 @@ class MissionLoop:
                 await b.set_mode(sysid, "GUIDED", wait_s=self.wall(cfg.arm_timeout_s))
                 await self._wait_positions([sysid], self.heartbeat_timeout_wall_s)
                 if not b.armed(sysid):
-                    # it restarted on the ground: arm and lift it again before it rejoins
+                    # it restarted on the ground, its radio at the boot default: the lowest setting,
+                    # then the power that keeps the caps on the climb, then arm and lift it again
+                    await self._write_lowest_power([sysid], strict=True)
+                    here, _ = b.positions([sysid])
+                    top = here.copy()
+                    top[0, 2] += cfg.takeoff_altitude_m
+                    await self._write_path_powers([sysid], top)
                     await self._lift([sysid])
                 self.power_dbm[sysid] = float(await b.get_param(sysid, cfg.power_param,
                                                                 cfg.power_param_component))
@@ -492,25 +520,43 @@ class MissionLoop:
         setpoints, clips = clip_setpoint(measured, result.uav_positions_m, box, period)
         for text in clips:
             self.event("clip", detail=_name_vehicles(text, sysids))
-        change, new_dbm = self._power_changes(sysids, setpoints, result.uav_power_w)
+        # the caps on the whole leg (power_policy): decreases confirmed before the setpoint goes out,
+        # a vehicle whose decrease is unconfirmed holds; increases go out with the setpoint
+        plans = self._plan_moves(sysids, measured, setpoints, result.uav_power_w)
+        new_dbm = np.array([float(w_to_dbm(plans[s].flown_w)) for s in sysids])
+        first = {s: float(p.write_dbm) for s, p in plans.items() if p.write_first and p.write_dbm is not None}
+        later = {s: float(p.write_dbm) for s, p in plans.items() if not p.write_first and p.write_dbm is not None}
+        held = await self._write_confirmed(first) if first else set()
+        go = [j for j, s in enumerate(sysids) if s not in held and s in self.active]
+        for j, s in enumerate(sysids):
+            if s in held or s not in self.active:
+                # holds its last setpoint, on the leg its power was written for
+                setpoints[j] = self._legs.get(s, (measured[j], measured[j]))[1]
+            else:
+                setpoints[j] = plans[s].setpoint_m
+                self._legs[s] = (measured[j].copy(), setpoints[j].copy())
 
         # setpoints are fire-and-forget: this is the cost of converting, encoding and sending them all
         try:
-            await b.goto_many(sysids, setpoints)
+            await b.goto_many([sysids[k] for k in go], setpoints[go])
         except LinkError as exc:
             self.event("send_error", error=str(exc))
+        for s, dbm in later.items():
+            self.power.written(s, dbm, confirmed=False)
         params_task = asyncio.ensure_future(self._each(
-            list(change),
-            lambda s: b.set_param(s, cfg.power_param, change[s], cfg.power_param_component)))
+            list(later),
+            lambda s: b.set_param(s, cfg.power_param, later[s], cfg.power_param_component)))
         await asyncio.sleep(0)  # let every PARAM_SET go out before the clock stops
         cpu_s = time.thread_time() - cpu0 - (b.receive_cpu_s - rx0)
         wall_s = time.monotonic() - wall0
         # the PARAM_VALUE round trips overlap with the vehicles' flight to their setpoints
-        arrived = await self._wait_arrival(sysids, setpoints, self.wall(period), cfg.arrival_tolerance_m)
-        # a failed write keeps the last confirmed power in power_dbm, so the next iteration's
-        # _power_changes sees the difference and writes again
+        arrived = await self._wait_arrival(sysids, setpoints, self.wall(period), cfg.arrival_tolerance_m,
+                                           on_poll=lambda p: self._watch("move", sysids, p, iteration=k))
+        # a failed write keeps the last confirmed power in power_dbm (and the write as possibly in
+        # force in the policy), so the next iteration writes again
         for s, readback in self._split_failures(await params_task, retry_later="power_write_failed").items():
             self.power_dbm[s] = float(readback)
+            self.power.written(s, float(readback), confirmed=True)
 
         alive_ids = [s for s in sysids if s in self.active]
         readback = np.array([self.power_dbm[s] for s in sysids])
@@ -522,56 +568,90 @@ class MissionLoop:
             lambda2=float(result.lambda2), worst_margin_db=margin, alive=len(alive_ids),
             n_vehicles=len(self.chain), arrived=bool(arrived), controller_cpu_s=cpu_s,
             controller_wall_s=wall_s, planner_cpu_s=planner_cpu_s, events=list(self._iteration_events),
+            flown_worst_margin_db=self.cap_watch.iterations.get(k, math.inf),
         )
         return record, result
 
-    def _power_changes(self, sysids: Sequence[int], setpoints_m: NDArray[np.float64],
-                       planned_w: NDArray[np.float64]) -> tuple[dict[int, float], NDArray[np.float64]]:
-        """Which vehicles get a new power parameter (sysid -> dBm), and every commanded power (dBm).
+    # ------------------------------------------------------------------ caps on the path (power_policy)
+    def _in_force_w(self, sysid: int) -> float:
+        """The largest power that may be in force on ``sysid`` (W); P_max before any read-back."""
+        return self.power.in_force_w(sysid, self.power_dbm.get(sysid, self.mission.radio.p_max_dbm))
 
-        The planned powers are capped so the interference caps hold within the arrival tolerance
-        of the setpoints (mission ENU m); the deadband saves parameter writes, but never at the
-        price of a broken cap.
+    def _watch(self, phase: str, sysids: Sequence[int], positions_m: NDArray[np.float64] | None = None,
+               iteration: int | None = None) -> None:
+        """One telemetry sample: the caps at the measured positions, and the tracking of each leg."""
+        if positions_m is None:
+            positions_m, _ = self.backend.positions(sysids)
+        p_w = np.array([self._in_force_w(s) for s in sysids])
+        self.cap_watch.sample(phase, sysids, positions_m, p_w, iteration)
+        legs = [k for k, s in enumerate(sysids) if s in self._legs]
+        if legs:
+            self.power.tracking.observe(positions_m[legs], np.array([self._legs[sysids[k]][0] for k in legs]),
+                                        np.array([self._legs[sysids[k]][1] for k in legs]))
+
+    async def _write_confirmed(self, change: dict[int, float], *, strict: bool = False) -> set[int]:
+        """Write the power parameter (sysid -> dBm) and wait for each read-back; returns the unconfirmed.
+
+        ``strict``: a failure is a :class:`LinkError` (pre-flight) instead of a logged retry.
         """
-        safe_w = self._position_tolerant_caps_w(setpoints_m)
-        new_w = np.minimum(np.asarray(planned_w, dtype=float).reshape(-1), safe_w)
-        new_dbm = np.asarray(w_to_dbm(new_w), dtype=float).reshape(-1)
-        safe_dbm = np.asarray(w_to_dbm(safe_w), dtype=float).reshape(-1)
-        change = {s: float(new_dbm[i]) for i, s in enumerate(sysids)
-                  if abs(new_dbm[i] - self.power_dbm[s]) > self.cfg.power_deadband_db
-                  or self.power_dbm[s] > safe_dbm[i] + 1e-6}
-        return change, new_dbm
+        cfg = self.cfg
+        for s, dbm in change.items():
+            self.power.written(s, dbm, confirmed=False)
+        results = await self._each(list(change), lambda s: self.backend.set_param(
+            s, cfg.power_param, change[s], cfg.power_param_component))
+        if strict:
+            self._raise_first(results)
+        ok = self._split_failures(results, retry_later="power_write_failed")
+        for s, readback in ok.items():
+            self.power_dbm[s] = float(readback)
+            self.power.written(s, float(readback), confirmed=True)
+        held = {s for s in change if s not in ok}
+        for s in sorted(held):
+            if s in self.active:
+                self.event("move_held", s, reason="power decrease not confirmed", power_dbm=change[s])
+        return held
+
+    async def _write_lowest_power(self, sysids: Sequence[int], *, strict: bool) -> None:
+        """The radio's lowest setting on every vehicle, confirmed: the safest power before anything is known."""
+        p_min = float(self.mission.radio.p_min_dbm)
+        await self._write_confirmed({s: p_min for s in sysids}, strict=strict)
+
+    async def _write_path_powers(self, sysids: Sequence[int], starts_m: NDArray[np.float64]) -> None:
+        """Before arming: the power that keeps every cap on the climb and the transit to ``starts_m``."""
+        ground, _ = self.backend.positions(sysids)
+        change = {}
+        for k, s in enumerate(sysids):
+            self.ground_m[s] = ground[k].copy()
+            p_w = self.power.preflight_w(self.backend.describe(s), ground[k], np.asarray(starts_m[k], dtype=float))
+            change[s] = float(w_to_dbm(p_w))
+        self.event("preflight_power", powers_dbm={str(s): round(v, 3) for s, v in change.items()},
+                   margin_m=round(self.power.margin_m, 3))
+        await self._write_confirmed(change, strict=True)
+
+    def _plan_moves(self, sysids: Sequence[int], measured_m: NDArray[np.float64], setpoints_m: NDArray[np.float64],
+                    planned_w: NDArray[np.float64]) -> dict[int, Any]:
+        """Each vehicle's :class:`~controller.flight.power_policy.MovePlan` for this iteration."""
+        planned = np.asarray(planned_w, dtype=float).reshape(-1)
+        plans = {}
+        for k, s in enumerate(sysids):
+            plan = self.power.plan_move(measured_m[k], setpoints_m[k], self._in_force_w(s), float(planned[k]),
+                                        self.power_dbm.get(s, self.mission.radio.p_max_dbm))
+            if plan.shortened:
+                self.event("move_shortened", s, by_m=round(float(np.linalg.norm(setpoints_m[k] - plan.setpoint_m)), 3),
+                           **{key: round(v, 3) for key, v in plan.detail.items()})
+            plans[s] = plan
+        return plans
 
     async def _write_powers(self, sysids: Sequence[int], positions_m: NDArray[np.float64],
                             planned_w: NDArray[np.float64]) -> None:
-        """Write the power parameter where it must change (see :meth:`_power_changes`), confirmed."""
-        cfg = self.cfg
-        change, _ = self._power_changes(sysids, positions_m, planned_w)
-        results = await self._each(list(change), lambda s: self.backend.set_param(
-            s, cfg.power_param, change[s], cfg.power_param_component))
-        for s, readback in self._split_failures(results).items():
-            self.power_dbm[s] = float(readback)
-
-    def _position_tolerant_caps_w(self, setpoints_m: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Per-UAV power caps (W) that hold anywhere within ``arrival_tolerance_m`` of the setpoints.
-
-        The planner puts every UAV at its interference cap ``I_th_m / |h_im|^2`` (the max-min
-        optimum), exactly at the boundary. A vehicle that stops up to ``r`` metres short of its
-        setpoint, towards an SI at distance ``d``, sees its gain grow by ``(d / (d - r))^alpha``,
-        so the cap is tightened by that factor (setpoints in mission ENU m).
-        """
-        model = self.planner.model
-        state = model.evaluate(setpoints_m, np.full(setpoints_m.shape[0], model.p_max_w))
-        caps = np.full(setpoints_m.shape[0], model.p_max_w)
-        i_th_w = np.asarray(self.mission.interference.i_th_w, dtype=float)
-        if i_th_w.size == 0:
-            return caps
-        r = self.cfg.arrival_tolerance_m
-        d = state.si_d_m[1:-1]
-        growth = np.power(d / np.maximum(d - r, 1e-3), model.alpha_a2g)
-        with np.errstate(divide="ignore"):
-            per_si = i_th_w[None, :] / (state.uav_si_gain * growth)
-        return np.minimum(caps, per_si.min(axis=1))
+        """Vehicles holding at ``positions_m``: the planned powers where safe within the margin, confirmed."""
+        safe_w = self.power.point_caps_w(positions_m)
+        new_dbm = np.asarray(w_to_dbm(np.minimum(np.asarray(planned_w, dtype=float).reshape(-1), safe_w)),
+                             dtype=float).reshape(-1)
+        change = {s: float(new_dbm[k]) for k, s in enumerate(sysids)
+                  if abs(new_dbm[k] - self.power_dbm[s]) > self.cfg.power_deadband_db
+                  or self._in_force_w(s) > safe_w[k] * (1 + 1e-9)}
+        await self._write_confirmed(change)
 
     # ------------------------------------------------------------------ end
     async def _end_action(self, action: str, sysids: Sequence[int]) -> dict[int, Any]:
@@ -658,11 +738,65 @@ class MissionLoop:
         evaluation = evaluate_configuration(self.mission, measured,
                                             np.asarray(dbm_to_w(readback_dbm), dtype=float).reshape(-1))
         self.event("phase", phase="end_action", action=cfg.end_action)
-        ends = await self._end_action(cfg.end_action, sysids)
+        await self._end_action_within_caps(cfg.end_action, sysids)
+        return self.result_json(converged, sysids, measured, readback_dbm, evaluation)
+
+    async def _end_action_within_caps(self, action: str, sysids: Sequence[int]) -> None:
+        """The end action with the power lowered (confirmed) to what keeps every cap on its path,
+        then watched from telemetry until the vehicles are down (land, rtl) or one period (hold).
+
+        A vehicle whose lower power is not confirmed, or whose path no power keeps within the caps,
+        holds instead (power_policy).
+        """
+        b = self.backend
+        pos, _ = b.positions(sysids)
+        rtl_alt_m: dict[int, float] = {}
+        if action == "rtl":
+            got = await self._each(list(sysids), lambda s: b.get_param(s, "RTL_ALT", 1))
+            # RTL_ALT is in cm; ArduCopter's default 1500 when it cannot be read
+            rtl_alt_m = {s: (float(v) if not isinstance(v, BaseException) else 1500.0) / 100.0 for s, v in got.items()}
+        change: dict[int, float] = {}
+        unsafe: set[int] = set()
+        paths: dict[int, NDArray[np.float64]] = {}
+        for k, s in enumerate(sysids):
+            home = self.ground_m.get(s, np.array([pos[k, 0], pos[k, 1], 0.0]))
+            paths[s] = self.power.end_path_m(action, pos[k], home, rtl_alt_m.get(s, 15.0))
+            p_w, si = self.power.path_power_w(paths[s])
+            if p_w < self.power.p_min_w:
+                unsafe.add(s)
+                self.event("end_action_unsafe", s, action=action, si=si,
+                           reason="no radio setting keeps the cap on the path")
+            elif self._in_force_w(s) > p_w * (1 + 1e-9):
+                change[s] = float(w_to_dbm(p_w))
+        held = (await self._write_confirmed(change) if change else set()) | unsafe
+        act = [s for s in sysids if s not in held]
+        hold = [s for s in sysids if s in held]
+        ends = await self._end_action(action, act) if act else {}
+        ends.update(await self._end_action("hold", hold) if hold else {})
         for s, r in ends.items():
             if isinstance(r, BaseException):
                 self.event("end_action_failed", s, error=str(r))
-        return self.result_json(converged, sysids, measured, readback_dbm, evaluation)
+        for k, s in enumerate(sysids):
+            self._legs[s] = (paths[s][0], paths[s][-1]) if s in act else (pos[k].copy(), pos[k].copy())
+        await self._watch_end(action if act else "hold", list(sysids), act, paths)
+
+    async def _watch_end(self, phase: str, sysids: list[int], moving: Sequence[int],
+                         paths: dict[int, NDArray[np.float64]]) -> None:
+        """Sample the caps until the vehicles flying the end path are down, or one period for a hold."""
+        b = self.backend
+        length = max((float(np.sum(np.linalg.norm(np.diff(paths[s], axis=0), axis=1))) for s in moving), default=0.0)
+        vehicle_s = self.cfg.control_period_s if phase == "hold" else _FLIGHT_ALLOWANCE_S + 2 * _FLIGHT_S_PER_M * length
+        deadline = time.monotonic() + self.wall(vehicle_s)
+        poll = max(0.002, min(0.05, self.wall(self.cfg.control_period_s) / _POLLS_PER_PERIOD))
+        while time.monotonic() < deadline:
+            pos, _ = b.positions(sysids)
+            self._watch(phase, sysids, pos)
+            if phase != "hold" and moving:
+                idx = [sysids.index(s) for s in moving]
+                down = [pos[i, 2] <= paths[s][-1][2] + 0.1 for i, s in zip(idx, moving, strict=True)]
+                if all(down):
+                    return
+            await asyncio.sleep(poll)
 
     def result_json(self, converged: bool, sysids: Sequence[int], measured_m: NDArray[np.float64],
                     readback_dbm: NDArray[np.float64], evaluation: dict[str, Any]) -> dict[str, Any]:
@@ -695,6 +829,8 @@ class MissionLoop:
             "backend": self.backend.name,
             "time_scale": self.time_scale,
             "iterations_flown": len(self.iterations),
+            "caps_in_flight": {**self.cap_watch.summary(), "tracking_margin_m": self.power.margin_m,
+                               "tracking_observed_max_m": self.power.tracking.observed_max_m},
             "mission_time_s": self.mission_time_s(),
         })
         return out

@@ -50,6 +50,8 @@ class IterationRecord:
     controller_wall_s: float
     planner_cpu_s: float = 0.0
     events: list[dict[str, Any]] = field(default_factory=list)
+    #: worst cap margin (dB) over the telemetry samples of this iteration's move (controller.flight.cap_watch)
+    flown_worst_margin_db: float = math.inf
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -71,6 +73,7 @@ class IterationRecord:
             "controller_wall_s": self.controller_wall_s,
             "planner_cpu_s": self.planner_cpu_s,
             "events": self.events,
+            "flown_worst_margin_db": self.flown_worst_margin_db,
         }
 
 

@@ -42,14 +42,15 @@ from numpy.typing import ArrayLike, NDArray
 from controller.model.radio import channel_gain
 
 __all__ = [
-    "segment_distance_m",
-    "swept_leg_distance_m",
-    "path_min_distance_m",
+    "end_point_m",
+    "land_path_m",
     "path_max_gain",
+    "path_min_distance_m",
     "path_safe_power_w",
     "per_si_path_caps_w",
-    "land_path_m",
     "rtl_path_m",
+    "segment_distance_m",
+    "swept_leg_distance_m",
     "takeoff_transit_path_m",
 ]
 
@@ -169,6 +170,11 @@ def path_safe_power_w(si_m: ArrayLike, i_th_w: ArrayLike, waypoints_m: ArrayLike
     if caps[k] >= p_max_w:
         return float(p_max_w), -1
     return float(caps[k]), k
+
+
+def end_point_m(position_m: ArrayLike) -> NDArray[np.float64]:
+    """HOLD: the one-point path at ``position_m`` (mission ENU m)."""
+    return np.asarray(position_m, dtype=float).reshape(1, 3).copy()
 
 
 def land_path_m(start_m: ArrayLike, ground_z_m: float) -> NDArray[np.float64]:

@@ -1,0 +1,235 @@
+"""When a relay's power may be written and where it may then fly: the interference caps on the whole path.
+
+One job: decide, for every phase in which a vehicle's radio is on, which power it may transmit so
+that every interference cap ``P |h_im|^2 <= I_th_m`` holds at every point it may pass, not only at
+its waypoints, and in which order the power write and the motion command go out. The geometry and
+the path-safe power are :mod:`controller.model.transit_caps`; the mission loop calls this class
+and does the MAVLink.
+
+Rules (positions mission ENU m, powers W):
+
+- **Before arming** (:meth:`PowerPolicy.preflight_w`): as soon as a vehicle answers, its power is
+  set to the radio's lowest setting ``radio.p_min_dbm`` (the safest value, before its position is
+  even known); once its ground position is known, the largest power that keeps every cap on the
+  whole take-off climb and transit (ground -> take-off altitude -> start) is written and read back
+  before it arms. If even ``p_min`` breaks a cap somewhere on that path the mission stops before
+  take-off with :class:`PathCapError`, naming the vehicle and the SI.
+- **Each move** ``A -> B`` (:meth:`PowerPolicy.plan_move`): the power flown is
+  ``min(planned, safe at B, safe on the leg)`` where "safe on the leg" holds on the region the leg
+  sweeps widened by the tracking margin. A **decrease** is written and confirmed (PARAM_VALUE
+  read-back) *before* the setpoint is sent; an **increase** is safe on the whole leg, the current
+  position included, so it goes out with the setpoint (the vehicle is already where it is safe).
+  If even ``p_min`` breaks a cap on the leg, the move is shortened (the longest safe part of
+  ``A -> B``, by bisection) rather than flown; a vehicle whose own position is unsafe at ``p_min``
+  holds.
+- **While a write is unconfirmed** the vehicle gets no new setpoint: it holds its last one. Every
+  value ever written was safe on the leg it was written for, so whichever of the old or new value
+  is in force, the last leg is safe; the loop treats the larger of the two as in force
+  (:meth:`PowerPolicy.in_force_w`) until a read-back settles it.
+- **End action and holds** (:meth:`PowerPolicy.end_path_m`): LAND descends vertically, RTL climbs
+  to ``RTL_ALT`` if lower, flies home at that altitude and descends, HOLD stays: the power is
+  lowered (confirmed) to what is safe on that path before the command; a vehicle whose lower power
+  cannot be confirmed holds instead. Ctrl-C tells every vehicle to hold at its measured position,
+  which lies inside the region of its current leg, where its power is already safe: no write.
+
+Tracking margin (:class:`TrackingMargin`): the region of a leg is widened by ``r``, measured from
+telemetry as the largest deviation of any vehicle from the region of the leg it was commanded
+(a running maximum over the flight), times :data:`MARGIN_SAFETY`, plus the position quantization of
+GLOBAL_POSITION_INT, and never below the floor ``vehicles.arrival_tolerance_m`` (a vehicle within
+that distance of its setpoint counts as arrived, so it may also rest that far from it).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from controller.core.units import dbm_to_w, w_to_dbm
+from controller.links.base import MissionAbort
+from controller.model.mission import Mission
+from controller.model.transit_caps import (
+    end_point_m,
+    land_path_m,
+    path_safe_power_w,
+    per_si_path_caps_w,
+    rtl_path_m,
+    swept_leg_distance_m,
+    takeoff_transit_path_m,
+)
+
+__all__ = ["PathCapError", "TrackingMargin", "MovePlan", "PowerPolicy", "MARGIN_SAFETY", "POSITION_QUANTUM_M"]
+
+#: Observed tracking deviations are scaled by this before they widen a leg.
+MARGIN_SAFETY = 1.25
+#: Worst position error of GLOBAL_POSITION_INT: 1e-7 deg is 1.1 cm along each horizontal axis, 1 mm up.
+POSITION_QUANTUM_M = 0.02
+#: Bisection steps when a move must be shortened (1/2^12 of the leg).
+_SHORTEN_STEPS = 12
+
+
+class PathCapError(MissionAbort):
+    """No power the radio can set keeps a cap on a vehicle's path (a planning error, before take-off)."""
+
+
+@dataclass
+class TrackingMargin:
+    """How far a vehicle may stray from the region of its commanded leg, measured (m).
+
+    ``margin_m = max(floor_m, MARGIN_SAFETY * observed_max_m + POSITION_QUANTUM_M)``.
+    """
+
+    floor_m: float
+    observed_max_m: float = 0.0
+    samples: int = 0
+
+    @property
+    def margin_m(self) -> float:
+        return max(self.floor_m, MARGIN_SAFETY * self.observed_max_m + POSITION_QUANTUM_M)
+
+    def observe(self, positions_m: NDArray[np.float64], legs_from_m: NDArray[np.float64],
+                legs_to_m: NDArray[np.float64]) -> None:
+        """Record the deviation of measured positions from their legs' swept regions (mission ENU m)."""
+        p = np.asarray(positions_m, dtype=float).reshape(-1, 3)
+        for k in range(p.shape[0]):
+            if not np.all(np.isfinite(p[k])):
+                continue
+            dev = float(swept_leg_distance_m(p[k:k + 1], legs_from_m[k], legs_to_m[k])[0])
+            self.observed_max_m = max(self.observed_max_m, dev)
+            self.samples += 1
+
+
+@dataclass
+class MovePlan:
+    """One vehicle's move of one iteration: where it goes and which power write goes with it."""
+
+    setpoint_m: NDArray[np.float64]
+    #: the power to write (dBm), or None when no write is needed
+    write_dbm: float | None
+    #: True: confirm the write before sending the setpoint (a decrease)
+    write_first: bool
+    #: the power flown on the leg, W
+    flown_w: float
+    shortened: bool = False
+    detail: dict[str, float] = field(default_factory=dict)
+
+
+class PowerPolicy:
+    """The power-write policy of one mission (see the module docstring).
+
+    Parameters
+    ----------
+    mission:
+        The mission: SIs, caps, radio law and limits, ``vehicles.arrival_tolerance_m``.
+    """
+
+    def __init__(self, mission: Mission) -> None:
+        inter, radio = mission.interference, mission.radio
+        self.si_m = np.asarray(inter.si_m, dtype=float).reshape(-1, 3)
+        self.i_th_w = np.asarray(inter.i_th_w, dtype=float).reshape(-1)
+        self.alpha = float(radio.alpha_a2g)
+        self.eta_db = float(radio.eta_db)
+        self.p_min_w = float(radio.p_min_w)
+        self.p_max_w = float(radio.p_max_w)
+        self.p_min_dbm = float(radio.p_min_dbm)
+        self.deadband_db = float(mission.vehicles.power_deadband_db)
+        self.takeoff_alt_m = float(mission.vehicles.takeoff_altitude_m)
+        self.tracking = TrackingMargin(floor_m=float(mission.vehicles.arrival_tolerance_m))
+        #: per vehicle, a written value not yet confirmed (dBm): it may be in force
+        self.unconfirmed_dbm: dict[int, float] = {}
+
+    # ------------------------------------------------------------------ primitives
+    @property
+    def margin_m(self) -> float:
+        return self.tracking.margin_m
+
+    def path_power_w(self, waypoints_m: NDArray[np.float64], margin_m: float | None = None) -> tuple[float, int]:
+        """Largest power (W, <= P_max) keeping every cap on the widened polyline, and the binding SI (-1: none)."""
+        r = self.margin_m if margin_m is None else margin_m
+        return path_safe_power_w(self.si_m, self.i_th_w, waypoints_m, r, self.alpha, self.eta_db, self.p_max_w)
+
+    def point_caps_w(self, positions_m: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``(N,)`` per vehicle the largest power (W, <= P_max) keeping every cap within the margin of a point."""
+        p = np.asarray(positions_m, dtype=float).reshape(-1, 3)
+        return np.array([self.path_power_w(p[k:k + 1])[0] for k in range(p.shape[0])])
+
+    def in_force_w(self, sysid: int, confirmed_dbm: float) -> float:
+        """The largest power that may be in force: the confirmed value or an unconfirmed write, W."""
+        dbm = max(confirmed_dbm, self.unconfirmed_dbm.get(sysid, -math.inf))
+        return float(dbm_to_w(dbm))
+
+    def written(self, sysid: int, dbm: float, confirmed: bool) -> None:
+        """Note the outcome of a power write."""
+        if confirmed:
+            self.unconfirmed_dbm.pop(sysid, None)
+        else:
+            self.unconfirmed_dbm[sysid] = max(dbm, self.unconfirmed_dbm.get(sysid, -math.inf))
+
+    # ------------------------------------------------------------------ pre-flight
+    def preflight_w(self, name: str, ground_m: NDArray[np.float64], start_m: NDArray[np.float64]) -> float:
+        """The power (W) to set before arming: every cap kept on take-off and transit to ``start_m``.
+
+        ``name`` describes the vehicle for the error. Raises :class:`PathCapError` if even the
+        radio's lowest setting breaks a cap somewhere on that path.
+        """
+        path = takeoff_transit_path_m(ground_m, self.takeoff_alt_m, start_m)
+        p, k = self.path_power_w(path)
+        if p < self.p_min_w:
+            need = per_si_path_caps_w(self.si_m, self.i_th_w, path, self.margin_m, self.alpha, self.eta_db)[k]
+            raise PathCapError(
+                f"{name}: interference cap of SI {k} (at {np.round(self.si_m[k], 1).tolist()} m) broken on the "
+                f"take-off and transit path even at the radio's lowest setting {self.p_min_dbm:g} dBm "
+                f"(at most {float(w_to_dbm(max(need, 1e-30))):.1f} dBm keeps it): move the vehicle's start")
+        return p
+
+    # ------------------------------------------------------------------ moves
+    def plan_move(self, a_m: NDArray[np.float64], b_m: NDArray[np.float64], in_force_w: float,
+                  planned_w: float, confirmed_dbm: float) -> MovePlan:
+        """The move ``a_m -> b_m`` (mission ENU m) of one vehicle: its setpoint, power write and order."""
+        a = np.asarray(a_m, dtype=float).reshape(3)
+        b = np.asarray(b_m, dtype=float).reshape(3)
+        p_leg, _ = self.path_power_w(np.array([a, b]))
+        shortened = False
+        if p_leg < self.p_min_w:
+            b, p_leg = self._shorten(a, b)
+            shortened = True
+        p_point, _ = self.path_power_w(b[None, :])
+        want = min(float(planned_w), p_point, self.p_max_w)
+        flown = max(min(want, p_leg), min(self.p_min_w, p_leg))
+        flown_dbm = float(w_to_dbm(flown))
+        must_lower = in_force_w > p_leg * (1.0 + 1e-9)
+        changed = abs(flown_dbm - confirmed_dbm) > self.deadband_db or confirmed_dbm > float(w_to_dbm(p_point)) + 1e-6
+        write = flown_dbm if (must_lower or changed) else None
+        first = write is not None and flown < in_force_w * (1.0 - 1e-12)
+        flown_w = flown if write is not None else in_force_w
+        return MovePlan(setpoint_m=b, write_dbm=write, write_first=first, flown_w=flown_w, shortened=shortened,
+                        detail={"leg_safe_dbm": float(w_to_dbm(max(p_leg, 1e-30))),
+                                "point_safe_dbm": float(w_to_dbm(max(p_point, 1e-30)))})
+
+    def _shorten(self, a: NDArray[np.float64], b: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+        """The longest part ``a -> a + t (b - a)`` safe at ``p_min`` (bisection on ``t``), and its leg power."""
+        p_here, _ = self.path_power_w(a[None, :])
+        if p_here < self.p_min_w:
+            return a.copy(), p_here
+        lo, hi = 0.0, 1.0
+        for _ in range(_SHORTEN_STEPS):
+            mid = 0.5 * (lo + hi)
+            if self.path_power_w(np.array([a, a + mid * (b - a)]))[0] >= self.p_min_w:
+                lo = mid
+            else:
+                hi = mid
+        end = a + lo * (b - a)
+        return end, self.path_power_w(np.array([a, end]))[0]
+
+    # ------------------------------------------------------------------ end action
+    @staticmethod
+    def end_path_m(action: str, position_m: NDArray[np.float64], home_m: NDArray[np.float64],
+                   rtl_alt_m: float) -> NDArray[np.float64]:
+        """The path of the end action from ``position_m`` (mission ENU m)."""
+        if action == "land":
+            return land_path_m(position_m, float(home_m[2]))
+        if action == "rtl":
+            return rtl_path_m(position_m, home_m, rtl_alt_m)
+        return end_point_m(position_m)
