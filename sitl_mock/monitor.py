@@ -13,7 +13,8 @@ command prints :meth:`CapMonitor.summary_line` when it stops.
 Phases, derived from the mock vehicle's own state (the mock knows nothing of the controller):
 
 - ``boot``: on the ground, the power parameter unchanged since the vehicle booted: the radio is on
-  at its boot default and no ground station has set it yet;
+  at its boot default and no ground station has set it yet (the summary also gives the part of it
+  spent armed, which a careful ground station keeps at zero, and after a ground station was heard);
 - ``ground``: on the ground (disarmed, or armed and not flying) after the power was first set,
   including after a landing;
 - ``takeoff``: flying in GUIDED towards the take-off target;
@@ -80,6 +81,9 @@ class CapMonitor:
         self.worst_sysid = np.zeros((len(PHASES), m), dtype=np.int64)
         self.time_over_s = np.zeros(len(PHASES))
         self.time_s = np.zeros(len(PHASES))
+        #: vehicle-seconds at the boot default while armed, and after a ground station was heard
+        self.boot_armed_s = 0.0
+        self.boot_after_gcs_s = 0.0
         self.ticks = 0
 
     def restart(self, i: int) -> None:
@@ -114,6 +118,10 @@ class CapMonitor:
         p_dbm = np.array([v.params.get(self.param) for v in self.vehicles], dtype=float)
         self._written |= p_dbm != self._boot_dbm
         ph = self.phases()
+        boot = ph == _IDX["boot"]
+        if boot.any():
+            self.boot_armed_s += dt_s * int(np.count_nonzero(boot & self.fleet.armed))
+            self.boot_after_gcs_s += dt_s * sum(1 for i in np.flatnonzero(boot) if self.vehicles[i].gcs_seen)
         if self.si_m.shape[0] == 0:
             return
         diff = self.fleet.pos_m[:, None, :] - self.si_m[None, :, :]
@@ -161,6 +169,8 @@ class CapMonitor:
             "worst_excess_db_with_boot": self.worst_excess_db(include_boot=True),
             "time_over_s": float(self.time_over_s.sum() - self.time_over_s[_IDX["boot"]]),
             "phases": phases,
+"boot_armed_s": self.boot_armed_s,
+            "boot_after_gcs_s": self.boot_after_gcs_s,
             "si_worst_excess_db": [float(x) for x in self.worst_db.max(axis=0)] if self.worst_db.size else [],
             "ticks": self.ticks,
         }

@@ -56,7 +56,7 @@ from numpy.typing import NDArray
 from controller.core.units import dbm_to_w, w_to_dbm
 from controller.flight.cap_watch import CapWatch
 from controller.flight.observers import IterationRecord, MissionObserver
-from controller.flight.power_policy import PowerPolicy
+from controller.flight.power_policy import DEFAULT_ACCEL_M_S2, PowerPolicy, SpeedEstimate, stopping_distance_m
 from controller.links.base import MAV_AUTOPILOT_ARDUPILOTMEGA, LinkBackend, LinkError, LinkEvent, MissionAbort
 from controller.model.mission import Mission, VehicleLink
 from controller.record.report import evaluate_configuration
@@ -155,7 +155,9 @@ class MissionLoop:
         self.power = PowerPolicy(mission)
         self.cap_watch = CapWatch(mission)
         self.ground_m: dict[int, NDArray[np.float64]] = {}
-        self._legs: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
+        self._legs: dict[int, tuple[NDArray[np.float64], NDArray[np.float64], float]] = {}
+        self._speed = SpeedEstimate()
+        self._accel_m_s2: dict[int, float] = {}
         backend.on_event = self._on_link_event
 
     # ------------------------------------------------------------------ time
@@ -328,7 +330,7 @@ class MissionLoop:
         self.event("phase", phase="fly_to_initial")
         pos, _ = b.positions(sysids)
         for k, s in enumerate(sysids):
-            self._legs[s] = (pos[k].copy(), tgt[k].copy())
+            self._legs[s] = (pos[k].copy(), tgt[k].copy(), 0.0)
         await b.goto_many(sysids, tgt)
         dist = float(np.max(np.linalg.norm(pos - tgt, axis=1)))
         bound = self.wall(_FLIGHT_ALLOWANCE_S + _FLIGHT_S_PER_M * dist)
@@ -365,7 +367,7 @@ class MissionLoop:
         for k, s in enumerate(sysids):
             top = ground[k].copy()
             top[2] += alt
-            self._legs[s] = (ground[k].copy(), top)
+            self._legs[s] = (ground[k].copy(), top, 0.0)
 
         async def arm_and_takeoff(s: int) -> None:
             for attempt in range(3):
@@ -522,19 +524,31 @@ class MissionLoop:
             self.event("clip", detail=_name_vehicles(text, sysids))
         # the caps on the whole leg (power_policy): decreases confirmed before the setpoint goes out,
         # a vehicle whose decrease is unconfirmed holds; increases go out with the setpoint
-        plans = self._plan_moves(sysids, measured, setpoints, result.uav_power_w)
-        new_dbm = np.array([float(w_to_dbm(plans[s].flown_w)) for s in sysids])
+        targets = setpoints.copy()
+        plans = self._plan_moves(sysids, measured, targets, result.uav_power_w)
         first = {s: float(p.write_dbm) for s, p in plans.items() if p.write_first and p.write_dbm is not None}
-        later = {s: float(p.write_dbm) for s, p in plans.items() if not p.write_first and p.write_dbm is not None}
         held = await self._write_confirmed(first) if first else set()
+        start = measured
+        if first:
+            # the vehicles flew on while the decreases were confirmed: plan again from where they are
+            # now; one that would need a further decrease holds this iteration
+            start, _ = b.positions(sysids)
+            plans = self._plan_moves(sysids, start, targets, result.uav_power_w)
+            again = {s for s, p in plans.items() if p.write_first and p.write_dbm is not None}
+            for s in sorted(again - held):
+                self.event("move_held", s, reason="the leg from the position after the power write needs less power")
+            held |= again
+        new_dbm = np.array([float(w_to_dbm(plans[s].flown_w)) for s in sysids])
+        later = {s: float(p.write_dbm) for s, p in plans.items()
+                 if not p.write_first and p.write_dbm is not None and s not in held}
         go = [j for j, s in enumerate(sysids) if s not in held and s in self.active]
         for j, s in enumerate(sysids):
             if s in held or s not in self.active:
                 # holds its last setpoint, on the leg its power was written for
-                setpoints[j] = self._legs.get(s, (measured[j], measured[j]))[1]
+                setpoints[j] = self._legs.get(s, (start[j], start[j], 0.0))[1]
             else:
                 setpoints[j] = plans[s].setpoint_m
-                self._legs[s] = (measured[j].copy(), setpoints[j].copy())
+                self._legs[s] = (start[j].copy(), setpoints[j].copy(), plans[s].detail["stopping_m"])
 
         # setpoints are fire-and-forget: this is the cost of converting, encoding and sending them all
         try:
@@ -584,10 +598,16 @@ class MissionLoop:
             positions_m, _ = self.backend.positions(sysids)
         p_w = np.array([self._in_force_w(s) for s in sysids])
         self.cap_watch.sample(phase, sysids, positions_m, p_w, iteration)
+        _, ages = self.backend.positions(sysids)
+        now = self.mission_time_s()
+        for k, s in enumerate(sysids):
+            if np.isfinite(ages[k]):
+                self._speed.update(s, positions_m[k], now - ages[k] * self.time_scale)
         legs = [k for k, s in enumerate(sysids) if s in self._legs]
         if legs:
             self.power.tracking.observe(positions_m[legs], np.array([self._legs[sysids[k]][0] for k in legs]),
-                                        np.array([self._legs[sysids[k]][1] for k in legs]))
+                                        np.array([self._legs[sysids[k]][1] for k in legs]),
+                                        np.array([self._legs[sysids[k]][2] for k in legs]))
 
     async def _write_confirmed(self, change: dict[int, float], *, strict: bool = False) -> set[int]:
         """Write the power parameter (sysid -> dBm) and wait for each read-back; returns the unconfirmed.
@@ -619,6 +639,11 @@ class MissionLoop:
     async def _write_path_powers(self, sysids: Sequence[int], starts_m: NDArray[np.float64]) -> None:
         """Before arming: the power that keeps every cap on the climb and the transit to ``starts_m``."""
         ground, _ = self.backend.positions(sysids)
+        accel = await self._each(list(sysids), lambda s: self.backend.get_param(s, "WPNAV_ACCEL", 1))
+        for s, v in accel.items():
+            # cm/s^2; the braking of the stopping distance (power_policy), ArduCopter's default if unreadable
+            self._accel_m_s2[s] = float(v) / 100.0 if not isinstance(v, BaseException) and float(v) > 0 \
+                else DEFAULT_ACCEL_M_S2
         change = {}
         for k, s in enumerate(sysids):
             self.ground_m[s] = ground[k].copy()
@@ -632,10 +657,17 @@ class MissionLoop:
                     planned_w: NDArray[np.float64]) -> dict[int, Any]:
         """Each vehicle's :class:`~controller.flight.power_policy.MovePlan` for this iteration."""
         planned = np.asarray(planned_w, dtype=float).reshape(-1)
+        _, ages = self.backend.positions(sysids)
+        # the setpoint reaches the vehicle about one poll after the position it starts from was read
+        poll_s = self.cfg.control_period_s / _POLLS_PER_PERIOD
         plans = {}
         for k, s in enumerate(sysids):
+            latency_s = (float(ages[k]) * self.time_scale if np.isfinite(ages[k]) else 1.0) + poll_s
+            stop_m = stopping_distance_m(self._speed.speed_m_s.get(s, 0.0), latency_s,
+                                         self._accel_m_s2.get(s, DEFAULT_ACCEL_M_S2))
             plan = self.power.plan_move(measured_m[k], setpoints_m[k], self._in_force_w(s), float(planned[k]),
-                                        self.power_dbm.get(s, self.mission.radio.p_max_dbm))
+                                        self.power_dbm.get(s, self.mission.radio.p_max_dbm), stopping_m=stop_m)
+            plan.detail["stopping_m"] = stop_m
             if plan.shortened:
                 self.event("move_shortened", s, by_m=round(float(np.linalg.norm(setpoints_m[k] - plan.setpoint_m)), 3),
                            **{key: round(v, 3) for key, v in plan.detail.items()})
@@ -777,7 +809,7 @@ class MissionLoop:
             if isinstance(r, BaseException):
                 self.event("end_action_failed", s, error=str(r))
         for k, s in enumerate(sysids):
-            self._legs[s] = (paths[s][0], paths[s][-1]) if s in act else (pos[k].copy(), pos[k].copy())
+            self._legs[s] = (paths[s][0], paths[s][-1], 0.0) if s in act else (pos[k].copy(), pos[k].copy(), 0.0)
         await self._watch_end(action if act else "hold", list(sysids), act, paths)
 
     async def _watch_end(self, phase: str, sysids: list[int], moving: Sequence[int],

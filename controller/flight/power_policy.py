@@ -36,7 +36,11 @@ Tracking margin (:class:`TrackingMargin`): the region of a leg is widened by ``r
 telemetry as the largest deviation of any vehicle from the region of the leg it was commanded
 (a running maximum over the flight), times :data:`MARGIN_SAFETY`, plus the position quantization of
 GLOBAL_POSITION_INT, and never below the floor ``vehicles.arrival_tolerance_m`` (a vehicle within
-that distance of its setpoint counts as arrived, so it may also rest that far from it).
+that distance of its setpoint counts as arrived, so it may also rest that far from it). A vehicle
+that is still moving when its next setpoint goes out overshoots before it turns: each leg is
+widened further by that vehicle's :func:`stopping_distance_m`, from its speed measured on the last
+two telemetry positions, the age of the position the leg starts from, and its WPNAV_ACCEL (read
+from the vehicle before take-off), and the tracking statistic counts only the deviation beyond it.
 """
 
 from __future__ import annotations
@@ -60,12 +64,24 @@ from controller.model.transit_caps import (
     takeoff_transit_path_m,
 )
 
-__all__ = ["PathCapError", "TrackingMargin", "MovePlan", "PowerPolicy", "MARGIN_SAFETY", "POSITION_QUANTUM_M"]
+__all__ = [
+    "DEFAULT_ACCEL_M_S2",
+    "MARGIN_SAFETY",
+    "POSITION_QUANTUM_M",
+    "MovePlan",
+    "PathCapError",
+    "PowerPolicy",
+    "SpeedEstimate",
+    "TrackingMargin",
+    "stopping_distance_m",
+]
 
 #: Observed tracking deviations are scaled by this before they widen a leg.
 MARGIN_SAFETY = 1.25
 #: Worst position error of GLOBAL_POSITION_INT: 1e-7 deg is 1.1 cm along each horizontal axis, 1 mm up.
 POSITION_QUANTUM_M = 0.02
+#: Horizontal braking of a vehicle when its WPNAV_ACCEL cannot be read: ArduCopter's default, m/s^2.
+DEFAULT_ACCEL_M_S2 = 2.5
 #: Bisection steps when a move must be shortened (1/2^12 of the leg).
 _SHORTEN_STEPS = 12
 
@@ -90,15 +106,49 @@ class TrackingMargin:
         return max(self.floor_m, MARGIN_SAFETY * self.observed_max_m + POSITION_QUANTUM_M)
 
     def observe(self, positions_m: NDArray[np.float64], legs_from_m: NDArray[np.float64],
-                legs_to_m: NDArray[np.float64]) -> None:
-        """Record the deviation of measured positions from their legs' swept regions (mission ENU m)."""
+                legs_to_m: NDArray[np.float64], allowance_m: NDArray[np.float64] | None = None) -> None:
+        """Record the deviation of measured positions from their legs' swept regions (mission ENU m),
+        beyond each leg's stopping allowance (:func:`stopping_distance_m`, already added to its margin)."""
         p = np.asarray(positions_m, dtype=float).reshape(-1, 3)
+        allow = np.zeros(p.shape[0]) if allowance_m is None else np.asarray(allowance_m, dtype=float)
         for k in range(p.shape[0]):
             if not np.all(np.isfinite(p[k])):
                 continue
-            dev = float(swept_leg_distance_m(p[k:k + 1], legs_from_m[k], legs_to_m[k])[0])
+            dev = float(swept_leg_distance_m(p[k:k + 1], legs_from_m[k], legs_to_m[k])[0]) - float(allow[k])
             self.observed_max_m = max(self.observed_max_m, dev)
             self.samples += 1
+
+
+def stopping_distance_m(speed_m_s: float, latency_s: float, accel_m_s2: float) -> float:
+    """How far a vehicle moving at ``speed_m_s`` may go in its old direction after a new setpoint:
+    ``v L + v^2 / (2 a)`` (the command's latency ``L`` at full speed, then braking at ``a``).
+
+    A vehicle told to fly from ``A`` to ``B`` while still moving overshoots to some ``P`` with
+    ``|P - A| <=`` this distance and turns towards ``B`` inside the triangle ``A P B``; every point of
+    that triangle is within ``|P - A|`` of the segment ``A-B`` (the distance to a segment is convex,
+    so its maximum over the triangle is at a vertex), so widening the leg by this distance covers it.
+    """
+    v = max(float(speed_m_s), 0.0)
+    return v * max(float(latency_s), 0.0) + v * v / (2.0 * max(float(accel_m_s2), 1e-3))
+
+
+class SpeedEstimate:
+    """Each vehicle's speed from its last two telemetry positions (m/s, vehicle time)."""
+
+    def __init__(self) -> None:
+        self._last: dict[int, tuple[NDArray[np.float64], float]] = {}
+        self.speed_m_s: dict[int, float] = {}
+
+    def update(self, sysid: int, position_m: NDArray[np.float64], t_vehicle_s: float) -> None:
+        """A position (mission ENU m) sampled at vehicle time ``t_vehicle_s``; repeats are ignored."""
+        if not np.all(np.isfinite(position_m)):
+            return
+        prev = self._last.get(sysid)
+        if prev is not None and t_vehicle_s - prev[1] < 0.05:
+            return
+        if prev is not None:
+            self.speed_m_s[sysid] = float(np.linalg.norm(position_m - prev[0])) / (t_vehicle_s - prev[1])
+        self._last[sysid] = (np.array(position_m, dtype=float), float(t_vehicle_s))
 
 
 @dataclass
@@ -186,14 +236,18 @@ class PowerPolicy:
 
     # ------------------------------------------------------------------ moves
     def plan_move(self, a_m: NDArray[np.float64], b_m: NDArray[np.float64], in_force_w: float,
-                  planned_w: float, confirmed_dbm: float) -> MovePlan:
-        """The move ``a_m -> b_m`` (mission ENU m) of one vehicle: its setpoint, power write and order."""
+                  planned_w: float, confirmed_dbm: float, stopping_m: float = 0.0) -> MovePlan:
+        """The move ``a_m -> b_m`` (mission ENU m) of one vehicle: its setpoint, power write and order.
+
+        ``stopping_m`` widens the leg by the vehicle's :func:`stopping_distance_m` (it may still be moving).
+        """
         a = np.asarray(a_m, dtype=float).reshape(3)
         b = np.asarray(b_m, dtype=float).reshape(3)
-        p_leg, _ = self.path_power_w(np.array([a, b]))
+        r_leg = self.margin_m + max(float(stopping_m), 0.0)
+        p_leg, _ = self.path_power_w(np.array([a, b]), r_leg)
         shortened = False
         if p_leg < self.p_min_w:
-            b, p_leg = self._shorten(a, b)
+            b, p_leg = self._shorten(a, b, r_leg)
             shortened = True
         p_point, _ = self.path_power_w(b[None, :])
         want = min(float(planned_w), p_point, self.p_max_w)
@@ -208,20 +262,21 @@ class PowerPolicy:
                         detail={"leg_safe_dbm": float(w_to_dbm(max(p_leg, 1e-30))),
                                 "point_safe_dbm": float(w_to_dbm(max(p_point, 1e-30)))})
 
-    def _shorten(self, a: NDArray[np.float64], b: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+    def _shorten(self, a: NDArray[np.float64], b: NDArray[np.float64],
+                 r_m: float) -> tuple[NDArray[np.float64], float]:
         """The longest part ``a -> a + t (b - a)`` safe at ``p_min`` (bisection on ``t``), and its leg power."""
-        p_here, _ = self.path_power_w(a[None, :])
+        p_here, _ = self.path_power_w(a[None, :], r_m)
         if p_here < self.p_min_w:
             return a.copy(), p_here
         lo, hi = 0.0, 1.0
         for _ in range(_SHORTEN_STEPS):
             mid = 0.5 * (lo + hi)
-            if self.path_power_w(np.array([a, a + mid * (b - a)]))[0] >= self.p_min_w:
+            if self.path_power_w(np.array([a, a + mid * (b - a)]), r_m)[0] >= self.p_min_w:
                 lo = mid
             else:
                 hi = mid
         end = a + lo * (b - a)
-        return end, self.path_power_w(np.array([a, end]))[0]
+        return end, self.path_power_w(np.array([a, end]), r_m)[0]
 
     # ------------------------------------------------------------------ end action
     @staticmethod
