@@ -144,7 +144,7 @@ def test_paper_mission_keeps_every_cap_ground_to_landing(backend, reference_loss
         for i in range(swarm.n):
             swarm.set_faults(i, drop_prob=loss)
 
-    loop, result, summary, flying = _fly(mission, backend, iterations=6, setup=lossy if loss else None)
+    _, result, summary, flying = _fly(mission, backend, iterations=6, setup=lossy if loss else None)
     _assert_caps_held(summary, ["ground", "takeoff", "transit", "move", end_action])
     _assert_result(result)
     assert not any(flying)  # every vehicle is down: the monitor saw the whole end path
@@ -152,8 +152,8 @@ def test_paper_mission_keeps_every_cap_ground_to_landing(backend, reference_loss
 
 def test_si_beside_takeoff_relays_near_an_si_loss_and_restart():
     """An SI 3 m beside vehicle 1's take-off point, an SI 8 m beside relay 4's start (its cap
-    there is -9 dBm: the relays must move away from it to raise their powers), vehicle 6 lost for good (chain re-planned), vehicle 3 restarted on the ground and
-    re-attached; the end action is hold."""
+    there is -9 dBm: the relays must move away from it to raise their powers), vehicle 6 lost for
+    good (chain re-planned), vehicle 3 restarted on the ground and re-attached; end action hold."""
     m0 = load_mission(ROOT / "missions" / "paper.toml")
     initial = m0.uav_initial_m
     beside_takeoff = [initial[0, 0] + 3.0, initial[0, 1], 1.0]

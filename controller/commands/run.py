@@ -15,8 +15,9 @@ Exit codes: 0 success; 1 a vehicle or link failed (one line naming it), the miss
 by its loss policy or stopped before take-off because no power keeps a cap on a vehicle's path
 (:class:`~controller.flight.power_policy.PathCapError`), or a sample of the controller's own
 telemetry broke an interference cap by more than its tolerance (one line naming the SI, the vehicle
-and the phase; see :mod:`controller.flight.cap_watch`: the result JSON is written first); 2 bad input (mission file, options); 130 interrupted (Ctrl-C or SIGTERM: every
-airborne vehicle is told to hold first and the logs are flushed).
+and the phase; see :mod:`controller.flight.cap_watch`: the result JSON is written first); 2 bad
+input (mission file, options); 130 interrupted (Ctrl-C or SIGTERM: every airborne vehicle is told
+to hold first and the logs are flushed).
 """
 
 from __future__ import annotations

@@ -136,7 +136,8 @@ def path_max_gain(si_m: ArrayLike, waypoints_m: ArrayLike, margin_m: float, alph
     """
     d = path_min_distance_m(si_m, waypoints_m, margin_m, swept=swept)
     with np.errstate(divide="ignore"):
-        return np.asarray(channel_gain(d, alpha, eta_db, g2), dtype=float).reshape(-1)
+        gain = channel_gain(d, alpha, eta_db, np.asarray(g2, dtype=np.float64))
+    return np.asarray(gain, dtype=np.float64).reshape(-1)
 
 
 def per_si_path_caps_w(si_m: ArrayLike, i_th_w: ArrayLike, waypoints_m: ArrayLike, margin_m: float,
