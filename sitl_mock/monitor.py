@@ -39,10 +39,12 @@ from numpy.typing import NDArray
 from controller.core.units import dbm_to_w
 from controller.model.radio import channel_gain
 
-__all__ = ["HOLD_SPEED_M_S", "PHASES", "CapMonitor"]
+__all__ = ["HOLD_SPEED_M_S", "PHASES", "PHASE_EVERY", "CapMonitor"]
 
 PHASES = ("boot", "ground", "takeoff", "transit", "move", "hold", "land", "rtl")
 _IDX = {p: k for k, p in enumerate(PHASES)}
+#: Phases are re-derived every this many physics ticks (the mock's logic rate: 10 Hz simulated).
+PHASE_EVERY = 5
 #: Below this speed (m/s) a vehicle between GUIDED targets counts as holding.
 HOLD_SPEED_M_S = 0.2
 # ArduCopter custom modes used here (sitl_mock.vehicle's numbers)
@@ -77,7 +79,14 @@ class CapMonitor:
         self._written = np.zeros(n, dtype=bool)
         self._count = np.zeros(n, dtype=np.int64)
         self._last_target = fleet.target_pos_m.copy()
-        self.worst_db = np.full((len(PHASES), m), -math.inf)
+        self.worst_ratio = np.zeros((len(PHASES), m))
+        self._inv_i_th = np.where(self.capped, 1.0 / self.i_th_w, 0.0)
+        # the flight model keeps the transmit power of RLY_TX_PWR_DBM in W; another parameter is read
+        self._tx_w = fleet.tx_power_w if self.param == "RLY_TX_PWR_DBM" else None
+        self._boot_w = fleet.tx_power_w.copy()
+        self._phase = np.zeros(n, dtype=np.intp)
+        self._boot = np.zeros(n, dtype=bool)
+        self._phase_count = np.zeros(len(PHASES), dtype=np.int64)
         self.worst_sysid = np.zeros((len(PHASES), m), dtype=np.int64)
         self.time_over_s = np.zeros(len(PHASES))
         self.time_s = np.zeros(len(PHASES))
@@ -89,6 +98,8 @@ class CapMonitor:
     def restart(self, i: int) -> None:
         """Vehicle ``i`` rebooted: its power parameter is at the boot default again."""
         self._boot_dbm[i] = self.vehicles[i].params.get(self.param)
+        self._boot_w[i] = self.fleet.tx_power_w[i]
+        self.ticks -= self.ticks % PHASE_EVERY  # re-derive the phases at the next tick
         self._written[i] = False
         self._count[i] = 0
 
@@ -114,34 +125,53 @@ class CapMonitor:
         return out
 
     def tick(self, dt_s: float) -> None:
-        """Evaluate every vehicle at its true position and power (one physics step of ``dt_s`` s)."""
-        p_dbm = np.array([v.params.get(self.param) for v in self.vehicles], dtype=float)
-        self._written |= p_dbm != self._boot_dbm
-        ph = self.phases()
-        boot = ph == _IDX["boot"]
-        if boot.any():
-            self.boot_armed_s += dt_s * int(np.count_nonzero(boot & self.fleet.armed))
-            self.boot_after_gcs_s += dt_s * sum(1 for i in np.flatnonzero(boot) if self.vehicles[i].gcs_seen)
-        if self.si_m.shape[0] == 0:
+        """Evaluate every vehicle at its true position and power (one physics step of ``dt_s`` s).
+
+        The phases are re-derived every :data:`PHASE_EVERY` ticks (the vehicles' modes change at the
+        mock's 10 Hz logic rate or on a command); the interference is evaluated at every tick, in
+        linear units (dB only in the reports).
+        """
+        if self._tx_w is not None:
+            p_w = self._tx_w
+            self._written |= p_w != self._boot_w
+        else:
+            p_dbm = np.array([v.params.get(self.param) for v in self.vehicles], dtype=float)
+            self._written |= p_dbm != self._boot_dbm
+            p_w = np.asarray(dbm_to_w(p_dbm), dtype=float)
+        if self.ticks % PHASE_EVERY == 0:
+            self._phase = self.phases()
+            self._boot = self._phase == _IDX["boot"]
+            self._phase_count = np.bincount(self._phase, minlength=len(PHASES))
+        ph = self._phase
+        self.ticks += 1
+        self.time_s += dt_s * self._phase_count
+        if self._boot.any():
+            self.boot_armed_s += dt_s * int(np.count_nonzero(self._boot & self.fleet.armed))
+            self.boot_after_gcs_s += dt_s * sum(1 for i in np.flatnonzero(self._boot) if self.vehicles[i].gcs_seen)
+        if not self.capped.any():
             return
         diff = self.fleet.pos_m[:, None, :] - self.si_m[None, :, :]
-        d = np.sqrt(np.einsum("nmk,nmk->nm", diff, diff))
+        d2 = np.einsum("nmk,nmk->nm", diff, diff)
         with np.errstate(divide="ignore"):
-            gain = np.asarray(channel_gain(d, self.alpha, self.eta_db), dtype=float)
-            excess = 10.0 * np.log10(np.asarray(dbm_to_w(p_dbm), dtype=float)[:, None] * gain / self.i_th_w)
-        excess[:, ~self.capped] = -math.inf
-        self.ticks += 1
-        worst_v = excess.max(axis=1) if excess.shape[1] else np.full(ph.shape, -math.inf)
-        np.add.at(self.time_s, ph, dt_s)
-        np.add.at(self.time_over_s, ph, dt_s * (worst_v > 0.0))
-        for k in np.unique(ph):
-            rows = np.flatnonzero(ph == k)
-            sub = excess[rows]
-            best_row = np.argmax(sub, axis=0)
-            vals = sub[best_row, np.arange(sub.shape[1])]
-            better = vals > self.worst_db[k]
-            self.worst_db[k, better] = vals[better]
-            self.worst_sysid[k, better] = np.asarray(self.sysids)[rows[best_row[better]]]
+            gain = channel_gain(np.sqrt(d2), self.alpha, self.eta_db)  # the planner's law
+            ratio = p_w[:, None] * gain * self._inv_i_th
+        over = ratio.max(axis=1) > 1.0
+        if over.any():
+            np.add.at(self.time_over_s, ph[over], dt_s)
+        worst = self.worst_ratio[ph]
+        better = ratio > worst
+        if better.any():
+            for v, m in zip(*np.nonzero(better), strict=True):
+                k = ph[v]
+                if ratio[v, m] > self.worst_ratio[k, m]:
+                    self.worst_ratio[k, m] = ratio[v, m]
+                    self.worst_sysid[k, m] = self.sysids[v]
+
+    @property
+    def worst_db(self) -> NDArray[np.float64]:
+        """``(phases, M)`` worst excess over each cap per phase, dB (-inf: not seen)."""
+        with np.errstate(divide="ignore"):
+            return 10.0 * np.log10(self.worst_ratio)
 
     # ------------------------------------------------------------------ reports
     def worst_excess_db(self, *, include_boot: bool = False) -> float:
