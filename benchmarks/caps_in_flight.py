@@ -7,6 +7,10 @@ is the controller of another tree (``--before-tree``, default ``/work/main``, or
 checked out there), driven by the same mock and monitor of this tree: the monitor is the judge and
 must be the same for both.
 
+Under ``reference_loss = "none"`` (a few bit/s, the caps bind) the flow stalls within epsilon by
+chance after anywhere from 3 to 26 iterations, so both controllers fly :data:`NONE_ITERATIONS`
+iterations there; the paper's reading (``"free_space"``) converges by its own rule.
+
 Each flight runs in its own process: ``sitl_mock`` from this tree, ``controller`` from the tree
 under test. Printed per run: the final measured max flow, the simulated seconds from the start of
 the mission loop to the last iteration (the final flow), and per phase the worst excess over I_th
@@ -26,6 +30,9 @@ import tempfile
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parents[1]
+#: Iterations flown under reference_loss = "none" (the flow there stalls by chance: a fixed count
+#: compares like with like).
+NONE_ITERATIONS = 30
 
 _DRIVER = r'''
 import asyncio, dataclasses, json, sys, time
@@ -41,13 +48,18 @@ mission_path, reference_loss, speedup = sys.argv[1], sys.argv[2], float(sys.argv
 m = load_mission(mission_path)
 m = m.replace(radio=dataclasses.replace(m.radio, reference_loss=reference_loss),
               vehicles=dataclasses.replace(m.vehicles, mock_speedup=speedup, end_action="land"))
+max_iterations = None
+if reference_loss == "none":
+    # the flow is a few bit/s and stalls by chance within epsilon: fly a fixed number of iterations
+    m = m.replace(planner=dataclasses.replace(m.planner, epsilon_bps=1e-12))
+    max_iterations = int(sys.argv[4])
 
 async def main():
     swarm = MockSwarm(mission=m, base_port=None, speedup=speedup, ekf_warmup_s=m.vehicles.mock_ekf_warmup_s).start()
     try:
         b = make_backend("pymavlink", m.origin, ack_timeout_s=m.vehicles.ack_timeout_s, retries=m.vehicles.retries,
                          gcs_heartbeat_period_s=1.0 / speedup)
-        loop = MissionLoop(m, b, swarm_links(swarm, m.uav_sysids), time_scale=speedup)
+        loop = MissionLoop(m, b, swarm_links(swarm, m.uav_sysids), time_scale=speedup, max_iterations=max_iterations)
         t0 = time.monotonic()
         result = await loop.run()
         wall = time.monotonic() - t0
@@ -94,7 +106,8 @@ def _fly_once(controller_tree: Path, reference_loss: str, speedup: float) -> dic
         os.symlink(HERE / "sitl_mock", Path(tmp) / "sitl_mock")
         env = dict(os.environ, PYTHONPATH=f"{tmp}{os.pathsep}{controller_tree}")
         proc = subprocess.run([sys.executable, "-c", _DRIVER, str(HERE / "missions" / "paper.toml"), reference_loss,
-                               str(speedup)], env=env, capture_output=True, text=True, timeout=1800, cwd=tmp)
+                               str(speedup), str(NONE_ITERATIONS)], env=env, capture_output=True, text=True,
+                              timeout=1800, cwd=tmp)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     if proc.returncode != 0 or not lines:
         raise RuntimeError(f"flight with {controller_tree} failed:\n{proc.stderr[-3000:]}")
@@ -107,6 +120,9 @@ def report(name: str, r: dict) -> None:
           f"{r['final_flow_mission_time_s']:.1f} s simulated after {r['iterations']} iterations; landed {r['landed']}; "
           f"initial caps_hold {r['initial_caps_hold']}; worst excess {mon['worst_excess_db']:+.2f} dB, "
           f"{mon['time_over_s']:.1f} vehicle-s over a cap (boot default excluded)")
+    t = r["iteration_mission_time_s"]
+    per = (t[-1] - t[0]) / (len(t) - 1) if len(t) > 1 else float("nan")
+    print(f"    pre-flight (to the first iteration) {t[0]:.1f} s simulated, then {per:.2f} s per iteration")
     for phase, p in mon["phases"].items():
         share = p["time_over_s"] / p["time_s"] if p["time_s"] else 0.0
         print(f"    {phase:8s} worst {p['worst_excess_db']:+7.2f} dB  over cap {p['time_over_s']:7.1f} of "

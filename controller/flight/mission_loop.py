@@ -158,6 +158,7 @@ class MissionLoop:
         self._legs: dict[int, tuple[NDArray[np.float64], NDArray[np.float64], float]] = {}
         self._speed = SpeedEstimate()
         self._accel_m_s2: dict[int, float] = {}
+        self._write_s = 0.0
         backend.on_event = self._on_link_event
 
     # ------------------------------------------------------------------ time
@@ -527,6 +528,11 @@ class MissionLoop:
         targets = setpoints.copy()
         plans = self._plan_moves(sysids, measured, targets, result.uav_power_w)
         first = {s: float(p.write_dbm) for s, p in plans.items() if p.write_first and p.write_dbm is not None}
+        if first:
+            # a vehicle still moving flies on while its decrease is confirmed: its leg is widened by
+            # the distance it covers in the longest recent write round trip
+            ahead = self._plan_moves(sysids, measured, targets, result.uav_power_w, extra_latency_s=self._write_s)
+            first = {s: float(ahead[s].write_dbm) for s in first if ahead[s].write_dbm is not None}
         held = await self._write_confirmed(first) if first else set()
         start = measured
         if first:
@@ -609,6 +615,14 @@ class MissionLoop:
                                         np.array([self._legs[sysids[k]][1] for k in legs]),
                                         np.array([self._legs[sysids[k]][2] for k in legs]))
 
+    def _fading_g2(self, n_uav: int) -> NDArray[np.float64]:
+        """``(N, M)`` the fading draws of each chain position's SI links in the planner's radio model
+        (ones without fading), so the path rule and the planner's caps use the same channel."""
+        model = getattr(self.planner, "model", None)
+        if model is None or getattr(model, "fading", "none") == "none":
+            return np.ones((n_uav, self.power.si_m.shape[0]))
+        return np.asarray(model.structure(n_uav).g2_si[1:-1], dtype=float)
+
     async def _write_confirmed(self, change: dict[int, float], *, strict: bool = False) -> set[int]:
         """Write the power parameter (sysid -> dBm) and wait for each read-back; returns the unconfirmed.
 
@@ -617,8 +631,11 @@ class MissionLoop:
         cfg = self.cfg
         for s, dbm in change.items():
             self.power.written(s, dbm, confirmed=False)
+        t0 = time.monotonic()
         results = await self._each(list(change), lambda s: self.backend.set_param(
             s, cfg.power_param, change[s], cfg.power_param_component))
+        # the longest recent round trip (vehicle s), decaying by half per write
+        self._write_s = max(0.5 * self._write_s, (time.monotonic() - t0) * self.time_scale)
         if strict:
             self._raise_first(results)
         ok = self._split_failures(results, retry_later="power_write_failed")
@@ -645,28 +662,32 @@ class MissionLoop:
             self._accel_m_s2[s] = float(v) / 100.0 if not isinstance(v, BaseException) and float(v) > 0 \
                 else DEFAULT_ACCEL_M_S2
         change = {}
+        g2 = self._fading_g2(len(self.chain))
         for k, s in enumerate(sysids):
             self.ground_m[s] = ground[k].copy()
-            p_w = self.power.preflight_w(self.backend.describe(s), ground[k], np.asarray(starts_m[k], dtype=float))
+            p_w = self.power.preflight_w(self.backend.describe(s), ground[k], np.asarray(starts_m[k], dtype=float),
+                                         g2[self.chain.index(s)])
             change[s] = float(w_to_dbm(p_w))
         self.event("preflight_power", powers_dbm={str(s): round(v, 3) for s, v in change.items()},
                    margin_m=round(self.power.margin_m, 3))
         await self._write_confirmed(change, strict=True)
 
     def _plan_moves(self, sysids: Sequence[int], measured_m: NDArray[np.float64], setpoints_m: NDArray[np.float64],
-                    planned_w: NDArray[np.float64]) -> dict[int, Any]:
+                    planned_w: NDArray[np.float64], extra_latency_s: float = 0.0) -> dict[int, Any]:
         """Each vehicle's :class:`~controller.flight.power_policy.MovePlan` for this iteration."""
         planned = np.asarray(planned_w, dtype=float).reshape(-1)
         _, ages = self.backend.positions(sysids)
         # the setpoint reaches the vehicle about one poll after the position it starts from was read
         poll_s = self.cfg.control_period_s / _POLLS_PER_PERIOD
+        g2 = self._fading_g2(len(sysids))
         plans = {}
         for k, s in enumerate(sysids):
-            latency_s = (float(ages[k]) * self.time_scale if np.isfinite(ages[k]) else 1.0) + poll_s
+            latency_s = (float(ages[k]) * self.time_scale if np.isfinite(ages[k]) else 1.0) + poll_s + extra_latency_s
             stop_m = stopping_distance_m(self._speed.speed_m_s.get(s, 0.0), latency_s,
                                          self._accel_m_s2.get(s, DEFAULT_ACCEL_M_S2))
             plan = self.power.plan_move(measured_m[k], setpoints_m[k], self._in_force_w(s), float(planned[k]),
-                                        self.power_dbm.get(s, self.mission.radio.p_max_dbm), stopping_m=stop_m)
+                                        self.power_dbm.get(s, self.mission.radio.p_max_dbm), stopping_m=stop_m,
+                                        g2=g2[k])
             plan.detail["stopping_m"] = stop_m
             if plan.shortened:
                 self.event("move_shortened", s, by_m=round(float(np.linalg.norm(setpoints_m[k] - plan.setpoint_m)), 3),
@@ -677,7 +698,7 @@ class MissionLoop:
     async def _write_powers(self, sysids: Sequence[int], positions_m: NDArray[np.float64],
                             planned_w: NDArray[np.float64]) -> None:
         """Vehicles holding at ``positions_m``: the planned powers where safe within the margin, confirmed."""
-        safe_w = self.power.point_caps_w(positions_m)
+        safe_w = self.power.point_caps_w(positions_m, self._fading_g2(len(sysids)))
         new_dbm = np.asarray(w_to_dbm(np.minimum(np.asarray(planned_w, dtype=float).reshape(-1), safe_w)),
                              dtype=float).reshape(-1)
         change = {s: float(new_dbm[k]) for k, s in enumerate(sysids)
@@ -724,11 +745,15 @@ class MissionLoop:
                 flow = record.max_flow_bps
                 # Planner.run's rule: the flow changes by at most epsilon on two consecutive
                 # iterations, or the step was rejected outright; a re-planned chain starts afresh
-                if record.sysids == previous_chain and abs(flow - previous_flow) <= self.mission.planner.epsilon_bps:
+                # An iteration in which a vehicle held (its power decrease unconfirmed) did not fly the
+                # plan: it neither counts towards convergence nor ends the mission.
+                held = any(e.get("kind") == "move_held" for e in record.events)
+                if not held and record.sysids == previous_chain \
+                        and abs(flow - previous_flow) <= self.mission.planner.epsilon_bps:
                     stalled += 1
                 else:
                     stalled = 0
-                if stalled >= 2 or (float(result.step_m) == 0.0 and record.sysids == previous_chain):
+                if not held and (stalled >= 2 or (float(result.step_m) == 0.0 and record.sysids == previous_chain)):
                     converged = True
                     break
                 previous_flow, previous_chain = flow, record.sysids
@@ -790,10 +815,11 @@ class MissionLoop:
         change: dict[int, float] = {}
         unsafe: set[int] = set()
         paths: dict[int, NDArray[np.float64]] = {}
+        g2 = self._fading_g2(len(sysids))
         for k, s in enumerate(sysids):
             home = self.ground_m.get(s, np.array([pos[k, 0], pos[k, 1], 0.0]))
             paths[s] = self.power.end_path_m(action, pos[k], home, rtl_alt_m.get(s, 15.0))
-            p_w, si = self.power.path_power_w(paths[s])
+            p_w, si = self.power.path_power_w(paths[s], None, g2[k])
             if p_w < self.power.p_min_w:
                 unsafe.add(s)
                 self.event("end_action_unsafe", s, action=action, si=si,

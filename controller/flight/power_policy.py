@@ -195,15 +195,25 @@ class PowerPolicy:
     def margin_m(self) -> float:
         return self.tracking.margin_m
 
-    def path_power_w(self, waypoints_m: NDArray[np.float64], margin_m: float | None = None) -> tuple[float, int]:
-        """Largest power (W, <= P_max) keeping every cap on the widened polyline, and the binding SI (-1: none)."""
-        r = self.margin_m if margin_m is None else margin_m
-        return path_safe_power_w(self.si_m, self.i_th_w, waypoints_m, r, self.alpha, self.eta_db, self.p_max_w)
+    def path_power_w(self, waypoints_m: NDArray[np.float64], margin_m: float | None = None,
+                     g2: NDArray[np.float64] | float = 1.0) -> tuple[float, int]:
+        """Largest power (W, <= P_max) keeping every cap on the widened polyline, and the binding SI (-1: none).
 
-    def point_caps_w(self, positions_m: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``(N,)`` per vehicle the largest power (W, <= P_max) keeping every cap within the margin of a point."""
+        ``g2``: the fading draws ``|g_im|^2`` of this vehicle's SI links (``(M,)``; 1 without fading),
+        as the planner's radio model has them.
+        """
+        r = self.margin_m if margin_m is None else margin_m
+        return path_safe_power_w(self.si_m, self.i_th_w, waypoints_m, r, self.alpha, self.eta_db, self.p_max_w, g2)
+
+    def point_caps_w(self, positions_m: NDArray[np.float64],
+                     g2: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+        """``(N,)`` per vehicle the largest power (W, <= P_max) keeping every cap within the margin of a point.
+
+        ``g2``: ``(N, M)`` fading draws of the vehicles' SI links (None: no fading).
+        """
         p = np.asarray(positions_m, dtype=float).reshape(-1, 3)
-        return np.array([self.path_power_w(p[k:k + 1])[0] for k in range(p.shape[0])])
+        return np.array([self.path_power_w(p[k:k + 1], None, 1.0 if g2 is None else g2[k])[0]
+                         for k in range(p.shape[0])])
 
     def in_force_w(self, sysid: int, confirmed_dbm: float) -> float:
         """The largest power that may be in force: the confirmed value or an unconfirmed write, W."""
@@ -218,16 +228,17 @@ class PowerPolicy:
             self.unconfirmed_dbm[sysid] = max(dbm, self.unconfirmed_dbm.get(sysid, -math.inf))
 
     # ------------------------------------------------------------------ pre-flight
-    def preflight_w(self, name: str, ground_m: NDArray[np.float64], start_m: NDArray[np.float64]) -> float:
+    def preflight_w(self, name: str, ground_m: NDArray[np.float64], start_m: NDArray[np.float64],
+                    g2: NDArray[np.float64] | float = 1.0) -> float:
         """The power (W) to set before arming: every cap kept on take-off and transit to ``start_m``.
 
         ``name`` describes the vehicle for the error. Raises :class:`PathCapError` if even the
         radio's lowest setting breaks a cap somewhere on that path.
         """
         path = takeoff_transit_path_m(ground_m, self.takeoff_alt_m, start_m)
-        p, k = self.path_power_w(path)
+        p, k = self.path_power_w(path, None, g2)
         if p < self.p_min_w:
-            need = per_si_path_caps_w(self.si_m, self.i_th_w, path, self.margin_m, self.alpha, self.eta_db)[k]
+            need = per_si_path_caps_w(self.si_m, self.i_th_w, path, self.margin_m, self.alpha, self.eta_db, g2)[k]
             raise PathCapError(
                 f"{name}: interference cap of SI {k} (at {np.round(self.si_m[k], 1).tolist()} m) broken on the "
                 f"take-off and transit path even at the radio's lowest setting {self.p_min_dbm:g} dBm "
@@ -236,20 +247,22 @@ class PowerPolicy:
 
     # ------------------------------------------------------------------ moves
     def plan_move(self, a_m: NDArray[np.float64], b_m: NDArray[np.float64], in_force_w: float,
-                  planned_w: float, confirmed_dbm: float, stopping_m: float = 0.0) -> MovePlan:
+                  planned_w: float, confirmed_dbm: float, stopping_m: float = 0.0,
+                  g2: NDArray[np.float64] | float = 1.0) -> MovePlan:
         """The move ``a_m -> b_m`` (mission ENU m) of one vehicle: its setpoint, power write and order.
 
-        ``stopping_m`` widens the leg by the vehicle's :func:`stopping_distance_m` (it may still be moving).
+        ``stopping_m`` widens the leg by the vehicle's :func:`stopping_distance_m` (it may still be
+        moving); ``g2`` are its SI links' fading draws (:meth:`path_power_w`).
         """
         a = np.asarray(a_m, dtype=float).reshape(3)
         b = np.asarray(b_m, dtype=float).reshape(3)
         r_leg = self.margin_m + max(float(stopping_m), 0.0)
-        p_leg, _ = self.path_power_w(np.array([a, b]), r_leg)
+        p_leg, _ = self.path_power_w(np.array([a, b]), r_leg, g2)
         shortened = False
         if p_leg < self.p_min_w:
-            b, p_leg = self._shorten(a, b, r_leg)
+            b, p_leg = self._shorten(a, b, r_leg, g2)
             shortened = True
-        p_point, _ = self.path_power_w(b[None, :])
+        p_point, _ = self.path_power_w(b[None, :], None, g2)
         want = min(float(planned_w), p_point, self.p_max_w)
         flown = max(min(want, p_leg), min(self.p_min_w, p_leg))
         flown_dbm = float(w_to_dbm(flown))
@@ -262,21 +275,21 @@ class PowerPolicy:
                         detail={"leg_safe_dbm": float(w_to_dbm(max(p_leg, 1e-30))),
                                 "point_safe_dbm": float(w_to_dbm(max(p_point, 1e-30)))})
 
-    def _shorten(self, a: NDArray[np.float64], b: NDArray[np.float64],
-                 r_m: float) -> tuple[NDArray[np.float64], float]:
+    def _shorten(self, a: NDArray[np.float64], b: NDArray[np.float64], r_m: float,
+                 g2: NDArray[np.float64] | float) -> tuple[NDArray[np.float64], float]:
         """The longest part ``a -> a + t (b - a)`` safe at ``p_min`` (bisection on ``t``), and its leg power."""
-        p_here, _ = self.path_power_w(a[None, :], r_m)
+        p_here, _ = self.path_power_w(a[None, :], r_m, g2)
         if p_here < self.p_min_w:
             return a.copy(), p_here
         lo, hi = 0.0, 1.0
         for _ in range(_SHORTEN_STEPS):
             mid = 0.5 * (lo + hi)
-            if self.path_power_w(np.array([a, a + mid * (b - a)]), r_m)[0] >= self.p_min_w:
+            if self.path_power_w(np.array([a, a + mid * (b - a)]), r_m, g2)[0] >= self.p_min_w:
                 lo = mid
             else:
                 hi = mid
         end = a + lo * (b - a)
-        return end, self.path_power_w(np.array([a, end]), r_m)[0]
+        return end, self.path_power_w(np.array([a, end]), r_m, g2)[0]
 
     # ------------------------------------------------------------------ end action
     @staticmethod
