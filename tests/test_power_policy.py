@@ -103,9 +103,10 @@ def test_watch_and_monitor_agree_with_the_report():
     m = _mission([[20.0, 5.0, 20.0], [80.0, -5.0, 20.0]], reference_loss="free_space")
     uav = m.uav_initial_m
     p_dbm = np.linspace(-10.0, 15.0, uav.shape[0])
-    ev = evaluate_configuration(m, uav, dbm_to_w(p_dbm))
+    p_w = np.asarray(dbm_to_w(p_dbm), dtype=float)
+    ev = evaluate_configuration(m, uav, p_w)
     watch = CapWatch(m)
-    worst = watch.sample("move", list(m.uav_sysids), uav, dbm_to_w(p_dbm), iteration=3)
+    worst = watch.sample("move", list(m.uav_sysids), uav, p_w, iteration=3)
     assert worst == pytest.approx(ev["worst_margin_db"], abs=1e-9)
     assert watch.summary()["iterations"] == [{"iteration": 3, "worst_margin_db": worst}]
     assert watch.caps_hold == ev["caps_hold"]

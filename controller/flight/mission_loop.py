@@ -653,7 +653,7 @@ class MissionLoop:
     async def _write_lowest_power(self, sysids: Sequence[int], *, strict: bool) -> None:
         """The radio's lowest setting on every vehicle, confirmed: the safest power before anything is known."""
         p_min = float(self.mission.radio.p_min_dbm)
-        await self._write_confirmed({s: p_min for s in sysids}, strict=strict)
+        await self._write_confirmed(dict.fromkeys(sysids, p_min), strict=strict)
 
     async def _write_path_powers(self, sysids: Sequence[int], starts_m: NDArray[np.float64]) -> None:
         """Before arming: the power that keeps every cap on the climb and the transit to ``starts_m``."""

@@ -16,9 +16,11 @@ Rules (positions mission ENU m, powers W):
   take-off with :class:`PathCapError`, naming the vehicle and the SI.
 - **Each move** ``A -> B`` (:meth:`PowerPolicy.plan_move`): the power flown is
   ``min(planned, safe at B, safe on the leg)`` where "safe on the leg" holds on the region the leg
-  sweeps widened by the tracking margin. A **decrease** is written and confirmed (PARAM_VALUE
-  read-back) *before* the setpoint is sent; an **increase** is safe on the whole leg, the current
-  position included, so it goes out with the setpoint (the vehicle is already where it is safe).
+  sweeps widened by the tracking margin. A **decrease the leg needs** (the power in force is not
+  safe on all of it) is written and confirmed (PARAM_VALUE read-back) *before* the setpoint is
+  sent; an **increase** is safe on the whole leg, the current position included, so it goes out
+  with the setpoint (the vehicle is already where it is safe), and so does a decrease the leg does
+  not need (old and new value are both safe on it).
   If even ``p_min`` breaks a cap on the leg, the move is shortened (the longest safe part of
   ``A -> B``, by bisection) rather than flown; a vehicle whose own position is unsafe at ``p_min``
   holds.
@@ -269,7 +271,9 @@ class PowerPolicy:
         must_lower = in_force_w > p_leg * (1.0 + 1e-9)
         changed = abs(flown_dbm - confirmed_dbm) > self.deadband_db or confirmed_dbm > float(w_to_dbm(p_point)) + 1e-6
         write = flown_dbm if (must_lower or changed) else None
-        first = write is not None and flown < in_force_w * (1.0 - 1e-12)
+        # only a decrease the leg needs waits for its read-back; one the leg does not need (the power
+        # in force is already safe on all of it) goes out with the setpoint, like an increase
+        first = write is not None and must_lower
         flown_w = flown if write is not None else in_force_w
         return MovePlan(setpoint_m=b, write_dbm=write, write_first=first, flown_w=flown_w, shortened=shortened,
                         detail={"leg_safe_dbm": float(w_to_dbm(max(p_leg, 1e-30))),
