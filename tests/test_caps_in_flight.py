@@ -147,7 +147,9 @@ def test_paper_mission_keeps_every_cap_ground_to_landing(backend, reference_loss
     _, result, summary, flying = _fly(mission, backend, iterations=6, setup=lossy if loss else None)
     _assert_caps_held(summary, ["ground", "takeoff", "transit", "move", end_action])
     _assert_result(result)
-    assert not any(flying)  # every vehicle is down: the monitor saw the whole end path
+    # every vehicle is down: the monitor saw the whole end path
+    assert not any(flying), [e for e in result["events"] if e["kind"] in ("end_action_failed", "move_held",
+                                                                          "end_action_unsafe")]
 
 
 def test_si_beside_takeoff_relays_near_an_si_loss_and_restart():

@@ -19,6 +19,7 @@ from controller.model.transit_caps import (
     rtl_path_m,
     segment_distance_m,
     swept_leg_distance_m,
+    swept_leg_distance_rows_m,
     takeoff_transit_path_m,
 )
 
@@ -61,6 +62,8 @@ def test_segment_and_swept_distances_match_dense_sampling(trial):
     assert np.all(seg <= seg_brute + 1e-9) and np.all(seg_brute - seg < 0.02)
     assert np.all(rect <= rect_brute + 1e-9) and np.all(rect_brute - rect < 0.1)
     assert np.all(rect <= seg + 1e-12)  # the rectangle contains the segment
+    rows = swept_leg_distance_rows_m(pts, np.tile(a, (len(pts), 1)), np.tile(b, (len(pts), 1)))
+    np.testing.assert_allclose(rows, rect, rtol=0, atol=1e-12)
     assert seg[0] == pytest.approx(0.0, abs=1e-9)
 
 

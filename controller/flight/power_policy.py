@@ -62,7 +62,7 @@ from controller.model.transit_caps import (
     path_safe_power_w,
     per_si_path_caps_w,
     rtl_path_m,
-    swept_leg_distance_m,
+    swept_leg_distance_rows_m,
     takeoff_transit_path_m,
 )
 
@@ -113,12 +113,12 @@ class TrackingMargin:
         beyond each leg's stopping allowance (:func:`stopping_distance_m`, already added to its margin)."""
         p = np.asarray(positions_m, dtype=float).reshape(-1, 3)
         allow = np.zeros(p.shape[0]) if allowance_m is None else np.asarray(allowance_m, dtype=float)
-        for k in range(p.shape[0]):
-            if not np.all(np.isfinite(p[k])):
-                continue
-            dev = float(swept_leg_distance_m(p[k:k + 1], legs_from_m[k], legs_to_m[k])[0]) - float(allow[k])
-            self.observed_max_m = max(self.observed_max_m, dev)
-            self.samples += 1
+        ok = np.all(np.isfinite(p), axis=1)
+        if not ok.any():
+            return
+        dev = swept_leg_distance_rows_m(p[ok], np.asarray(legs_from_m)[ok], np.asarray(legs_to_m)[ok]) - allow[ok]
+        self.observed_max_m = max(self.observed_max_m, float(dev.max()))
+        self.samples += int(ok.sum())
 
 
 def stopping_distance_m(speed_m_s: float, latency_s: float, accel_m_s2: float) -> float:

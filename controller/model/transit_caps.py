@@ -51,6 +51,7 @@ __all__ = [
     "rtl_path_m",
     "segment_distance_m",
     "swept_leg_distance_m",
+    "swept_leg_distance_rows_m",
     "takeoff_transit_path_m",
 ]
 
@@ -94,6 +95,21 @@ def swept_leg_distance_m(points_m: ArrayLike, a_m: ArrayLike, b_m: ArrayLike) ->
     p2 = np.column_stack([p[:, 0], p[:, 1], np.zeros(p.shape[0])])
     d_xy = segment_distance_m(p2, a2, b2)
     d_z = _interval_distance(p[:, 2], min(a[2], b[2]), max(a[2], b[2]))
+    return np.hypot(d_xy, d_z)
+
+
+def swept_leg_distance_rows_m(points_m: ArrayLike, a_m: ArrayLike, b_m: ArrayLike) -> NDArray[np.float64]:
+    """``(N,)`` row by row: the distance (m) from point ``k`` to the swept rectangle of its own leg
+    ``a_m[k] -> b_m[k]`` (mission ENU m), :func:`swept_leg_distance_m` vectorized over legs."""
+    p, a, b = _points(points_m), _points(a_m), _points(b_m)
+    ab = b[:, :2] - a[:, :2]
+    ap = p[:, :2] - a[:, :2]
+    den = np.einsum("ij,ij->i", ab, ab)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(den > 0.0, np.clip(np.einsum("ij,ij->i", ap, ab) / den, 0.0, 1.0), 0.0)
+    d_xy = np.linalg.norm(ap - t[:, None] * ab, axis=1)
+    lo, hi = np.minimum(a[:, 2], b[:, 2]), np.maximum(a[:, 2], b[:, 2])
+    d_z = np.maximum(np.maximum(lo - p[:, 2], p[:, 2] - hi), 0.0)
     return np.hypot(d_xy, d_z)
 
 
