@@ -512,7 +512,9 @@ class MissionLoop:
         cpu0, wall0, rx0 = time.thread_time(), time.monotonic(), b.receive_cpu_s
 
         sysids = list(self.active)
-        measured, _ = b.positions(sysids)
+        measured, ages = b.positions(sysids)
+        # when each position was sampled (wall): the planner step below takes time while vehicles fly
+        sampled = time.monotonic() - ages
         # The trajectory step holds the max-min powers of the measured placement (every UAV at its
         # cap: Planner.step's default, what Planner.run passes); the powers the vehicles transmit
         # (min-power stage, deadband) are an output of the iteration, not the step's input.
@@ -528,20 +530,21 @@ class MissionLoop:
         # the caps on the whole leg (power_policy): decreases confirmed before the setpoint goes out,
         # a vehicle whose decrease is unconfirmed holds; increases go out with the setpoint
         targets = setpoints.copy()
-        plans = self._plan_moves(sysids, measured, targets, result.uav_power_w)
+        plans = self._plan_moves(sysids, measured, targets, result.uav_power_w, sampled)
         first = {s: float(p.write_dbm) for s, p in plans.items() if p.write_first and p.write_dbm is not None}
         if first:
             # a vehicle still moving flies on while its decrease is confirmed: its leg is widened by
             # the distance it covers in the longest recent write round trip
-            ahead = self._plan_moves(sysids, measured, targets, result.uav_power_w, extra_latency_s=self._write_s)
+            ahead = self._plan_moves(sysids, measured, targets, result.uav_power_w, sampled,
+                                     extra_latency_s=self._write_s)
             first = {s: float(ahead[s].write_dbm) for s in first if ahead[s].write_dbm is not None}
         held = await self._write_confirmed(first) if first else set()
         start = measured
         if first:
             # the vehicles flew on while the decreases were confirmed: plan again from where they are
             # now; one that would need a further decrease holds this iteration
-            start, _ = b.positions(sysids)
-            plans = self._plan_moves(sysids, start, targets, result.uav_power_w)
+            start, ages = b.positions(sysids)
+            plans = self._plan_moves(sysids, start, targets, result.uav_power_w, time.monotonic() - ages)
             again = {s for s, p in plans.items() if p.write_first and p.write_dbm is not None}
             for s in sorted(again - held):
                 self.event("move_held", s, reason="the leg from the position after the power write needs less power")
@@ -675,11 +678,15 @@ class MissionLoop:
         await self._write_confirmed(change, strict=True)
 
     def _plan_moves(self, sysids: Sequence[int], measured_m: NDArray[np.float64], setpoints_m: NDArray[np.float64],
-                    planned_w: NDArray[np.float64], extra_latency_s: float = 0.0) -> dict[int, Any]:
-        """Each vehicle's :class:`~controller.flight.power_policy.MovePlan` for this iteration."""
+                    planned_w: NDArray[np.float64], sampled_wall_s: NDArray[np.float64],
+                    extra_latency_s: float = 0.0) -> dict[int, Any]:
+        """Each vehicle's :class:`~controller.flight.power_policy.MovePlan` for this iteration.
+
+        ``sampled_wall_s``: when each of ``measured_m`` was sampled (``time.monotonic()``); the
+        vehicle has flown on since, and flies on until the setpoint arrives (about one poll later).
+        """
         planned = np.asarray(planned_w, dtype=float).reshape(-1)
-        _, ages = self.backend.positions(sysids)
-        # the setpoint reaches the vehicle about one poll after the position it starts from was read
+        ages = time.monotonic() - np.asarray(sampled_wall_s, dtype=float)
         poll_s = self.cfg.control_period_s / _POLLS_PER_PERIOD
         g2 = self._fading_g2(len(sysids))
         plans = {}
@@ -836,8 +843,9 @@ class MissionLoop:
         for s, r in ends.items():
             if isinstance(r, BaseException):
                 self.event("end_action_failed", s, error=str(r))
-        for k, s in enumerate(sysids):
-            self._legs[s] = (paths[s][0], paths[s][-1], 0.0) if s in act else (pos[k].copy(), pos[k].copy(), 0.0)
+        # the end paths are polylines, not legs: no tracking statistic from here on (none is needed)
+        for s in sysids:
+            self._legs.pop(s, None)
         await self._watch_end(action if act else "hold", list(sysids), act, paths)
 
     async def _watch_end(self, phase: str, sysids: list[int], moving: Sequence[int],
