@@ -97,6 +97,8 @@ def test_tracking_margin_and_speed_are_measured():
     sp.update(1, np.array([3.0, 4.0, 0.0]), 12.0)
     assert sp.speed_m_s[1] == pytest.approx(2.5)
     assert stopping_distance_m(2.5, 0.2, 2.5) == pytest.approx(0.5 + 1.25)
+    # no further than the setpoint it is flying to during the latency, then braking
+    assert stopping_distance_m(2.5, 10.0, 2.5, left_m=1.0) == pytest.approx(1.0 + 1.25)
 
 
 def test_watch_and_monitor_agree_with_the_report():

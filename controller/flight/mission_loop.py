@@ -549,7 +549,8 @@ class MissionLoop:
             for s in sorted(again - held):
                 self.event("move_held", s, reason="the leg from the position after the power write needs less power")
             held |= again
-        new_dbm = np.array([float(w_to_dbm(plans[s].flown_w)) for s in sysids])
+        # the power each vehicle flies this iteration (a held one keeps what may be in force)
+        new_dbm = np.array([float(w_to_dbm(self._in_force_w(s) if s in held else plans[s].flown_w)) for s in sysids])
         later = {s: float(p.write_dbm) for s, p in plans.items()
                  if not p.write_first and p.write_dbm is not None and s not in held}
         go = [j for j, s in enumerate(sysids) if s not in held and s in self.active]
@@ -692,8 +693,13 @@ class MissionLoop:
         plans = {}
         for k, s in enumerate(sysids):
             latency_s = (float(ages[k]) * self.time_scale if np.isfinite(ages[k]) else 1.0) + poll_s + extra_latency_s
-            stop_m = stopping_distance_m(self._speed.speed_m_s.get(s, 0.0), latency_s,
-                                         self._accel_m_s2.get(s, DEFAULT_ACCEL_M_S2))
+            # GUIDED keeps flying to the last setpoint: during the latency a vehicle covers at most the
+            # distance left to it; speeds beyond the mission's limit are telemetry artefacts
+            leg = self._legs.get(s)
+            left_m = float(np.linalg.norm(leg[1] - measured_m[k])) if leg is not None else math.inf
+            speed = min(self._speed.speed_m_s.get(s, 0.0), self.mission.safety.max_speed_m_s)
+            stop_m = stopping_distance_m(speed, latency_s, self._accel_m_s2.get(s, DEFAULT_ACCEL_M_S2),
+                                         left_m=left_m)
             plan = self.power.plan_move(measured_m[k], setpoints_m[k], self._in_force_w(s), float(planned[k]),
                                         self.power_dbm.get(s, self.mission.radio.p_max_dbm), stopping_m=stop_m,
                                         g2=g2[k])

@@ -121,9 +121,10 @@ class TrackingMargin:
         self.samples += int(ok.sum())
 
 
-def stopping_distance_m(speed_m_s: float, latency_s: float, accel_m_s2: float) -> float:
+def stopping_distance_m(speed_m_s: float, latency_s: float, accel_m_s2: float, left_m: float = math.inf) -> float:
     """How far a vehicle moving at ``speed_m_s`` may go in its old direction after a new setpoint:
-    ``v L + v^2 / (2 a)`` (the command's latency ``L`` at full speed, then braking at ``a``).
+    ``min(v L, left) + v^2 / (2 a)`` (the command's latency ``L`` at full speed, but no further
+    than the ``left_m`` metres to the setpoint it is flying to, then braking at ``a``).
 
     A vehicle told to fly from ``A`` to ``B`` while still moving overshoots to some ``P`` with
     ``|P - A| <=`` this distance and turns towards ``B`` inside the triangle ``A P B``; every point of
@@ -131,7 +132,7 @@ def stopping_distance_m(speed_m_s: float, latency_s: float, accel_m_s2: float) -
     so its maximum over the triangle is at a vertex), so widening the leg by this distance covers it.
     """
     v = max(float(speed_m_s), 0.0)
-    return v * max(float(latency_s), 0.0) + v * v / (2.0 * max(float(accel_m_s2), 1e-3))
+    return min(v * max(float(latency_s), 0.0), max(float(left_m), 0.0)) + v * v / (2.0 * max(float(accel_m_s2), 1e-3))
 
 
 class SpeedEstimate:
@@ -266,7 +267,9 @@ class PowerPolicy:
             shortened = True
         p_point, _ = self.path_power_w(b[None, :], None, g2)
         want = min(float(planned_w), p_point, self.p_max_w)
-        flown = max(min(want, p_leg), min(self.p_min_w, p_leg))
+        # the radio cannot go below its lowest setting (a vehicle whose own position breaks a cap
+        # even there holds at it: _shorten returned its position)
+        flown = max(min(want, p_leg), self.p_min_w)
         flown_dbm = float(w_to_dbm(flown))
         must_lower = in_force_w > p_leg * (1.0 + 1e-9)
         changed = abs(flown_dbm - confirmed_dbm) > self.deadband_db or confirmed_dbm > float(w_to_dbm(p_point)) + 1e-6
