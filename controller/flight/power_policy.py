@@ -41,8 +41,10 @@ GLOBAL_POSITION_INT, and never below the floor ``vehicles.arrival_tolerance_m`` 
 that distance of its setpoint counts as arrived, so it may also rest that far from it). A vehicle
 that is still moving when its next setpoint goes out overshoots before it turns: each leg is
 widened further by that vehicle's :func:`stopping_distance_m`, from its speed measured on the last
-two telemetry positions, the age of the position the leg starts from, and its WPNAV_ACCEL (read
-from the vehicle before take-off), and the tracking statistic counts only the deviation beyond it.
+two telemetry positions (capped at ``safety.max_speed_m_s``), the time since the position the leg
+starts from was sampled (no further than the distance left to its last setpoint), and its
+WPNAV_ACCEL (read from the vehicle before take-off); the tracking statistic counts only the
+deviation beyond it.
 """
 
 from __future__ import annotations
