@@ -3,7 +3,7 @@
 :class:`MockSwarm` binds one non-blocking UDP socket per vehicle (``host:base_port + i``) and runs a
 single ``selectors`` loop that (1) steps the shared flight model in fixed 20 ms simulated steps,
 ``speedup`` times faster than the wall clock, and the vehicles' slow logic every fifth step,
-(2) reads every datagram that arrived and hands it to that vehicle's :class:`~sitl_mock.protocol.VehicleLink`,
+(2) reads every datagram that arrived and hands it to that vehicle's :class:`~sitl_mock.protocol.VehicleEndpoint`,
 (3) sends the telemetry that is due according to the vectorized stream table, and (4) applies the
 injected faults (loss, latency, duplication, kill) to traffic in both directions.
 
@@ -37,7 +37,7 @@ from controller.core.frames import GeoOrigin
 from controller.model.mission import Mission
 from sitl_mock.monitor import CapMonitor
 from sitl_mock.params import ParamStore
-from sitl_mock.protocol import STREAM_MSG_IDS, Clock, StreamTable, VehicleLink
+from sitl_mock.protocol import STREAM_MSG_IDS, Clock, StreamTable, VehicleEndpoint
 from sitl_mock.vehicle import PHYSICS_DT_S, Fleet, Vehicle
 
 __all__ = ["DEFAULT_HOME", "Clock", "MockSwarm", "find_free_port_range"]
@@ -52,7 +52,13 @@ LOGIC_EVERY = 5
 MAX_STEPS_PER_TURN = 50
 #: Loop turns coalesce events due within this wall time.
 COALESCE_S = 0.002
-MAX_DATAGRAMS_PER_TURN = 64
+#: Datagrams read from one vehicle's socket per loop turn (reading is cheap: a flood is drained)...
+MAX_DATAGRAMS_PER_TURN = 1024
+#: ...but at most this many from any one source address are parsed per turn; the rest are dropped
+#: and counted (``flood_dropped``). Parsing is the expensive part, so a flooding sender gets a
+#: bounded share of the vehicle's time and a GCS sending a few packets per turn is never crowded
+#: out (``benchmarks/flood.py`` measures it).
+MAX_PARSED_PER_SOURCE_PER_TURN = 8
 
 
 def _bind_udp(host: str, port: int) -> socket.socket:
@@ -116,7 +122,11 @@ class MockSwarm:
     ekf_warmup_s:
         Simulated seconds from boot until the EKF has a position estimate (arming refused before).
     signing_key:
-        32-byte MAVLink 2 signing key, or None.
+        32-byte MAVLink 2 signing key, or None. With ``per_vehicle_keys`` (or a mission whose
+        ``signing.keys`` is ``"per_vehicle"``) it is the master secret and vehicle ``i`` signs with
+        :func:`controller.links.keys.vehicle_key` of it and its system id.
+    per_vehicle_keys:
+        Derive one key per vehicle from ``signing_key`` (default: the mission's ``signing.keys``).
     host:
         Address the vehicles bind.
     spacing_m:
@@ -131,7 +141,8 @@ class MockSwarm:
                  home: Sequence[float] | None = None, mission: Mission | None = None,
                  gcs: tuple[str, int] | None = None,
                  ekf_warmup_s: float = 40.0, signing_key: bytes | None = None, host: str = "127.0.0.1",
-                 spacing_m: float = 3.0, seed: int = 0, sysids: Sequence[int] | None = None) -> None:
+                 spacing_m: float = 3.0, seed: int = 0, sysids: Sequence[int] | None = None,
+                 per_vehicle_keys: bool | None = None) -> None:
         if mission is not None:
             origin: GeoOrigin = mission.origin
             n = mission.n_uav if count is None else int(count)
@@ -164,20 +175,30 @@ class MockSwarm:
         self._geo_step = -1
         self._step = 0
         home_lla = origin.enu_to_geodetic(home_m)
+        if per_vehicle_keys is None:
+            per_vehicle_keys = mission is not None and mission.signing.keys == "per_vehicle"
+        self.per_vehicle_keys = bool(per_vehicle_keys)
+        keys: list[bytes | None] = [signing_key] * n
+        if signing_key is not None and per_vehicle_keys:
+            from controller.links.keys import vehicle_key
+
+            keys = [vehicle_key(signing_key, ids[i]) for i in range(n)]
         self.vehicles: list[Vehicle] = []
-        self.links: list[VehicleLink] = []
+        self.links: list[VehicleEndpoint] = []
         for i in range(n):
             params = ParamStore({"MAV_SYSID": ids[i]})
             veh = Vehicle(i, ids[i], self.fleet, params, float(ekf_warmup_s))
             params.on_change = veh.apply_params
             veh.apply_params()
             veh.update(0.0)  # boot: with no warm-up the EKF is ready from the start
-            link = VehicleLink(veh, self.geo, home_lla[i], origin, self.clock, signing_key)
+            link = VehicleEndpoint(veh, self.geo, home_lla[i], origin, self.clock, keys[i])
             link.streams = self.streams
             self.vehicles.append(veh)
             self.links.append(link)
         self._rng = random.Random(seed)
         self._peers: list[tuple[str, int] | None] = [None] * n
+        #: per vehicle: datagrams dropped unparsed because their source exceeded its share of a turn
+        self.flood_dropped = [0] * n
         self._socks: list[socket.socket] = []
         self._delayed: list[tuple[float, int, str, int, bytes, tuple[str, int]]] = []
         self._counter = 0
@@ -186,6 +207,8 @@ class MockSwarm:
         self._wake_r: socket.socket | None = None
         self._wake_w: socket.socket | None = None
         self.wall_started_s = 0.0
+        #: times simulated time slipped behind the wall clock (overload or a stopped process)
+        self.clock_slips = 0
         #: exceptions caught in the loop (a correct mock keeps this at zero)
         self.errors = 0
         #: the exception that ended the loop, if one did; :meth:`stop` re-raises it
@@ -350,9 +373,14 @@ class MockSwarm:
                 target_sim = sim0 + (now_w - wall0) * speedup
                 steps = int((target_sim - phys_s) / PHYSICS_DT_S)
                 if steps > MAX_STEPS_PER_TURN:
-                    # overloaded: let simulated time slip rather than fall ever further behind
+                    # overloaded, or stopped (SIGSTOP, a suspended laptop): let simulated time slip
+                    # rather than fall ever further behind, and take the telemetry clock along:
+                    # a target computed before the slip would schedule every stream as far ahead
+                    # as the stall lasted, and the vehicle would stay silent as long again
                     sim0 -= (steps - MAX_STEPS_PER_TURN) * PHYSICS_DT_S
                     steps = MAX_STEPS_PER_TURN
+                    target_sim = sim0 + (now_w - wall0) * speedup
+                    self.clock_slips += 1
                 for _ in range(steps):
                     fleet.step(PHYSICS_DT_S)
                     if monitor is not None:
@@ -373,6 +401,8 @@ class MockSwarm:
                 for link in links:
                     if link.param_cursor is not None:
                         link.pump_params()
+                    if link.missions.upload is not None:
+                        link.missions.update()
                     if link.v.texts or link.v.home_changed:
                         link.flush_texts()
                     if link.checker is not None and self._step % 50 == 0:
@@ -404,6 +434,7 @@ class MockSwarm:
     def _read(self, i: int) -> None:
         sock = self._socks[i]
         link = self.links[i]
+        parsed: dict[tuple[str, int], int] = {}
         for _ in range(MAX_DATAGRAMS_PER_TURN):
             try:
                 data, addr = sock.recvfrom(65535)
@@ -412,6 +443,11 @@ class MockSwarm:
             except OSError:
                 # ICMP port unreachable from an earlier send, reported on this socket: harmless
                 continue
+            count = parsed.get(addr, 0)
+            if count >= MAX_PARSED_PER_SOURCE_PER_TURN:
+                self.flood_dropped[i] += 1
+                continue
+            parsed[addr] = count + 1
             f = link.faults
             if f.active:
                 if f.killed or (f.drop_prob > 0 and self._rng.random() < f.drop_prob):

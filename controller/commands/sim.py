@@ -39,15 +39,20 @@ def progress_line(res: IterationResult) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Plan the mission and write the result; progress on stderr."""
+    from controller.commands.checks import check_outputs, in_mission_terms
+    from controller.core.errors import InputError
     from controller.model.mission import load_mission
     from controller.optim.planner import Planner
-    from controller.record.report import check_out, result_json, write_result
+    from controller.record.report import result_json, write_result
 
     mission = load_mission(args.mission)
-    check_out(args.out)
+    check_outputs({"--out": args.out, "--rrd": getattr(args, "rrd", None)}, [args.mission])
     from controller.record import viz
 
-    planner = Planner(mission)
+    try:
+        planner = Planner(mission)
+    except InputError as err:
+        raise in_mission_terms(err, mission.source) from None
     logger = viz.logger_from_args(args, mission)
 
     def progress(r: IterationResult) -> None:
@@ -57,6 +62,8 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         results = planner.run(progress=progress)
+    except InputError as err:
+        raise in_mission_terms(err, mission.source) from None
     finally:
         if logger is not None:
             logger.close()

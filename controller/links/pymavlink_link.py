@@ -116,6 +116,8 @@ class PymavlinkBackend(LinkBackend):
         self._t0 = time.monotonic()
         self._closed = False
         self.messages_received = 0
+        #: per-vehicle signing keys (system id -> key, ``signing.keys = "per_vehicle"``); None: ``signing_key``
+        self.signing_keys: dict[int, bytes] | None = None
         #: Receive errors (a read that raised) and messages whose handling raised: never silent.
         self.receive_errors = 0
         self.dispatch_errors = 0
@@ -132,7 +134,7 @@ class PymavlinkBackend(LinkBackend):
         for url, sysids in by_url.items():
             try:
                 # TCP and serial opens can block for their connect retries: keep them off the loop.
-                conn = await self._loop.run_in_executor(None, self._open, url)
+                conn = await self._loop.run_in_executor(None, self._open, url, sysids)
             except Exception as exc:  # noqa: BLE001 - pymavlink raises bare Exceptions and OSErrors alike
                 first = min(sysids)
                 raise LinkError(f"{self.describe(first)}: cannot open link: {exc}") from None
@@ -147,7 +149,7 @@ class PymavlinkBackend(LinkBackend):
         self._send_gcs_heartbeats()
         self._tasks.append(asyncio.create_task(self._gcs_heartbeat_loop()))
 
-    def _open(self, url: str) -> Any:
+    def _open(self, url: str, sysids: set[int] | None = None) -> Any:
         serial = split_serial(url)
         if serial is not None:
             conn = mavutil.mavlink_connection(serial[0], baud=serial[1], source_system=GCS_SYSID,
@@ -157,8 +159,29 @@ class PymavlinkBackend(LinkBackend):
                                               autoreconnect=url.startswith("tcp:"))
         from controller.links.signing import harden_connection
 
-        # signing both ways (with a key) and one parse per UDP datagram: controller.links.signing
-        conn.skyrelay_signing = harden_connection(conn, self.signing_key, self.signing_link_id)
+        # on UDP: bound to the interface that reaches the vehicle, only its datagrams parsed
+        # (controller.links.peers); signing both ways (with a key) and one parse per UDP datagram
+        # (controller.links.signing)
+        first = min(sysids) if sysids else 0
+
+        def on_drop(addr: tuple[str, int], total: int) -> None:
+            self.emit("foreign_datagrams", first, url=url, source=f"{addr[0]}:{addr[1]}", dropped_so_far=total)
+
+        key = self.signing_key
+        if self.signing_keys and sysids:
+            key = self.signing_keys[first]  # per-vehicle keys: one vehicle per link (checked by the mission)
+        def on_other_gcs(other: int, sysid: int, how: str) -> None:
+            self.emit("other_gcs", sysid if sysid in (sysids or ()) else first, url=url, other_sysid=other, seen=how)
+
+        def on_clock_ahead(ahead_s: float) -> None:
+            self.emit("signing_clock_ahead", first, url=url, ahead_s=round(ahead_s, 1))
+
+        try:
+            conn.skyrelay_signing = harden_connection(conn, key, self.signing_link_id, url, sysids or (), on_drop,
+                                                      on_other_gcs, on_clock_ahead)
+        except OSError:
+            conn.close()
+            raise
         return conn
 
     async def close(self) -> None:
@@ -323,8 +346,18 @@ class PymavlinkBackend(LinkBackend):
                 raise LinkError(f"link {v.url}: heard system id {', '.join(map(str, others))}, "
                                 f"expected {sysid} (check vehicles.links / uavs.sysids)") from None
             raise LinkError(f"{self.describe(sysid)}: no HEARTBEAT within {timeout_s:g} s"
-                            f"{self._signing_hint(self._link_of(sysid))}") from None
+                            f"{self._peer_hint(self._link_of(sysid))}{self._signing_hint(self._link_of(sysid))}"
+                            ) from None
         return Identity(sysid, v.autopilot, v.vehicle_type)
+
+    def _peer_hint(self, link: _Link) -> str:
+        """Datagrams the peer rule dropped (controller.links.peers), for the error line."""
+        peers = getattr(link.conn, "skyrelay_peers", None)
+        if peers is None or not peers.dropped:
+            return ""
+        sources = ", ".join(f"{ip}:{port}" for ip, port in list(peers.dropped)[:3])
+        return (f" ({peers.dropped_total} datagrams from other addresses dropped, from {sources}: "
+                "only the link's own peer is heard)")
 
     def _signing_hint(self, link: _Link) -> str:
         """Why a keyed link may be silent, for the error line (never the key itself)."""
@@ -336,7 +369,9 @@ class PymavlinkBackend(LinkBackend):
             return (f" ({rejected} packets on this link failed the MAVLink 2 signature check: "
                     "is the signing key the vehicle's?)")
         return (" (MAVLink 2 signing is on: a vehicle with another key, or none, ignores every signed "
-                "packet and never answers)")
+                "packet and never answers; so does one whose signing clock is more than a minute ahead "
+                "of this computer's, which ArduPilot keeps in storage: run `signing setup` over USB again "
+                "to reset it, see docs/SECURITY.md)")
 
     def heartbeat_age(self, sysid: int) -> float:
         return time.monotonic() - self._vehicle(sysid).last_heartbeat_s

@@ -31,12 +31,20 @@ The key is never logged: nothing here formats it, and :class:`SigningStats` hold
 from __future__ import annotations
 
 import collections
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
 from pymavlink import mavutil
 
-from controller.links.signature import ACCEPT_UNSIGNED_MSG_IDS, SignatureChecker
+from controller.links.peers import PeerFilter, restrict_peer
+from controller.links.signature import (
+    ACCEPT_UNSIGNED_MSG_IDS,
+    NEW_STREAM_MAX_AGE_UNITS,
+    SIGNING_UNITS_PER_S,
+    SignatureChecker,
+    signing_timestamp_now,
+)
 
 __all__ = [
     "ACCEPT_UNSIGNED_MSG_IDS",
@@ -58,6 +66,8 @@ class SigningStats:
     """Receive-side counters of one signed connection (for errors, events and tests; no key material)."""
 
     checker: SignatureChecker
+    #: how far ahead of the wall clock an authenticated peer's timestamp was (s), once seen
+    clock_ahead_s: float | None = None
 
     @property
     def accepted(self) -> int:
@@ -75,7 +85,8 @@ def _accept_unsigned(_mav: Any, msg_id: int) -> bool:
     return msg_id in ACCEPT_UNSIGNED_MSG_IDS
 
 
-def install_signing(mav: Any, secret_key: bytes, link_id: int) -> SigningStats:
+def install_signing(mav: Any, secret_key: bytes, link_id: int,
+                    on_clock_ahead: Callable[[float], None] | None = None) -> SigningStats:
     """Make ``mav`` (a pymavlink ``MAVLink`` object) sign every packet and check every one received.
 
     Parameters
@@ -86,6 +97,11 @@ def install_signing(mav: Any, secret_key: bytes, link_id: int) -> SigningStats:
         The 32-byte shared secret (see :func:`controller.links.keys.load_signing_key`).
     link_id:
         The MAVLink 2 signing link id stamped on outgoing packets (0..255).
+    on_clock_ahead:
+        Called once, with the lead in seconds, when an authenticated packet's timestamp is more
+        than a minute ahead of the wall clock (the peer's signing clock jumped; see
+        ``docs/SECURITY.md``). The controller adopts that timestamp for what it sends, as the
+        specification asks, so the vehicle keeps accepting it.
 
     Returns
     -------
@@ -97,6 +113,7 @@ def install_signing(mav: Any, secret_key: bytes, link_id: int) -> SigningStats:
     if not 0 <= int(link_id) <= 255:
         raise ValueError("a MAVLink 2 signing link id is in [0, 255]")
     checker = SignatureChecker(secret_key)
+    stats = SigningStats(checker)
     signing = mav.signing
     signing.secret_key = bytes(secret_key)
     signing.link_id = int(link_id)
@@ -109,6 +126,12 @@ def install_signing(mav: Any, secret_key: bytes, link_id: int) -> SigningStats:
         # newest timestamp accepted from a peer
         checker.timestamp = max(checker.timestamp, signing.timestamp)
         _, ok = checker.accept(msgbuf, _NO_MSG_ID)  # (act, authenticated): only a valid signature counts
+        if ok and stats.clock_ahead_s is None:
+            ahead_units = checker.timestamp - signing_timestamp_now()
+            if ahead_units > NEW_STREAM_MAX_AGE_UNITS:
+                stats.clock_ahead_s = ahead_units / SIGNING_UNITS_PER_S
+                if on_clock_ahead is not None:
+                    on_clock_ahead(stats.clock_ahead_s)
         # pymavlink only adds 1 per packet sent: without the wall clock a long run would fall more
         # than a minute behind and a rebooted vehicle would take the controller for a stale stream
         signing.timestamp = max(signing.timestamp, checker.tick())
@@ -116,7 +139,7 @@ def install_signing(mav: Any, secret_key: bytes, link_id: int) -> SigningStats:
 
     # an instance attribute shadows MAVLink.check_signature, which decode() calls as self.check_signature
     mav.check_signature = check_signature
-    return SigningStats(checker)
+    return stats
 
 
 def _reset_parser(mav: Any) -> None:
@@ -126,7 +149,7 @@ def _reset_parser(mav: Any) -> None:
     mav.have_prefix_error = False
 
 
-def parse_per_datagram(conn: Any) -> None:
+def parse_per_datagram(conn: Any, peer_filter: PeerFilter | None = None) -> None:
     """Make a UDP ``mavutil`` connection's ``recv_msg`` parse each datagram on its own.
 
     ``recv_msg`` keeps its contract for the caller: one message per call, ``None`` when no datagram
@@ -138,6 +161,8 @@ def parse_per_datagram(conn: Any) -> None:
     mav.robust_parsing = True  # bad bytes come back as BAD_DATA instead of an exception per byte
     pending: collections.deque = collections.deque()
     nothing_valid = mavutil.mavlink.MAVLink_bad_data(bytearray(), "datagram without a valid frame")
+    unknown = [0]  # frames with an unknown message id, dropped (conn.skyrelay_unknown_frames())
+    conn.skyrelay_unknown_frames = lambda: unknown[0]
 
     def recv_msg() -> Any:
         if pending:
@@ -162,7 +187,11 @@ def parse_per_datagram(conn: Any) -> None:
             chunk = b""
             if msg is None:
                 break  # an unfinished frame at the end of the datagram: dropped with it
-            if msg.get_type() != "BAD_DATA":
+            if isinstance(msg, mavutil.mavlink.MAVLink_unknown):
+                # an unknown message id: pymavlink cannot check its CRC (no CRC_EXTRA), so it may be
+                # any known message with a flipped id bit; never acted on, counted as dropped
+                unknown[0] += 1
+            elif msg.get_type() != "BAD_DATA" and (peer_filter is None or peer_filter.message_ok(msg, conn)):
                 try:
                     conn.post_message(msg)
                 except Exception:  # noqa: BLE001 - mavutil's bookkeeping only: the message is still delivered
@@ -171,18 +200,29 @@ def parse_per_datagram(conn: Any) -> None:
             if mav.buf_len() <= 0:
                 break
         _reset_parser(mav)
+        if peer_filter is not None:
+            peer_filter.after_recv(conn)
         return pending.popleft() if pending else nothing_valid
 
     conn.recv_msg = recv_msg
 
 
-def harden_connection(conn: Any, secret_key: bytes | None, link_id: int) -> SigningStats | None:
-    """Prepare a fresh ``mavutil`` connection: per-datagram parsing on UDP, signing with a key.
+def harden_connection(conn: Any, secret_key: bytes | None, link_id: int, url: str | None = None,
+                      sysids: Iterable[int] = (),
+                      on_drop: Callable[[tuple[str, int], int], None] | None = None,
+                      on_other_gcs: Callable[[int, int, str], None] | None = None,
+                      on_clock_ahead: Callable[[float], None] | None = None) -> SigningStats | None:
+    """Prepare a fresh ``mavutil`` connection: peer rule and per-datagram parsing on UDP, signing with a key.
 
-    Returns the signing counters, or ``None`` without a key.
+    With ``url`` (the link URL it was opened from) and the link's expected ``sysids``, a UDP link
+    trusts only its peer (:func:`controller.links.peers.restrict_peer`); the filter is left on
+    ``conn.skyrelay_peers``. Returns the signing counters, or ``None`` without a key.
     """
+    conn.skyrelay_peers = None
     if isinstance(conn, mavutil.mavudp):
-        parse_per_datagram(conn)
+        if url is not None:
+            conn.skyrelay_peers = restrict_peer(conn, url, sysids, on_drop, on_other_gcs)
+        parse_per_datagram(conn, conn.skyrelay_peers)
     if secret_key is None:
         return None
-    return install_signing(conn.mav, secret_key, link_id)
+    return install_signing(conn.mav, secret_key, link_id, on_clock_ahead)
