@@ -109,6 +109,8 @@ class Preflight:
         ml.event("phase", phase="connect", links=len(ml.links))
         await b.connect(ml.links)
         await self.first_contact(sysids)
+        # the radio is on from boot: its lowest setting before anything else (power_policy)
+        await ml.caps.write_lowest(sysids, strict=True)
         ml.event("phase", phase="request_telemetry")
         await ml.guard.all(sysids, self.request_telemetry)
         ml.event("phase", phase="wait_position")
@@ -117,7 +119,8 @@ class Preflight:
         await self.bring_up(sysids)
         await self.fly_to_initial(sysids)
         read = await ml.guard.all(sysids, lambda s: b.get_param(s, cfg.power_param, cfg.power_param_component))
-        ml.power_dbm.update({s: float(v) for s, v in read.items()})
+        for s, v in read.items():
+            ml.caps.confirmed(s, float(v))
         # iteration 0: the placement as flown, with the powers the vehicles have (measured) and
         # with the planner's optimal powers (the sim result's initial_max_flow_bps)
         measured, _ = b.positions(sysids)
@@ -129,7 +132,7 @@ class Preflight:
         # Algorithm 1 starts from the optimal powers of the initial placement, as skyrelay sim
         initial = ml.planner.evaluate(measured, iteration=0)
         ml.planner_results.append(initial)
-        await ml._write_powers(sysids, measured, initial.uav_power_w)
+        await ml.caps.write_hold_powers(sysids, measured, initial.uav_power_w)
 
     async def first_contact(self, sysids: Sequence[int]) -> None:
         """Wait up to ``connect_timeout_s`` (wall s) for every vehicle's first HEARTBEAT, an event per
@@ -212,6 +215,7 @@ class Preflight:
         while any(not b.state(s).landed_state for s in sysids) and time.monotonic() < deadline:
             await asyncio.sleep(ml.poll_s)
         to_launch: list[int] = []
+        flying: list[int] = []
 
         async def adopt(s: int) -> None:
             mode = b.mode_name(s)
@@ -225,6 +229,7 @@ class Preflight:
                                         "has it): not taken over; vehicles.take_over = true takes it")
                     await b.set_mode(s, "GUIDED")
                 ml.controlled.add(s)
+                flying.append(s)
                 ml.event("adopted", s, state="airborne", mode=mode)
                 return
             ml.event("adopted", s, state="on_ground", armed=b.armed(s), mode=b.mode_name(s))
@@ -233,6 +238,10 @@ class Preflight:
             to_launch.append(s)
 
         await ml.guard.all(sysids, adopt)
+        # before any vehicle moves: the power that keeps every cap on its climb and its transit to
+        # its start, read back (power_policy); a vehicle adopted in the air flies from where it is
+        await ml.caps.write_path_powers(sysids, self.initial_positions_m(sysids), airborne=flying)
+        ml.caps.watch("ground", sysids)
         if to_launch:
             await self.lift([s for s in sysids if s in to_launch])
 
@@ -254,15 +263,20 @@ class Preflight:
         ml = self.ml
         b = ml.backend
         ml.event("phase", phase="fly_to_initial")
-        index = {s: k for k, s in enumerate(ml.chain)}
-        tgt = np.asarray(ml.mission.uav_initial_m, dtype=float)[[index[s] for s in sysids]]
-        await b.goto_many(sysids, tgt)
+        tgt = self.initial_positions_m(sysids)
         pos, _ = b.positions(sysids)
+        ml.caps.set_legs(sysids, pos, tgt)
+        await b.goto_many(sysids, tgt)
         dist = float(np.max(np.linalg.norm(pos - tgt, axis=1)))
         bound = ml.wall(FLIGHT_ALLOWANCE_S + FLIGHT_S_PER_M * dist)
-        if not await ml.wait_arrival(sysids, tgt, bound, ml.cfg.arrival_tolerance_m):
+        if not await ml.wait_arrival(sysids, tgt, bound, ml.cfg.arrival_tolerance_m, phase="transit"):
             raise LinkError(f"vehicles did not reach their initial positions within "
                             f"{bound * ml.time_scale:.0f} s (vehicle time)")
+
+    def initial_positions_m(self, sysids: Sequence[int]) -> np.ndarray:
+        """``(N, 3)`` each vehicle's ``mission.uav_initial_m`` (mission ENU m), in the order of ``sysids``."""
+        index = {s: k for k, s in enumerate(self.ml.chain)}
+        return np.asarray(self.ml.mission.uav_initial_m, dtype=float)[[index[s] for s in sysids]]
 
     async def lift(self, sysids: Sequence[int]) -> None:
         """Arm and take off to ``takeoff_altitude_m``, each vehicle on its own, then wait for the climb.
@@ -276,6 +290,9 @@ class Preflight:
         ml.event("phase", phase="arm_and_takeoff", altitude_m=alt)
         ground, _ = b.positions(sysids)
         ground_z = {s: float(ground[k, 2]) for k, s in enumerate(sysids)}
+        top = ground.copy()
+        top[:, 2] += alt
+        ml.caps.set_legs(sysids, ground, top)
 
         async def arm_and_takeoff(s: int) -> None:
             for attempt in range(3):
@@ -302,6 +319,7 @@ class Preflight:
         deadline = time.monotonic() + ml.wall(FLIGHT_ALLOWANCE_S + FLIGHT_S_PER_M * alt)
         while True:
             pos, _ = b.positions(sysids)
+            ml.caps.watch("takeoff", sysids, pos)
             if np.all(pos[:, 2] >= target_z - max(cfg.arrival_tolerance_m, 0.05 * alt)):
                 return
             if time.monotonic() >= deadline:

@@ -1,0 +1,273 @@
+"""The interference caps on the whole flight: the power writes and telemetry samples of every phase.
+
+One job: carry out :mod:`controller.flight.power_policy` for one mission loop over MAVLink. The
+policy decides which power a vehicle may transmit on the path it may fly and in which order the
+power write and the motion command go out; this class keeps the state that needs (the power that
+may be in force, the leg each vehicle was last commanded, its measured speed and WPNAV_ACCEL, the
+longest recent write round trip), does the writes (confirmed by read-back) and feeds every
+telemetry sample to :class:`~controller.flight.cap_watch.CapWatch` (the per-phase and
+per-iteration worst margins of the result JSON, exit 1 on a breach) and to the policy's tracking
+statistic. The phases call it from where they live: first contact, the path-safe power before
+arming, take-off and transit (:mod:`controller.flight.preflight`), each iteration's moves
+(:mod:`controller.flight.mission_loop`), re-attachment (:mod:`controller.flight.fleet`) and the end
+action (:mod:`controller.flight.ending`).
+
+Positions are mission ENU metres; powers W inside, dBm in the power parameter; the latencies of
+the stopping distance are vehicle seconds.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from controller.core.units import w_to_dbm
+from controller.flight.cap_watch import CapWatch
+from controller.flight.guard import POLLS_PER_PERIOD
+from controller.flight.power_policy import (
+    DEFAULT_ACCEL_M_S2,
+    MovePlan,
+    PowerPolicy,
+    SpeedEstimate,
+    stopping_distance_m,
+)
+
+__all__ = ["CapsFlight", "MoveOrder"]
+
+
+@dataclass
+class MoveOrder:
+    """One iteration's moves after the decreases they need were confirmed (chain order of ``sysids``).
+
+    ``setpoints_m`` (mission ENU m): the setpoint of every vehicle (a held one keeps its last);
+    ``power_dbm``: the power each flies this iteration; ``later``: the writes (sysid -> dBm) that go
+    out with the setpoints; ``go``: indices of the vehicles whose setpoint goes out.
+    """
+
+    setpoints_m: NDArray[np.float64]
+    power_dbm: NDArray[np.float64]
+    later: dict[int, float]
+    go: list[int]
+
+
+class CapsFlight:
+    """The power policy of one mission loop ``ml`` over MAVLink (see the module docstring).
+
+    ``ml`` is the owning :class:`~controller.flight.mission_loop.MissionLoop`, typed ``Any`` (no
+    import cycle).
+    """
+
+    def __init__(self, ml: Any) -> None:
+        self.ml = ml
+        self.power = PowerPolicy(ml.mission)
+        self.cap_watch = CapWatch(ml.mission)
+        #: where each vehicle this loop launched stood before take-off (its home for the end path)
+        self.ground_m: dict[int, NDArray[np.float64]] = {}
+        #: per vehicle the leg last commanded: from, to (mission ENU m) and its stopping distance (m)
+        self.legs: dict[int, tuple[NDArray[np.float64], NDArray[np.float64], float]] = {}
+        self.speed = SpeedEstimate()
+        self.accel_m_s2: dict[int, float] = {}
+        #: the longest recent power-write round trip, vehicle s (decays by half per write)
+        self.write_s = 0.0
+
+    # ------------------------------------------------------------------ state and samples
+    def in_force_w(self, sysid: int) -> float:
+        """The largest power that may be in force on ``sysid`` (W); P_max before any read-back."""
+        ml = self.ml
+        return self.power.in_force_w(sysid, ml.power_dbm.get(sysid, ml.mission.radio.p_max_dbm))
+
+    def watch(self, phase: str, sysids: Sequence[int], positions_m: NDArray[np.float64] | None = None,
+              iteration: int | None = None) -> None:
+        """One telemetry sample: the caps at the measured positions, and the tracking of each leg."""
+        ml = self.ml
+        if not sysids:
+            return
+        if positions_m is None:
+            positions_m, _ = ml.backend.positions(sysids)
+        p_w = np.array([self.in_force_w(s) for s in sysids])
+        self.cap_watch.sample(phase, sysids, positions_m, p_w, iteration)
+        _, ages = ml.backend.positions(sysids)
+        now = ml.mission_time_s()
+        for k, s in enumerate(sysids):
+            if np.isfinite(ages[k]):
+                self.speed.update(s, positions_m[k], now - ages[k] * ml.time_scale)
+        legs = [k for k, s in enumerate(sysids) if s in self.legs]
+        if legs:
+            self.power.tracking.observe(positions_m[legs], np.array([self.legs[sysids[k]][0] for k in legs]),
+                                        np.array([self.legs[sysids[k]][1] for k in legs]),
+                                        np.array([self.legs[sysids[k]][2] for k in legs]))
+
+    def set_legs(self, sysids: Sequence[int], from_m: NDArray[np.float64], to_m: NDArray[np.float64]) -> None:
+        """Record the legs just commanded (take-off, transit), with no stopping distance."""
+        for k, s in enumerate(sysids):
+            self.legs[s] = (np.array(from_m[k], dtype=float), np.array(to_m[k], dtype=float), 0.0)
+
+    def fading_g2(self, n_uav: int) -> NDArray[np.float64]:
+        """``(N, M)`` the fading draws of each chain position's SI links in the planner's radio model
+        (ones without fading), so the path rule and the planner's caps use the same channel."""
+        model = getattr(self.ml.planner, "model", None)
+        if model is None or getattr(model, "fading", "none") == "none":
+            return np.ones((n_uav, self.power.si_m.shape[0]))
+        return np.asarray(model.structure(n_uav).g2_si[1:-1], dtype=float)
+
+    # ------------------------------------------------------------------ writes
+    async def write_confirmed(self, change: dict[int, float], *, strict: bool = False) -> set[int]:
+        """Write the power parameter (sysid -> dBm) and wait for each read-back; returns the unconfirmed.
+
+        ``strict``: a failure is a :class:`LinkError` (pre-flight, re-attach) instead of a logged retry.
+        """
+        ml = self.ml
+        cfg = ml.cfg
+        if not change:
+            return set()
+        for s, dbm in change.items():
+            self.power.written(s, dbm, confirmed=False)
+        t0 = time.monotonic()
+        results = await ml.guard.each(list(change), lambda s: ml.backend.set_param(
+            s, cfg.power_param, change[s], cfg.power_param_component))
+        self.write_s = max(0.5 * self.write_s, (time.monotonic() - t0) * ml.time_scale)
+        if strict:
+            ml.guard.raise_first(results)
+        ok = ml.fleet.split_failures(results, retry_later="power_write_failed")
+        for s, readback in ok.items():
+            self.confirmed(s, float(readback))
+        held = {s for s in change if s not in ok}
+        for s in sorted(held):
+            if s in ml.active:
+                ml.event("move_held", s, reason="power decrease not confirmed", power_dbm=change[s])
+        return held
+
+    def confirmed(self, sysid: int, readback_dbm: float) -> None:
+        """A read-back of the power parameter: the power in force now."""
+        self.ml.power_dbm[sysid] = float(readback_dbm)
+        self.power.written(sysid, float(readback_dbm), confirmed=True)
+
+    async def write_lowest(self, sysids: Sequence[int], *, strict: bool) -> None:
+        """The radio's lowest setting on every vehicle, confirmed: the safest power before anything is known."""
+        await self.write_confirmed(dict.fromkeys(sysids, float(self.ml.mission.radio.p_min_dbm)), strict=strict)
+
+    async def write_path_powers(self, sysids: Sequence[int], starts_m: NDArray[np.float64],
+                                airborne: Sequence[int] = ()) -> None:
+        """Before take-off (or, for the ``airborne`` ones, before the transit): the power that keeps
+        every cap on the climb by ``takeoff_altitude_m`` and the transit to ``starts_m`` (mission ENU m,
+        order of ``sysids``), confirmed; :class:`PathCapError` if even ``p_min`` cannot."""
+        ml = self.ml
+        b = ml.backend
+        here, _ = b.positions(sysids)
+        accel = await ml.guard.each(list(sysids), lambda s: b.get_param(s, "WPNAV_ACCEL", 1))
+        for s, v in accel.items():
+            # cm/s^2; the braking of the stopping distance (power_policy), ArduCopter's default if unreadable
+            if isinstance(v, BaseException) or not float(v) > 0:
+                self.accel_m_s2[s] = DEFAULT_ACCEL_M_S2
+            else:
+                self.accel_m_s2[s] = float(v) / 100.0
+        change = {}
+        g2 = self.fading_g2(len(ml.chain))
+        for k, s in enumerate(sysids):
+            flying = s in airborne
+            if not flying:
+                self.ground_m[s] = here[k].copy()
+            p_w = self.power.preflight_w(b.describe(s), here[k], np.asarray(starts_m[k], dtype=float),
+                                         g2[ml.chain.index(s)], climb_m=0.0 if flying else None)
+            change[s] = float(w_to_dbm(p_w))
+        ml.event("preflight_power", powers_dbm={str(s): round(v, 3) for s, v in change.items()},
+                 margin_m=round(self.power.margin_m, 3))
+        await self.write_confirmed(change, strict=True)
+
+    async def write_hold_powers(self, sysids: Sequence[int], positions_m: NDArray[np.float64],
+                                planned_w: NDArray[np.float64]) -> None:
+        """Vehicles holding at ``positions_m``: the planned powers where safe within the margin, confirmed."""
+        ml = self.ml
+        safe_w = self.power.point_caps_w(positions_m, self.fading_g2(len(sysids)))
+        new_dbm = np.asarray(w_to_dbm(np.minimum(np.asarray(planned_w, dtype=float).reshape(-1), safe_w)),
+                             dtype=float).reshape(-1)
+        change = {s: float(new_dbm[k]) for k, s in enumerate(sysids)
+                  if abs(new_dbm[k] - ml.power_dbm[s]) > ml.cfg.power_deadband_db
+                  or self.in_force_w(s) > safe_w[k] * (1 + 1e-9)}
+        await self.write_confirmed(change)
+
+    # ------------------------------------------------------------------ moves
+    def plan_moves(self, sysids: Sequence[int], measured_m: NDArray[np.float64], setpoints_m: NDArray[np.float64],
+                   planned_w: NDArray[np.float64], sampled_wall_s: NDArray[np.float64],
+                   extra_latency_s: float = 0.0) -> dict[int, MovePlan]:
+        """Each vehicle's :class:`~controller.flight.power_policy.MovePlan` for this iteration.
+
+        ``sampled_wall_s``: when each of ``measured_m`` was sampled (``time.monotonic()``); the
+        vehicle has flown on since, and flies on until the setpoint arrives (about one poll later).
+        """
+        ml = self.ml
+        planned = np.asarray(planned_w, dtype=float).reshape(-1)
+        ages = time.monotonic() - np.asarray(sampled_wall_s, dtype=float)
+        poll_s = ml.cfg.control_period_s / POLLS_PER_PERIOD
+        g2 = self.fading_g2(len(sysids))
+        plans = {}
+        for k, s in enumerate(sysids):
+            latency_s = (float(ages[k]) * ml.time_scale if np.isfinite(ages[k]) else 1.0) + poll_s + extra_latency_s
+            # GUIDED keeps flying to the last setpoint: during the latency a vehicle covers at most the
+            # distance left to it; speeds beyond the mission's limit are telemetry artefacts
+            leg = self.legs.get(s)
+            left_m = float(np.linalg.norm(leg[1] - measured_m[k])) if leg is not None else math.inf
+            speed = min(self.speed.speed_m_s.get(s, 0.0), ml.mission.safety.max_speed_m_s)
+            stop_m = stopping_distance_m(speed, latency_s, self.accel_m_s2.get(s, DEFAULT_ACCEL_M_S2), left_m=left_m)
+            plan = self.power.plan_move(measured_m[k], setpoints_m[k], self.in_force_w(s), float(planned[k]),
+                                        ml.power_dbm.get(s, ml.mission.radio.p_max_dbm), stopping_m=stop_m, g2=g2[k])
+            plan.detail["stopping_m"] = stop_m
+            if plan.shortened:
+                ml.event("move_shortened", s, by_m=round(float(np.linalg.norm(setpoints_m[k] - plan.setpoint_m)), 3),
+                         **{key: round(v, 3) for key, v in plan.detail.items()})
+            plans[s] = plan
+        return plans
+
+    async def order_moves(self, sysids: Sequence[int], measured_m: NDArray[np.float64],
+                          sampled_wall_s: NDArray[np.float64], setpoints_m: NDArray[np.float64],
+                          planned_w: NDArray[np.float64]) -> MoveOrder:
+        """The caps on the whole leg: decreases a leg needs confirmed before its setpoint goes out (a
+        vehicle whose decrease is unconfirmed holds), increases sent with the setpoints."""
+        ml = self.ml
+        targets = np.array(setpoints_m, dtype=float, copy=True)
+        plans = self.plan_moves(sysids, measured_m, targets, planned_w, sampled_wall_s)
+        first = {s: float(p.write_dbm) for s, p in plans.items() if p.write_first and p.write_dbm is not None}
+        if first:
+            # a vehicle still moving flies on while its decrease is confirmed: its leg is widened by
+            # the distance it covers in the longest recent write round trip
+            ahead = self.plan_moves(sysids, measured_m, targets, planned_w, sampled_wall_s,
+                                    extra_latency_s=self.write_s)
+            first = {s: float(w) for s in first if (w := ahead[s].write_dbm) is not None}
+        held = await self.write_confirmed(first) if first else set()
+        start = measured_m
+        if first:
+            # the vehicles flew on while the decreases were confirmed: plan again from where they are
+            # now; one that would need a further decrease holds this iteration
+            start, ages = ml.backend.positions(sysids)
+            plans = self.plan_moves(sysids, start, targets, planned_w, time.monotonic() - ages)
+            again = {s for s, p in plans.items() if p.write_first and p.write_dbm is not None}
+            for s in sorted(again - held):
+                ml.event("move_held", s, reason="the leg from the position after the power write needs less power")
+            held |= again
+        # the power each vehicle flies this iteration (a held one keeps what may be in force)
+        power_dbm = np.array([float(w_to_dbm(self.in_force_w(s) if s in held else plans[s].flown_w))
+                              for s in sysids])
+        later = {s: float(p.write_dbm) for s, p in plans.items()
+                 if not p.write_first and p.write_dbm is not None and s not in held}
+        go = [j for j, s in enumerate(sysids) if s not in held and s in ml.active]
+        out = targets.copy()
+        for j, s in enumerate(sysids):
+            if s in held or s not in ml.active:
+                # holds its last setpoint, on the leg its power was written for
+                out[j] = self.legs.get(s, (start[j], start[j], 0.0))[1]
+            else:
+                out[j] = plans[s].setpoint_m
+                self.legs[s] = (start[j].copy(), out[j].copy(), plans[s].detail["stopping_m"])
+        return MoveOrder(setpoints_m=out, power_dbm=power_dbm, later=later, go=go)
+
+    def summary(self) -> dict[str, Any]:
+        """The ``caps_in_flight`` block of the result JSON."""
+        return {**self.cap_watch.summary(), "tracking_margin_m": self.power.margin_m,
+                "tracking_observed_max_m": self.power.tracking.observed_max_m}
+
