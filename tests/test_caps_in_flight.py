@@ -200,3 +200,41 @@ def test_a_path_no_radio_setting_can_fly_is_a_planning_error_before_take_off():
     mission = _mission("none", si_extra_m=[[x, y, 5.0]])  # on vehicle 2's climb
     with pytest.raises(PathCapError, match=r"vehicle 2 .*SI 7 .*lowest setting -30 dBm"):
         _fly(mission, "pymavlink", iterations=3)
+
+
+def test_second_run_adopting_a_hovering_swarm_keeps_every_cap():
+    """gcs's adoption with caps' rule: a first run ends with hold (every vehicle hovers in GUIDED at
+    its last powers); a second run adopts them in the air (no take-off: the path-safe power covers
+    the transit from where each hovers) and lands them. The mock monitor judges both runs."""
+    first = _mission("none", end_action="hold")
+    second = _mission("none", end_action="land")
+
+    async def run_once(swarm, mission, iterations):
+        b = make_backend("pymavlink", mission.origin, ack_timeout_s=mission.vehicles.ack_timeout_s,
+                         retries=mission.vehicles.retries, gcs_heartbeat_period_s=1.0 / SPEEDUP)
+        loop = MissionLoop(mission, b, swarm_links(swarm, mission.uav_sysids), time_scale=SPEEDUP,
+                           max_iterations=iterations)
+        return loop, await loop.run()
+
+    async def main():
+        swarm = MockSwarm(mission=first, base_port=None, speedup=SPEEDUP,
+                          ekf_warmup_s=first.vehicles.mock_ekf_warmup_s).start()
+        try:
+            await run_once(swarm, first, 2)
+            loop, result = await run_once(swarm, second, 3)
+            for _ in range(300):
+                if not any(swarm.fleet.armed):
+                    break
+                await asyncio.sleep(0.1)
+            return loop, result, swarm.monitor.summary(), [v.flying for v in swarm.vehicles]
+        finally:
+            swarm.stop()
+
+    _, result, summary, flying = asyncio.run(main())
+    adopted = [e for e in result["events"] if e["kind"] == "adopted"]
+    assert len(adopted) == 8 and all(e["state"] == "airborne" for e in adopted), adopted
+    assert not any(e["kind"] == "phase" and e.get("phase") == "arm_and_takeoff" for e in result["events"])
+    assert any(e["kind"] == "preflight_power" for e in result["events"])
+    _assert_caps_held(summary, ["ground", "takeoff", "transit", "move", "hold", "land"])
+    _assert_result(result)
+    assert not any(flying)

@@ -154,3 +154,14 @@ def test_a_breach_beyond_tolerance_fails_the_run(monkeypatch, tmp_path, capsys):
     assert code == 1
     assert err[-1].startswith("skyrelay run: error: interference cap broken in flight") and "SI 0" in err[-1]
     assert (tmp_path / "r.json").exists()  # the result is written before the exit
+
+
+def test_preflight_power_of_a_vehicle_adopted_in_the_air_covers_only_its_transit():
+    """A vehicle adopted hovering flies from where it is (climb 0): an SI above its position, on
+    the climb a grounded vehicle would make, does not bind it; the transit leg still does."""
+    policy = PowerPolicy(_mission([[0.0, 0.0, 30.0]]))
+    here, start = np.array([0.0, 0.0, 10.0]), np.array([20.0, 0.0, 10.0])
+    climbing = policy.preflight_w("vehicle 1", here, start)  # climbs takeoff_altitude_m towards the SI first
+    flying = policy.preflight_w("vehicle 1", here, start, climb_m=0.0)
+    assert flying > climbing
+    np.testing.assert_allclose(flying, _leg_power_brute(policy, here, start, policy.margin_m), rtol=1e-3)
