@@ -18,6 +18,7 @@ the stopping distance are vehicle seconds.
 
 from __future__ import annotations
 
+import bisect
 import math
 import time
 from collections.abc import Sequence
@@ -27,7 +28,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.core.units import w_to_dbm
+from controller.core.units import dbm_to_w, w_to_dbm
 from controller.flight.cap_watch import CapWatch
 from controller.flight.guard import POLLS_PER_PERIOD
 from controller.flight.power_policy import (
@@ -75,6 +76,8 @@ class CapsFlight:
         self.accel_m_s2: dict[int, float] = {}
         #: the longest recent power-write round trip, vehicle s (decays by half per write)
         self.write_s = 0.0
+        #: per vehicle (wall time, largest power that may be in force, W) after every write and read-back
+        self.power_log: dict[int, list[tuple[float, float]]] = {}
 
     # ------------------------------------------------------------------ state and samples
     def in_force_w(self, sysid: int) -> float:
@@ -82,17 +85,33 @@ class CapsFlight:
         ml = self.ml
         return self.power.in_force_w(sysid, ml.power_dbm.get(sysid, ml.mission.radio.p_max_dbm))
 
+    def note_power(self, sysid: int) -> None:
+        """Log (wall time, largest power that may be in force, W) after a write or a read-back."""
+        self.power_log.setdefault(sysid, []).append((time.monotonic(), self.in_force_w(sysid)))
+
+    def in_force_at_w(self, sysid: int, t_wall: float) -> float:
+        """The largest power that may have been in force on ``sysid`` at wall time ``t_wall`` (W)."""
+        log = self.power_log.get(sysid)
+        if not log:
+            return self.in_force_w(sysid)
+        k = bisect.bisect_right(log, t_wall, key=lambda e: e[0]) - 1
+        return log[k][1] if k >= 0 else float(dbm_to_w(self.ml.mission.radio.p_max_dbm))
+
     def watch(self, phase: str, sysids: Sequence[int], positions_m: NDArray[np.float64] | None = None,
               iteration: int | None = None) -> None:
-        """One telemetry sample: the caps at the measured positions, and the tracking of each leg."""
+        """One telemetry sample: the caps at the measured positions, with the power that may have been
+        in force when each was sampled (a position arrives late; a write may have gone out since),
+        and the tracking of each leg."""
         ml = self.ml
         if not sysids:
             return
         if positions_m is None:
             positions_m, _ = ml.backend.positions(sysids)
-        p_w = np.array([self.in_force_w(s) for s in sysids])
-        self.cap_watch.sample(phase, sysids, positions_m, p_w, iteration)
         _, ages = ml.backend.positions(sysids)
+        t_now = time.monotonic()
+        p_w = np.array([self.in_force_at_w(s, t_now - a) if np.isfinite(a) else self.in_force_w(s)
+                        for s, a in zip(sysids, ages, strict=True)])
+        self.cap_watch.sample(phase, sysids, positions_m, p_w, iteration)
         now = ml.mission_time_s()
         for k, s in enumerate(sysids):
             if np.isfinite(ages[k]):
@@ -127,7 +146,7 @@ class CapsFlight:
         if not change:
             return set()
         for s, dbm in change.items():
-            self.power.written(s, dbm, confirmed=False)
+            self.sent(s, dbm)
         t0 = time.monotonic()
         results = await ml.guard.each(list(change), lambda s: ml.backend.set_param(
             s, cfg.power_param, change[s], cfg.power_param_component))
@@ -143,10 +162,16 @@ class CapsFlight:
                 ml.event("move_held", s, reason="power decrease not confirmed", power_dbm=change[s])
         return held
 
+    def sent(self, sysid: int, dbm: float) -> None:
+        """A power write goes out (unconfirmed: it may be in force from now on)."""
+        self.power.written(sysid, dbm, confirmed=False)
+        self.note_power(sysid)
+
     def confirmed(self, sysid: int, readback_dbm: float) -> None:
         """A read-back of the power parameter: the power in force now."""
         self.ml.power_dbm[sysid] = float(readback_dbm)
         self.power.written(sysid, float(readback_dbm), confirmed=True)
+        self.note_power(sysid)
 
     async def write_lowest(self, sysids: Sequence[int], *, strict: bool) -> None:
         """The radio's lowest setting on every vehicle, confirmed: the safest power before anything is known."""

@@ -261,7 +261,7 @@ class MissionLoop:
         except LinkError as exc:
             self.event("send_error", error=str(exc))
         for s, dbm in later.items():
-            self.caps.power.written(s, dbm, confirmed=False)
+            self.caps.sent(s, dbm)
         params_task = asyncio.ensure_future(self.guard.each(
             list(later),
             lambda s: b.set_param(s, cfg.power_param, later[s], cfg.power_param_component)))
