@@ -2,11 +2,16 @@
 
 One job: whatever way ``MissionLoop.run`` ends, the vehicles are left in a known state. A finished
 mission settles, measures the final placement (mission ENU m) and the read-back powers, then
-holds, lands or returns (``vehicles.end_action``) every vehicle still in the chain; a vehicle whose
-final read failed is left out of the measurement, never out of the end action. An aborted or
+holds, lands or returns (``vehicles.end_action``) every vehicle still in the chain, its power first
+lowered (confirmed) to what keeps every interference cap on that action's path and the descent
+watched from telemetry (:mod:`controller.flight.power_policy`; a vehicle whose lower power is not
+confirmed holds instead); a vehicle whose final read failed is left out of the measurement, never
+out of the end action. An aborted or
 interrupted one (any exception, any signal) gets the safe stop on every vehicle this controller
 armed or took over: disarm on the ground, hold in the air, nothing in LAND or RTL (the autopilot is
-bringing it down), nothing for a vehicle that left the chain (a pilot or failsafe has it).
+bringing it down), nothing for a vehicle that left the chain (a pilot or failsafe has it). A hold
+needs no power write: the measured position lies inside the region of the vehicle's current leg,
+on which its power is already safe.
 """
 
 from __future__ import annotations
