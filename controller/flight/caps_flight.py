@@ -205,6 +205,18 @@ class CapsFlight:
                  margin_m=round(self.power.margin_m, 3))
         await self.write_confirmed(change, strict=True)
 
+    async def make_safe_here(self, sysid: int) -> None:
+        """A vehicle re-attached in the air (it may have flown out of this loop's hands, e.g. RTL and
+        back to GUIDED by someone else): its power lowered, confirmed, to what keeps every cap where it
+        is, and its leg reset to where it is (a stale leg would count as tracking error)."""
+        ml = self.ml
+        here, _ = ml.backend.positions([sysid])
+        self.legs[sysid] = (here[0].copy(), here[0].copy(), 0.0)
+        g2 = self.fading_g2(len(ml.chain))[ml.chain.index(sysid)]
+        safe_w = float(self.power.point_caps_w(here, g2[None, :])[0])
+        if self.in_force_w(sysid) > safe_w * (1 + 1e-9):
+            await self.write_confirmed({sysid: float(w_to_dbm(max(safe_w, self.power.p_min_w)))}, strict=True)
+
     async def write_hold_powers(self, sysids: Sequence[int], positions_m: NDArray[np.float64],
                                 planned_w: NDArray[np.float64]) -> None:
         """Vehicles holding at ``positions_m``: the planned powers where safe within the margin, confirmed."""

@@ -259,6 +259,7 @@ class FleetState:
                              reason="came back outside GUIDED: not taken back")
                     return False
                 ml.caps.confirmed(sysid, float(await b.get_param(sysid, cfg.power_param, cfg.power_param_component)))
+                await ml.caps.make_safe_here(sysid)
                 return True
 
             if await ml.guard.guarded(sysid, sequence()):
