@@ -208,10 +208,12 @@ class CapsFlight:
     async def make_safe_here(self, sysid: int) -> None:
         """A vehicle re-attached in the air (it may have flown out of this loop's hands, e.g. RTL and
         back to GUIDED by someone else): its power lowered, confirmed, to what keeps every cap where it
-        is, and its leg reset to where it is (a stale leg would count as tracking error)."""
+        is, and its leg restarted from where it is (a stale leg would count as tracking error) towards
+        its last setpoint (GUIDED keeps flying to it: the bound of the stopping distance)."""
         ml = self.ml
         here, _ = ml.backend.positions([sysid])
-        self.legs[sysid] = (here[0].copy(), here[0].copy(), 0.0)
+        last = self.legs.get(sysid)
+        self.legs[sysid] = (here[0].copy(), (last[1] if last is not None else here[0]).copy(), 0.0)
         g2 = self.fading_g2(len(ml.chain))[ml.chain.index(sysid)]
         safe_w = float(self.power.point_caps_w(here, g2[None, :])[0])
         if self.in_force_w(sysid) > safe_w * (1 + 1e-9):
