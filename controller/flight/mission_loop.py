@@ -45,6 +45,7 @@ Positions are mission ENU metres throughout; powers are W inside, dBm in the pow
 from __future__ import annotations
 
 import asyncio
+import bisect
 import math
 import re
 import time
@@ -163,6 +164,7 @@ class MissionLoop:
         self._speed = SpeedEstimate()
         self._accel_m_s2: dict[int, float] = {}
         self._write_s = 0.0
+        self._power_log: dict[int, list[tuple[float, float]]] = {}
         backend.on_event = self._on_link_event
 
     # ------------------------------------------------------------------ time
@@ -348,6 +350,8 @@ class MissionLoop:
                             f"{bound * self.time_scale:.0f} s (vehicle time)")
         read = await self._all(sysids, lambda s: b.get_param(s, cfg.power_param, cfg.power_param_component))
         self.power_dbm.update({s: float(v) for s, v in read.items()})
+        for s in read:
+            self._note_power(s)
         # iteration 0: the placement as flown, with the powers the vehicles have (measured) and
         # with the planner's optimal powers (the sim result's initial_max_flow_bps)
         measured, _ = b.positions(sysids)
@@ -468,6 +472,7 @@ class MissionLoop:
                     await self._lift([sysid])
                 self.power_dbm[sysid] = float(await b.get_param(sysid, cfg.power_param,
                                                                 cfg.power_param_component))
+                self._note_power(sysid)
 
             await self._guarded(sysid, sequence())
             self.ready_to_rejoin.add(sysid)
@@ -578,6 +583,7 @@ class MissionLoop:
             self.event("send_error", error=str(exc))
         for s, dbm in later.items():
             self.power.written(s, dbm, confirmed=False)
+            self._note_power(s)
         params_task = asyncio.ensure_future(self._each(
             list(later),
             lambda s: b.set_param(s, cfg.power_param, later[s], cfg.power_param_component)))
@@ -592,6 +598,7 @@ class MissionLoop:
         for s, readback in self._split_failures(await params_task, retry_later="power_write_failed").items():
             self.power_dbm[s] = float(readback)
             self.power.written(s, float(readback), confirmed=True)
+            self._note_power(s)
 
         alive_ids = [s for s in sysids if s in self.active]
         readback = np.array([self.power_dbm[s] for s in sysids])
@@ -612,14 +619,30 @@ class MissionLoop:
         """The largest power that may be in force on ``sysid`` (W); P_max before any read-back."""
         return self.power.in_force_w(sysid, self.power_dbm.get(sysid, self.mission.radio.p_max_dbm))
 
+    def _note_power(self, sysid: int) -> None:
+        """Log (wall time, largest power that may be in force, W) after every write and read-back."""
+        self._power_log.setdefault(sysid, []).append((time.monotonic(), self._in_force_w(sysid)))
+
+    def _in_force_at_w(self, sysid: int, t_wall: float) -> float:
+        """The largest power that may have been in force on ``sysid`` at wall time ``t_wall`` (W)."""
+        log = self._power_log.get(sysid)
+        if not log:
+            return self._in_force_w(sysid)
+        k = bisect.bisect_right(log, t_wall, key=lambda e: e[0]) - 1
+        return log[k][1] if k >= 0 else float(dbm_to_w(self.mission.radio.p_max_dbm))
+
     def _watch(self, phase: str, sysids: Sequence[int], positions_m: NDArray[np.float64] | None = None,
                iteration: int | None = None) -> None:
-        """One telemetry sample: the caps at the measured positions, and the tracking of each leg."""
+        """One telemetry sample: the caps at the measured positions, with the power that may have been
+        in force when each was sampled (a position arrives late; a write may have gone out since),
+        and the tracking of each leg."""
         if positions_m is None:
             positions_m, _ = self.backend.positions(sysids)
-        p_w = np.array([self._in_force_w(s) for s in sysids])
-        self.cap_watch.sample(phase, sysids, positions_m, p_w, iteration)
         _, ages = self.backend.positions(sysids)
+        t_now = time.monotonic()
+        p_w = np.array([self._in_force_at_w(s, t_now - a) if np.isfinite(a) else self._in_force_w(s)
+                        for s, a in zip(sysids, ages, strict=True)])
+        self.cap_watch.sample(phase, sysids, positions_m, p_w, iteration)
         now = self.mission_time_s()
         for k, s in enumerate(sysids):
             if np.isfinite(ages[k]):
@@ -646,6 +669,7 @@ class MissionLoop:
         cfg = self.cfg
         for s, dbm in change.items():
             self.power.written(s, dbm, confirmed=False)
+            self._note_power(s)
         t0 = time.monotonic()
         results = await self._each(list(change), lambda s: self.backend.set_param(
             s, cfg.power_param, change[s], cfg.power_param_component))
@@ -657,6 +681,7 @@ class MissionLoop:
         for s, readback in ok.items():
             self.power_dbm[s] = float(readback)
             self.power.written(s, float(readback), confirmed=True)
+            self._note_power(s)
         held = {s for s in change if s not in ok}
         for s in sorted(held):
             if s in self.active:
