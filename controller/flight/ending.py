@@ -2,24 +2,32 @@
 
 One job: whatever way ``MissionLoop.run`` ends, the vehicles are left in a known state. A finished
 mission settles, measures the final placement (mission ENU m) and the read-back powers, then
-holds, lands or returns (``vehicles.end_action``) every vehicle still in the chain; a vehicle whose
-final read failed is left out of the measurement, never out of the end action. An aborted or
+holds, lands or returns (``vehicles.end_action``) every vehicle still in the chain, its power first
+lowered (confirmed) to what keeps every interference cap on that action's path and the descent
+watched from telemetry (:mod:`controller.flight.power_policy`; a vehicle whose lower power is not
+confirmed holds instead); a vehicle whose final read failed is left out of the measurement, never
+out of the end action. An aborted or
 interrupted one (any exception, any signal) gets the safe stop on every vehicle this controller
 armed or took over: disarm on the ground, hold in the air, nothing in LAND or RTL (the autopilot is
-bringing it down), nothing for a vehicle that left the chain (a pilot or failsafe has it).
+bringing it down), nothing for a vehicle that left the chain (a pilot or failsafe has it). A hold
+needs no power write: the measured position lies inside the region of the vehicle's current leg,
+on which its power is already safe.
 """
 
 from __future__ import annotations
 
 import asyncio
+import math
+import time
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.core.units import dbm_to_w
+from controller.core.units import dbm_to_w, w_to_dbm
 from controller.flight.guard import VehicleLost
+from controller.flight.preflight import FLIGHT_ALLOWANCE_S, FLIGHT_S_PER_M
 from controller.links.base import LinkError
 from controller.record.report import evaluate_configuration
 
@@ -126,12 +134,79 @@ class Ending:
         evaluation = evaluate_configuration(ml.mission, measured,
                                             np.asarray(dbm_to_w(readback_dbm), dtype=float).reshape(-1))
         ml.event("phase", phase="end_action", action=cfg.end_action)
-        ends = await self.end_action(cfg.end_action, enders)
+        await self.end_action_within_caps(cfg.end_action, enders)
+        return self.result_json(converged, sysids, measured, readback_dbm, evaluation)
+
+    async def end_action_within_caps(self, action: str, sysids: Sequence[int]) -> None:
+        """The end action with the power lowered (confirmed) to what keeps every cap on its path,
+        then watched from telemetry until the vehicles are down (land, rtl) or one period (hold).
+
+        A vehicle whose lower power is not confirmed, or whose path no power keeps within the caps,
+        holds instead (power_policy). The path's home is where the vehicle stood before this loop
+        launched it; for one adopted in the air it is taken below the vehicle, at its relative altitude.
+        """
+        ml = self.ml
+        b, caps = ml.backend, ml.caps
+        pos, _ = b.positions(sysids)
+        rtl_alt_m: dict[int, float] = {}
+        if action == "rtl" and sysids:
+            got = await ml.guard.each(list(sysids), lambda s: b.get_param(s, "RTL_ALT", 1))
+            # RTL_ALT is in cm; ArduCopter's default 1500 when it cannot be read
+            rtl_alt_m = {s: (float(v) if not isinstance(v, BaseException) else 1500.0) / 100.0 for s, v in got.items()}
+        change: dict[int, float] = {}
+        unsafe: set[int] = set()
+        paths: dict[int, NDArray[np.float64]] = {}
+        g2 = caps.fading_g2(len(sysids))
+        for k, s in enumerate(sysids):
+            paths[s] = caps.power.end_path_m(action, pos[k], self.home_m(s, pos[k]), rtl_alt_m.get(s, 15.0))
+            p_w, si = caps.power.path_power_w(paths[s], None, g2[k])
+            if p_w < caps.power.p_min_w:
+                unsafe.add(s)
+                ml.event("end_action_unsafe", s, action=action, si=si,
+                         reason="no radio setting keeps the cap on the path")
+            elif caps.in_force_w(s) > p_w * (1 + 1e-9):
+                change[s] = float(w_to_dbm(p_w))
+        held = (await caps.write_confirmed(change) if change else set()) | unsafe
+        act = [s for s in sysids if s not in held]
+        hold = [s for s in sysids if s in held]
+        ends = await self.end_action(action, act) if act else {}
+        ends.update(await self.end_action("hold", hold) if hold else {})
         ml.ended = True
         for s, r in ends.items():
             if isinstance(r, BaseException):
                 ml.event("end_action_failed", s, error=str(r))
-        return self.result_json(converged, sysids, measured, readback_dbm, evaluation)
+        # the end paths are polylines, not legs: no tracking statistic from here on (none is needed)
+        for s in sysids:
+            caps.legs.pop(s, None)
+        await self.watch_end(action if act else "hold", list(sysids), act, paths)
+
+    def home_m(self, sysid: int, position_m: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Where the end path of ``sysid`` ends on the ground (mission ENU m), see :meth:`end_action_within_caps`."""
+        ground = self.ml.caps.ground_m.get(sysid)
+        if ground is not None:
+            return np.asarray(ground, dtype=float)
+        rel = float(self.ml.backend.state(sysid).relative_alt_m)
+        z = float(position_m[2]) - rel if math.isfinite(rel) else 0.0
+        return np.array([position_m[0], position_m[1], z])
+
+    async def watch_end(self, phase: str, sysids: list[int], moving: Sequence[int],
+                        paths: dict[int, NDArray[np.float64]]) -> None:
+        """Sample the caps until the vehicles flying the end path are down, or one period for a hold."""
+        ml = self.ml
+        if not sysids:
+            return
+        length = max((float(np.sum(np.linalg.norm(np.diff(paths[s], axis=0), axis=1))) for s in moving), default=0.0)
+        vehicle_s = ml.cfg.control_period_s if phase == "hold" else FLIGHT_ALLOWANCE_S + 2 * FLIGHT_S_PER_M * length
+        deadline = time.monotonic() + ml.wall(vehicle_s)
+        idx = [sysids.index(s) for s in moving]
+        while time.monotonic() < deadline:
+            pos, _ = ml.backend.positions(sysids)
+            ml.caps.watch(phase, sysids, pos)
+            if phase != "hold" and moving:
+                down = [pos[i, 2] <= paths[s][-1][2] + 0.1 for i, s in zip(idx, moving, strict=True)]
+                if all(down):
+                    return
+            await asyncio.sleep(ml.poll_s)
 
     def result_json(self, converged: bool, sysids: Sequence[int], measured_m: NDArray[np.float64],
                     readback_dbm: NDArray[np.float64], evaluation: dict[str, Any]) -> dict[str, Any]:
@@ -165,6 +240,7 @@ class Ending:
             "backend": ml.backend.name,
             "time_scale": ml.time_scale,
             "iterations_flown": len(ml.iterations),
+            "caps_in_flight": ml.caps.summary(),
             "mission_time_s": ml.mission_time_s(),
         })
         return out

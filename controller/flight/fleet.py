@@ -241,6 +241,13 @@ class FleetState:
                         self.lost.discard(sysid)
                         self.left[sysid] = "disarmed"
                         return False
+                    # it restarted on the ground, its radio maybe at the boot default: the lowest
+                    # setting, then the power that keeps the caps on the climb, then arm and lift it
+                    await ml.caps.write_lowest([sysid], strict=True)
+                    here, _ = b.positions([sysid])
+                    top = here.copy()
+                    top[0, 2] += cfg.takeoff_altitude_m
+                    await ml.caps.write_path_powers([sysid], top)
                     await b.set_mode(sysid, "GUIDED", wait_s=ml.wall(cfg.arm_timeout_s))
                     await ml.preflight.lift([sysid])
                 elif b.mode_name(sysid) != "GUIDED":
@@ -251,7 +258,8 @@ class FleetState:
                     ml.event("left_chain", sysid, mode=self.left[sysid], armed=True,
                              reason="came back outside GUIDED: not taken back")
                     return False
-                ml.power_dbm[sysid] = float(await b.get_param(sysid, cfg.power_param, cfg.power_param_component))
+                ml.caps.confirmed(sysid, float(await b.get_param(sysid, cfg.power_param, cfg.power_param_component)))
+                await ml.caps.make_safe_here(sysid)
                 return True
 
             if await ml.guard.guarded(sysid, sequence()):

@@ -23,12 +23,14 @@ from numpy.typing import NDArray
 
 from controller.links.base import LinkBackend, LinkError
 
-__all__ = ["RESEND_PERIOD_S", "Guard", "VehicleLost"]
+__all__ = ["POLLS_PER_PERIOD", "RESEND_PERIOD_S", "Guard", "VehicleLost"]
 
 T = TypeVar("T")
 
 #: A vehicle that has not arrived gets its setpoint again after this many vehicle seconds.
 RESEND_PERIOD_S = 0.5
+#: Telemetry polls per control period in the waits (their resolution).
+POLLS_PER_PERIOD = 40
 
 
 class VehicleLost(Exception):
@@ -108,8 +110,10 @@ class Guard:
         return results  # type: ignore[return-value]
 
     async def wait_arrival(self, sysids: Sequence[int], targets_m: NDArray[np.float64], timeout_wall_s: float,
-                           tolerance_m: float, *, poll_s: float, resend_wall_s: float) -> bool:
-        """Wait until every live vehicle is within ``tolerance_m`` of its target (mission ENU m).
+                           tolerance_m: float, *, poll_s: float, resend_wall_s: float,
+                           on_poll: Callable[[NDArray[np.float64]], None] | None = None) -> bool:
+        """Wait until every live vehicle is within ``tolerance_m`` of its target (mission ENU m);
+        ``on_poll`` gets every telemetry poll's positions (the caps' samples).
 
         Setpoints are fire-and-forget, so a vehicle not there yet gets its setpoint again every
         ``resend_wall_s`` (a lost packet costs a resend period, not the mission; GUIDED keeps the
@@ -122,6 +126,8 @@ class Guard:
         while True:
             hb = self._hb()
             pos, _ = b.positions(sysids)
+            if on_poll is not None:
+                on_poll(pos)
             dist = np.linalg.norm(pos - targets_m, axis=1)
             live = np.array([b.alive(s, hb) for s in sysids], dtype=bool)
             there = dist <= tolerance_m

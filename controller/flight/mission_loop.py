@@ -11,16 +11,22 @@ on one asyncio event loop, closing the loop of Algorithm 1 on telemetry. The par
   fly to ``mission.uav_initial_m``, initial powers;
 - :mod:`controller.flight.fleet`: which vehicles are in the chain (losses, re-attachment);
 - :mod:`controller.flight.guard`: per-vehicle operations guarded by the vehicle's heartbeat;
-- this module: the iterations and the end.
+- :mod:`controller.flight.caps_flight`: the interference caps on the whole path in every phase
+  (power writes in the order :mod:`controller.flight.power_policy` asks, telemetry samples);
+- :mod:`controller.flight.ending`: the end action, the safe stop, the result JSON;
+- this module: the iterations.
 
 Per iteration (:meth:`MissionLoop._iteration`): read positions from telemetry (never from the
 plan), run ``planner.advance(measured_m)`` (one flown iteration of ``planner.step_rule``: one
 model step under ``"paper"``, the model iterations planned ahead within one control period's
 reach under ``"lookahead"``), clip each target with
-:func:`controller.optim.safety.clip_setpoint` (clips logged as events), send the setpoints, write
-the power parameter where it changed by more than ``power_deadband_db`` (confirmed by read-back),
-and wait until every vehicle is within ``arrival_tolerance_m`` of its setpoint or the control
-period has passed. The loop stops at convergence (a change of max flow below
+:func:`controller.optim.safety.clip_setpoint` (clips logged as events), order the moves with
+:meth:`CapsFlight.order_moves` (a power decrease the leg needs confirmed before the setpoint, a
+vehicle whose decrease is unconfirmed holds, a leg no radio setting can fly shortened), send the
+setpoints with the other power writes (confirmed by read-back), and wait, sampling the caps at
+every telemetry poll, until every vehicle is within ``arrival_tolerance_m`` of its setpoint or the
+control period has passed. An iteration with a held vehicle does not count towards convergence.
+The loop stops at convergence (a change of max flow below
 ``planner.epsilon_bps``) or the iteration cap, settles, measures, reads the powers back, then
 holds, lands or returns (``vehicles.end_action``). Any exception or cancellation (Ctrl-C,
 SIGTERM) first gives every vehicle this loop armed or took over the safe stop
@@ -55,10 +61,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.core.units import dbm_to_w, w_to_dbm
+from controller.flight.caps_flight import CapsFlight
 from controller.flight.ending import Ending
 from controller.flight.fleet import FleetState, keep_clear
-from controller.flight.guard import RESEND_PERIOD_S, Guard, VehicleLost
+from controller.flight.guard import POLLS_PER_PERIOD, RESEND_PERIOD_S, Guard, VehicleLost
 from controller.flight.observers import IterationRecord, MissionObserver
 from controller.flight.preflight import TELEMETRY_RATE_HZ, Preflight
 from controller.links.base import LinkBackend, LinkError, LinkEvent, MissionAbort
@@ -74,8 +80,6 @@ __all__ = [
 #: mission's heartbeat timeout shrinks to a fraction of a second, shorter than the pauses of an
 #: in-process mock sharing the interpreter with a planner step; link silence is a wall-time matter.
 HEARTBEAT_TIMEOUT_FLOOR_S = 1.0
-#: Arrival polls per control period (the wait's resolution).
-_POLLS_PER_PERIOD = 40
 
 
 class MissionLoop:
@@ -124,6 +128,8 @@ class MissionLoop:
         self.guard = Guard(backend, lambda: self.heartbeat_timeout_wall_s)
         self.preflight = Preflight(self)
         self.ending = Ending(self)
+        #: the interference caps on the whole path: power writes and telemetry samples of every phase
+        self.caps = CapsFlight(self)
         self.power_dbm: dict[int, float] = {}
         self.events: list[dict[str, Any]] = []
         self.iterations: list[IterationRecord] = []
@@ -166,13 +172,17 @@ class MissionLoop:
     @property
     def poll_s(self) -> float:
         """Wall seconds between telemetry polls in the waits."""
-        return max(0.002, min(0.05, self.wall(self.cfg.control_period_s) / _POLLS_PER_PERIOD))
+        return max(0.002, min(0.05, self.wall(self.cfg.control_period_s) / POLLS_PER_PERIOD))
 
     async def wait_arrival(self, sysids: Sequence[int], targets_m: NDArray[np.float64],
-                           timeout_wall_s: float, tolerance_m: float) -> bool:
-        """:meth:`Guard.wait_arrival` at this loop's poll and resend periods (mission ENU m)."""
+                           timeout_wall_s: float, tolerance_m: float, phase: str | None = None,
+                           iteration: int | None = None) -> bool:
+        """:meth:`Guard.wait_arrival` at this loop's poll and resend periods (mission ENU m); with a
+        ``phase``, every poll is a telemetry sample of the caps (:meth:`CapsFlight.watch`)."""
+        on_poll = None if phase is None else (lambda p: self.caps.watch(phase, sysids, p, iteration=iteration))
         return await self.guard.wait_arrival(sysids, targets_m, timeout_wall_s, tolerance_m,
-                                             poll_s=self.poll_s, resend_wall_s=self.wall(RESEND_PERIOD_S))
+                                             poll_s=self.poll_s, resend_wall_s=self.wall(RESEND_PERIOD_S),
+                                             on_poll=on_poll)
 
     # ------------------------------------------------------------------ events and observers
     def _notify(self, hook: str, *args: Any) -> None:
@@ -244,7 +254,9 @@ class MissionLoop:
         cpu0, wall0, rx0 = time.thread_time(), time.monotonic(), b.receive_cpu_s
 
         sysids = list(self.active)
-        measured, _ = b.positions(sysids)
+        measured, ages = b.positions(sysids)
+        # when each position was sampled (wall): the planner step below takes time while vehicles fly
+        sampled = time.monotonic() - ages
         # The trajectory step holds the max-min powers of the measured placement (every UAV at its
         # cap: Planner.step's default, what Planner.run passes); the powers the vehicles transmit
         # (min-power stage, deadband) are an output of the iteration, not the step's input.
@@ -265,25 +277,31 @@ class MissionLoop:
             for i, obstacle, d in pushes:
                 self.event("clip", detail=f"vehicle {i} (sysid {sysids[i]}): {d:.2f} m from an out-of-chain "
                            f"vehicle's last position, pushed to {box.min_separation_m + radii_m[obstacle]:.2f} m")
-        change, new_dbm = self._power_changes(sysids, setpoints, result.uav_power_w)
+        # the caps on the whole leg (caps_flight, power_policy): decreases a leg needs confirmed before
+        # its setpoint goes out, a vehicle whose decrease is unconfirmed holds; increases go with it
+        order = await self.caps.order_moves(sysids, measured, sampled, setpoints, result.uav_power_w)
+        setpoints, new_dbm, later, go = order.setpoints_m, order.power_dbm, order.later, order.go
 
         # setpoints are fire-and-forget: this is the cost of converting, encoding and sending them all
         try:
-            await b.goto_many(sysids, setpoints)
+            await b.goto_many([sysids[j] for j in go], setpoints[go])
         except LinkError as exc:
             self.event("send_error", error=str(exc))
+        for s, dbm in later.items():
+            self.caps.sent(s, dbm)
         params_task = asyncio.ensure_future(self.guard.each(
-            list(change),
-            lambda s: b.set_param(s, cfg.power_param, change[s], cfg.power_param_component)))
+            list(later),
+            lambda s: b.set_param(s, cfg.power_param, later[s], cfg.power_param_component)))
         await asyncio.sleep(0)  # let every PARAM_SET go out before the clock stops
         cpu_s = time.thread_time() - cpu0 - (b.receive_cpu_s - rx0)
         wall_s = time.monotonic() - wall0
         # the PARAM_VALUE round trips overlap with the vehicles' flight to their setpoints
-        arrived = await self.wait_arrival(sysids, setpoints, self.wall(period), cfg.arrival_tolerance_m)
-        # a failed write keeps the last confirmed power in power_dbm, so the next iteration's
-        # _power_changes sees the difference and writes again
+        arrived = await self.wait_arrival(sysids, setpoints, self.wall(period), cfg.arrival_tolerance_m,
+                                          phase="move", iteration=k)
+        # a failed write keeps the last confirmed power in power_dbm (and the write as possibly in
+        # force in the policy), so the next iteration writes again
         for s, readback in self.fleet.split_failures(await params_task, retry_later="power_write_failed").items():
-            self.power_dbm[s] = float(readback)
+            self.caps.confirmed(s, float(readback))
 
         alive_ids = [s for s in sysids if s in self.active]
         readback = np.array([self.power_dbm[s] for s in sysids])
@@ -295,65 +313,9 @@ class MissionLoop:
             lambda2=float(result.lambda2), worst_margin_db=margin, alive=len(alive_ids),
             n_vehicles=len(self.chain), arrived=bool(arrived), controller_cpu_s=cpu_s,
             controller_wall_s=wall_s, planner_cpu_s=planner_cpu_s, events=list(self._iteration_events),
+            flown_worst_margin_db=self.caps.cap_watch.iterations.get(k, math.inf),
         )
         return record, result
-
-    def _power_changes(self, sysids: Sequence[int], setpoints_m: NDArray[np.float64],
-                       planned_w: NDArray[np.float64]) -> tuple[dict[int, float], NDArray[np.float64]]:
-        """Which vehicles get a new power parameter (sysid -> dBm), and every commanded power (dBm).
-
-        The planned powers are capped so the interference caps hold within the arrival tolerance
-        of the setpoints (mission ENU m); the deadband saves parameter writes, but never at the
-        price of a broken cap.
-        """
-        # under spatial reuse the caps are slot sums (controller.optim.reuse_planner.slot_safe_commands)
-        reuse_rule = getattr(self.planner, "power_commands", None)
-        slot_rule = None if reuse_rule is None else reuse_rule(
-            setpoints_m, planned_w, dbm_to_w(np.array([self.power_dbm[s] for s in sysids])),
-            self.cfg.arrival_tolerance_m, self.cfg.power_deadband_db)
-        if slot_rule is not None:
-            send, cmd_w = slot_rule
-            cmd_dbm = np.asarray(w_to_dbm(cmd_w), dtype=float).reshape(-1)
-            return {s: float(cmd_dbm[i]) for i, s in enumerate(sysids) if send[i]}, cmd_dbm
-        safe_w = self._position_tolerant_caps_w(setpoints_m)
-        new_w = np.minimum(np.asarray(planned_w, dtype=float).reshape(-1), safe_w)
-        new_dbm = np.asarray(w_to_dbm(new_w), dtype=float).reshape(-1)
-        safe_dbm = np.asarray(w_to_dbm(safe_w), dtype=float).reshape(-1)
-        change = {s: float(new_dbm[i]) for i, s in enumerate(sysids)
-                  if abs(new_dbm[i] - self.power_dbm[s]) > self.cfg.power_deadband_db
-                  or self.power_dbm[s] > safe_dbm[i] + 1e-6}
-        return change, new_dbm
-
-    async def _write_powers(self, sysids: Sequence[int], positions_m: NDArray[np.float64],
-                            planned_w: NDArray[np.float64]) -> None:
-        """Write the power parameter where it must change (see :meth:`_power_changes`), confirmed."""
-        cfg = self.cfg
-        change, _ = self._power_changes(sysids, positions_m, planned_w)
-        results = await self.guard.each(list(change), lambda s: self.backend.set_param(
-            s, cfg.power_param, change[s], cfg.power_param_component))
-        for s, readback in self.fleet.split_failures(results).items():
-            self.power_dbm[s] = float(readback)
-
-    def _position_tolerant_caps_w(self, setpoints_m: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Per-UAV power caps (W) that hold anywhere within ``arrival_tolerance_m`` of the setpoints.
-
-        The planner puts every UAV at its interference cap ``I_th_m / |h_im|^2`` (the max-min
-        optimum), exactly at the boundary. A vehicle that stops up to ``r`` metres short of its
-        setpoint, towards an SI at distance ``d``, sees its gain grow by ``(d / (d - r))^alpha``,
-        so the cap is tightened by that factor (setpoints in mission ENU m).
-        """
-        model = self.planner.model
-        state = model.evaluate(setpoints_m, np.full(setpoints_m.shape[0], model.p_max_w))
-        caps = np.full(setpoints_m.shape[0], model.p_max_w)
-        i_th_w = np.asarray(self.mission.interference.i_th_w, dtype=float)
-        if i_th_w.size == 0:
-            return caps
-        r = self.cfg.arrival_tolerance_m
-        d = state.si_d_m[1:-1]
-        growth = np.power(d / np.maximum(d - r, 1e-3), model.alpha_a2g)
-        with np.errstate(divide="ignore"):
-            per_si = i_th_w[None, :] / (state.uav_si_gain * growth)
-        return np.minimum(caps, per_si.min(axis=1))
 
     async def run(self) -> dict[str, Any]:
         """Fly the mission; return the result JSON (see :meth:`Ending.result_json`)."""
@@ -377,12 +339,16 @@ class MissionLoop:
                 self._notify("on_iteration", record, result)
                 flow = record.max_flow_bps
                 # Planner.run's rule: the flow changes by at most epsilon on two consecutive
-                # iterations, or the step was rejected outright; a re-planned chain starts afresh
-                if record.sysids == previous_chain and abs(flow - previous_flow) <= self.mission.planner.epsilon_bps:
+                # iterations, or the step was rejected outright; a re-planned chain starts afresh.
+                # An iteration in which a vehicle held (its power decrease unconfirmed) did not fly the
+                # plan: it neither counts towards convergence nor ends the mission.
+                held = any(e.get("kind") == "move_held" for e in record.events)
+                if not held and record.sysids == previous_chain \
+                        and abs(flow - previous_flow) <= self.mission.planner.epsilon_bps:
                     stalled += 1
                 else:
                     stalled = 0
-                if stalled >= 2 or (float(result.step_m) == 0.0 and record.sysids == previous_chain):
+                if not held and (stalled >= 2 or (float(result.step_m) == 0.0 and record.sysids == previous_chain)):
                     converged = True
                     break
                 previous_flow, previous_chain = flow, record.sysids
