@@ -36,7 +36,7 @@ if TYPE_CHECKING:
     from controller.model.mission import Mission
     from controller.optim.planner import IterationResult
 
-__all__ = ["caps_hold", "check_out", "evaluate_configuration", "result_json", "write_result"]
+__all__ = ["caps_hold", "evaluate_configuration", "result_json", "write_result"]
 
 #: Relative slack of the cap test: rounding of ``I_th`` through dBm and back, not a tolerance of the model.
 CAPS_RTOL = 1e-9
@@ -103,16 +103,6 @@ def result_json(mission: Mission, results: Sequence[IterationResult], converged:
         })
     out["history"] = [r.to_json() for r in results]
     return out
-
-
-def check_out(out: str | None) -> None:
-    """Reject an ``--out`` file whose directory does not exist (:class:`InputError`).
-
-    Called before planning or flying, so a mistyped path costs nothing; :func:`write_result`
-    still reports a file that cannot be written when the time comes.
-    """
-    if out is not None and not Path(out).parent.exists():
-        raise InputError("--out", out, "a file in an existing directory")
 
 
 def write_result(doc: dict[str, Any], out: str | None) -> None:
