@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controller.optim.lookahead import LOOKAHEAD_PICKS, flight_clock_s, waypoints
+from controller.optim.lookahead import LOOKAHEAD_PICKS, best_end, flight_clock_s, waypoints
 
 
 def _straight(n_steps: int, step_m: float, n_uav: int = 3) -> np.ndarray:
@@ -60,3 +60,18 @@ def test_the_clock_counts_a_period_per_move_and_nothing_for_no_move() -> None:
     assert waypoints(np.zeros((1, 2, 3)), np.array([np.nan]), 20.0) == []
     with pytest.raises(ValueError, match="unknown lookahead pick"):
         waypoints(_straight(2, 1.0), np.array([np.nan, 1.0, 2.0]), 20.0, "nearest")
+
+
+def test_the_flights_end_where_asked_and_best_end_picks_the_first_peak() -> None:
+    x = _straight(8, 5.0)
+    flows = np.array([np.nan, 50.0, 99.0, 120.0, 120.0, 10.0, 10.0, 10.0, 100.0])
+    assert best_end(flows, start_flow_bps=40.0) == 3  # the first of the two maxima
+    assert best_end(flows, start_flow_bps=120.0) == 0  # nothing beats where the vehicles are
+    assert best_end(np.array([np.nan]), 0.0) == 0
+    assert waypoints(x, flows, 20.0, "good_first", end=3) == [3]  # 15 m: one period
+    assert waypoints(x, flows, 20.0, "min_flights", end=0) == []
+    for pick in LOOKAHEAD_PICKS:
+        wp = waypoints(x, flows, 20.0, pick, end=6)
+        assert wp[-1] == 6 and max(wp) == 6
+    with pytest.raises(ValueError, match="not a placement"):
+        waypoints(x, flows, 20.0, end=9)

@@ -404,3 +404,49 @@ def test_advance_plans_ahead_from_measured_positions_and_the_paper_rule_takes_on
     assert step.max_flow_bps == res.max_flow_bps
     one = Planner(paper(step_rule="paper"))
     assert one.advance(m.uav_initial_m).step_m <= m.planner.max_step_m + 1e-9 and one.last_model_iterations == 1
+
+
+def _layout_without_eta(seed: int) -> Mission:
+    """The paper mission with its SIs redrawn with ``seed`` (as benchmarks/mission_time.py) and no eta."""
+    from controller.figures.sweep import read_layout
+    from controller.model.mission import si_layout
+
+    m = load_mission(PAPER)
+    box = read_layout(PAPER)
+    inter = m.interference
+    si = si_layout(inter.count, seed, box.x_range_m, box.y_range_m, box.altitude_m)
+    return m.replace(interference=InterferenceConfig(si_m=si, si_power_dbm=inter.si_power_dbm, i_th_dbm=inter.i_th_dbm),
+                     radio=dataclasses.replace(m.radio, reference_loss="none"))
+
+
+def test_lookahead_ends_at_the_best_flow_of_the_paper_trajectory_not_below_it() -> None:
+    # layout 6 without eta: the paper rule's flow peaks at its 6th iteration and ends ~24% lower
+    m = _layout_without_eta(6)
+    paper_run = Planner(m.replace(planner=dataclasses.replace(m.planner, step_rule="paper"))).run()
+    flows = [r.max_flow_bps for r in paper_run]
+    peak = int(np.argmax(flows))
+    assert 0 < peak < len(paper_run) - 1 and flows[peak] > 1.2 * flows[-1]
+    best = Planner(m).run()  # the default: lookahead, flights end at the best iterate
+    assert m.planner.lookahead_end == "best"
+    assert best[-1].max_flow_bps == flows[peak]
+    np.testing.assert_array_equal(best[-1].uav_positions_m, paper_run[peak].uav_positions_m)
+    last = Planner(m.replace(planner=dataclasses.replace(m.planner, lookahead_end="last"))).run()
+    assert last[-1].max_flow_bps == flows[-1]
+    np.testing.assert_array_equal(last[-1].uav_positions_m, paper_run[-1].uav_positions_m)
+    assert len(best) < len(last)
+
+
+def test_advance_holds_where_no_planned_placement_beats_the_measured_flow() -> None:
+    m = _layout_without_eta(6)
+    paper_run = Planner(m.replace(planner=dataclasses.replace(m.planner, step_rule="paper"))).run()
+    peak = paper_run[int(np.argmax([r.max_flow_bps for r in paper_run]))]
+    planner = Planner(m)
+    held = planner.advance(peak.uav_positions_m)
+    # the plan from the peak (the paper rule's next iterations) only climbs lambda_2 down the flow
+    assert held.step_m == 0.0 and planner.last_model_iterations == 0 and planner.last_planned_iterations > 1
+    np.testing.assert_array_equal(held.uav_positions_m, peak.uav_positions_m)
+    assert held.max_flow_bps == pytest.approx(peak.max_flow_bps, rel=1e-9)
+    assert any("holding" in e for e in held.events)
+    # under "last" the same call flies on along the plan
+    last = Planner(m.replace(planner=dataclasses.replace(m.planner, lookahead_end="last")))
+    assert last.advance(peak.uav_positions_m).step_m > 0.0

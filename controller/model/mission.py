@@ -74,6 +74,10 @@ PLANE_MODES = ("3d", "xy", "xz", "yz")
 #: model iterations planned ahead within one control period's reach (``"lookahead"``, the default;
 #: :mod:`controller.optim.planner`).
 STEP_RULES = ("paper", "lookahead")
+#: ``planner.lookahead_end``: where the ``"lookahead"`` rule's flights end: the plan's placement of
+#: highest max flow (``"best"``, the default) or its last (``"last"``, where the paper rule ends);
+#: :mod:`controller.optim.lookahead`.
+LOOKAHEAD_ENDS = ("best", "last")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -194,7 +198,8 @@ class GraphConfig:
 class PlannerConfig:
     """Algorithm 1 settings. ``mode`` restricts motion to 3D or one plane (xy, xz, yz).
 
-    ``step_rule`` (:data:`STEP_RULES`) says how many model iterations one flown iteration takes.
+    ``step_rule`` (:data:`STEP_RULES`) says how many model iterations one flown iteration takes;
+    ``lookahead_end`` (:data:`LOOKAHEAD_ENDS`) where the ``"lookahead"`` rule's flights end.
     """
 
     objective: str = "lambda2"
@@ -205,6 +210,7 @@ class PlannerConfig:
     min_power_stage: bool = True
     softmin_temperature_bps: float = 1000.0
     step_rule: str = "lookahead"
+    lookahead_end: str = "best"
 
 
 @dataclass(frozen=True)
@@ -510,6 +516,7 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Pat
         softmin_temperature_bps=pl.number("softmin_temperature_bps", PlannerConfig.softmin_temperature_bps,
                                           low=0.0, low_open=True, high=1e12),
         step_rule=pl.string("step_rule", PlannerConfig.step_rule, choices=STEP_RULES),
+        lookahead_end=pl.string("lookahead_end", PlannerConfig.lookahead_end, choices=LOOKAHEAD_ENDS),
     )
     pl.finish()
 

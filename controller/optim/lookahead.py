@@ -22,8 +22,15 @@ The picks (:data:`LOOKAHEAD_PICKS`, compared in docs/RESULTS.md "Mission time" b
 - ``"furthest"``: the latest placement within the reach; ``"first_exit"``: the last placement
   before the plan first leaves the reach; ``"best"``: the highest flow within the reach.
 
-Every pick ends at the plan's last placement, so a run flown through them ends where the paper
-rule's does. Cost: ``O(T^2 N)`` distance tests for ``T`` placements of ``N`` UAVs.
+Where the flights end (``planner.lookahead_end``). ``"last"``: at the plan's last placement, so a
+run flown through them ends where the paper rule's does. ``"best"`` (the default): at the plan's
+placement of highest max flow (:func:`best_end`), or nowhere (the vehicles hold) when no planned
+placement beats the flow where they are. The paper rule climbs lambda_2, not the flow, and on
+the paper's SI layouts its flow passes a peak and falls back before the stopping test fires, by
+by up to 26% without eta (``python benchmarks/mission_time.py --candidates``, docs/RESULTS.md
+"Mission time"); flying to the best iterate keeps that peak, at least the last's flow by
+construction.
+Cost: ``O(T^2 N)`` distance tests for ``T`` placements of ``N`` UAVs.
 """
 
 from __future__ import annotations
@@ -38,6 +45,7 @@ __all__ = [
     "LOOKAHEAD_GOOD_FRACTION",
     "LOOKAHEAD_PICKS",
     "REACH_RTOL",
+    "best_end",
     "flight_clock_s",
     "max_displacement_m",
     "waypoints",
@@ -75,8 +83,8 @@ def _flight_periods(x_m: NDArray[np.float64], reach_m: float) -> list[NDArray[np
 
 
 def waypoints(x_m: NDArray[np.float64], flow_bps: NDArray[np.float64], reach_m: float,
-              pick: str = "good_first") -> list[int]:
-    """The placements to fly to, in order, ending at the last one (see the module docstring).
+              pick: str = "good_first", end: int | None = None) -> list[int]:
+    """The placements to fly to, in order, ending at placement ``end`` (see the module docstring).
 
     Parameters
     ----------
@@ -88,18 +96,25 @@ def waypoints(x_m: NDArray[np.float64], flow_bps: NDArray[np.float64], reach_m: 
         Largest move of any UAV in one control period, m.
     pick:
         One of :data:`LOOKAHEAD_PICKS`.
+    end:
+        The placement the flights end at, ``0..T`` (default ``T``, the plan's last;
+        :func:`best_end` gives the plan's best). Placements after it are not flown to.
 
     Returns
     -------
-    Indices into ``x_m`` (``1..T``), increasing, the last one ``T``; empty when ``T = 0``.
+    Indices into ``x_m`` (``1..end``), increasing, the last one ``end``; empty when ``end = 0``.
     """
     if pick not in LOOKAHEAD_PICKS:
         raise ValueError(f"unknown lookahead pick {pick!r}")
     x = np.asarray(x_m, dtype=float)
     flows = np.asarray(flow_bps, dtype=float)
-    n = x.shape[0] - 1
+    n = x.shape[0] - 1 if end is None else int(end)
+    if not 0 <= n <= x.shape[0] - 1:
+        raise ValueError(f"end {end} is not a placement of the plan (0..{x.shape[0] - 1})")
     if n <= 0:
         return []
+    x = x[: n + 1]
+    flows = flows[: n + 1]
     periods = _flight_periods(x, reach_m)
 
     def fewest_to(target: int) -> NDArray[np.float64]:
@@ -144,6 +159,19 @@ def waypoints(x_m: NDArray[np.float64], flow_bps: NDArray[np.float64], reach_m: 
         i = i + 1 + int(cand[-1])
         out.append(i)
     return out
+
+
+def best_end(flow_bps: NDArray[np.float64], start_flow_bps: float) -> int:
+    """The plan's placement of highest max flow (``1..T``; the first of equal ones), or 0 when none
+    beats ``start_flow_bps``, the flow where the vehicles are (``planner.lookahead_end = "best"``).
+
+    ``flow_bps`` is ``(T+1,)`` as :func:`waypoints` takes it (entry 0 is not used).
+    """
+    flows = np.asarray(flow_bps, dtype=float)[1:]
+    if flows.size == 0:
+        return 0
+    k = int(np.argmax(flows))  # the first maximum: the fewest model iterations to it
+    return k + 1 if flows[k] > start_flow_bps else 0
 
 
 def flight_clock_s(step_m: Sequence[float], control_period_s: float, max_speed_m_s: float

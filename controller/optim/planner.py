@@ -80,9 +80,12 @@ mission loop calls, and :meth:`Planner.run`). ``"paper"``: one model iteration p
 previous one's targets, holding its caps, with the stopping test above) and the vehicles fly to a
 subsequence of them, each within :attr:`Planner.reach_m` (``max_speed_m_s * control_period_s``)
 of the last, chosen by :meth:`Planner._waypoints`: the fewest flights to an iterate with
-:data:`LOOKAHEAD_GOOD_FRACTION` of the plan's final flow, then the fewest to its end. The model
-trajectory is the paper rule's, so :meth:`run` ends at the same placement, powers and flow in
-fewer flown iterations (``python benchmarks/mission_time.py``: the comparison, and the candidate
+:data:`LOOKAHEAD_GOOD_FRACTION` of the flow where the flights end, then the fewest on to that end.
+They end (``planner.lookahead_end``) at the plan's iterate of highest max flow (``"best"``, the
+default; the vehicles hold when no planned iterate beats the flow where they are) or at its last
+(``"last"``). The model trajectory is the paper rule's, so under ``"last"`` :meth:`run` ends at
+the same placement, powers and flow in fewer flown iterations, and under ``"best"`` at the best
+flow that trajectory passes (``python benchmarks/mission_time.py``: the comparison, and the candidate
 picks of :data:`LOOKAHEAD_PICKS`, in docs/RESULTS.md "Mission time"). A step that starts exactly
 where the last one ended reuses its geometry and caps (bit for bit what an evaluation gives).
 
@@ -161,6 +164,7 @@ class Planner(ModelStep):
             raise InputError("lookahead_pick", lookahead_pick, f"one of {', '.join(LOOKAHEAD_PICKS)}")
         self.lookahead_pick = lookahead_pick
         self.step_rule = mission.planner.step_rule
+        self.lookahead_end = mission.planner.lookahead_end
         #: Model iterations behind each flown iteration of the last :meth:`run` (all 1 under ``"paper"``).
         self.flown_model_iterations: list[int] = []
         #: Model iterations leading to the target of the last :meth:`advance`, and planned by it.
@@ -213,14 +217,18 @@ class Planner(ModelStep):
             pos, held = res.uav_positions_m, self.held_powers(res)
         return plan, False
 
-    def _waypoints(self, start_m: NDArray[np.float64], plan: list[IterationResult]) -> list[int]:
-        """Which model iterates of ``plan`` to fly to (indices ``1..len(plan)``; 0 is ``start_m``).
+    def _waypoints(self, start_m: NDArray[np.float64], plan: list[IterationResult],
+                   start_flow_bps: float) -> list[int]:
+        """Which model iterates of ``plan`` to fly to (indices ``1..len(plan)``; 0 is ``start_m``,
+        whose max flow is ``start_flow_bps``); empty when the vehicles should hold.
 
-        :func:`controller.optim.lookahead.waypoints` with this planner's reach and ``lookahead_pick``.
+        :func:`controller.optim.lookahead.waypoints` with this planner's reach and ``lookahead_pick``,
+        ending where ``planner.lookahead_end`` says (:func:`controller.optim.lookahead.best_end`).
         """
         x = np.stack([np.asarray(start_m, dtype=float).reshape(-1, 3)] + [r.uav_positions_m for r in plan])
         flows = np.array([math.nan] + [r.max_flow_bps for r in plan])
-        return lookahead.waypoints(x, flows, self.reach_m, self.lookahead_pick)
+        end = lookahead.best_end(flows, start_flow_bps) if self.lookahead_end == "best" else len(plan)
+        return lookahead.waypoints(x, flows, self.reach_m, self.lookahead_pick, end=end)
 
     def advance(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64] | None = None) -> IterationResult:
         """One flown iteration under ``planner.step_rule`` from the given (measured) positions (mission ENU m).
@@ -237,8 +245,18 @@ class Planner(ModelStep):
             return self.step(uav_m, p_w)
         uav = np.asarray(uav_m, dtype=float).reshape(-1, 3)
         p = None if p_w is None else np.asarray(p_w, dtype=float).reshape(-1)
+        # under "best" the flow where the vehicles are decides whether any planned placement is worth
+        # flying to (one evaluation, against the plan's LOOKAHEAD_MAX_ITERATIONS steps)
+        here = self.evaluate(uav, iteration=self._iteration) if self.lookahead_end == "best" else None
         plan, _ = self._plan_model(uav, p, None, 0, LOOKAHEAD_MAX_ITERATIONS)
-        j = self._waypoints(uav, plan)[0]
+        wps = self._waypoints(uav, plan, math.nan if here is None else here.max_flow_bps)
+        if not wps:
+            assert here is not None  # only "best" can leave nothing to fly to
+            self.last_model_iterations, self.last_planned_iterations = 0, len(plan)
+            return dataclasses.replace(here, events=(
+                f"lookahead: none of {len(plan)} planned placements beats the max flow here "
+                f"({here.max_flow_bps:.1f} bit/s): holding",))
+        j = wps[0]
         self.last_model_iterations, self.last_planned_iterations = j, len(plan)
         chosen = plan[j - 1]
         return dataclasses.replace(chosen, step_m=max_displacement_m(chosen.uav_positions_m, uav),
@@ -294,7 +312,7 @@ class Planner(ModelStep):
         plan, self.converged = self._plan_model(results[0].uav_positions_m, self.held_powers(results[0]),
                                                 results[0], 0, int(self.config.max_iterations))
         before, at = results[0], 0
-        for j in self._waypoints(before.uav_positions_m, plan):
+        for j in self._waypoints(before.uav_positions_m, plan, before.max_flow_bps):
             chosen = plan[j - 1]
             res = dataclasses.replace(chosen, iteration=len(results),
                                       step_m=max_displacement_m(chosen.uav_positions_m, before.uav_positions_m),
