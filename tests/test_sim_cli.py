@@ -67,7 +67,7 @@ def test_sim_json_shape(paper_result: tuple[dict, str]) -> None:
     assert "max flow" in lines[-1] and "lambda2" in lines[-1] and "worst margin" in lines[-1]
 
 
-def test_sim_writes_null_for_infinite_thresholds(tmp_path: Path) -> None:
+def test_sim_writes_null_for_infinite_thresholds(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     text = PAPER.read_text(encoding="utf-8").replace("i_th_dbm = -30.0", "i_th_dbm = inf")
     text = text.replace("max_iterations = 200", "max_iterations = 3")
     mission = tmp_path / "nocap.toml"
@@ -79,8 +79,11 @@ def test_sim_writes_null_for_infinite_thresholds(tmp_path: Path) -> None:
     doc = json.loads(raw)
     assert doc["i_th_dbm"] == [None] * 7
     assert doc["worst_margin_db"] is None
-    # the cap counts model iterations; the default rule flies fewer
-    assert doc["model_iterations"] == 3 and doc["iterations"] == doc["flown_iterations"] <= 3
+    # the cap counts planned model iterations; the default rule flies fewer, to the best of them
+    assert "(3 planned, step rule lookahead)" in capsys.readouterr().err
+    assert doc["model_iterations"] <= 3 and doc["iterations"] == doc["flown_iterations"] <= doc["model_iterations"]
+    best = max(h["max_flow_bps"] for h in doc["history"])
+    assert doc["max_flow_bps"] == best
 
 
 def test_sim_rejects_a_bad_mission_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

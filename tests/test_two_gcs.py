@@ -235,3 +235,54 @@ def test_mock_with_only_a_gcs_address_hears_only_that_peer() -> None:
         sw.stop()
     with pytest.raises(ValueError, match="0 with a gcs"):
         MockSwarm(count=1, base_port=None, max_channels=0)
+
+
+def test_a_station_heard_once_a_second_is_refused_before_anything_is_commanded(tmp_path: Path) -> None:
+    """Another station that sends its heartbeat once per (vehicle) second, as QGroundControl and
+    MAVProxy do, starting after the controller's first contact: the controller listens for
+    ``other_gcs_listen_s`` (3 s) before its first mode change, hears it and refuses, with nothing
+    but telemetry requests sent (no GUIDED, no arming)."""
+    import threading
+
+    from test_bad_input import BASE
+
+    from controller.flight.embedded import swarm_links
+    from controller.flight.mission_loop import MissionLoop
+    from controller.model.mission import load_mission
+
+    speedup = 5.0
+    path = tmp_path / "m.toml"
+    path.write_text(BASE.replace("[vehicles]\n", "[vehicles]\nmock_ekf_warmup_s = 0.0\n"), encoding="utf-8")
+    mission = load_mission(path)
+    assert mission.vehicles.other_gcs_listen_s == 3.0  # the default
+    swarm = MockSwarm(mission=mission, base_port=None, speedup=speedup, ekf_warmup_s=0.0).start()
+    stop = threading.Event()
+    other = _udp()
+    mav = M.MAVLink(None, srcSystem=200, srcComponent=190)
+
+    def station() -> None:
+        stop.wait(1.5 / speedup)  # its first heartbeat 1.5 vehicle seconds in
+        while not stop.is_set():
+            for port in swarm.ports:
+                other.sendto(_gcs_heartbeat(mav), ("127.0.0.1", port))
+            stop.wait(1.0 / speedup)
+
+    async def main() -> MissionLoop:
+        b = make_backend("pymavlink", mission.origin, ack_timeout_s=0.3, retries=5, gcs_heartbeat_period_s=0.05)
+        loop = MissionLoop(mission, b, swarm_links(swarm, mission.uav_sysids), time_scale=speedup)
+        with pytest.raises(MissionAbort, match=r"another ground station \(system id 200\)"):
+            await loop.run()
+        return loop
+
+    sender = threading.Thread(target=station, daemon=True)
+    sender.start()
+    try:
+        loop = asyncio.run(main())
+    finally:
+        stop.set()
+        sender.join(timeout=5)
+        other.close()
+        swarm.stop()
+    phases = [e.get("phase") for e in loop.events if e["kind"] == "phase"]
+    assert "adopt" not in phases and "guided" not in phases and "arm_and_takeoff" not in phases
+    assert not any(v.armed for v in swarm.vehicles)

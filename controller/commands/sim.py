@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     write_result(doc, args.out)
     initial = results[0].max_flow_bps
     print(f"max flow {initial:.1f} -> {last.max_flow_bps:.1f} bit/s in {last.iteration} flown iterations "
-          f"({doc['model_iterations']} planned, step rule {doc['step_rule']}), flight time "
+          f"({planner.planned_model_iterations} planned, step rule {doc['step_rule']}), flight time "
           f"{doc['flight_time_s']:.1f} s at {doc['control_period_s']:g} s per control period"
           f"{'' if converged else ' (iteration cap)'}", file=sys.stderr)
     return 0

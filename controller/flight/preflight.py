@@ -11,6 +11,8 @@ One job: the sequence before the first iteration of Algorithm 1, for vehicles fo
    GUIDED and arming until its EKF has a position; the wait shows why (EKF flags, STATUSTEXT);
 3. read FS_GCS_ENABLE (``vehicles.gcs_failsafe``: warn, require or ignore) and set WPNAV_SPEED to
    ``safety.max_speed_m_s`` (confirmed), so the vehicles fly at the speed the plan assumes;
+   under ``other_gcs = "refuse"`` let ``other_gcs_listen_s`` pass from first contact, listening
+   for another station's routed heartbeat, before anything changes a mode or arms;
 4. adopt each vehicle as it is, judged from EXTENDED_SYS_STATE's landed state, the armed flag, the
    mode and the relative altitude: armed in the air in GUIDED, flown from where it is (never sent
    NAV_TAKEOFF); in LAND or RTL, waited for until landed and disarmed (``adopt_wait_s``), or taken
@@ -109,6 +111,7 @@ class Preflight:
         ml.event("phase", phase="connect", links=len(ml.links))
         await b.connect(ml.links)
         await self.first_contact(sysids)
+        contact_s = time.monotonic()
         ml.refuse_if_controlled(sysids)
         # the radio is on from boot: its lowest setting before anything else (power_policy)
         await ml.caps.write_lowest(sysids, strict=True)
@@ -118,6 +121,7 @@ class Preflight:
         ml.event("phase", phase="wait_position")
         await self.wait_positions(sysids, ml.wall(cfg.ekf_timeout_s), progress=True)
         await self.check_parameters(sysids)
+        await self.listen_for_other_gcs(sysids, contact_s)
         await self.bring_up(sysids)
         await self.fly_to_initial(sysids)
         read = await ml.guard.all(sysids, lambda s: b.get_param(s, cfg.power_param, cfg.power_param_component))
@@ -205,6 +209,24 @@ class Preflight:
         """Whether the vehicle is surely on the ground: the landed state and the altitude agree."""
         st = self.ml.backend.state(sysid)
         return st.landed_state == LANDED_ON_GROUND and bool(st.relative_alt_m <= GROUND_ALT_M)
+
+    async def listen_for_other_gcs(self, sysids: Sequence[int], contact_s: float) -> None:
+        """Under ``vehicles.other_gcs = "refuse"``, listen ``other_gcs_listen_s`` (vehicle seconds) from
+        first contact before the first mode change or arming, then refuse a swarm another station
+        commands.
+
+        A ground station's heartbeat reaches the other links of a vehicle only as often as that
+        station sends it (1 Hz for QGroundControl and MAVProxy), so a controller that takes the
+        vehicles sooner after first contact can miss it: the default listens for three of its
+        heartbeats. Most of the window passes anyway, in the EKF wait and the parameter checks.
+        """
+        ml = self.ml
+        if ml.cfg.other_gcs != "refuse":
+            return
+        left_s = contact_s + ml.wall(ml.cfg.other_gcs_listen_s) - time.monotonic()
+        if left_s > 0:
+            await asyncio.sleep(left_s)
+        ml.refuse_if_controlled(sysids)
 
     async def bring_up(self, sysids: Sequence[int]) -> None:
         """Adopt every vehicle in the state it is found in (see the module docstring), then take off

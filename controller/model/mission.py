@@ -251,6 +251,7 @@ class VehiclesConfig:
     end_action: str = "land"
     loss_policy: str = "replan"
     other_gcs: str = "refuse"
+    other_gcs_listen_s: float = 3.0
     mock_base_port: int = 14560
     mock_speedup: float = 10.0
     mock_ekf_warmup_s: float = 2.0
@@ -554,6 +555,7 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Pat
         end_action=v.string("end_action", vd.end_action, choices=("land", "rtl", "hold")),
         loss_policy=v.string("loss_policy", vd.loss_policy, choices=("replan", "abort")),
         other_gcs=v.string("other_gcs", vd.other_gcs, choices=("refuse", "continue", "abort")),
+        other_gcs_listen_s=v.number("other_gcs_listen_s", vd.other_gcs_listen_s, low=0.0, high=3600.0),
         mock_base_port=v.integer("mock_base_port", vd.mock_base_port, low=1024, high=65535 - count),
         mock_speedup=v.number("mock_speedup", vd.mock_speedup, low=0.1, high=1000.0),
         mock_ekf_warmup_s=v.number("mock_ekf_warmup_s", vd.mock_ekf_warmup_s, low=0.0, high=3600.0),

@@ -170,6 +170,9 @@ class Planner(ModelStep):
         #: Model iterations leading to the target of the last :meth:`advance`, and planned by it.
         self.last_model_iterations = 0
         self.last_planned_iterations = 0
+        #: Model iterations the last :meth:`run` planned (under ``lookahead_end = "best"`` the flights
+        #: may end before the last of them).
+        self.planned_model_iterations = 0
         #: Whether the last :meth:`run` stopped by the convergence test (not the iteration cap).
         self.converged = False
 
@@ -277,6 +280,7 @@ class Planner(ModelStep):
         self.converged = False
         self.stage1_mismatches = 0
         self.flown_model_iterations = []
+        self.planned_model_iterations = 0
         results = [self.evaluate(self.mission.uav_initial_m, iteration=0)]
         if progress is not None:
             progress(results[0])
@@ -291,6 +295,7 @@ class Planner(ModelStep):
             if progress is not None:
                 progress(res)
             self.flown_model_iterations.append(1)
+            self.planned_model_iterations += 1
             if abs(res.max_flow_bps - prev.max_flow_bps) <= eps:
                 stalled += 1
                 if stalled >= 2 or res.step_m == 0.0:
@@ -311,6 +316,7 @@ class Planner(ModelStep):
         """
         plan, self.converged = self._plan_model(results[0].uav_positions_m, self.held_powers(results[0]),
                                                 results[0], 0, int(self.config.max_iterations))
+        self.planned_model_iterations = len(plan)
         before, at = results[0], 0
         for j in self._waypoints(before.uav_positions_m, plan, before.max_flow_bps):
             chosen = plan[j - 1]
