@@ -73,7 +73,7 @@ from numpy.typing import NDArray  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from controller.model.mission import Mission, parse_mission  # noqa: E402
+from controller.model.mission import Mission, parse_mission, si_layout  # noqa: E402
 from controller.model.spectral import ObjectiveValue, fiedler_dense, node_weights, softmin  # noqa: E402
 from controller.optim.planner import STAGE1_OSQP_MAX_UAVS, Planner  # noqa: E402
 from controller.optim.reuse_planner import SchedulePlanner, make_planner  # noqa: E402
@@ -82,6 +82,9 @@ from controller.optim.reuse_planner import SchedulePlanner, make_planner  # noqa
 REUSE_HOPS = 3
 
 FD_STEP_M = 1e-4
+
+#: The mission format's coordinate range (m): a longer line is validated shorter and stretched.
+MAX_COORD_M = 100_000.0
 
 
 def scenario(n_uav: int, topology: str, min_power_stage: bool) -> Mission:
@@ -106,7 +109,24 @@ def scenario(n_uav: int, topology: str, min_power_stage: bool) -> Mission:
         # more UAVs than MAVLink system ids: the planner does not care, so give the validator a
         # count without ids by building a smaller mission and swapping the placement in
         small = dict(doc, uavs={"initial_m": doc["uavs"]["initial_m"][:1]})
+        if length > MAX_COORD_M:
+            # beyond the mission format's coordinate range (N = 16384 spans 364 km): validate the
+            # same mission at a legal length, then swap in the UE, the SI layout (the very draw
+            # the parser makes) and the geofence
+            small["nodes"] = dict(doc["nodes"], ue_m=[1000.0, 0.0, 25.0])
+            small["interference"] = dict(doc["interference"], layout=dict(doc["interference"]["layout"],
+                                                                          x_range_m=[0.0, 1000.0]))
+            small["safety"] = {"geofence_min_m": [-100.0, -150.0], "geofence_max_m": [1100.0, 150.0]}
         m = parse_mission(small, source="bench")
+        if length > MAX_COORD_M:
+            lay = doc["interference"]["layout"]
+            si = si_layout(lay["count"], lay["seed"], lay["x_range_m"], lay["y_range_m"], lay["altitude_m"])
+            m = m.replace(ue_m=np.asarray(doc["nodes"]["ue_m"], dtype=float),
+                          interference=dataclasses.replace(m.interference, si_m=si,
+                                                           si_power_dbm=np.full(si.shape[0], 30.0),
+                                                           i_th_dbm=np.full(si.shape[0], -30.0)),
+                          safety=dataclasses.replace(m.safety, geofence_min_m=(-100.0, -150.0),
+                                                     geofence_max_m=(length + 100.0, 150.0)))
         return m.replace(uav_initial_m=np.asarray(doc["uavs"]["initial_m"]), uav_sysids=tuple(range(n_uav)))
     return parse_mission(doc, source="bench")
 
