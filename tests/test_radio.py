@@ -203,19 +203,26 @@ def test_the_compiled_link_kernels_are_their_python_code(monkeypatch: pytest.Mon
     rng = np.random.default_rng(1)
     p = rng.uniform(0.01, 0.1, n_uav)
 
-    def run() -> tuple[Any, Any, np.ndarray]:
+    def run() -> tuple[Any, Any, np.ndarray, np.ndarray, np.ndarray]:
         state = model.evaluate(uav, p)
         repowered = model.with_powers(state, 0.5 * p)
         g = rng.standard_normal(state.topology.n_edges)
-        return state, repowered, model.rate_vjp(state, g)
+        return (state, repowered, model.rate_vjp(state, g), model.uav_interference_at(uav, 0.5 * p),
+                model.worst_interference_w(repowered))
 
     rng = np.random.default_rng(1)
     fast = run()
     assert fast[0].pair_i.size > n_uav // 2  # the safety term is really exercised
-    for name in ("sigmoid", "dense_pairs", "hop_rates", "link_state", "rate_vjp"):
+    # the on-demand interference and its per-SI maximum are the evaluation's, bit for bit
+    np.testing.assert_array_equal(fast[3], model.uav_interference_w(fast[1]))
+    np.testing.assert_array_equal(fast[4], model.uav_interference_w(fast[1]).max(axis=0))
+    for name in ("sigmoid", "dense_pairs", "hop_rates", "link_state", "rate_vjp", "si_distances", "si_gains",
+                 "si_worst_w"):
         monkeypatch.setattr(lk, name, getattr(lk, name).py_func)
     rng = np.random.default_rng(1)
     slow = run()
+    np.testing.assert_allclose(fast[3], slow[3], rtol=1e-12)
+    np.testing.assert_array_equal(fast[4], slow[4])
     for field_name in ("d_m", "h2", "u_hop", "den_w", "coef", "sir", "rates_bps", "interference_rx_w",
                        "safety_sum_w", "pair_d_m", "si_d_m", "si_h2"):
         np.testing.assert_allclose(getattr(fast[0], field_name), getattr(slow[0], field_name), rtol=1e-12,

@@ -30,7 +30,8 @@ import numpy as np
 from numba import types as _nt
 from numpy.typing import NDArray
 
-__all__ = ["dense_pairs", "hop_rates", "link_state", "power_caps", "rate_vjp", "sigmoid"]
+__all__ = ["dense_pairs", "hop_rates", "link_state", "power_caps", "rate_vjp", "si_distances", "si_gains", "si_worst_w",
+           "sigmoid"]
 
 _f = _nt.float64
 _i = _nt.int64
@@ -84,7 +85,7 @@ def hop_rates(p_node_w: NDArray[np.float64], tx: NDArray[np.intp], coef: NDArray
         rates_out[e] = half_b_over_ln2 * (math.log1p(sir_out[e]) + math.log1p(sir_out[n_edges + e]))
 
 
-@numba.njit(_nt.Tuple((_mat, _mat, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec))(
+@numba.njit(_nt.Tuple((_mat, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec))(
     _mat, _vec, _ivec, _ivec, _vec, _vec, _f, _mat, _vec, _mat, _f,
     _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f, _f, _f), cache=True, error_model="numpy")
 def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, si_power_w, g2_si,  # type: ignore[no-untyped-def]
@@ -92,19 +93,22 @@ def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, s
                floor_w, half_b_over_ln2):
     """Every link quantity of one configuration (``RadioModel.evaluate``'s arithmetic).
 
-    Returns ``(si_d_m, si_h2, si_gain_max, interference_rx_w, safety_sum_w, d_m, h2, u_hop, den_w,
-    coef, sir, rates_bps)``, the :class:`~controller.model.radio.LinkState` fields of the same names
+    Returns ``(si_h2, si_gain_max, interference_rx_w, safety_sum_w, d_m, h2, u_hop, den_w, coef,
+    sir, rates_bps)``, the :class:`~controller.model.radio.LinkState` fields of the same names
     (``si_gain_max``: each node's largest gain to an SI, 0 without SIs).
-    ``floor_w`` is added to every SIR denominator (``radio.SAFETY_TOL_W``). The node-SI loop is the
-    one ``O(N M)`` part; it writes two ``(N+2, M)`` arrays and nothing per axis (:func:`rate_vjp`
-    forms the node-minus-SI vectors again), so at N = 4096, M = 448 it is bound by ``d ** -alpha``
-    rather than by memory traffic.
+    ``floor_w`` is added to every SIR denominator (``radio.SAFETY_TOL_W``). ``g2_si`` holds the
+    ``(N+2, M)`` fading draws of the node-SI links, or no rows without fading (every draw 1: the
+    gain is then ``gain_scale d^-alpha``, bit for bit what ``1.0 * gain_scale d^-alpha`` gives).
+    The node-SI loop is the one ``O(N M)`` part: one ``d ** -alpha`` per node and SI (its cost
+    bounds the evaluation), the interference sum and the largest gain reduced in the same pass, and
+    one ``(N+2, M)`` array written (the gains, which the VJP and the interference report need); the
+    distances are not stored (:func:`si_distances`, and :func:`rate_vjp` forms them again).
     """
     n = nodes_m.shape[0]
     m = si_m.shape[0]
     n_hops = tx.shape[0]
+    faded = g2_si.shape[0] > 0
     # SI interference at every primary node (the SIs are ground nodes: A2G)
-    si_d = np.empty((n, m))
     si_h2 = np.empty((n, m))
     si_gain_max = np.zeros(n)
     interference = np.zeros(n)
@@ -117,8 +121,7 @@ def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, s
             dy = ya - si_m[s, 1]
             dz = za - si_m[s, 2]
             d = math.sqrt(dx * dx + dy * dy + dz * dz)
-            si_d[a, s] = d
-            g = g2_si[a, s] * gain_scale * d ** (-alpha_a2g)
+            g = (g2_si[a, s] * gain_scale if faded else gain_scale) * d ** (-alpha_a2g)
             si_h2[a, s] = g
             acc += g * si_power_w[s]
             if g > top:
@@ -151,18 +154,20 @@ def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, s
     sir = np.empty(n_hops)
     rates = np.empty(n_hops // 2)
     hop_rates(p_node_w, tx, coef, half_b_over_ln2, sir, rates)
-    return si_d, si_h2, si_gain_max, interference, safety, d_hop, h2, u_hop, den, coef, sir, rates
+    return si_h2, si_gain_max, interference, safety, d_hop, h2, u_hop, den, coef, sir, rates
 
 
-@numba.njit(_mat(_vec, _mat, _ivec, _ivec, _vec, _vec, _vec, _vec, _vec, _vec, _mat, _mat, _mat, _f,
+@numba.njit(_mat(_vec, _mat, _ivec, _ivec, _vec, _vec, _vec, _vec, _vec, _vec, _mat, _mat, _f,
                  _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f), cache=True, error_model="numpy")
-def rate_vjp(g_edge, nodes_m, tx, rx, alpha_hop, sir, den_w, d_m, u_hop, si_power_w, si_h2, si_d_m,  # type: ignore[no-untyped-def]
+def rate_vjp(g_edge, nodes_m, tx, rx, alpha_hop, sir, den_w, d_m, u_hop, si_power_w, si_h2,  # type: ignore[no-untyped-def]
              si_m, alpha_a2g, pair_i, pair_j, pair_d_m, chi_w, zeta, kappa, ln_y0, r_int_m,
              half_b_over_ln2):
     """``(n, 3)`` ``sum_e g_e d a_e / d r_node`` for every node (``RadioModel.rate_vjp``'s arithmetic).
 
     The three position dependences (gain, SI interference at the receiver, safety sum with the
-    transmitter's own term removed) are those of ``RadioModel.rate_vjp``'s docstring.
+    transmitter's own term removed) are those of ``RadioModel.rate_vjp``'s docstring. The node-SI
+    distances are formed again from ``nodes_m`` and ``si_m`` exactly as :func:`link_state` forms
+    them (same operations, same bits), so the evaluation need not store them.
     """
     n = nodes_m.shape[0]
     n_hops = tx.shape[0]
@@ -185,10 +190,16 @@ def rate_vjp(g_edge, nodes_m, tx, rx, alpha_hop, sir, den_w, d_m, u_hop, si_powe
     for a in range(n):
         if c_node[a] == 0.0:
             continue
+        xa, ya, za = nodes_m[a, 0], nodes_m[a, 1], nodes_m[a, 2]
         for s_ in range(si_power_w.shape[0]):
-            c = -c_node[a] * si_power_w[s_] * si_h2[a, s_] * (-alpha_a2g) / (si_d_m[a, s_] * si_d_m[a, s_])
-            for ax in range(3):
-                grad[a, ax] += c * (nodes_m[a, ax] - si_m[s_, ax])
+            dx = xa - si_m[s_, 0]
+            dy = ya - si_m[s_, 1]
+            dz = za - si_m[s_, 2]
+            d = math.sqrt(dx * dx + dy * dy + dz * dz)
+            c = -c_node[a] * si_power_w[s_] * si_h2[a, s_] * (-alpha_a2g) / (d * d)
+            grad[a, 0] += c * dx
+            grad[a, 1] += c * dy
+            grad[a, 2] += c * dz
     if pair_i.shape[0] == 0:
         return grad
     # safety sum: every pair (p, q) within the cutoff, with p and with q as the receiver
@@ -233,3 +244,58 @@ def power_caps(uav_si_gain, i_th_w, p_max_w):  # type: ignore[no-untyped-def]
                 c = q
         caps[i] = c
     return caps
+
+
+@numba.njit(_mat(_mat, _mat), cache=True, error_model="numpy")
+def si_distances(nodes_m, si_m):  # type: ignore[no-untyped-def]
+    """``(n, M)`` node-SI distances (m), formed exactly as :func:`link_state` forms them."""
+    n = nodes_m.shape[0]
+    m = si_m.shape[0]
+    out = np.empty((n, m))
+    for a in range(n):
+        xa, ya, za = nodes_m[a, 0], nodes_m[a, 1], nodes_m[a, 2]
+        for s in range(m):
+            dx = xa - si_m[s, 0]
+            dy = ya - si_m[s, 1]
+            dz = za - si_m[s, 2]
+            out[a, s] = math.sqrt(dx * dx + dy * dy + dz * dz)
+    return out
+
+
+@numba.njit(_mat(_mat, _mat, _mat, _f, _f), cache=True, error_model="numpy")
+def si_gains(nodes_m, si_m, g2_si, gain_scale, alpha_a2g):  # type: ignore[no-untyped-def]
+    """``(n, M)`` node-SI gains, exactly :func:`link_state`'s ``si_h2`` for these rows of ``nodes_m``.
+
+    ``g2_si`` as :func:`link_state`'s (its rows those of ``nodes_m``), or no rows without fading.
+    """
+    n = nodes_m.shape[0]
+    m = si_m.shape[0]
+    faded = g2_si.shape[0] > 0
+    out = np.empty((n, m))
+    for a in range(n):
+        xa, ya, za = nodes_m[a, 0], nodes_m[a, 1], nodes_m[a, 2]
+        for s in range(m):
+            dx = xa - si_m[s, 0]
+            dy = ya - si_m[s, 1]
+            dz = za - si_m[s, 2]
+            d = math.sqrt(dx * dx + dy * dy + dz * dz)
+            out[a, s] = (g2_si[a, s] * gain_scale if faded else gain_scale) * d ** (-alpha_a2g)
+    return out
+
+
+@numba.njit(_vec(_vec, _mat), cache=True, error_model="numpy")
+def si_worst_w(p_node_w, si_h2):  # type: ignore[no-untyped-def]
+    """``(M,)`` ``max_i P_i |h_im|^2`` over the UAV rows ``1..n-2`` (W): the worst interference per SI.
+
+    Exactly ``(p_node_w[1:-1, None] * si_h2[1:-1]).max(axis=0)`` (a product rounds the same way, a
+    maximum is exact; a NaN wins as in numpy) without the ``(N, M)`` product.
+    """
+    n, m = si_h2.shape
+    worst = np.full(m, -np.inf)
+    for a in range(1, n - 1):
+        p = p_node_w[a]
+        for s in range(m):
+            v = p * si_h2[a, s]
+            if v > worst[s] or v != v:
+                worst[s] = v
+    return worst

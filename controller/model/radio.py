@@ -202,10 +202,15 @@ class LinkState:
         ``(N+2,)`` ``chi sum_{k != j} u(d_jk / r_int)`` at each node, W (truncated at the cutoff).
     pair_i, pair_j, pair_d_m:
         Unordered node pairs within the safety cutoff and their distances.
-    si_d_m, si_h2:
-        ``(N+2, M)`` distances and gains node <-> SI.
+    si_h2:
+        ``(N+2, M)`` gains node <-> SI.
     si_gain_max:
         ``(N+2,)`` each node's largest gain to an SI (``si_h2.max(axis=1)``; 0 without SIs).
+    si_m:
+        ``(M, 3)`` the SI positions (mission ENU, m; the model's array, not a copy).
+    derived:
+        Geometry-only quantities computed on first use (:attr:`si_d_m`); shared, like the geometry,
+        by the states :meth:`RadioModel.with_powers` makes from this one.
     """
 
     topology: Topology
@@ -223,9 +228,22 @@ class LinkState:
     pair_i: NDArray[np.intp]
     pair_j: NDArray[np.intp]
     pair_d_m: NDArray[np.float64]
-    si_d_m: NDArray[np.float64]
     si_h2: NDArray[np.float64]
     si_gain_max: NDArray[np.float64] | None
+    si_m: NDArray[np.float64]
+    derived: dict[str, NDArray[np.float64]] = field(repr=False, compare=False)
+
+    @property
+    def si_d_m(self) -> NDArray[np.float64]:
+        """``(N+2, M)`` distances node <-> SI, m (formed on first use, as the evaluation forms them).
+
+        The evaluation does not store them: only a few callers need them, and at N = 16384 with
+        1792 SIs the array is 235 MB.
+        """
+        d = self.derived.get("si_d_m")
+        if d is None:
+            d = self.derived["si_d_m"] = link_kernels.si_distances(self.nodes_m, self.si_m)
+        return d
 
     @property
     def n_uav(self) -> int:
@@ -260,6 +278,7 @@ class _Structure:
     topology: Topology
     alpha_hop: NDArray[np.float64]
     g2_hop: NDArray[np.float64]
+    #: ``(N+2, M)`` node-SI fading draws; no rows without fading (every draw 1)
     g2_si: NDArray[np.float64]
     #: find safety pairs by a full scan (few nodes) instead of a k-d tree
     dense_scan: bool = field(default=False)
@@ -345,7 +364,7 @@ class RadioModel:
             g2_si = rng.exponential(1.0, size=(n, m))
         else:
             g2_hop = np.ones(2 * topo.n_edges)
-            g2_si = np.ones((n, m))
+            g2_si = np.empty((0, 0))  # every draw 1: the kernels skip the (N+2, M) array of ones
         return _Structure(topology=topo, alpha_hop=alpha_hop, g2_hop=g2_hop, g2_si=g2_si,
                           dense_scan=n <= DENSE_PAIR_LIMIT)
 
@@ -394,7 +413,7 @@ class RadioModel:
         nodes = self.nodes(uav)
         p_node = self.node_powers(p_w)
         pi, pj, pd = self._pairs(s, nodes)
-        (si_d, si_h2, si_max, interference, safety, d, h2, u_hop, den, coef, sir,
+        (si_h2, si_max, interference, safety, d, h2, u_hop, den, coef, sir,
          rates) = link_kernels.link_state(
             nodes, p_node, s.topology.tx, s.topology.rx, s.alpha_hop, s.g2_hop, self.gain_scale,
             self.si_m, self.si_power_w, s.g2_si, self.alpha_a2g, pi, pj, pd, self.chi_w, self.zeta,
@@ -402,7 +421,8 @@ class RadioModel:
         return LinkState(
             topology=s.topology, nodes_m=nodes, p_node_w=p_node, d_m=d, h2=h2, u_hop=u_hop, den_w=den,
             coef=coef, sir=sir, rates_bps=rates, interference_rx_w=interference, safety_sum_w=safety,
-            pair_i=pi, pair_j=pj, pair_d_m=pd, si_d_m=si_d, si_h2=si_h2, si_gain_max=si_max,
+            pair_i=pi, pair_j=pj, pair_d_m=pd, si_h2=si_h2, si_gain_max=si_max, si_m=self.si_m,
+            derived={},
         )
 
     def with_powers(self, state: LinkState, p_w: NDArray[np.float64]) -> LinkState:
@@ -417,6 +437,27 @@ class RadioModel:
     def uav_interference_w(self, state: LinkState) -> NDArray[np.float64]:
         """``(N, M)`` interference ``P_i |h_im|^2`` each UAV puts into each SI, W."""
         return state.p_node_w[1:-1, None] * state.uav_si_gain
+
+    def uav_interference_at(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``(N, M)`` interference each UAV at ``uav_m`` (mission ENU m) puts into each SI at powers ``p_w`` (W).
+
+        Bit for bit :meth:`uav_interference_w` of the state an evaluation at these positions and
+        powers gives (the same gains, :func:`~controller.model.link_kernels.si_gains`), without the
+        rest of the evaluation: what a result reports on demand instead of keeping an ``(N, M)``
+        array per iteration.
+        """
+        uav = np.ascontiguousarray(np.asarray(uav_m, dtype=float).reshape(-1, 3))
+        g2 = self.structure(uav.shape[0]).g2_si
+        gains = link_kernels.si_gains(uav, self.si_m, np.ascontiguousarray(g2[1:-1]) if g2.shape[0] else g2,
+                                      self.gain_scale, self.alpha_a2g)
+        return self.node_powers(p_w)[1:-1, None] * gains
+
+    def worst_interference_w(self, state: LinkState) -> NDArray[np.float64]:
+        """``(M,)`` ``max_i P_i |h_im|^2`` at the state's powers, W: ``uav_interference_w(state).max(axis=0)``.
+
+        One compiled pass over the gains, no ``(N, M)`` product (:func:`~controller.model.link_kernels.si_worst_w`).
+        """
+        return link_kernels.si_worst_w(state.p_node_w, state.si_h2)
 
     def power_caps_w(self, state: LinkState) -> NDArray[np.float64]:
         """``(N,)`` ``p_cap_w = min(P_max, min_m I_th_m / |h_im|^2)`` (``eqn:joint_opt_4``, ``_5``), W."""
@@ -457,7 +498,7 @@ class RadioModel:
         s = self.structure(topo.n_uav)
         grad = link_kernels.rate_vjp(
             g, state.nodes_m, topo.tx, topo.rx, s.alpha_hop, state.sir, state.den_w, state.d_m,
-            state.u_hop, self.si_power_w, state.si_h2, state.si_d_m, self.si_m, self.alpha_a2g,
+            state.u_hop, self.si_power_w, state.si_h2, self.si_m, self.alpha_a2g,
             state.pair_i, state.pair_j, state.pair_d_m, self.chi_w, self.zeta, self.kappa, self._ln_y0,
             self.r_int_m, self._half_b_over_ln2)
         return grad[1:-1]

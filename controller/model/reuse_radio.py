@@ -193,7 +193,7 @@ class ScheduledRadioModel(RadioModel):
         half_b = self._half_b_over_ln2 * plan.share
         grad = link_kernels.rate_vjp(
             g, state.nodes_m, topo.tx, topo.rx, s.alpha_hop, state.sir, state.den_w, state.d_m,
-            state.u_hop, self.si_power_w, state.si_h2, state.si_d_m, self.si_m, self.alpha_a2g,
+            state.u_hop, self.si_power_w, state.si_h2, self.si_m, self.alpha_a2g,
             state.pair_i, state.pair_j, state.pair_d_m, self.chi_w, self.zeta, self.kappa, self._ln_y0,
             self.r_int_m, half_b)
         if plan.pair_hop.shape[0]:

@@ -13,7 +13,9 @@ turn into an :class:`IterationResult`. Both are frozen: a result is never change
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -60,8 +62,10 @@ class IterationResult:
         The planner objective (``lambda2`` or the softmin of hop rates) at the same point.
     hop_rates_bps:
         ``(N+1,)`` chain hop rates ``k -> k+1`` at the transmitted powers ``uav_power_w``, bit/s.
-    interference_w:
-        ``(N, M)`` interference each UAV puts into each SI, W.
+    interference_of:
+        ``(uav_positions_m, uav_power_w) -> (N, M)`` interference each UAV puts into each SI (W):
+        :attr:`interference_w` is formed from it on first use, so a result keeps no ``(N, M)`` array
+        (a lookahead plans up to 64 results; at N = 16384 with 1792 SIs one such array is 235 MB).
     worst_margin_db:
         ``min_m 10 log10(I_th_m / max_i interference_im)``; ``inf`` without caps or SIs.
     p_cap_w:
@@ -96,7 +100,8 @@ class IterationResult:
     lambda2: float
     objective: float
     hop_rates_bps: NDArray[np.float64]
-    interference_w: NDArray[np.float64]
+    interference_of: Callable[[NDArray[np.float64], NDArray[np.float64]], NDArray[np.float64]] = field(
+        repr=False, compare=False)
     worst_margin_db: float
     p_cap_w: NDArray[np.float64]
     maxmin_total_power_w: float
@@ -108,6 +113,11 @@ class IterationResult:
     stage1_rel_error: float = math.nan
     power_osqp_iterations: int = 0
     power_ipm_iterations: int = 0
+
+    @cached_property
+    def interference_w(self) -> NDArray[np.float64]:
+        """``(N, M)`` interference each UAV puts into each SI at this result's positions and powers, W."""
+        return self.interference_of(self.uav_positions_m, self.uav_power_w)
 
     @property
     def total_power_w(self) -> float:

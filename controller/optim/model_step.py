@@ -185,9 +185,10 @@ class ModelStep:
         # (already known when the step was evaluated at exactly these powers)
         ob = at_caps if at_caps is not None else self.objective(
             uav_m, caps, gradient=False, state=self.model.with_powers(state, caps))
-        interference = self.model.uav_interference_w(st)
-        if interference.size:
-            worst = interference.max(axis=0)
+        if st.n_uav and self.model.si_m.shape[0]:
+            # max_i P_i |h_im|^2 in one pass over the gains, without the (N, M) product (which the
+            # result forms only on demand, IterationResult.interference_w)
+            worst = self.model.worst_interference_w(st)
             with np.errstate(divide="ignore"):
                 margins = 10.0 * np.log10(self.i_th_w / worst)
             margin = float(np.min(margins))
@@ -202,7 +203,7 @@ class ModelStep:
             lambda2=ob.lambda2,
             objective=ob.value,
             hop_rates_bps=st.chain_rates_bps.copy(),
-            interference_w=interference,
+            interference_of=self.model.uav_interference_at,
             worst_margin_db=margin,
             p_cap_w=caps,
             maxmin_total_power_w=alloc.maxmin_total_w,
