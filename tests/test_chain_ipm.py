@@ -137,7 +137,7 @@ def test_the_compiled_kernel_is_its_python_code(monkeypatch: pytest.MonkeyPatch)
              for inst in chains]
     cases += [wide_range_chain(rng) for _ in range(4)]
     compiled = [solve(inst, r) for inst, r in cases]
-    for name in ("_hop_constraints", "_step_lengths", "_direction", "_least_power"):
+    for name in ("_hop_constraints", "_step_lengths", "_direction", "_stable_factor", "_least_power"):
         monkeypatch.setattr(ci, name, getattr(ci, name).py_func)
     for (inst, r), (fast, _) in zip(cases, compiled, strict=True):
         slow, _ = solve(inst, r)
@@ -145,3 +145,79 @@ def test_the_compiled_kernel_is_its_python_code(monkeypatch: pytest.MonkeyPatch)
         np.testing.assert_allclose(fast.p_w, slow.p_w, rtol=1e-9, atol=0.0)
         np.testing.assert_allclose(fast.mu_w_per_bps, slow.mu_w_per_bps, rtol=1e-6,
                                    atol=1e-12 * fast.mu_w_per_bps.max())
+
+
+def test_the_stable_factorization_survives_slacks_at_rounding_level() -> None:
+    """Where a hop's ``lam/s`` reaches 1e20 (its slack at rounding level), the plain ``L D L^T``
+    recurrence leaves the small curvature as a difference of huge numbers and loses definiteness;
+    the cancellation-free form (the IPM's fallback) still solves the Newton system to round-off,
+    checked against an exact rational solve, and on a benign matrix equals the plain factors."""
+    from fractions import Fraction
+
+    from controller.optim.chain_ipm import _stable_factor
+
+    rng = np.random.default_rng(5)
+    n = 6
+    m_hop = n + 1
+    up0 = m_hop + n
+    j_b, j_f = rng.uniform(0.5, 2.0, n), rng.uniform(0.5, 2.0, n)
+    k_hop = rng.uniform(0.5, 2.0, m_hop)
+    lj_b, lj_f = rng.uniform(0.1, 1.0, n), rng.uniform(0.1, 1.0, n)
+
+    def matrix(d: np.ndarray) -> list[list[Fraction]]:
+        """The reduced matrix, exactly, from the same float inputs."""
+        f = [Fraction(float(x)) for x in d]
+        a = [[Fraction(0)] * n for _ in range(n)]
+        for j in range(n):
+            a[j][j] = (Fraction(float(lj_b[j])) / Fraction(float(k_hop[j])) * Fraction(float(j_b[j]))
+                       + Fraction(float(lj_f[j])) / Fraction(float(k_hop[j + 1])) * Fraction(float(j_f[j]))
+                       + f[m_hop + j] + f[up0 + j] + f[j] * Fraction(float(j_b[j])) ** 2
+                       + f[j + 1] * Fraction(float(j_f[j])) ** 2)
+            if j < n - 1:
+                a[j][j + 1] = a[j + 1][j] = f[j + 1] * Fraction(float(j_f[j])) * Fraction(float(j_b[j + 1]))
+        return a
+
+    def exact_solve(a: list[list[Fraction]], b: np.ndarray) -> np.ndarray:
+        a = [[*row, Fraction(float(x))] for row, x in zip(a, b, strict=True)]
+        for i in range(n):  # Gauss-Jordan, exact
+            for r in range(n):
+                if r != i and a[r][i] != 0:
+                    t = a[r][i] / a[i][i]
+                    a[r] = [x - t * y for x, y in zip(a[r], a[i], strict=True)]
+        return np.array([float(a[i][n] / a[i][i]) for i in range(n)])
+
+    def factor_solve(pivot: np.ndarray, lower: np.ndarray, b: np.ndarray) -> np.ndarray:
+        z = b.copy()
+        for j in range(1, n):
+            z[j] -= lower[j - 1] * z[j - 1]
+        x = np.empty(n)
+        x[-1] = z[-1] / pivot[-1]
+        for j in range(n - 2, -1, -1):
+            x[j] = z[j] / pivot[j] - lower[j] * x[j + 1]
+        return x
+
+    def plain_pivots(d: np.ndarray) -> np.ndarray:
+        piv = np.empty(n)
+        low = 0.0
+        for j in range(n):
+            diag = ((lj_b[j] / k_hop[j] + d[j] * j_b[j]) * j_b[j]
+                    + (lj_f[j] / k_hop[j + 1] + d[j + 1] * j_f[j]) * j_f[j] + d[m_hop + j] + d[up0 + j])
+            if j > 0:
+                diag -= low * (d[j] * j_f[j - 1] * j_b[j])
+            piv[j] = diag
+            low = d[j + 1] * j_f[j] * j_b[j + 1] / diag if j < n - 1 else 0.0
+        return piv
+
+    b = rng.standard_normal(n)
+    benign = rng.uniform(0.1, 10.0, 3 * n + 1)
+    pivot, lower = np.empty(n), np.empty(n - 1)
+    assert _stable_factor(lj_b, lj_f, j_b, j_f, k_hop, benign, m_hop, up0, pivot, lower)
+    np.testing.assert_allclose(pivot, plain_pivots(benign), rtol=1e-13)
+    np.testing.assert_allclose(factor_solve(pivot, lower, b), exact_solve(matrix(benign), b), rtol=1e-12)
+
+    stiff = benign.copy()
+    stiff[1:4] = [3e20, 1e20, 7e19]  # hops 1..3: slacks at rounding level
+    assert plain_pivots(stiff)[1:4].min() <= 1e-3 * plain_pivots(benign).min()  # the plain form breaks down
+    assert _stable_factor(lj_b, lj_f, j_b, j_f, k_hop, stiff, m_hop, up0, pivot, lower)
+    exact = exact_solve(matrix(stiff), b)
+    np.testing.assert_allclose(factor_solve(pivot, lower, b), exact, rtol=1e-9, atol=1e-12 * np.abs(exact).max())

@@ -27,8 +27,15 @@ where ``H = -sum_k lam_k grad^2 g_k`` is diagonal (each hop rate is separable in
 and ``J`` has two entries per hop row (UAVs k and k+1) and one per bound row, so ``J^T D J`` is
 tridiagonal. The matrix is symmetric positive definite (``H >= 0`` since every hop rate is concave
 and ``lam > 0``; the bound rows add ``lam/s > 0`` to every diagonal entry), so one ``L D L^T``
-factorization without pivoting is stable: O(N) per iteration, one factorization and two solves
-(predictor, corrector). Variables are scaled to ``y = P / cap`` (every UAV's range is
+factorization without pivoting is stable in exact arithmetic: O(N) per iteration, one
+factorization and two solves (predictor, corrector). Near the end, where a hop's slack reaches
+rounding level, its ``lam/s`` (up to 1e20) enters two neighbouring pivots, and the plain recurrence
+``pivot_j = a_j - b_{j-1}^2 / pivot_{j-1}`` leaves the small curvature as the difference of two
+numbers of that size: it can lose definiteness to rounding (the 16384-UAV line of
+``python benchmarks/planner.py`` has such a chain; it then did not certify). The factorization is
+then redone in an algebraically identical form that is a sum of positive terms
+(:func:`_stable_factor`); the plain one stays first, so every chain it factors keeps its result bit
+for bit. Variables are scaled to ``y = P / cap`` (every UAV's range is
 ``[lo/cap, 1]``), hop k's constraint to ``(a_k - r) / max(r, a_k(caps))`` (O(1) on the bottleneck
 and on a link 10^7 times faster alike: scaling every hop by ``r`` alone lets the fast hops'
 residuals swamp the iteration), the objective weights to mean 1. A UAV whose bounds coincide
@@ -219,6 +226,39 @@ def _direction(r_c: NDArray[np.float64], s: NDArray[np.float64], lam: NDArray[np
         dlam[i] = -(lam[i] * ds[i] + r_c[i]) / s[i]
 
 
+@numba.njit(_nt.boolean(_vec, _vec, _vec, _vec, _vec, _vec, _nt.int64, _nt.int64, _vec, _vec), cache=True)
+def _stable_factor(lj_b: NDArray[np.float64], lj_f: NDArray[np.float64], j_b: NDArray[np.float64],
+                   j_f: NDArray[np.float64], k_hop: NDArray[np.float64], d: NDArray[np.float64], m_hop: int,
+                   up0: int, pivot: NDArray[np.float64], lower: NDArray[np.float64]) -> bool:
+    """``L D L^T`` of the reduced tridiagonal matrix without cancellation (module docstring).
+
+    The matrix is ``diag(e) + sum_k D_k u_k u_k^T`` with ``e_j > 0`` (curvature and bound rows) and
+    hop ``k``'s row ``u_k = j_f[k-1] 1_{k-1} + j_b[k] 1_k``. With ``q_j = pivot_j - D_{j+1} j_f[j]^2``
+    (the pivot without the hop that couples ``j`` to ``j+1``), the recurrence
+    ``pivot_j = a_j - b_{j-1}^2 / pivot_{j-1}`` is exactly
+    ``q_j = e_j + D_j j_b[j]^2 q_{j-1} / (q_{j-1} + D_j j_f[j-1]^2)``, a sum of positive terms:
+    no huge ``D_k`` (a hop slack at rounding level) can cancel the small curvature, which in the
+    plain form is left as the difference of two numbers of size ``D_k``. Returns whether every
+    pivot is positive and finite.
+    """
+    n = pivot.shape[0]
+    q_prev = 0.0
+    for j in range(n):
+        e_j = (lj_b[j] / k_hop[j]) * j_b[j] + (lj_f[j] / k_hop[j + 1]) * j_f[j] + d[m_hop + j] + d[up0 + j]
+        own = d[j] * j_b[j] * j_b[j]
+        if j > 0:
+            own *= q_prev / (q_prev + d[j] * j_f[j - 1] * j_f[j - 1])
+        q = e_j + own
+        diag = q + d[j + 1] * j_f[j] * j_f[j]
+        if not (diag > 0.0 and math.isfinite(diag)):
+            return False
+        pivot[j] = diag
+        if j < n - 1:
+            lower[j] = d[j + 1] * j_f[j] * j_b[j + 1] / diag
+        q_prev = q
+    return True
+
+
 @numba.njit(_nt.Tuple((_vec, _vec, _nt.int64, _nt.boolean))(
     _vec, _vec, _nt.float64, _nt.float64, _vec, _vec, _nt.float64, _nt.float64, _nt.int64), cache=True)
 def _least_power(c_fwd: NDArray[np.float64], c_bwd: NDArray[np.float64], p_bs_w: float, p_ue_w: float,
@@ -371,7 +411,7 @@ def _least_power(c_fwd: NDArray[np.float64], c_bwd: NDArray[np.float64], p_bs_w:
             pivot[j] = diag
             if j < n - 1:
                 lower[j] = d[j + 1] * j_f[j] * j_b[j + 1] / diag
-        if singular:
+        if singular and not _stable_factor(lj_b, lj_f, j_b, j_f, k_hop, d, m_hop, up0, pivot, lower):
             break
         for i in range(m):
             r_c[i] = s[i] * lam[i]
