@@ -50,15 +50,24 @@ def sigmoid(t: float) -> float:
     return e / (1.0 + e)
 
 
-@numba.njit(_nt.Tuple((_ivec, _ivec, _vec))(_mat, _f), cache=True, error_model="numpy")
-def dense_pairs(nodes_m: NDArray[np.float64], cutoff_m: float
-                ) -> tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64]]:
-    """Unordered node pairs ``i < j`` closer than ``cutoff_m`` and their distances, by a full scan."""
+@numba.njit(_nt.Tuple((_nt.intp[:, ::1], _vec))(_mat, _f), cache=True, error_model="numpy")
+def dense_pairs(nodes_m: NDArray[np.float64], cutoff_m: float) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
+    """Unordered node pairs ``i < j`` closer than ``cutoff_m`` and their distances, by a full scan.
+
+    Returns ``((2, K) [i; j], (K,) distances)``: a counting pass, then a filling pass, so the
+    arrays come out at their size (two arrays handed back, not three copies of oversized ones).
+    """
     n = nodes_m.shape[0]
-    cap = n * (n - 1) // 2
-    pi = np.empty(cap, dtype=np.intp)
-    pj = np.empty(cap, dtype=np.intp)
-    pd = np.empty(cap)
+    k = 0
+    for i in range(n):
+        for j in range(i + 1, n):
+            dx = nodes_m[i, 0] - nodes_m[j, 0]
+            dy = nodes_m[i, 1] - nodes_m[j, 1]
+            dz = nodes_m[i, 2] - nodes_m[j, 2]
+            if math.sqrt(dx * dx + dy * dy + dz * dz) < cutoff_m:
+                k += 1
+    pij = np.empty((2, k), dtype=np.intp)
+    pd = np.empty(k)
     k = 0
     for i in range(n):
         for j in range(i + 1, n):
@@ -67,11 +76,11 @@ def dense_pairs(nodes_m: NDArray[np.float64], cutoff_m: float
             dz = nodes_m[i, 2] - nodes_m[j, 2]
             d = math.sqrt(dx * dx + dy * dy + dz * dz)
             if d < cutoff_m:
-                pi[k] = i
-                pj[k] = j
+                pij[0, k] = i
+                pij[1, k] = j
                 pd[k] = d
                 k += 1
-    return pi[:k].copy(), pj[:k].copy(), pd[:k].copy()
+    return pij, pd
 
 
 @numba.njit(_nt.void(_vec, _ivec, _vec, _f, _vec, _vec), cache=True, error_model="numpy")
@@ -85,7 +94,7 @@ def hop_rates(p_node_w: NDArray[np.float64], tx: NDArray[np.intp], coef: NDArray
         rates_out[e] = half_b_over_ln2 * (math.log1p(sir_out[e]) + math.log1p(sir_out[n_edges + e]))
 
 
-@numba.njit(_nt.Tuple((_mat, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec))(
+@numba.njit(_nt.Tuple((_mat, _mat, _mat, _vec))(
     _mat, _vec, _ivec, _ivec, _vec, _vec, _f, _mat, _vec, _mat, _f,
     _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f, _f, _f), cache=True, error_model="numpy")
 def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, si_power_w, g2_si,  # type: ignore[no-untyped-def]
@@ -93,9 +102,12 @@ def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, s
                floor_w, half_b_over_ln2):
     """Every link quantity of one configuration (``RadioModel.evaluate``'s arithmetic).
 
-    Returns ``(si_h2, si_gain_max, interference_rx_w, safety_sum_w, d_m, h2, u_hop, den_w, coef,
-    sir, rates_bps)``, the :class:`~controller.model.radio.LinkState` fields of the same names
-    (``si_gain_max``: each node's largest gain to an SI, 0 without SIs).
+    Returns ``(si_h2, per_node, per_hop, rates_bps)``: ``per_node`` is ``(3, n)`` with rows
+    ``si_gain_max, interference_rx_w, safety_sum_w`` and ``per_hop`` is ``(6, 2E)`` with rows
+    ``d_m, h2, u_hop, den_w, coef, sir``, the :class:`~controller.model.radio.LinkState` fields of
+    the same names (``si_gain_max``: each node's largest gain to an SI, 0 without SIs). Four arrays
+    rather than eleven: handing each array back to Python costs about a microsecond, as much as
+    the whole arithmetic of a few nodes.
     ``floor_w`` is added to every SIR denominator (``radio.SAFETY_TOL_W``). ``g2_si`` holds the
     ``(N+2, M)`` fading draws of the node-SI links, or no rows without fading (every draw 1: the
     gain is then ``gain_scale d^-alpha``, bit for bit what ``1.0 * gain_scale d^-alpha`` gives).
@@ -110,8 +122,10 @@ def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, s
     faded = g2_si.shape[0] > 0
     # SI interference at every primary node (the SIs are ground nodes: A2G)
     si_h2 = np.empty((n, m))
-    si_gain_max = np.zeros(n)
-    interference = np.zeros(n)
+    per_node = np.zeros((3, n))
+    si_gain_max = per_node[0]
+    interference = per_node[1]
+    safety = per_node[2]
     for a in range(n):
         xa, ya, za = nodes_m[a, 0], nodes_m[a, 1], nodes_m[a, 2]
         acc = 0.0
@@ -129,16 +143,17 @@ def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, s
         interference[a] = acc
         si_gain_max[a] = top
     # safety sum over the neighbour pairs within the cutoff
-    safety = np.zeros(n)
     for k in range(pair_i.shape[0]):
         u = chi_w * zeta * sigmoid(-kappa * (pair_d_m[k] / r_int_m) - ln_y0)
         safety[pair_i[k]] += u
         safety[pair_j[k]] += u
-    d_hop = np.empty(n_hops)
-    h2 = np.empty(n_hops)
-    u_hop = np.empty(n_hops)
-    den = np.empty(n_hops)
-    coef = np.empty(n_hops)
+    per_hop = np.empty((6, n_hops))
+    d_hop = per_hop[0]
+    h2 = per_hop[1]
+    u_hop = per_hop[2]
+    den = per_hop[3]
+    coef = per_hop[4]
+    sir = per_hop[5]
     for h in range(n_hops):
         i, j = tx[h], rx[h]
         dx = nodes_m[j, 0] - nodes_m[i, 0]
@@ -151,10 +166,9 @@ def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, s
         # the transmitter is excluded from its own receiver's safety sum (Q_ij = N \ {i, j})
         den[h] = interference[j] + max(safety[j] - u_hop[h], 0.0) + floor_w
         coef[h] = h2[h] / den[h]
-    sir = np.empty(n_hops)
     rates = np.empty(n_hops // 2)
     hop_rates(p_node_w, tx, coef, half_b_over_ln2, sir, rates)
-    return si_h2, si_gain_max, interference, safety, d_hop, h2, u_hop, den, coef, sir, rates
+    return si_h2, per_node, per_hop, rates
 
 
 @numba.njit(_mat(_vec, _mat, _ivec, _ivec, _vec, _vec, _vec, _vec, _vec, _vec, _mat, _mat, _f,

@@ -394,7 +394,8 @@ class RadioModel:
             empty = np.zeros(0, dtype=np.intp)
             return empty, empty, np.zeros(0)
         if s.dense_scan:
-            return link_kernels.dense_pairs(nodes, self.cutoff_m)
+            pij, d_m = link_kernels.dense_pairs(nodes, self.cutoff_m)
+            return pij[0], pij[1], d_m
         pairs = cKDTree(nodes).query_pairs(self.cutoff_m, output_type="ndarray")
         pi = pairs[:, 0].astype(np.intp)
         pj = pairs[:, 1].astype(np.intp)
@@ -413,15 +414,15 @@ class RadioModel:
         nodes = self.nodes(uav)
         p_node = self.node_powers(p_w)
         pi, pj, pd = self._pairs(s, nodes)
-        (si_h2, si_max, interference, safety, d, h2, u_hop, den, coef, sir,
-         rates) = link_kernels.link_state(
+        si_h2, per_node, per_hop, rates = link_kernels.link_state(
             nodes, p_node, s.topology.tx, s.topology.rx, s.alpha_hop, s.g2_hop, self.gain_scale,
             self.si_m, self.si_power_w, s.g2_si, self.alpha_a2g, pi, pj, pd, self.chi_w, self.zeta,
             self.kappa, self._ln_y0, self.r_int_m, self.cutoff_m, SAFETY_TOL_W, self._half_b_over_ln2)
         return LinkState(
-            topology=s.topology, nodes_m=nodes, p_node_w=p_node, d_m=d, h2=h2, u_hop=u_hop, den_w=den,
-            coef=coef, sir=sir, rates_bps=rates, interference_rx_w=interference, safety_sum_w=safety,
-            pair_i=pi, pair_j=pj, pair_d_m=pd, si_h2=si_h2, si_gain_max=si_max, si_m=self.si_m,
+            topology=s.topology, nodes_m=nodes, p_node_w=p_node, d_m=per_hop[0], h2=per_hop[1], u_hop=per_hop[2],
+            den_w=per_hop[3], coef=per_hop[4], sir=per_hop[5], rates_bps=rates, interference_rx_w=per_node[1],
+            safety_sum_w=per_node[2], pair_i=pi, pair_j=pj, pair_d_m=pd, si_h2=si_h2, si_gain_max=per_node[0],
+            si_m=self.si_m,
             derived={},
         )
 

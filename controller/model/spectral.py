@@ -41,6 +41,7 @@ planner's backtracking test then still guards every step.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -79,9 +80,18 @@ class Fiedler:
 
 
 def node_weights(n_uav: int, graph: GraphConfig) -> NDArray[np.float64]:
-    """``(N+2,)`` node weights ``w``: BS and UE ``endpoint_weight``, UAVs ``uav_weight``."""
-    w = np.full(n_uav + 2, float(graph.uav_weight))
-    w[0] = w[-1] = float(graph.endpoint_weight)
+    """``(N+2,)`` node weights ``w``: BS and UE ``endpoint_weight``, UAVs ``uav_weight``.
+
+    Cached per UAV count and weights (every objective evaluation asks for them): the array is
+    shared, so treat it as read-only (the compiled kernels take it as a plain array).
+    """
+    return _node_weights(n_uav, float(graph.uav_weight), float(graph.endpoint_weight))
+
+
+@functools.lru_cache(maxsize=16)
+def _node_weights(n_uav: int, uav_weight: float, endpoint_weight: float) -> NDArray[np.float64]:
+    w = np.full(n_uav + 2, uav_weight)
+    w[0] = w[-1] = endpoint_weight
     return w
 
 
@@ -231,7 +241,10 @@ def _small_mesh_second(rates, edges, weights, normalized):  # type: ignore[no-un
 
 # The last (rates, weights, variant, topology kind) and its eigenpair: a planner iteration asks for
 # lambda_2 at its new placement and caps, and the next one's gradient at exactly the same point.
-_last: tuple[NDArray[np.float64], NDArray[np.float64], str, str, Fiedler] | None = None
+# Rates and weights are kept as their float64 bytes: comparing bytes is exact (and cheaper than
+# numpy.array_equal on a few dozen elements); it can only miss where array_equal would hit on a
+# signed zero, and then the eigenpair is computed again.
+_last: tuple[bytes, bytes, str, str, Fiedler] | None = None
 
 
 def fiedler(rates: NDArray[np.float64], topo: Topology, weights: NDArray[np.float64], variant: str) -> Fiedler:
@@ -242,11 +255,12 @@ def fiedler(rates: NDArray[np.float64], topo: Topology, weights: NDArray[np.floa
     """
     global _last
     hit = _last
-    if (hit is not None and hit[2] == variant and hit[3] == topo.kind and np.array_equal(hit[0], rates)
-            and np.array_equal(hit[1], weights)):
+    key_r = np.ascontiguousarray(rates, dtype=np.float64).tobytes()
+    key_w = np.ascontiguousarray(weights, dtype=np.float64).tobytes()
+    if hit is not None and hit[2] == variant and hit[3] == topo.kind and hit[0] == key_r and hit[1] == key_w:
         return hit[4]
     f = _fiedler(rates, topo, weights, variant)
-    _last = (np.array(rates, dtype=float), np.array(weights, dtype=float), variant, topo.kind, f)
+    _last = (key_r, key_w, variant, topo.kind, f)
     return f
 
 

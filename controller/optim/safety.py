@@ -5,7 +5,9 @@ One job: make UAV positions (mission ENU metres, ``(N, 3)``, chain order) admiss
 
 - :func:`project` moves planner candidates onto the box: altitude bounds, the xy geofence box,
   and the minimum separation between UAVs (and from fixed nodes such as the BS and UE) by
-  iterative pairwise push-apart over a ``cKDTree`` neighbour search;
+  iterative pairwise push-apart over a ``cKDTree`` neighbour search (for a few dozen nodes a
+  compiled scan of every pair first says whether any pair is near at all: the usual answer for a
+  planner candidate is no, and then the search is skipped);
 - :func:`clip_setpoint` is the mission loop's last line of defence before a setpoint goes out: it
   limits each vehicle's displacement to ``max_speed_m_s * period_s``, applies the box, and says in
   plain words which limit acted on which vehicle and by how much.
@@ -19,7 +21,9 @@ from __future__ import annotations
 
 import functools
 
+import numba
 import numpy as np
+from numba import types as _nt
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
@@ -46,6 +50,35 @@ def clip_to_box(positions_m: NDArray[np.float64], box: SafetyBox) -> NDArray[np.
     lo, hi = _corners((box.geofence_min_m[0], box.geofence_min_m[1], box.altitude_min_m),
                       (box.geofence_max_m[0], box.geofence_max_m[1], box.altitude_max_m))
     return np.clip(np.asarray(positions_m, dtype=float).reshape(-1, 3), lo, hi)
+
+
+#: Up to this many UAVs plus fixed nodes, :func:`separate` first asks :func:`_clear_of` whether any
+#: pair could violate (a compiled scan of every pair, cheaper than the vectorized search it skips).
+CLEAR_SCAN_MAX_NODES = 64
+
+#: :func:`_clear_of`'s margin: a pair counts as clear only with ``d^2 >= sep^2 (1 + margin)``, far
+#: above the few roundings by which its ``d^2`` may differ from the search's.
+_CLEAR_MARGIN = 1.0e-9
+
+
+@numba.njit(_nt.boolean(_nt.float64[:, ::1], _nt.float64[:, ::1], _nt.float64), cache=True, error_model="numpy")
+def _clear_of(p, fixed, d2_min):  # type: ignore[no-untyped-def]
+    """Whether every UAV-UAV and UAV-fixed pair has squared distance ``>= d2_min`` (m^2)."""
+    n = p.shape[0]
+    for i in range(n):
+        for j in range(i + 1, n):
+            dx = p[i, 0] - p[j, 0]
+            dy = p[i, 1] - p[j, 1]
+            dz = p[i, 2] - p[j, 2]
+            if not (dx * dx + dy * dy + dz * dz >= d2_min):
+                return False
+        for k in range(fixed.shape[0]):
+            dx = p[i, 0] - fixed[k, 0]
+            dy = p[i, 1] - fixed[k, 1]
+            dz = p[i, 2] - fixed[k, 2]
+            if not (dx * dx + dy * dy + dz * dz >= d2_min):
+                return False
+    return True
 
 
 @functools.lru_cache(maxsize=8)
@@ -106,6 +139,11 @@ def separate(positions_m: NDArray[np.float64], box: SafetyBox,
     fixed = np.zeros((0, 3)) if fixed_m is None else np.asarray(fixed_m, dtype=float).reshape(-1, 3)
     pushed: dict[tuple[int, int], float] = {}
     if sep <= 0.0 or n == 0:
+        return p, []
+    if (n + fixed.shape[0] <= CLEAR_SCAN_MAX_NODES
+            and _clear_of(np.ascontiguousarray(p), np.ascontiguousarray(fixed), sep * sep * (1.0 + _CLEAR_MARGIN))):
+        # no pair within the separation (with a margin over rounding): the search below would
+        # find none and return the clipped positions as they are
         return p, []
     for _ in range(max_rounds):
         allp = np.vstack([p, fixed])
