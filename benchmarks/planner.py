@@ -26,6 +26,10 @@ loop's first step of each control period runs from measured positions. ``target_
 The baseline is the same iteration (stage 2 included) with the gradient by central finite
 differences (``2 * 3N`` objective evaluations) and every eigenpair from a full dense
 ``numpy.linalg.eigh``, timed in the same run on one typical step.
+Above N = 512 the line also gets ``si_sum_floor_ms``, the median time of a bare compiled loop of one
+``sqrt`` and one ``d ** -alpha`` per node-SI pair (the exact interference sums and nothing else,
+what one radio evaluation cannot go below: the benchmark grows the SIs with N), in the same
+process, and ``iteration_over_floor``, ``ms_per_iteration`` over it.
 ``stage2_ipm_iterations_mean`` is the mean number of interior-point iterations of stage 2 over the
 product's steps, ``osqp_iterations_mean`` the mean number of OSQP ADMM iterations per step (stage
 1's, plus stage 2's only where its OSQP fallback ran). ``stage1_mismatches`` counts iterations whose
@@ -68,6 +72,7 @@ from typing import Any
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
+import numba  # noqa: E402
 import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
@@ -218,6 +223,40 @@ TARGET_MS = {("line", 4096): 50.0, ("mesh", 8): 0.5}
 PRODUCT_ONLY_ABOVE = 512
 
 
+@numba.njit(error_model="numpy")
+def _si_sum_floor(nodes_m: NDArray[np.float64], si_m: NDArray[np.float64], si_power_w: NDArray[np.float64],
+                  alpha: float, scale: float) -> NDArray[np.float64]:
+    """The exact node-SI interference sums and nothing else: one ``sqrt`` and one ``d ** -alpha`` per pair."""
+    n, m = nodes_m.shape[0], si_m.shape[0]
+    out = np.zeros(n)
+    for a in range(n):
+        xa, ya, za = nodes_m[a, 0], nodes_m[a, 1], nodes_m[a, 2]
+        acc = 0.0
+        for s in range(m):
+            dx, dy, dz = xa - si_m[s, 0], ya - si_m[s, 1], za - si_m[s, 2]
+            acc += si_power_w[s] * (scale * math.sqrt(dx * dx + dy * dy + dz * dz) ** (-alpha))
+        out[a] = acc
+    return out
+
+
+def si_sum_floor_ms(planner: Planner, uav: NDArray[np.float64], repeats: int = 5) -> float:
+    """Median wall time (ms) of :func:`_si_sum_floor` at ``uav`` (mission ENU m) for the planner's mission.
+
+    What one exact radio evaluation cannot go below (``link_kernels.link_state`` does this loop and
+    O(N) more), timed in the same process as the iteration it is compared with.
+    """
+    model = planner.model
+    nodes = np.ascontiguousarray(model.nodes(uav))
+    args = (nodes, model.si_m, model.si_power_w, model.alpha_a2g, model.gain_scale)
+    _si_sum_floor(*args)  # compile
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        _si_sum_floor(*args)
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
 def time_fresh(planner: Planner, uav: NDArray[np.float64], steps: int, budget_s: float) -> float:
     """Median wall time (ms) of ``Planner.step`` from positions it has not just produced.
 
@@ -249,7 +288,9 @@ def run_case(topology: str, n_uav: int, emit: Callable[[dict[str, Any]], None]) 
     target = TARGET_MS.get((topology, n_uav))
     extra: dict[str, Any] = {} if target is None else {"target_ms": target, "target_met": t <= target}
     if n_uav > PRODUCT_ONLY_ABOVE:
+        floor = si_sum_floor_ms(product, m.uav_initial_m)
         emit({"case": topology, "n_uav": n_uav, "ms_per_iteration": round(t, 3),
+              "si_sum_floor_ms": round(floor, 3), "iteration_over_floor": round(t / floor, 2),
               "ms_per_iteration_from_measured_positions": round(fresh, 3), **extra,
               "max_ms_per_iteration": round(t_max, 3), "min_power_stage": True,
               "stage1": "closed form" if n_uav > STAGE1_OSQP_MAX_UAVS else "osqp",
