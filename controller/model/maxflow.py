@@ -47,6 +47,7 @@ __all__ = [
     "MeshFlow",
     "cut_capacity_bps",
     "line_max_flow",
+    "mesh_edge_max_flow_bps",
     "mesh_max_flow",
     "min_cut_edges",
 ]
@@ -235,7 +236,32 @@ def mesh_max_flow(
     """
     n = np.shape(capacity_bps)[0] if np.ndim(capacity_bps) == 2 else 0
     sink = n - 1 if sink is None else sink
-    c = _check_capacity(capacity_bps, source, sink)
+    return _mesh_max_flow(_check_capacity(capacity_bps, source, sink), source, sink, rtol, max_rounds, small_nodes)
+
+
+def mesh_edge_max_flow_bps(rates_bps: NDArray[np.float64], edges: NDArray[np.intp], n_nodes: int) -> float:
+    """:func:`mesh_max_flow`'s ``flow_bps`` from node 0 to node ``n_nodes - 1`` of an undirected graph.
+
+    ``edges`` are ``(E, 2)`` node pairs ``i != j`` with rates ``rates_bps`` (bit/s), as
+    :class:`~controller.model.radio.Topology` lists them. The capacity matrix built from them is
+    already what :func:`mesh_max_flow`'s checks would make of it (square, zero diagonal), so with
+    finite rates >= 0 the checks' copy and scans are skipped; anything else goes through
+    :func:`mesh_max_flow`, which raises its error. The same arithmetic either way, so the same value.
+    """
+    r = np.asarray(rates_bps, dtype=float)
+    c = np.zeros((n_nodes, n_nodes))
+    i, j = edges[:, 0], edges[:, 1]
+    c[i, j] = r
+    c[j, i] = r
+    if n_nodes >= 2 and r.shape[0] and bool(np.isfinite(r).all()) and r.min() >= 0.0 and bool(np.all(i != j)):
+        return _mesh_max_flow(c, 0, n_nodes - 1, 1e-12, 4, SMALL_MESH_NODES).flow_bps
+    return mesh_max_flow(c, source=0, sink=n_nodes - 1).flow_bps
+
+
+def _mesh_max_flow(c: NDArray[np.float64], source: int, sink: int, rtol: float, max_rounds: int,
+                   small_nodes: int) -> MeshFlow:
+    """:func:`mesh_max_flow` on a checked capacity matrix ``c`` (square, finite, >= 0, zero diagonal)."""
+    n = c.shape[0]
     if n <= small_nodes:
         # small graphs: one float augmenting-path solve, certified by its cut; the scaled integer
         # solves below run only if the gap were not closed

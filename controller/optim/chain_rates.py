@@ -28,7 +28,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
+from numba import types as _nt
 from numpy.typing import ArrayLike, NDArray
 
 from controller.core.errors import InputError
@@ -159,6 +161,20 @@ class Chain:
         return chain_hop_rates_bps(p_w, self.c_fwd, self.c_bwd, self.p_bs_w, self.p_ue_w, self.bandwidth_hz)
 
 
+@numba.njit(_nt.boolean(_nt.float64[::1], _nt.float64, _nt.boolean), cache=True)
+def _in_range(x, low, strict):  # type: ignore[no-untyped-def]
+    """Whether every ``x`` is finite and ``> low`` (``strict``) or ``>= low``: numpy's ``x.min() > low
+    and x.max() < inf`` (or ``>=``), NaN failing as it fails every comparison, in one compiled pass."""
+    for v in x:  # noqa: SIM110 (a plain loop: numba compiles it, all() over a generator it does not)
+        if not ((v > low if strict else v >= low) and v < math.inf):
+            return False
+    return True
+
+
+def _check_range(x: NDArray[np.float64], low: float, strict: bool) -> bool:
+    return bool(_in_range(np.ascontiguousarray(x), low, strict))
+
+
 def validate_chain(
     c_fwd_per_w: ArrayLike,
     c_bwd_per_w: ArrayLike,
@@ -169,20 +185,21 @@ def validate_chain(
     bandwidth_hz: float,
 ) -> Chain:
     """Check one tick's inputs (shapes, finiteness, signs) and apply the cap-wins lower bound."""
-    # One min and one max per array: a NaN fails every comparison, so `min > 0 and max < inf`
-    # rejects NaN, infinities and non-positive values at once (this runs twice per control tick).
+    # One compiled pass per array (_in_range): a NaN fails every comparison, so `> 0 and < inf`
+    # rejects NaN, infinities and non-positive values at once (this runs twice per control tick,
+    # and eight numpy reductions cost more than the rest of the check).
     cap = np.asarray(p_cap_w, dtype=float).reshape(-1)
     n = cap.shape[0]
     if n < 1:
         raise InputError("p_cap_w", cap, "one cap per UAV (N >= 1)")
-    if not (cap.min() > 0.0 and cap.max() < math.inf):
+    if not _check_range(cap, 0.0, True):
         raise InputError("p_cap_w", cap, "finite caps > 0 W")
     c_fwd = np.asarray(c_fwd_per_w, dtype=float).reshape(-1)
     c_bwd = np.asarray(c_bwd_per_w, dtype=float).reshape(-1)
     for name, c in (("c_fwd_per_w", c_fwd), ("c_bwd_per_w", c_bwd)):
         if c.shape[0] != n + 1:
             raise InputError(name, f"{c.shape[0]} hops", f"N+1 = {n + 1} hops (one per hop of the chain)")
-        if not (c.min() >= 0.0 and c.max() < math.inf):
+        if not _check_range(c, 0.0, False):
             raise InputError(name, c, "finite SIR coefficients >= 0 (1/W)")
     for name, v in (("p_bs_w", p_bs_w), ("p_ue_w", p_ue_w)):
         if not (math.isfinite(v) and v >= 0):
@@ -194,7 +211,7 @@ def validate_chain(
         low = low.reshape(-1)
         if low.shape[0] != n:
             raise InputError("p_low_w", f"{low.shape[0]} bounds", f"a scalar or N = {n} bounds")
-    if not (low.min() > 0.0 and low.max() < math.inf):
+    if not (low.min() > 0.0 and low.max() < math.inf if low.ndim == 0 else _check_range(low, 0.0, True)):
         raise InputError("p_low_w", low, "finite lower bounds > 0 W")
     # The interference cap is the hard constraint: where it sits below p_low it wins.
     lo = np.minimum(low, cap)

@@ -55,12 +55,7 @@ def max_flow_bps(state: LinkState) -> float:
     topo = state.topology
     if topo.kind == "line":
         return float(maxflow.line_max_flow(state.chain_rates_bps).flow_bps)
-    n = topo.n_nodes
-    cap = np.zeros((n, n))
-    i, j = topo.edges[:, 0], topo.edges[:, 1]
-    cap[i, j] = state.rates_bps
-    cap[j, i] = state.rates_bps
-    return float(maxflow.mesh_max_flow(cap, source=0, sink=n - 1).flow_bps)
+    return float(maxflow.mesh_edge_max_flow_bps(state.rates_bps, topo.edges, topo.n_nodes))
 
 
 #: The power stages' chain arguments: c_fwd (1/W), c_bwd (1/W), BS and UE power (W), lowest setting (W), caps (W).
@@ -183,8 +178,12 @@ class ModelStep:
         st = self.model.with_powers(state, p_w)
         # lambda_2 and the objective at the max-min powers: the quantity the trajectory step ascends
         # (already known when the step was evaluated at exactly these powers)
-        ob = at_caps if at_caps is not None else self.objective(
-            uav_m, caps, gradient=False, state=self.model.with_powers(state, caps))
+        if at_caps is None:
+            # on the mesh the transmitted powers are the caps: the state at them is st itself
+            # (with_powers is deterministic, so equal powers give the same state bit for bit)
+            at = st if np.array_equal(p_w, caps) else self.model.with_powers(state, caps)
+            at_caps = self.objective(uav_m, caps, gradient=False, state=at)
+        ob = at_caps
         if st.n_uav and self.model.si_m.shape[0]:
             # max_i P_i |h_im|^2 in one pass over the gains, without the (N, M) product (which the
             # result forms only on demand, IterationResult.interference_w)
