@@ -26,6 +26,10 @@ loop's first step of each control period runs from measured positions. ``target_
 The baseline is the same iteration (stage 2 included) with the gradient by central finite
 differences (``2 * 3N`` objective evaluations) and every eigenpair from a full dense
 ``numpy.linalg.eigh``, timed in the same run on one typical step.
+Above N = 512 the line also gets ``si_sum_floor_ms``, the median time of a bare compiled loop of one
+``sqrt`` and one ``d ** -alpha`` per node-SI pair (the exact interference sums and nothing else,
+what one radio evaluation cannot go below: the benchmark grows the SIs with N), in the same
+process, and ``iteration_over_floor``, ``ms_per_iteration`` over it.
 ``stage2_ipm_iterations_mean`` is the mean number of interior-point iterations of stage 2 over the
 product's steps, ``osqp_iterations_mean`` the mean number of OSQP ADMM iterations per step (stage
 1's, plus stage 2's only where its OSQP fallback ran). ``stage1_mismatches`` counts iterations whose
@@ -68,12 +72,13 @@ from typing import Any
 for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
+import numba  # noqa: E402
 import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from controller.model.mission import Mission, parse_mission  # noqa: E402
+from controller.model.mission import Mission, parse_mission, si_layout  # noqa: E402
 from controller.model.spectral import ObjectiveValue, fiedler_dense, node_weights, softmin  # noqa: E402
 from controller.optim.planner import STAGE1_OSQP_MAX_UAVS, Planner  # noqa: E402
 from controller.optim.reuse_planner import SchedulePlanner, make_planner  # noqa: E402
@@ -82,6 +87,9 @@ from controller.optim.reuse_planner import SchedulePlanner, make_planner  # noqa
 REUSE_HOPS = 3
 
 FD_STEP_M = 1e-4
+
+#: The mission format's coordinate range (m): a longer line is validated shorter and stretched.
+MAX_COORD_M = 100_000.0
 
 
 def scenario(n_uav: int, topology: str, min_power_stage: bool) -> Mission:
@@ -106,7 +114,24 @@ def scenario(n_uav: int, topology: str, min_power_stage: bool) -> Mission:
         # more UAVs than MAVLink system ids: the planner does not care, so give the validator a
         # count without ids by building a smaller mission and swapping the placement in
         small = dict(doc, uavs={"initial_m": doc["uavs"]["initial_m"][:1]})
+        if length > MAX_COORD_M:
+            # beyond the mission format's coordinate range (N = 16384 spans 364 km): validate the
+            # same mission at a legal length, then swap in the UE, the SI layout (the very draw
+            # the parser makes) and the geofence
+            small["nodes"] = dict(doc["nodes"], ue_m=[1000.0, 0.0, 25.0])
+            small["interference"] = dict(doc["interference"], layout=dict(doc["interference"]["layout"],
+                                                                          x_range_m=[0.0, 1000.0]))
+            small["safety"] = {"geofence_min_m": [-100.0, -150.0], "geofence_max_m": [1100.0, 150.0]}
         m = parse_mission(small, source="bench")
+        if length > MAX_COORD_M:
+            lay = doc["interference"]["layout"]
+            si = si_layout(lay["count"], lay["seed"], lay["x_range_m"], lay["y_range_m"], lay["altitude_m"])
+            m = m.replace(ue_m=np.asarray(doc["nodes"]["ue_m"], dtype=float),
+                          interference=dataclasses.replace(m.interference, si_m=si,
+                                                           si_power_dbm=np.full(si.shape[0], 30.0),
+                                                           i_th_dbm=np.full(si.shape[0], -30.0)),
+                          safety=dataclasses.replace(m.safety, geofence_min_m=(-100.0, -150.0),
+                                                     geofence_max_m=(length + 100.0, 150.0)))
         return m.replace(uav_initial_m=np.asarray(doc["uavs"]["initial_m"]), uav_sysids=tuple(range(n_uav)))
     return parse_mission(doc, source="bench")
 
@@ -198,6 +223,40 @@ TARGET_MS = {("line", 4096): 50.0, ("mesh", 8): 0.5}
 PRODUCT_ONLY_ABOVE = 512
 
 
+@numba.njit(error_model="numpy")
+def _si_sum_floor(nodes_m: NDArray[np.float64], si_m: NDArray[np.float64], si_power_w: NDArray[np.float64],
+                  alpha: float, scale: float) -> NDArray[np.float64]:
+    """The exact node-SI interference sums and nothing else: one ``sqrt`` and one ``d ** -alpha`` per pair."""
+    n, m = nodes_m.shape[0], si_m.shape[0]
+    out = np.zeros(n)
+    for a in range(n):
+        xa, ya, za = nodes_m[a, 0], nodes_m[a, 1], nodes_m[a, 2]
+        acc = 0.0
+        for s in range(m):
+            dx, dy, dz = xa - si_m[s, 0], ya - si_m[s, 1], za - si_m[s, 2]
+            acc += si_power_w[s] * (scale * math.sqrt(dx * dx + dy * dy + dz * dz) ** (-alpha))
+        out[a] = acc
+    return out
+
+
+def si_sum_floor_ms(planner: Planner, uav: NDArray[np.float64], repeats: int = 5) -> float:
+    """Median wall time (ms) of :func:`_si_sum_floor` at ``uav`` (mission ENU m) for the planner's mission.
+
+    What one exact radio evaluation cannot go below (``link_kernels.link_state`` does this loop and
+    O(N) more), timed in the same process as the iteration it is compared with.
+    """
+    model = planner.model
+    nodes = np.ascontiguousarray(model.nodes(uav))
+    args = (nodes, model.si_m, model.si_power_w, model.alpha_a2g, model.gain_scale)
+    _si_sum_floor(*args)  # compile
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        _si_sum_floor(*args)
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
 def time_fresh(planner: Planner, uav: NDArray[np.float64], steps: int, budget_s: float) -> float:
     """Median wall time (ms) of ``Planner.step`` from positions it has not just produced.
 
@@ -229,7 +288,9 @@ def run_case(topology: str, n_uav: int, emit: Callable[[dict[str, Any]], None]) 
     target = TARGET_MS.get((topology, n_uav))
     extra: dict[str, Any] = {} if target is None else {"target_ms": target, "target_met": t <= target}
     if n_uav > PRODUCT_ONLY_ABOVE:
+        floor = si_sum_floor_ms(product, m.uav_initial_m)
         emit({"case": topology, "n_uav": n_uav, "ms_per_iteration": round(t, 3),
+              "si_sum_floor_ms": round(floor, 3), "iteration_over_floor": round(t / floor, 2),
               "ms_per_iteration_from_measured_positions": round(fresh, 3), **extra,
               "max_ms_per_iteration": round(t_max, 3), "min_power_stage": True,
               "stage1": "closed form" if n_uav > STAGE1_OSQP_MAX_UAVS else "osqp",
