@@ -30,7 +30,7 @@ import numpy as np
 from numba import types as _nt
 from numpy.typing import NDArray
 
-__all__ = ["dense_pairs", "hop_rates", "link_state", "power_caps", "rate_vjp", "sigmoid"]
+__all__ = ["dense_pairs", "hop_rates", "link_state", "power_caps", "rate_vjp", "sigmoid", "stray_rx"]
 
 _f = _nt.float64
 _i = _nt.int64
@@ -84,17 +84,39 @@ def hop_rates(p_node_w: NDArray[np.float64], tx: NDArray[np.intp], coef: NDArray
         rates_out[e] = half_b_over_ln2 * (math.log1p(sir_out[e]) + math.log1p(sir_out[n_edges + e]))
 
 
+@numba.njit(_vec(_mat, _mat, _vec, _vec, _f), cache=True, error_model="numpy")
+def stray_rx(nodes_m, stray_m, stray_power_w, alpha_node, gain_scale):  # type: ignore[no-untyped-def]
+    """``(n,)`` ``sum_k P_k |h_kj|^2`` at every node ``j`` from the stray transmitters, W.
+
+    ``|h_kj|^2 = gain_scale d_kj^-alpha_node[j]`` (no fading draw: the mean gain); 0 without any.
+    """
+    n = nodes_m.shape[0]
+    out = np.zeros(n)
+    for a in range(n):
+        acc = 0.0
+        for k in range(stray_m.shape[0]):
+            dx = nodes_m[a, 0] - stray_m[k, 0]
+            dy = nodes_m[a, 1] - stray_m[k, 1]
+            dz = nodes_m[a, 2] - stray_m[k, 2]
+            d = math.sqrt(dx * dx + dy * dy + dz * dz)
+            acc += stray_power_w[k] * gain_scale * d ** (-alpha_node[a])
+        out[a] = acc
+    return out
+
+
 @numba.njit(_nt.Tuple((_mat, _mat, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec, _vec))(
     _mat, _vec, _ivec, _ivec, _vec, _vec, _f, _mat, _vec, _mat, _f,
-    _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f, _f, _f), cache=True, error_model="numpy")
+    _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f, _f, _f, _vec), cache=True, error_model="numpy")
 def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, si_power_w, g2_si,  # type: ignore[no-untyped-def]
                alpha_a2g, pair_i, pair_j, pair_d_m, chi_w, zeta, kappa, ln_y0, r_int_m, cutoff_m,
-               floor_w, half_b_over_ln2):
+               floor_w, half_b_over_ln2, stray_rx_w):
     """Every link quantity of one configuration (``RadioModel.evaluate``'s arithmetic).
 
     Returns ``(si_d_m, si_h2, si_gain_max, interference_rx_w, safety_sum_w, d_m, h2, u_hop, den_w,
     coef, sir, rates_bps)``, the :class:`~controller.model.radio.LinkState` fields of the same names
     (``si_gain_max``: each node's largest gain to an SI, 0 without SIs).
+    ``stray_rx_w`` (``(n,)``, W, :func:`stray_rx`) is the stray transmitters' power at each node,
+    added to its SIR denominators next to the SI interference (exactly 0 adds nothing, bit for bit).
     ``floor_w`` is added to every SIR denominator (``radio.SAFETY_TOL_W``). The node-SI loop is the
     one ``O(N M)`` part; it writes two ``(N+2, M)`` arrays and nothing per axis (:func:`rate_vjp`
     forms the node-minus-SI vectors again), so at N = 4096, M = 448 it is bound by ``d ** -alpha``
@@ -146,7 +168,7 @@ def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, s
         h2[h] = g2_hop[h] * gain_scale * d ** (-alpha_hop[h])
         u_hop[h] = chi_w * zeta * sigmoid(-kappa * (d / r_int_m) - ln_y0) if d < cutoff_m else 0.0
         # the transmitter is excluded from its own receiver's safety sum (Q_ij = N \ {i, j})
-        den[h] = interference[j] + max(safety[j] - u_hop[h], 0.0) + floor_w
+        den[h] = interference[j] + stray_rx_w[j] + max(safety[j] - u_hop[h], 0.0) + floor_w
         coef[h] = h2[h] / den[h]
     sir = np.empty(n_hops)
     rates = np.empty(n_hops // 2)
@@ -155,14 +177,16 @@ def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, s
 
 
 @numba.njit(_mat(_vec, _mat, _ivec, _ivec, _vec, _vec, _vec, _vec, _vec, _vec, _mat, _mat, _mat, _f,
-                 _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f), cache=True, error_model="numpy")
+                 _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f, _mat, _vec, _vec, _f), cache=True, error_model="numpy")
 def rate_vjp(g_edge, nodes_m, tx, rx, alpha_hop, sir, den_w, d_m, u_hop, si_power_w, si_h2, si_d_m,  # type: ignore[no-untyped-def]
              si_m, alpha_a2g, pair_i, pair_j, pair_d_m, chi_w, zeta, kappa, ln_y0, r_int_m,
-             half_b_over_ln2):
+             half_b_over_ln2, stray_m, stray_power_w, alpha_node, gain_scale):
     """``(n, 3)`` ``sum_e g_e d a_e / d r_node`` for every node (``RadioModel.rate_vjp``'s arithmetic).
 
     The three position dependences (gain, SI interference at the receiver, safety sum with the
-    transmitter's own term removed) are those of ``RadioModel.rate_vjp``'s docstring.
+    transmitter's own term removed) are those of ``RadioModel.rate_vjp``'s docstring, and the stray
+    transmitters' interference at the receiver (fixed transmitters, like the SIs, at the exponent
+    ``alpha_node`` of the receiving node; none: nothing is added).
     """
     n = nodes_m.shape[0]
     n_hops = tx.shape[0]
@@ -189,6 +213,17 @@ def rate_vjp(g_edge, nodes_m, tx, rx, alpha_hop, sir, den_w, d_m, u_hop, si_powe
             c = -c_node[a] * si_power_w[s_] * si_h2[a, s_] * (-alpha_a2g) / (si_d_m[a, s_] * si_d_m[a, s_])
             for ax in range(3):
                 grad[a, ax] += c * (nodes_m[a, ax] - si_m[s_, ax])
+        # stray transmitters at the receiver: d(P_k g d^-alpha)/dr_a = -alpha P_k |h|^2 (r_a - r_k) / d^2
+        for k in range(stray_m.shape[0]):
+            dx = nodes_m[a, 0] - stray_m[k, 0]
+            dy = nodes_m[a, 1] - stray_m[k, 1]
+            dz = nodes_m[a, 2] - stray_m[k, 2]
+            d2 = dx * dx + dy * dy + dz * dz
+            h2k = gain_scale * math.sqrt(d2) ** (-alpha_node[a])
+            c = c_node[a] * stray_power_w[k] * h2k * alpha_node[a] / d2
+            grad[a, 0] += c * dx
+            grad[a, 1] += c * dy
+            grad[a, 2] += c * dz
     if pair_i.shape[0] == 0:
         return grad
     # safety sum: every pair (p, q) within the cutoff, with p and with q as the receiver

@@ -20,6 +20,17 @@ Model (all in SI units, W and m):
   the primary network (BS, UAVs, UE).
 - ``a_ij = B/2 (log2(1 + SIR_ij) + log2(1 + SIR_ji))`` (``eq:edge``).
 
+Stray transmitters (beyond the paper): vehicles of the swarm that are out of the chain but may still
+transmit (lost, or left the chain in another mode while armed) are extra interferers set with
+:meth:`RadioModel.set_extra_transmitters` (positions mission ENU m, powers W). Each adds
+``P_k |h_kj|^2`` at every receiver ``j``, exactly like an SI's jammer term ``P^J_m |h_mj|^2`` in
+``eq:sir``: it no longer follows the chain's schedule, so it is assumed to transmit all the time (the
+conservative assumption). A stray transmitter is airborne, so its hop to an aerial receiver (a UAV,
+an aerial UE) is air-to-air (``alpha_a2a``) and to a ground receiver (the BS, a ground UE) A2G; its
+gain has no fading draw (``|g|^2 = 1``, the mean). It is interference only: it is not a node of the
+network, has no interference cap and moves no UAV's cap. With none set (the default, and every
+``skyrelay sim``) nothing changes, bit for bit.
+
 Safety-term truncation: ``chi u(d/r_int)`` is summed only over pairs closer than
 :func:`safety_cutoff_m`, the distance beyond which ``chi u < SAFETY_TOL_W = 1e-30 W`` (about
 38 m for the paper's ``r_int = 5 m, kappa = 10, y0 = 1e-3``). The smallest SI interference power in
@@ -198,6 +209,9 @@ class LinkState:
         ``(E,)`` edge rates ``a_e`` (bit/s).
     interference_rx_w:
         ``(N+2,)`` SI interference power at each primary node, W.
+    stray_rx_w:
+        ``(N+2,)`` stray transmitters' interference power at each primary node, W (zeros without
+        any; :meth:`RadioModel.set_extra_transmitters`). It is in ``den_w`` next to ``interference_rx_w``.
     safety_sum_w:
         ``(N+2,)`` ``chi sum_{k != j} u(d_jk / r_int)`` at each node, W (truncated at the cutoff).
     pair_i, pair_j, pair_d_m:
@@ -219,6 +233,7 @@ class LinkState:
     sir: NDArray[np.float64]
     rates_bps: NDArray[np.float64]
     interference_rx_w: NDArray[np.float64]
+    stray_rx_w: NDArray[np.float64]
     safety_sum_w: NDArray[np.float64]
     pair_i: NDArray[np.intp]
     pair_j: NDArray[np.intp]
@@ -318,6 +333,44 @@ class RadioModel:
         self.fading_seed = int(r.fading_seed if fading_seed is None else fading_seed)
         self.topology_kind = mission.graph.topology if topology is None else topology
         self._structures: dict[int, _Structure] = {}
+        #: stray transmitters (module docstring): ``(K, 3)`` mission ENU m and ``(K,)`` W
+        self.extra_m = np.zeros((0, 3))
+        self.extra_power_w = np.zeros(0)
+
+    def set_extra_transmitters(self, pos_m: NDArray[np.float64], p_w: NDArray[np.float64]) -> bool:
+        """Count ``K`` stray transmitters as interferers from now on (module docstring); returns
+        whether anything changed.
+
+        Parameters
+        ----------
+        pos_m:
+            ``(K, 3)`` their positions, mission ENU m (an empty array: none).
+        p_w:
+            ``(K,)`` their transmit powers, W; each is assumed to transmit all the time.
+        """
+        pos = np.ascontiguousarray(np.asarray(pos_m, dtype=float).reshape(-1, 3))
+        p = np.ascontiguousarray(np.asarray(p_w, dtype=float).reshape(-1))
+        if pos.shape[0] != p.shape[0]:
+            raise ValueError(f"{pos.shape[0]} stray transmitter positions but {p.shape[0]} powers")
+        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(p)) and np.all(p >= 0.0)):
+            raise ValueError("stray transmitters need finite positions and finite powers >= 0 W")
+        changed = not (np.array_equal(pos, self.extra_m) and np.array_equal(p, self.extra_power_w))
+        self.extra_m, self.extra_power_w = pos, p
+        return changed
+
+    def _alpha_node(self, n_nodes: int) -> NDArray[np.float64]:
+        """``(N+2,)`` exponent of the hop from an aerial transmitter to each node (A2G to the BS and a ground UE)."""
+        out = np.full(n_nodes, self.alpha_a2a)
+        out[0] = self.alpha_a2g
+        if not self.ue_aerial:
+            out[-1] = self.alpha_a2g
+        return out
+
+    def _stray_rx_w(self, nodes: NDArray[np.float64]) -> NDArray[np.float64]:
+        if not self.extra_m.shape[0]:
+            return np.zeros(nodes.shape[0])
+        return link_kernels.stray_rx(nodes, self.extra_m, self.extra_power_w, self._alpha_node(nodes.shape[0]),
+                                     self.gain_scale)
 
     # ------------------------------------------------------------------ structure
     def structure(self, n_uav: int) -> _Structure:
@@ -394,14 +447,16 @@ class RadioModel:
         nodes = self.nodes(uav)
         p_node = self.node_powers(p_w)
         pi, pj, pd = self._pairs(s, nodes)
+        stray = self._stray_rx_w(nodes)
         (si_d, si_h2, si_max, interference, safety, d, h2, u_hop, den, coef, sir,
          rates) = link_kernels.link_state(
             nodes, p_node, s.topology.tx, s.topology.rx, s.alpha_hop, s.g2_hop, self.gain_scale,
             self.si_m, self.si_power_w, s.g2_si, self.alpha_a2g, pi, pj, pd, self.chi_w, self.zeta,
-            self.kappa, self._ln_y0, self.r_int_m, self.cutoff_m, SAFETY_TOL_W, self._half_b_over_ln2)
+            self.kappa, self._ln_y0, self.r_int_m, self.cutoff_m, SAFETY_TOL_W, self._half_b_over_ln2, stray)
         return LinkState(
             topology=s.topology, nodes_m=nodes, p_node_w=p_node, d_m=d, h2=h2, u_hop=u_hop, den_w=den,
-            coef=coef, sir=sir, rates_bps=rates, interference_rx_w=interference, safety_sum_w=safety,
+            coef=coef, sir=sir, rates_bps=rates, interference_rx_w=interference, stray_rx_w=stray,
+            safety_sum_w=safety,
             pair_i=pi, pair_j=pj, pair_d_m=pd, si_d_m=si_d, si_h2=si_h2, si_gain_max=si_max,
         )
 
@@ -441,7 +496,8 @@ class RadioModel:
         ``d ln SIR_{i->j} = d ln |h_ij|^2 - (d I_j + d S_ij) / den_ij``. Three position dependences:
 
         - the gain, through ``d_ij`` (both ends);
-        - the SI interference ``I_j``, through the receiver's position (SIs are fixed);
+        - the SI interference ``I_j`` and the stray transmitters' interference at ``j``, through
+          the receiver's position (SIs and stray transmitters are fixed);
         - the safety sum ``S_ij = chi sum_{k != i, j} u(d_jk / r_int)``, through the receiver and
           every node ``k`` near it (what ``eq:partial_derivative`` drops when it claims
           ``d a_pq / d x_i = 0`` for ``i`` not in ``{p, q}``).
@@ -459,5 +515,10 @@ class RadioModel:
             g, state.nodes_m, topo.tx, topo.rx, s.alpha_hop, state.sir, state.den_w, state.d_m,
             state.u_hop, self.si_power_w, state.si_h2, state.si_d_m, self.si_m, self.alpha_a2g,
             state.pair_i, state.pair_j, state.pair_d_m, self.chi_w, self.zeta, self.kappa, self._ln_y0,
-            self.r_int_m, self._half_b_over_ln2)
+            self.r_int_m, self._half_b_over_ln2, *self._stray_vjp_args(state))
         return grad[1:-1]
+
+    def _stray_vjp_args(self, state: LinkState) -> tuple[NDArray[np.float64], NDArray[np.float64],
+                                                         NDArray[np.float64], float]:
+        """The stray transmitters' arguments of :func:`link_kernels.rate_vjp` for ``state``."""
+        return self.extra_m, self.extra_power_w, self._alpha_node(state.nodes_m.shape[0]), self.gain_scale

@@ -9,7 +9,10 @@ slot ``s(h)``:
 - ``SIR_h = P_i |h_ij|^2 / (sum_m P^J_m |h_mj|^2 + chi sum_{k in N \\ {i,j}} u(d_jk / r_int)
   + sum_{l in T(s(h)), l != i} P_l |h_lj|^2)``, with ``T(s)`` the transmitters of slot ``s``
   (BS, UAVs and UE alike: the BS sends in slot 0, the UE in the backward slot of hop N). The last
-  sum is empty under TDMA; the first two terms are ``RadioModel``'s (``eq:sir``).
+  sum is empty under TDMA; the first two terms are ``RadioModel``'s (``eq:sir``), and so is the
+  stray transmitters' term ``sum_k P_k |h_kj|^2`` (:meth:`RadioModel.set_extra_transmitters`: lost or
+  out-of-chain vehicles, assumed to transmit in every slot since they follow no schedule), part of
+  ``den_base_w``.
 - ``a_k = tau B/2 (log2(1 + SIR_{k->k+1}) + log2(1 + SIR_{k+1->k}))`` (``eq:edge`` times the
   airtime share ``tau``: 1, or ``1 / (2C)`` with shared airtime).
 - Interference caps per slot: ``sum_{i in T(s) cap UAVs} P_i |h_im|^2 <= I_th_m`` for every slot
@@ -195,7 +198,7 @@ class ScheduledRadioModel(RadioModel):
             g, state.nodes_m, topo.tx, topo.rx, s.alpha_hop, state.sir, state.den_w, state.d_m,
             state.u_hop, self.si_power_w, state.si_h2, state.si_d_m, self.si_m, self.alpha_a2g,
             state.pair_i, state.pair_j, state.pair_d_m, self.chi_w, self.zeta, self.kappa, self._ln_y0,
-            self.r_int_m, half_b)
+            self.r_int_m, half_b, *self._stray_vjp_args(state))
         if plan.pair_hop.shape[0]:
             e = topo.n_edges
             hop_edge = np.concatenate([np.arange(e), np.arange(e)])

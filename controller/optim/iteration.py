@@ -86,6 +86,11 @@ class IterationResult:
         OSQP ADMM iterations of both power stages in this iteration.
     power_ipm_iterations:
         Interior-point iterations of the min-power stage (0 when it is off).
+    stray_interference_w:
+        ``(N+2,)`` interference of the stray transmitters (vehicles out of the chain that may
+        still transmit, :meth:`~controller.optim.model_step.ModelStep.set_extra_transmitters`) at
+        the BS, each UAV and the UE at the new positions, W; ``None`` when there are none (then
+        :meth:`to_json` has no such key).
     """
 
     iteration: int
@@ -108,6 +113,7 @@ class IterationResult:
     stage1_rel_error: float = math.nan
     power_osqp_iterations: int = 0
     power_ipm_iterations: int = 0
+    stray_interference_w: NDArray[np.float64] | None = None
 
     @property
     def total_power_w(self) -> float:
@@ -118,7 +124,7 @@ class IterationResult:
         """A JSON-ready dict (lists; ``inf`` -> ``null``), the ``history`` entry shape of ``skyrelay sim``."""
         with np.errstate(divide="ignore"):
             interference_dbm = np.asarray(w_to_dbm(self.interference_w))
-        return {
+        out = {
             "iteration": int(self.iteration),
             "max_flow_bps": json_float(self.max_flow_bps),
             "lambda2": json_float(self.lambda2),
@@ -141,3 +147,7 @@ class IterationResult:
             "backtracks": int(self.backtracks),
             "events": list(self.events),
         }
+        if self.stray_interference_w is not None:
+            with np.errstate(divide="ignore"):
+                out["stray_interference_dbm"] = json_array(np.asarray(w_to_dbm(self.stray_interference_w)))
+        return out

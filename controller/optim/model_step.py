@@ -107,6 +107,22 @@ class ModelStep:
         # one allocator serves every chain length (it caches its OSQP problems per N)
         self._power = power.PowerAllocator(mission.n_uav, self.model.bandwidth_hz)
 
+    # ------------------------------------------------------------------ stray transmitters
+    def set_extra_transmitters(self, pos_m: NDArray[np.float64], p_w: NDArray[np.float64]) -> bool:
+        """Count vehicles out of the chain that may still transmit as interferers at every receiver.
+
+        ``pos_m`` ``(K, 3)``, mission ENU m, and ``p_w`` ``(K,)``, W: their last known positions and
+        powers (:meth:`controller.model.radio.RadioModel.set_extra_transmitters`; assumed to
+        transmit all the time, A2A to the UAVs). The mission loop sets them before every iteration;
+        an empty set (the default) leaves the planner exactly as without. A change drops the
+        geometry kept from the last step, which was computed with the previous set. Returns
+        whether the set changed.
+        """
+        changed = self.model.set_extra_transmitters(pos_m, p_w)
+        if changed:
+            self._geometry, self._geometry_caps = None, None
+        return changed
+
     # ------------------------------------------------------------------ pieces
     def objective(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64], *, gradient: bool,
                   state: LinkState | None = None) -> ObjectiveValue:
@@ -214,6 +230,7 @@ class ModelStep:
             stage1_rel_error=alloc.stage1_rel_error,
             power_osqp_iterations=alloc.osqp_iterations,
             power_ipm_iterations=alloc.ipm_iterations,
+            stray_interference_w=st.stray_rx_w.copy() if self.model.extra_m.shape[0] else None,
         )
 
     # ------------------------------------------------------------------ Algorithm 1

@@ -72,6 +72,13 @@ class SchedulePlanner(Planner):
         #: targets (mission ENU m) and max-min powers (W) of the last reuse allocation
         self._last_alloc: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
 
+    def set_extra_transmitters(self, pos_m: NDArray[np.float64], p_w: NDArray[np.float64]) -> bool:
+        """:meth:`Planner.set_extra_transmitters`; a change also drops the reuse hold (computed without them)."""
+        changed = super().set_extra_transmitters(pos_m, p_w)
+        if changed:
+            self._last_alloc = None
+        return changed
+
     def _reuse_plan(self, n_uav: int) -> bool:
         return not self.model.plan(n_uav).is_tdma
 
