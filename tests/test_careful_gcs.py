@@ -231,6 +231,9 @@ class _FailingPlanner:
     def evaluate(self, *a, **k):
         return self._p.evaluate(*a, **k)
 
+    def set_extra_transmitters(self, *a, **k):
+        return self._p.set_extra_transmitters(*a, **k)
+
     def step(self, *a, **k):
         self.steps += 1
         if self.steps == self.fail_at:

@@ -15,6 +15,10 @@ controller never sets GUIDED on it). A lost vehicle whose heartbeat returns is r
 background only if it is still armed in GUIDED (it then rejoins at its chain position at the start
 of an iteration); found disarmed it is re-armed and launched only with
 ``vehicles.rearm_on_reattach``; found in another mode it leaves the chain.
+
+Out of the chain is not out of the world: a lost vehicle, or one that left the chain and may
+still fly, stays an obstacle for separation (:meth:`FleetState.obstacles`) and, until it is known
+landed, a transmitter for the planner's interference model (:meth:`FleetState.transmitters`).
 """
 
 from __future__ import annotations
@@ -39,6 +43,8 @@ __all__ = ["LOST_RADIUS_CAP_M", "FleetState", "keep_clear"]
 LOST_RADIUS_CAP_M = 10.0
 #: EKF_STATUS_FLAGS bit EKF_POS_HORIZ_ABS.
 EKF_POS_HORIZ_ABS = 16
+#: EXTENDED_SYS_STATE landed_state MAV_LANDED_STATE_ON_GROUND.
+MAV_LANDED_STATE_ON_GROUND = 1
 
 
 def keep_clear(setpoints_m: NDArray[np.float64], obstacles_m: NDArray[np.float64], radii_m: NDArray[np.float64],
@@ -153,6 +159,36 @@ class FleetState:
         if not pos:
             return np.zeros((0, 3)), np.zeros(0)
         return np.array(pos), np.array(radius)
+
+    def transmitters(self) -> tuple[list[int], NDArray[np.float64], NDArray[np.float64]]:
+        """Vehicles out of the chain that may still transmit: system ids, last known positions
+        ``(K, 3)`` (mission ENU m) and powers ``(K,)`` (W), for the planner's radio model
+        (:meth:`controller.optim.model_step.ModelStep.set_extra_transmitters`).
+
+        A lost vehicle, or one that left the chain, counts until it is known landed: heard
+        disarmed (its last HEARTBEAT; a lost one's is the last heard, so it counts while silent)
+        or EXTENDED_SYS_STATE ``MAV_LANDED_STATE_ON_GROUND``. Its power is the largest that may be
+        in force on it (:meth:`CapsFlight.in_force_w`: the last confirmed, or a write that may have
+        gone out since). It no longer follows the chain's schedule, so the model has it transmit
+        all the time.
+        """
+        ml = self.ml
+        b = ml.backend
+        ids: list[int] = []
+        pos: list[NDArray[np.float64]] = []
+        p_w: list[float] = []
+        for s in sorted(set(self.lost) | set(self.left)):
+            if not b.armed(s) or b.state(s).landed_state == MAV_LANDED_STATE_ON_GROUND:
+                continue
+            tel = b.position(s)
+            if tel is None or not np.all(np.isfinite(tel.position_m)):
+                continue
+            ids.append(s)
+            pos.append(tel.position_m)
+            p_w.append(float(ml.caps.in_force_w(s)))
+        if not ids:
+            return [], np.zeros((0, 3)), np.zeros(0)
+        return ids, np.array(pos), np.array(p_w)
 
     def check_modes(self) -> None:
         """Every active vehicle no longer in GUIDED leaves the chain (never fight the autopilot)."""

@@ -33,7 +33,10 @@ SIGTERM) first gives every vehicle this loop armed or took over the safe stop
 (:meth:`controller.flight.ending.Ending.safe_stop`), then propagates. Before any link opens the
 planner evaluates iteration 0 on the mission, so a mission ``skyrelay sim`` rejects never arms a
 vehicle. Out-of-chain vehicles that may still fly (lost, or left the chain in another mode) stay
-obstacles: each setpoint keeps ``min_separation_m`` plus their uncertainty from them.
+obstacles: each setpoint keeps ``min_separation_m`` plus their uncertainty from them; until known
+landed they also stay transmitters in the planner's radio model (``planner.set_extra_transmitters``
+before every iteration, at their last known positions and powers; events ``stray_transmitter`` and
+``stray_transmitter_cleared``).
 
 Timing: mission durations (``control_period_s``, ``heartbeat_timeout_s``, ``arm_timeout_s`` and
 the flight waits) are vehicle seconds. They become wall seconds by dividing by ``time_scale``,
@@ -61,6 +64,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from controller.core.units import w_to_dbm
 from controller.flight.caps_flight import CapsFlight
 from controller.flight.ending import Ending
 from controller.flight.fleet import FleetState, keep_clear
@@ -142,6 +146,8 @@ class MissionLoop:
         self.ended = False
         self._t0 = time.monotonic()
         self._iteration_events: list[dict[str, Any]] = []
+        #: vehicles counted as stray transmitters by the planner at the last iteration
+        self._strays: set[int] = set()
         backend.on_event = self._on_link_event
 
     @property
@@ -253,6 +259,7 @@ class MissionLoop:
         # controller CPU: the loop thread's, less the receive path that runs in the same window
         cpu0, wall0, rx0 = time.thread_time(), time.monotonic(), b.receive_cpu_s
 
+        self._count_strays()
         sysids = list(self.active)
         measured, ages = b.positions(sysids)
         # when each position was sampled (wall): the planner step below takes time while vehicles fly
@@ -316,6 +323,23 @@ class MissionLoop:
             flown_worst_margin_db=self.caps.cap_watch.iterations.get(k, math.inf),
         )
         return record, result
+
+    def _count_strays(self) -> None:
+        """Give the planner this iteration's stray transmitters (:meth:`FleetState.transmitters`);
+        a ``stray_transmitter`` event when a vehicle starts counting, ``stray_transmitter_cleared``
+        when it stops (known landed, or back in the chain)."""
+        ids, pos_m, p_w = self.fleet.transmitters()
+        self.planner.set_extra_transmitters(pos_m, p_w)
+        for k, s in enumerate(ids):
+            if s not in self._strays:
+                self.event("stray_transmitter", s, position_m=[round(float(x), 3) for x in pos_m[k]],
+                           power_dbm=round(float(w_to_dbm(p_w[k])), 3) if p_w[k] > 0 else None,
+                           reason="lost" if s in self.fleet.lost else f"left the chain in {self.fleet.left.get(s)}")
+        for s in sorted(self._strays - set(ids)):
+            back = s in self.active
+            self.event("stray_transmitter_cleared", s,
+                       reason="back in the chain" if back else "known landed (disarmed or on the ground)")
+        self._strays = set(ids)
 
     async def run(self) -> dict[str, Any]:
         """Fly the mission; return the result JSON (see :meth:`Ending.result_json`)."""

@@ -1,0 +1,178 @@
+"""Faults in flight over UDP against the mock swarm (issue 12, continued from tests/test_careful_gcs.py).
+
+What a user relies on:
+- a vehicle that falls silent stays a transmitter for the planner's interference model at its last
+  known position and power (a ``stray_transmitter`` event naming it; the next iterations' planner
+  results carry its interference at every receiver, exactly what the radio model gives for it), and
+  stops counting once it is heard landed and disarmed (``stray_transmitter_cleared``);
+- which out-of-chain vehicles count: armed ones, until disarmed or reported on the ground.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Any
+
+import numpy as np
+import pytest
+from test_careful_gcs import BACKENDS, SPEEDUP, _Events, _mission, _swarm
+
+from controller.flight.embedded import swarm_links
+from controller.flight.fleet import MAV_LANDED_STATE_ON_GROUND, FleetState
+from controller.flight.mission_loop import MissionLoop
+from controller.links.base import Telemetry, VehicleState, make_backend
+from controller.model.radio import RadioModel
+
+pytestmark = pytest.mark.timeout(150)
+
+
+class _Recorder(_Events):
+    """Events, and every iteration's record and planner result; ``stop`` is set by ``until(self)``."""
+
+    def __init__(self, on_iteration=None) -> None:
+        super().__init__()
+        self.records: list[Any] = []
+        self.results: list[Any] = []
+        self._on_it = on_iteration
+        self.stop = asyncio.Event()
+
+    def on_iteration(self, record, result) -> None:
+        self.records.append(record)
+        self.results.append(result)
+        if self._on_it is not None and self._on_it(self, record):
+            self.stop.set()
+
+
+async def _fly_until(swarm, mission, backend: str, obs: _Recorder, *, iterations: int, bound_s: float):
+    """Run the mission loop until ``obs.stop`` is set (then cancel it: the safe stop) or it ends."""
+    b = make_backend(backend, mission.origin, ack_timeout_s=mission.vehicles.ack_timeout_s,
+                     retries=mission.vehicles.retries, gcs_heartbeat_period_s=1.0 / SPEEDUP)
+    loop = MissionLoop(mission, b, swarm_links(swarm, mission.uav_sysids), time_scale=SPEEDUP,
+                       observers=[obs], max_iterations=iterations)
+    task = asyncio.ensure_future(loop.run())
+    stop = asyncio.ensure_future(obs.stop.wait())
+    await asyncio.wait({task, stop}, timeout=bound_s, return_when=asyncio.FIRST_COMPLETED)
+    stop.cancel()
+    if not task.done():
+        task.cancel()
+    try:
+        await task
+    except asyncio.CancelledError:
+        pass
+    return loop
+
+
+def _fast_land(v, now) -> None:
+    """A failsafe LAND while the link is down, descending at 5 m/s (a short test, the same path)."""
+    for name in ("LAND_SPEED", "LAND_SPEED_HIGH"):
+        v.params.set(name, 500.0)
+    v.apply_params()
+    v.set_mode(9, now)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_silent_vehicle_stays_a_transmitter_until_heard_landed(backend):
+    mission = _mission()
+    gone, index = 4, 3
+    state: dict[str, Any] = {}
+
+    async def main():
+        swarm = _swarm(mission)
+        try:
+            def at(obs: _Recorder, record) -> bool:
+                kinds = {(e["kind"], e.get("sysid")) for e in obs.kinds}
+                if record.iteration == 2:
+                    state["last_m"] = swarm.position_enu_m(index)
+                    swarm.kill(index)
+                elif ("vehicle_lost", gone) in kinds and "landing" not in state:
+                    state["landing"] = True
+                    swarm.inject(index, _fast_land)
+                elif state.get("landing") and not swarm.armed(index) and "revived" not in state:
+                    state["revived"] = record.iteration
+                    swarm.revive(index)
+                # stop two iterations after it stopped counting
+                cleared = [r.iteration for r in obs.records if r.iteration > state.get("revived", 10 ** 9)
+                           and obs.results[obs.records.index(r)].stray_interference_w is None]
+                return ("stray_transmitter_cleared", gone) in kinds and len(cleared) >= 2
+
+            obs = _Recorder(at)
+            loop = await _fly_until(swarm, mission, backend, obs, iterations=80, bound_s=90.0)
+            return loop, obs
+        finally:
+            swarm.stop()
+
+    _, obs = asyncio.run(main())
+    strays = [e for e in obs.kinds if e["kind"] == "stray_transmitter"]
+    assert [e["sysid"] for e in strays] == [gone]
+    ev = strays[0]
+    assert ev["reason"] == "lost"
+    # its last known position (heard before the link went down) and the largest power that may be in
+    # force on it: its last confirmed one, or one sent after it that went unanswered
+    assert np.linalg.norm(np.array(ev["position_m"]) - state["last_m"]) < 3.0
+    flown = [r for r in obs.records if gone in r.sysids]
+    confirmed = float(flown[-1].readback_power_dbm[flown[-1].sysids.index(gone)])
+    sent = [float(r.power_dbm[r.sysids.index(gone)]) for r in flown]
+    assert ev["power_dbm"] >= confirmed - 1e-3
+    assert min(abs(ev["power_dbm"] - x) for x in [confirmed, *sent]) < 1e-3
+    # every iteration in which it counted: the planner saw its interference at every receiver, exactly
+    # the radio model's P |h|^2 (A2A to the UAVs) at the iteration's targets
+    counted = [(r, res) for r, res in zip(obs.records, obs.results, strict=True)
+               if res.stray_interference_w is not None]
+    assert counted and all(gone not in r.sysids for r, _ in counted)
+    model = RadioModel(mission)
+    model.set_extra_transmitters(np.array([ev["position_m"]]), np.array([10 ** (ev["power_dbm"] / 10) / 1e3]))
+    for _, res in counted:
+        assert np.all(res.stray_interference_w > 0)
+        expect = model.evaluate(res.uav_positions_m, res.uav_power_w).stray_rx_w
+        np.testing.assert_allclose(res.stray_interference_w, expect, rtol=1e-3)
+    # heard again, landed and disarmed: no longer counted (and not re-armed)
+    cleared = [e for e in obs.kinds if e["kind"] == "stray_transmitter_cleared"]
+    assert [e["sysid"] for e in cleared] == [gone] and "landed" in cleared[0]["reason"]
+    after = [res for r, res in zip(obs.records, obs.results, strict=True) if r.iteration > state["revived"] + 1]
+    assert after and after[-1].stray_interference_w is None
+    assert any(e["kind"] == "not_rearmed" and e.get("sysid") == gone for e in obs.kinds)
+
+
+class _Backend:
+    """Just enough of a backend for :meth:`FleetState.transmitters`."""
+
+    def __init__(self) -> None:
+        self.states = {s: VehicleState(s, "x", base_mode=128) for s in (1, 2, 3, 4)}
+
+    def armed(self, s: int) -> bool:
+        return bool(self.states[s].base_mode & 128)
+
+    def state(self, s: int) -> VehicleState:
+        return self.states[s]
+
+    def position(self, s: int) -> Telemetry:
+        return Telemetry(np.array([10.0 * s, 0.0, 20.0]), 0.0)
+
+
+class _Caps:
+    def in_force_w(self, s: int) -> float:
+        return 0.01 * s
+
+
+class _Loop:
+    def __init__(self) -> None:
+        self.backend = _Backend()
+        self.caps = _Caps()
+
+
+def test_out_of_chain_vehicles_count_while_armed_and_not_on_the_ground():
+    ml = _Loop()
+    fleet = FleetState(ml, (1, 2, 3, 4))
+    fleet.active = [1]
+    fleet.lost = {2, 3}
+    fleet.left = {4: "RTL"}
+    ids, pos, p = fleet.transmitters()
+    assert ids == [2, 3, 4]
+    np.testing.assert_allclose(pos[:, 0], [20.0, 30.0, 40.0])
+    np.testing.assert_allclose(p, [0.02, 0.03, 0.04])
+    ml.backend.states[3].base_mode = 0  # heard disarmed
+    ml.backend.states[4].landed_state = MAV_LANDED_STATE_ON_GROUND  # touched down, still armed
+    assert fleet.transmitters()[0] == [2]
+    fleet.lost = set()
+    ids, pos, p = fleet.transmitters()
+    assert ids == [] and pos.shape == (0, 3) and p.shape == (0,)
