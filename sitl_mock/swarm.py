@@ -368,6 +368,15 @@ class MockSwarm:
         w = self.vehicles[i].ekf_warmup_s if warmup_s is None else warmup_s
         self.inject(i, lambda v, now: v.reboot(now, float(w)))
 
+    def fail_sensors(self, i: int, mask: int) -> None:
+        """Report the MAV_SYS_STATUS_SENSOR bits of ``mask`` unhealthy on vehicle ``i`` (0: healthy again)."""
+        self.inject(i, lambda v, now: v.fail_sensors(mask))
+
+    def set_mav_type(self, i: int, mav_type: int) -> None:
+        """Make vehicle ``i``'s HEARTBEAT report ``mav_type`` (MAV_TYPE: 1 is a fixed wing), as the
+        ArduPlane or Rover firmware would."""
+        self.vehicles[i].mav_type = int(mav_type)
+
     def set_down_armed(self, i: int) -> None:
         """Put vehicle ``i`` on the ground, armed in GUIDED (see :meth:`Vehicle.set_down_armed`)."""
         self.inject(i, lambda v, now: v.set_down_armed(now))

@@ -85,13 +85,18 @@ CAPABILITIES = (
 FLIGHT_SW_VERSION = (4 << 24) | (6 << 16) | (2 << 8) | M.FIRMWARE_VERSION_TYPE_OFFICIAL
 FLIGHT_CUSTOM_VERSION = b"mocksitl"
 
+#: What ArduCopter's SYS_STATUS reports present and enabled (GCS_MAVLINK::get_sensor_status_flags and
+#: Copter's additions: INS, compass, baro, GPS, the attitude/position controllers, motors, the RC
+#: receiver, AHRS, logging, battery, pre-arm; the geofence separately); all healthy once the EKF has
+#: settled. :meth:`Vehicle.fail_sensors` clears health bits (a failed sensor).
 SENSORS = (
     M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL | M.MAV_SYS_STATUS_SENSOR_3D_MAG
     | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | M.MAV_SYS_STATUS_SENSOR_GPS
     | M.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
     | M.MAV_SYS_STATUS_SENSOR_YAW_POSITION | M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
     | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
-    | M.MAV_SYS_STATUS_AHRS | M.MAV_SYS_STATUS_SENSOR_BATTERY | M.MAV_SYS_STATUS_PREARM_CHECK
+    | M.MAV_SYS_STATUS_SENSOR_RC_RECEIVER | M.MAV_SYS_STATUS_AHRS | M.MAV_SYS_STATUS_LOGGING
+    | M.MAV_SYS_STATUS_SENSOR_BATTERY | M.MAV_SYS_STATUS_PREARM_CHECK
 )
 SENSORS_NOT_READY = SENSORS & ~(M.MAV_SYS_STATUS_AHRS | M.MAV_SYS_STATUS_PREARM_CHECK)
 EKF_FLAGS_READY = (
@@ -208,7 +213,7 @@ class Telemetry:
     def _tx_heartbeat(self) -> None:
         v = self.v
         status = M.MAV_STATE_CRITICAL if v.gcs_failsafe else (M.MAV_STATE_ACTIVE if v.armed else M.MAV_STATE_STANDBY)
-        self.send(self.enc.heartbeat_encode(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA,
+        self.send(self.enc.heartbeat_encode(v.mav_type, M.MAV_AUTOPILOT_ARDUPILOTMEGA,
                                             self.base_mode(), v.mode, status, 3))
 
     def _tx_global_position_int(self) -> None:
@@ -239,7 +244,7 @@ class Telemetry:
 
     def _tx_sys_status(self) -> None:
         v, f, i = self.v, self.v.fleet, self.i
-        health = (SENSORS if v.ekf_ready else SENSORS_NOT_READY) | M.MAV_SYS_STATUS_GEOFENCE
+        health = ((SENSORS if v.ekf_ready else SENSORS_NOT_READY) & ~v.sensor_faults) | M.MAV_SYS_STATUS_GEOFENCE
         # the fence is present on every ArduCopter, enabled by FENCE_ENABLE, healthy unless breached
         enabled = SENSORS | (M.MAV_SYS_STATUS_GEOFENCE if self.params.get("FENCE_ENABLE") else 0)
         self.send(self.enc.sys_status_encode(SENSORS | M.MAV_SYS_STATUS_GEOFENCE, enabled, health, 200,

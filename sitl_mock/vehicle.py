@@ -239,6 +239,10 @@ class Vehicle:
     target_set: bool = False
     #: Command ids of the stored mission after home (set by the mission protocol), for AUTO's checks.
     mission_commands: tuple[int, ...] = ()
+    #: MAV_SYS_STATUS_SENSOR bits reported unhealthy in SYS_STATUS (fault injection: a failed sensor)
+    sensor_faults: int = 0
+    #: MAV_TYPE the HEARTBEAT reports (fault injection: a vehicle that is not a copter)
+    mav_type: int = 2
 
     # ---------------------------------------------------------------- state views
     @property
@@ -446,6 +450,13 @@ class Vehicle:
         self.gcs_seen = self.gcs_failsafe = False
         self.text(SEV_INFO, "Rebooting")
         return True
+
+    def fail_sensors(self, mask: int) -> None:
+        """Report the MAV_SYS_STATUS_SENSOR bits of ``mask`` unhealthy in SYS_STATUS (0: all healthy
+        again), as ArduCopter does when a sensor fails; the flight model is not affected."""
+        self.sensor_faults = int(mask)
+        if mask:
+            self.text(SEV_CRITICAL, "Sensor failure")
 
     def lose_position(self, now_s: float, for_s: float) -> None:
         """GPS and the EKF's position lost for ``for_s`` simulated seconds (0, 0 positions, EKF flags

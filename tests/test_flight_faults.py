@@ -11,6 +11,7 @@ What a user relies on:
 from __future__ import annotations
 
 import asyncio
+import time
 from typing import Any
 
 import numpy as np
@@ -176,3 +177,77 @@ def test_out_of_chain_vehicles_count_while_armed_and_not_on_the_ground():
     fleet.lost = set()
     ids, pos, p = fleet.transmitters()
     assert ids == [] and pos.shape == (0, 3) and p.shape == (0,)
+
+
+# ---------------------------------------------------------------------------------------------- health
+def test_unhealthy_sensors_are_the_critical_ones_present_enabled_and_failed():
+    from controller.flight.fleet import unhealthy_sensors
+
+    gyro, gps, mag, ahrs = 0x01, 0x20, 0x04, 0x200000
+    every = gyro | gps | mag | ahrs
+    assert unhealthy_sensors(every, every, every) == []
+    assert unhealthy_sensors(every, every, every & ~(gps | ahrs)) == ["GPS", "AHRS/EKF"]
+    assert unhealthy_sensors(every, every, every & ~mag) == []  # the compass is not critical
+    assert unhealthy_sensors(every, every & ~gps, every & ~gps) == []  # not enabled: not judged
+    assert unhealthy_sensors(0, 0, 0) == []  # no SYS_STATUS yet
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_sensor_failing_in_flight_is_unhealthy_naming_it_and_follows_the_loss_policy(backend):
+    mission = _mission()
+    gyro, gps = 0x01, 0x20
+
+    async def main():
+        swarm = _swarm(mission)
+        try:
+            def at(obs: _Recorder, record) -> bool:
+                if record.iteration == 2:
+                    swarm.fail_sensors(4, gyro | gps)
+                return 5 not in record.sysids and any(e["kind"] == "stray_transmitter" for e in obs.kinds)
+
+            obs = _Recorder(at)
+            await _fly_until(swarm, mission, backend, obs, iterations=40, bound_s=60.0)
+            return obs
+        finally:
+            swarm.stop()
+
+    obs = asyncio.run(main())
+    bad = [e for e in obs.kinds if e["kind"] == "unhealthy"]
+    assert [e["sysid"] for e in bad] == [5]
+    assert bad[0]["sensors"] == ["gyro", "GPS"] and "gyro, GPS unhealthy" in bad[0]["reason"]
+    lost = [e for e in obs.kinds if e["kind"] == "vehicle_lost"]
+    assert [e["sysid"] for e in lost] == [5] and lost[0]["policy"] == "replan"
+    assert 5 not in obs.records[-1].sysids and len(obs.records[-1].sysids) == 7
+    # still armed and flying with its sensors failed: it stays a stray transmitter for the others
+    assert any(e["kind"] == "stray_transmitter" and e["sysid"] == 5 for e in obs.kinds)
+
+
+def test_mock_sys_status_reports_a_failed_sensor_and_arducopters_bits():
+    from controller.links.pymavlink_link import mavlink
+    from sitl_mock import MockSwarm
+    from sitl_mock.client import Client
+
+    swarm = MockSwarm(count=1, base_port=None, speedup=SPEEDUP, ekf_warmup_s=0.0).start()
+    try:
+        c = Client(swarm.ports[0], 1)
+        try:
+            c.heartbeat()
+            assert c.set_interval(mavlink.MAVLINK_MSG_ID_SYS_STATUS, 5).result == mavlink.MAV_RESULT_ACCEPTED
+            st = c.wait("SYS_STATUS")
+            for bit in (mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO, mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL,
+                        mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE, mavlink.MAV_SYS_STATUS_SENSOR_GPS,
+                        mavlink.MAV_SYS_STATUS_AHRS, mavlink.MAV_SYS_STATUS_SENSOR_RC_RECEIVER):
+                assert st.onboard_control_sensors_present & st.onboard_control_sensors_enabled & bit
+                assert st.onboard_control_sensors_health & bit
+            swarm.fail_sensors(0, mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL)
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline:
+                st = c.wait("SYS_STATUS")
+                if not st.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL:
+                    break
+            assert not st.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+            assert st.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
+        finally:
+            c.close()
+    finally:
+        swarm.stop()

@@ -34,7 +34,7 @@ from numpy.typing import NDArray
 from controller.flight.guard import VehicleLost
 from controller.links.base import LinkError, MissionAbort
 
-__all__ = ["LOST_RADIUS_CAP_M", "FleetState", "keep_clear"]
+__all__ = ["CRITICAL_SENSORS", "LOST_RADIUS_CAP_M", "FleetState", "keep_clear", "unhealthy_sensors"]
 
 #: A lost vehicle's uncertainty (m) grows at the mission's max speed up to this radius. A lost
 #: ArduCopter in GUIDED holds its last target, and one flying its GCS failsafe climbs to RTL_ALT and
@@ -45,6 +45,26 @@ LOST_RADIUS_CAP_M = 10.0
 EKF_POS_HORIZ_ABS = 16
 #: EXTENDED_SYS_STATE landed_state MAV_LANDED_STATE_ON_GROUND.
 MAV_LANDED_STATE_ON_GROUND = 1
+#: The SYS_STATUS sensors (MAV_SYS_STATUS_SENSOR bits) a copter cannot hold a position without, by
+#: name. ArduCopter reports each as present and enabled and clears its health bit when the sensor
+#: fails (GCS_MAVLINK::get_sensor_status_flags): the gyros and accelerometers (every INS unhealthy),
+#: the barometer, the GPS, and the AHRS (the EKF: AP_AHRS::healthy). Not here: the compass (an EKF
+#: can fly on without it, and its health bit flickers near motors), the RC receiver (a GCS-only
+#: flight has none), the geofence (a breach is the fence's own failsafe, seen as a mode change),
+#: the pre-arm check (meaningless once armed), logging and the battery (its own failsafe).
+CRITICAL_SENSORS: dict[int, str] = {
+    0x01: "gyro",          # MAV_SYS_STATUS_SENSOR_3D_GYRO
+    0x02: "accelerometer",  # MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    0x08: "barometer",     # MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    0x20: "GPS",           # MAV_SYS_STATUS_SENSOR_GPS
+    0x200000: "AHRS/EKF",  # MAV_SYS_STATUS_AHRS
+}
+
+
+def unhealthy_sensors(present: int, enabled: int, health: int) -> list[str]:
+    """The :data:`CRITICAL_SENSORS` a SYS_STATUS reports present and enabled but not healthy, by name."""
+    bad = present & enabled & ~health
+    return [name for bit, name in CRITICAL_SENSORS.items() if bad & bit]
 
 
 def keep_clear(setpoints_m: NDArray[np.float64], obstacles_m: NDArray[np.float64], radii_m: NDArray[np.float64],
@@ -110,13 +130,16 @@ class FleetState:
 
     def check_health(self) -> None:
         """An active vehicle whose heartbeat still arrives but whose position has stopped (older than
-        twice the heartbeat timeout) or whose EKF reports no absolute position is unhealthy: an event,
-        then the loss policy (it re-attaches when healthy again)."""
+        twice the heartbeat timeout), whose EKF reports no absolute position or whose SYS_STATUS
+        reports a critical sensor unhealthy (:data:`CRITICAL_SENSORS`) is unhealthy: an event naming
+        the reason and the sensors, then the loss policy (it re-attaches when healthy again)."""
         ml = self.ml
         for s in list(self.active):
             reason = self.unhealthy(s)
             if reason is not None:
-                ml.event("unhealthy", s, reason=reason)
+                st = ml.backend.state(s)
+                ml.event("unhealthy", s, reason=reason,
+                         sensors=unhealthy_sensors(st.sensors_present, st.sensors_enabled, st.sensors_health))
                 self.mark_lost(s)
 
     def unhealthy(self, sysid: int) -> str | None:
@@ -130,6 +153,9 @@ class FleetState:
             return f"no position for {age * ml.time_scale:.1f} s (vehicle time) while its heartbeat arrives"
         if st.ekf_flags and not st.ekf_flags & EKF_POS_HORIZ_ABS:
             return f"EKF reports no absolute position (flags 0x{st.ekf_flags:04x})"
+        bad = unhealthy_sensors(st.sensors_present, st.sensors_enabled, st.sensors_health)
+        if bad:
+            return f"SYS_STATUS reports {', '.join(bad)} unhealthy (health 0x{st.sensors_health:08x})"
         return None
 
     def obstacles(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -261,7 +287,8 @@ class FleetState:
     def _was_unhealthy(self, sysid: int) -> bool:
         """A vehicle lost for its health (not its heartbeat) re-attaches only once healthy again."""
         st = self.ml.backend.state(sysid)
-        return bool(st.ekf_flags and not st.ekf_flags & EKF_POS_HORIZ_ABS)
+        return bool(st.ekf_flags and not st.ekf_flags & EKF_POS_HORIZ_ABS) or bool(
+            unhealthy_sensors(st.sensors_present, st.sensors_enabled, st.sensors_health))
 
     async def _reattach(self, sysid: int) -> None:
         ml = self.ml

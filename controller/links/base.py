@@ -221,6 +221,11 @@ class VehicleState:
     ekf_flags: int = 0
     #: EXTENDED_SYS_STATE landed_state (MAV_LANDED_STATE; 0 = undefined / not reported)
     landed_state: int = 0
+    #: SYS_STATUS onboard_control_sensors_present / _enabled / _health (MAV_SYS_STATUS_SENSOR bits;
+    #: 0 before the first SYS_STATUS)
+    sensors_present: int = 0
+    sensors_enabled: int = 0
+    sensors_health: int = 0
     statustext: StatusTextLog = field(default_factory=StatusTextLog)
 
 

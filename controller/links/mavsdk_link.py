@@ -14,7 +14,9 @@ What each operation uses, and why:
 
 - telemetry: ``TelemetryAsync.set_rate_position`` and ``subscribe_position`` (ArduCopter streams
   nothing until a rate is set); liveness and the armed flag from a ``MavlinkDirectAsync``
-  HEARTBEAT subscription; refusal reasons from ``subscribe_status_text``;
+  HEARTBEAT subscription; sensor health from a SYS_STATUS subscription (its rate set by a raw
+  MAV_CMD_SET_MESSAGE_INTERVAL; MAVSDK's ``Telemetry.Health`` has no barometer or EKF flag, see
+  ``_sys_status``); refusal reasons from ``subscribe_status_text``;
 - GUIDED (and LAND/RTL by mode): a raw COMMAND_LONG ``MAV_CMD_DO_SET_MODE (1, custom_mode)``
   through ``MavlinkDirect.send_command_async``, since MAVSDK's flight-mode API has no GUIDED (it
   reports GUIDED as OFFBOARD and cannot switch to it on ArduPilot);
@@ -66,6 +68,8 @@ from controller.model.mission import VehicleLink
 __all__ = ["MavsdkBackend", "mavsdk_url"]
 
 _MAV_CMD_DO_SET_MODE = 176
+_MAV_CMD_SET_MESSAGE_INTERVAL = 511
+_MSG_ID_SYS_STATUS = 1
 _MAV_CMD_NAV_TAKEOFF = 22
 _MAV_CMD_COMPONENT_ARM_DISARM = 400
 _MAV_RESULT_ACCEPTED = 0
@@ -230,7 +234,8 @@ class MavsdkBackend(LinkBackend):
         v.param = ParamAsync(system)
         v.direct = MavlinkDirectAsync(system)
         v.tasks += [asyncio.create_task(self._heartbeats(v)), asyncio.create_task(self._positions(v)),
-                    asyncio.create_task(self._statustext(v)), asyncio.create_task(self._landed(v))]
+                    asyncio.create_task(self._statustext(v)), asyncio.create_task(self._landed(v)),
+                    asyncio.create_task(self._sys_status(v))]
 
     async def _heartbeats(self, v: _Vehicle) -> None:
         async for msg in v.direct.subscribe_message("HEARTBEAT"):
@@ -265,6 +270,28 @@ class MavsdkBackend(LinkBackend):
         """EXTENDED_SYS_STATE's landed state (MAVSDK's LandedState numbers are MAV_LANDED_STATE's)."""
         async for state in v.telemetry.subscribe_landed_state():
             v.landed_state = int(state.value) if hasattr(state, "value") else int(state)
+
+    async def _sys_status(self, v: _Vehicle) -> None:
+        """SYS_STATUS's sensor bits, raw through MavlinkDirect as the HEARTBEAT, so both backends
+        judge the same bits (:data:`controller.flight.fleet.CRITICAL_SENSORS`). MAVSDK's own
+        ``Telemetry.Health`` is derived from them (against the mock with the gyro failed,
+        ``is_gyrometer_calibration_ok`` turns false) but has no barometer and no AHRS (EKF) flag,
+        folds the GPS into ``is_global_position_ok`` and ``is_armable`` is the pre-arm bit, so it
+        cannot name every sensor the health check needs."""
+        async for msg in v.direct.subscribe_message("SYS_STATUS"):
+            t0 = time.thread_time()
+            try:
+                if msg.system_id != v.sysid:
+                    continue
+                try:
+                    fields = json.loads(msg.fields_json)
+                except ValueError:
+                    continue
+                v.sensors_present = int(fields.get("onboard_control_sensors_present", 0))
+                v.sensors_enabled = int(fields.get("onboard_control_sensors_enabled", 0))
+                v.sensors_health = int(fields.get("onboard_control_sensors_health", 0))
+            finally:
+                self.receive_cpu_s += time.thread_time() - t0
 
     async def _statustext(self, v: _Vehicle) -> None:
         async for st in v.telemetry.subscribe_status_text():
@@ -404,6 +431,13 @@ class MavsdkBackend(LinkBackend):
                                 self._blocking(v.telemetry._plugin.set_rate_landed_state, 2.0))
         except (TelemetryError, LinkError) as exc:
             self.emit("landed_state_rate_refused", sysid, error=str(exc))
+        # SYS_STATUS at 1 Hz (sensor health in flight): MAVSDK's telemetry has no rate call for it
+        try:
+            result = await self._command_long(sysid, _MAV_CMD_SET_MESSAGE_INTERVAL, [_MSG_ID_SYS_STATUS, 1e6])
+            if result != _MAV_RESULT_ACCEPTED:
+                self.emit("sys_status_rate_refused", sysid, error=result_name(result))
+        except LinkError as exc:
+            self.emit("sys_status_rate_refused", sysid, error=str(exc))
 
     # ------------------------------------------------------------------ commands
     async def set_mode(self, sysid: int, mode: str, wait_s: float = 0.0) -> None:

@@ -271,6 +271,10 @@ class PymavlinkBackend(LinkBackend):
             v.ekf_flags = msg.flags
         elif mtype == "EXTENDED_SYS_STATE":
             v.landed_state = msg.landed_state
+        elif mtype == "SYS_STATUS":
+            v.sensors_present = msg.onboard_control_sensors_present
+            v.sensors_enabled = msg.onboard_control_sensors_enabled
+            v.sensors_health = msg.onboard_control_sensors_health
 
     # ------------------------------------------------------------------ send path
     def _link_of(self, sysid: int) -> _Link:
