@@ -244,7 +244,8 @@ class _FailingPlanner:
         return self.step(*a, **k)
 
 
-def test_planner_exception_mid_flight_holds_every_vehicle():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_planner_exception_mid_flight_holds_every_vehicle(backend):
     mission = _mission()
     obs = _Events()
 
@@ -252,7 +253,7 @@ def test_planner_exception_mid_flight_holds_every_vehicle():
         swarm = _swarm(mission)
         try:
             with pytest.raises(ValueError, match="injected"):
-                await _run(swarm, mission, "pymavlink", iterations=6, observers=[obs],
+                await _run(swarm, mission, backend, iterations=6, observers=[obs],
                            planner=_FailingPlanner(mission, 3))
             z0 = np.array([swarm.position_enu_m(i)[2] for i in range(swarm.n)])
             _sleep_vehicle_s(5.0)
@@ -269,7 +270,8 @@ def test_planner_exception_mid_flight_holds_every_vehicle():
     np.testing.assert_allclose(z1, z0, atol=0.5)  # holding, not drifting or falling
 
 
-def test_planner_exception_through_the_cli_is_exit_1_with_an_end_record(tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_planner_exception_through_the_cli_is_exit_1_with_an_end_record(tmp_path, monkeypatch, capsys, backend):
     from controller.__main__ import main
     from controller.optim import planner as planner_mod
 
@@ -287,7 +289,8 @@ def test_planner_exception_through_the_cli_is_exit_1_with_an_end_record(tmp_path
     head, _, _ = text.partition("[vehicles]")
     path = tmp_path / "m.toml"
     path.write_text(head + '[vehicles]\nend_action = "land"\nmock_speedup = 10.0\nmock_ekf_warmup_s = 1.0\n')
-    code = main(["run", str(path), "--log", str(tmp_path / "f.jsonl"), "--out", str(tmp_path / "r.json")])
+    code = main(["run", str(path), "--log", str(tmp_path / "f.jsonl"), "--out", str(tmp_path / "r.json"),
+                 "--backend", backend])
     assert code == 1
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert err.startswith("skyrelay run: error: OverflowError: injected overflow")
@@ -402,7 +405,8 @@ def test_sigterm_in_the_first_moment_still_writes_the_end_record(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- the end
-def test_failed_final_read_leaves_one_vehicle_out_of_the_measurement_and_all_land():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_failed_final_read_leaves_one_vehicle_out_of_the_measurement_and_all_land(backend):
     mission = _mission(end_action="land")
     param_request_read = 20
 
@@ -414,7 +418,7 @@ def test_failed_final_read_leaves_one_vehicle_out_of_the_measurement_and_all_lan
                     swarm.set_faults(2, ignore_messages={param_request_read})
 
             obs = _Events(on_iteration=at)
-            _, result = await _run(swarm, mission, "pymavlink", iterations=3, observers=[obs])
+            _, result = await _run(swarm, mission, backend, iterations=3, observers=[obs])
             await asyncio.sleep(0.2)
             return result, obs, [swarm.mode(i) for i in range(swarm.n)]
         finally:
@@ -469,7 +473,8 @@ def test_keep_clear_pushes_setpoints_out_of_an_obstacles_sphere():
     np.testing.assert_allclose(out[2], sp[2])
 
 
-def test_lost_vehicle_stays_an_obstacle_and_one_back_in_rtl_is_left_alone():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_lost_vehicle_stays_an_obstacle_and_one_back_in_rtl_is_left_alone(backend):
     mission = _mission()
     state: dict[str, Any] = {}
 
@@ -480,12 +485,16 @@ def test_lost_vehicle_stays_an_obstacle_and_one_back_in_rtl_is_left_alone():
                 if k == 2:
                     swarm.kill(3)
                     state["last_m"] = swarm.position_enu_m(3)
-                if k == 5:
+                # two iterations after it was found lost (however long that took under load)
+                if "lost_k" not in state and any(e["kind"] == "vehicle_lost" for e in obs.kinds):
+                    state["lost_k"] = k
+                if "revive_k" not in state and k >= state.get("lost_k", 10 ** 9) + 2:
+                    state["revive_k"] = k
                     swarm.set_mode(3, "RTL")  # its failsafe, while we could not hear it
                     swarm.revive(3)
 
             obs = _Events(on_iteration=at)
-            loop, result = await _run(swarm, mission, "pymavlink", iterations=9, observers=[obs])
+            loop, result = await _run(swarm, mission, backend, iterations=16, observers=[obs])
             state["mode"] = swarm.mode(3)
             return loop, result, obs
         finally:
@@ -498,7 +507,7 @@ def test_lost_vehicle_stays_an_obstacle_and_one_back_in_rtl_is_left_alone():
     assert [(e["sysid"], e["mode"]) for e in left] == [(4, "RTL")]
     assert state["mode"] == "RTL" and 4 not in result["sysids"]
     # while lost, no setpoint came within the separation of its last known position
-    lost_iters = [r for r in loop.iterations if 4 not in r.sysids and r.iteration <= 5]
+    lost_iters = [r for r in loop.iterations if 4 not in r.sysids and r.iteration <= state["revive_k"]]
     assert lost_iters
     for r in lost_iters:
         d = np.linalg.norm(r.setpoint_m - state["last_m"], axis=1)
