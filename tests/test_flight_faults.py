@@ -5,7 +5,16 @@ What a user relies on:
   known position and power (a ``stray_transmitter`` event naming it; the next iterations' planner
   results carry its interference at every receiver, exactly what the radio model gives for it), and
   stops counting once it is heard landed and disarmed (``stray_transmitter_cleared``);
-- which out-of-chain vehicles count: armed ones, until disarmed or reported on the ground.
+- which out-of-chain vehicles count: armed ones, until disarmed or reported on the ground;
+- a critical sensor (gyro, accelerometer, barometer, GPS, AHRS/EKF) that SYS_STATUS reports
+  present, enabled and unhealthy in flight is an ``unhealthy`` event naming it, and the vehicle
+  follows the loss policy (both backends); the mock reports ArduCopter's SYS_STATUS bits and a
+  failed sensor;
+- the pre-flight refuses a vehicle that is not a copter (ArduPlane's fixed wing): exit 1, the error
+  names the vehicle and its type, nothing is armed or switched (both backends);
+- a vehicle rebooted on the ground mid-mission (the mock's reboot: disarmed, parameters kept) is
+  found disarmed and not re-armed by default, and re-armed, relaunched and back in the chain with
+  ``vehicles.rearm_on_reattach``.
 """
 
 from __future__ import annotations
@@ -16,7 +25,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from test_careful_gcs import BACKENDS, SPEEDUP, _Events, _mission, _swarm
+from test_careful_gcs import BACKENDS, ROOT, SPEEDUP, _Events, _mission, _swarm
 
 from controller.flight.embedded import swarm_links
 from controller.flight.fleet import MAV_LANDED_STATE_ON_GROUND, FleetState
@@ -251,3 +260,88 @@ def test_mock_sys_status_reports_a_failed_sensor_and_arducopters_bits():
             c.close()
     finally:
         swarm.stop()
+
+
+# ---------------------------------------------------------------------------------------------- pre-flight
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_preflight_refuses_a_vehicle_that_is_not_a_copter(tmp_path, monkeypatch, capsys, backend):
+    from controller.__main__ import main
+    from controller.record.flight_log import read_flight_log
+    from sitl_mock import MockSwarm
+
+    started: list[MockSwarm] = []
+    original = MockSwarm.start
+
+    def start(self):
+        self.set_mav_type(2, 1)  # vehicle 3 runs ArduPlane: MAV_TYPE_FIXED_WING
+        started.append(self)
+        return original(self)
+
+    monkeypatch.setattr(MockSwarm, "start", start)
+    text = (ROOT / "missions" / "paper.toml").read_text()
+    head, _, _ = text.partition("[vehicles]")
+    path = tmp_path / "m.toml"
+    path.write_text(head + '[vehicles]\nmock_speedup = 10.0\nmock_ekf_warmup_s = 1.0\n')
+    code = main(["run", str(path), "--log", str(tmp_path / "f.jsonl"), "--out", str(tmp_path / "r.json"),
+                 "--backend", backend])
+    assert code == 1
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("skyrelay run: error: vehicle 3 (") and "vehicle type is fixed_wing" in err
+    assert "expected a multirotor" in err
+    records = read_flight_log(tmp_path / "f.jsonl")
+    assert records[-1]["kind"] == "end" and records[-1]["status"] == "failed"
+    # refused at first contact: no mode change, no arming, for any vehicle
+    assert {r["phase"] for r in records if r.get("event") == "phase"} <= {"connect", "wait_heartbeat"}
+    assert started and not any(started[0].armed(i) for i in range(started[0].n))
+    assert all(started[0].mode(i) == "STABILIZE" for i in range(started[0].n))
+
+
+# ---------------------------------------------------------------------------------------------- reboot
+@pytest.mark.parametrize(("backend", "rearm"), [("pymavlink", False), ("pymavlink", True), ("mavsdk", True)])
+def test_vehicle_rebooted_on_the_ground_is_rearmed_only_when_the_mission_says_so(backend, rearm):
+    mission = _mission(rearm_on_reattach=rearm)
+    gone, index = 6, 5
+    state: dict[str, Any] = {}
+
+    async def main():
+        swarm = _swarm(mission)
+        try:
+            def at(obs: _Recorder, record) -> bool:
+                kinds = {(e["kind"], e.get("sysid")) for e in obs.kinds}
+                if record.iteration == 2:
+                    swarm.kill(index)  # its link goes down, then a failsafe LAND
+                    swarm.inject(index, _fast_land)
+                elif ("vehicle_lost", gone) in kinds and not swarm.armed(index) and "rebooted" not in state:
+                    state["rebooted"] = record.iteration
+                    # the mock's reboot (as swarm.reboot, keeping its answer): on the ground, disarmed,
+                    # parameters kept, the EKF warming up again; refused while flying
+                    swarm.inject(index, lambda v, now: state.__setitem__("reboot_ok", v.reboot(now, 2.0)))
+                    swarm.revive(index)
+                if rearm:
+                    back = [r for r in obs.records if gone in r.sysids and r.iteration > state.get("rebooted", 10 ** 9)]
+                    return len(back) >= 2
+                if ("not_rearmed", gone) in kinds:
+                    state.setdefault("not_rearmed_k", record.iteration)
+                    return record.iteration >= state["not_rearmed_k"] + 2
+                return False
+
+            obs = _Recorder(at)
+            loop = await _fly_until(swarm, mission, backend, obs, iterations=80, bound_s=90.0)
+            return loop, obs, swarm.armed(index), swarm.mode(index), swarm.param(index, "WPNAV_SPEED"), \
+                swarm.position_enu_m(index)
+        finally:
+            swarm.stop()
+
+    _, obs, armed, mode, speed, pos = asyncio.run(main())
+    assert state.get("reboot_ok") is True
+    assert speed == pytest.approx(100.0 * mission.safety.max_speed_m_s)  # its parameters survived the reboot
+    rejoined = [e for e in obs.kinds if e["kind"] == "rejoined"]
+    if not rearm:
+        assert any(e["kind"] == "not_rearmed" and e["sysid"] == gone for e in obs.kinds)
+        assert not rejoined and not armed
+        assert all(gone not in r.sysids for r in obs.records if r.iteration >= state["rebooted"])
+        return
+    assert [e["sysid"] for e in rejoined] == [gone]
+    assert armed and mode == "GUIDED" and pos[2] > 0.5 * mission.vehicles.takeoff_altitude_m
+    back = [r for r in obs.records if gone in r.sysids and r.iteration > state["rebooted"]]
+    assert len(back) >= 2 and len(back[-1].sysids) == 8
