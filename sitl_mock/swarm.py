@@ -9,7 +9,9 @@ single ``selectors`` loop that (1) steps the shared flight model in fixed 20 ms 
 ``speedup`` times faster than the wall clock, and the vehicles' slow logic every fifth step,
 (2) reads every datagram that arrived and hands it to that vehicle's :class:`~sitl_mock.protocol.VehicleEndpoint`,
 (3) sends the telemetry that is due according to the vectorized stream table, and (4) applies the
-injected faults (loss, latency, duplication, kill) to traffic in both directions.
+injected faults (loss, latency, duplication, kill) to traffic in both directions. Faults of the
+vehicles themselves (a mode change from outside, a reboot, failed sensors, another MAV_TYPE) go
+through :meth:`MockSwarm.inject` and the helpers beside it.
 
 Each address that sends a vehicle an accepted packet (a frame that parsed, was addressed to it or
 broadcast, and passed signing when a key is set) becomes one of its MAVLink channels, as a ground

@@ -14,8 +14,10 @@ climb and descent parameters, then reached under its acceleration limits. The gr
 :class:`Vehicle` is one vehicle's ArduCopter behaviour on top of the model: flight modes and their
 numbers, arming checks (the simulated EKF needs ``ekf_warmup_s`` simulated seconds before it has a
 position estimate), guided takeoff and setpoints, LAND and RTL sequences, the landing detector and
-auto-disarm, the guided velocity timeout (``GUID_TIMEOUT``), the GCS failsafe, and battery drain.
-It speaks in MAV_RESULT values and STATUSTEXT strings but knows nothing about encoding.
+auto-disarm, the guided velocity timeout (``GUID_TIMEOUT``), the GCS failsafe, and battery drain;
+and the faults a test injects: a reboot on the ground, a lost position estimate, failed sensors
+(SYS_STATUS health bits cleared, :meth:`Vehicle.fail_sensors`) and another firmware's MAV_TYPE
+(``mav_type``). It speaks in MAV_RESULT values and STATUSTEXT strings but knows nothing about encoding.
 """
 
 from __future__ import annotations
