@@ -10,7 +10,8 @@ What a user relies on:
 - a vehicle moved to RTL mid-mission leaves the chain and is left alone (still in RTL at the end,
   the end action not applied to it), the others re-plan;
 - an exception in the planner mid-flight gives every vehicle the safe stop (hold in the air), an
-  ``end`` record, exit 1 (both backends, as the failed final read and the lost vehicle below); a cancellation during arming or during take-off disarms the vehicles on
+  ``end`` record, exit 1 (both backends, as the failed final read and the lost vehicle below); a
+  cancellation during arming or during take-off disarms the vehicles on
   the ground and holds the ones in the air (none keeps climbing to the take-off altitude);
 - one vehicle's failed final parameter read leaves it out of the measurement, and every vehicle
   still lands;

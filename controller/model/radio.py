@@ -520,5 +520,7 @@ class RadioModel:
 
     def _stray_vjp_args(self, state: LinkState) -> tuple[NDArray[np.float64], NDArray[np.float64],
                                                          NDArray[np.float64], float]:
-        """The stray transmitters' arguments of :func:`link_kernels.rate_vjp` for ``state``."""
-        return self.extra_m, self.extra_power_w, self._alpha_node(state.nodes_m.shape[0]), self.gain_scale
+        """The stray transmitters' arguments of :func:`link_kernels.rate_vjp` for ``state`` (the
+        exponents are read only per stray transmitter: none, none needed)."""
+        alpha = self._alpha_node(state.nodes_m.shape[0]) if self.extra_m.shape[0] else self.extra_power_w
+        return self.extra_m, self.extra_power_w, alpha, self.gain_scale
