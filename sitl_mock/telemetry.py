@@ -85,7 +85,7 @@ CAPABILITIES = (
 FLIGHT_SW_VERSION = (4 << 24) | (6 << 16) | (2 << 8) | M.FIRMWARE_VERSION_TYPE_OFFICIAL
 FLIGHT_CUSTOM_VERSION = b"mocksitl"
 
-#: What ArduCopter's SYS_STATUS reports present and enabled (GCS_MAVLINK::get_sensor_status_flags and
+#: What ArduCopter's SYS_STATUS reports present and enabled (GCS::update_sensor_status_flags and
 #: Copter's additions: INS, compass, baro, GPS, the attitude/position controllers, motors, the RC
 #: receiver, AHRS, logging, battery, pre-arm; the geofence separately); all healthy once the EKF has
 #: settled. :meth:`Vehicle.fail_sensors` clears health bits (a failed sensor).

@@ -46,9 +46,10 @@ EKF_POS_HORIZ_ABS = 16
 #: EXTENDED_SYS_STATE landed_state MAV_LANDED_STATE_ON_GROUND.
 MAV_LANDED_STATE_ON_GROUND = 1
 #: The SYS_STATUS sensors (MAV_SYS_STATUS_SENSOR bits) a copter cannot hold a position without, by
-#: name. ArduCopter reports each as present and enabled and clears its health bit when the sensor
-#: fails (GCS_MAVLINK::get_sensor_status_flags): the gyros and accelerometers (every INS unhealthy),
-#: the barometer, the GPS, and the AHRS (the EKF: AP_AHRS::healthy). Not here: the compass (an EKF
+#: name. ArduPilot reports each as present and enabled and sets its health bit only while it works
+#: (``GCS::update_sensor_status_flags``): the gyros and accelerometers (every IMU healthy), the
+#: barometers (all healthy), the GPS (healthy with a 3D fix) and the AHRS (``AP_AHRS::healthy``, the
+#: EKF). A bit not both present and enabled is not judged. Not here: the compass (an EKF
 #: can fly on without it, and its health bit flickers near motors), the RC receiver (a GCS-only
 #: flight has none), the geofence (a breach is the fence's own failsafe, seen as a mode change),
 #: the pre-arm check (meaningless once armed), logging and the battery (its own failsafe).
