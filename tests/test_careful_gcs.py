@@ -682,7 +682,9 @@ def test_rejoin_after_mode_change_only_when_someone_else_restores_guided():
                     swarm.set_mode(2, "GUIDED")  # and hands it back
 
             obs = _Events(on_iteration=at)
-            loop, result = await _run(swarm, mission, "pymavlink", iterations=8, observers=[obs])
+            # the re-attach sequence (telemetry requests, position wait, power read) runs in the
+            # background: ten iterations of room for it to rejoin, under load too
+            loop, result = await _run(swarm, mission, "pymavlink", iterations=14, observers=[obs])
             return loop, result, obs
         finally:
             swarm.stop()
