@@ -131,7 +131,8 @@ def test_silent_vehicle_stays_a_transmitter_until_heard_landed(backend):
     assert counted and all(gone not in r.sysids for r, _ in counted)
     model = RadioModel(mission)
     model.set_extra_transmitters(np.array([ev["position_m"]]), np.array([10 ** (ev["power_dbm"] / 10) / 1e3]))
-    for _, res in counted:
+    # (while silent: once revived its new position may arrive a moment before its disarmed HEARTBEAT)
+    for _, res in [(r, res) for r, res in counted if r.iteration <= state["revived"]]:
         assert np.all(res.stray_interference_w > 0)
         expect = model.evaluate(res.uav_positions_m, res.uav_power_w).stray_rx_w
         np.testing.assert_allclose(res.stray_interference_w, expect, rtol=1e-3)
