@@ -9,7 +9,9 @@ single ``selectors`` loop that (1) steps the shared flight model in fixed 20 ms 
 ``speedup`` times faster than the wall clock, and the vehicles' slow logic every fifth step,
 (2) reads every datagram that arrived and hands it to that vehicle's :class:`~sitl_mock.protocol.VehicleEndpoint`,
 (3) sends the telemetry that is due according to the vectorized stream table, and (4) applies the
-injected faults (loss, latency, duplication, kill) to traffic in both directions.
+injected faults (loss, latency, duplication, kill) to traffic in both directions. Faults of the
+vehicles themselves (a mode change from outside, a reboot, failed sensors, another MAV_TYPE) go
+through :meth:`MockSwarm.inject` and the helpers beside it.
 
 Each address that sends a vehicle an accepted packet (a frame that parsed, was addressed to it or
 broadcast, and passed signing when a key is set) becomes one of its MAVLink channels, as a ground
@@ -367,6 +369,15 @@ class MockSwarm:
         """Reboot vehicle ``i`` on the ground (disarmed, parameters kept, EKF warming up again)."""
         w = self.vehicles[i].ekf_warmup_s if warmup_s is None else warmup_s
         self.inject(i, lambda v, now: v.reboot(now, float(w)))
+
+    def fail_sensors(self, i: int, mask: int) -> None:
+        """Report the MAV_SYS_STATUS_SENSOR bits of ``mask`` unhealthy on vehicle ``i`` (0: healthy again)."""
+        self.inject(i, lambda v, now: v.fail_sensors(mask))
+
+    def set_mav_type(self, i: int, mav_type: int) -> None:
+        """Make vehicle ``i``'s HEARTBEAT report ``mav_type`` (MAV_TYPE: 1 is a fixed wing), as the
+        ArduPlane or Rover firmware would."""
+        self.vehicles[i].mav_type = int(mav_type)
 
     def set_down_armed(self, i: int) -> None:
         """Put vehicle ``i`` on the ground, armed in GUIDED (see :meth:`Vehicle.set_down_armed`)."""

@@ -15,6 +15,10 @@ controller never sets GUIDED on it). A lost vehicle whose heartbeat returns is r
 background only if it is still armed in GUIDED (it then rejoins at its chain position at the start
 of an iteration); found disarmed it is re-armed and launched only with
 ``vehicles.rearm_on_reattach``; found in another mode it leaves the chain.
+
+Out of the chain is not out of the world: a lost vehicle, or one that left the chain and may
+still fly, stays an obstacle for separation (:meth:`FleetState.obstacles`) and, until it is known
+landed, a transmitter for the planner's interference model (:meth:`FleetState.transmitters`).
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from numpy.typing import NDArray
 from controller.flight.guard import VehicleLost
 from controller.links.base import LinkError, MissionAbort
 
-__all__ = ["LOST_RADIUS_CAP_M", "FleetState", "keep_clear"]
+__all__ = ["CRITICAL_SENSORS", "LOST_RADIUS_CAP_M", "FleetState", "keep_clear", "unhealthy_sensors"]
 
 #: A lost vehicle's uncertainty (m) grows at the mission's max speed up to this radius. A lost
 #: ArduCopter in GUIDED holds its last target, and one flying its GCS failsafe climbs to RTL_ALT and
@@ -39,6 +43,29 @@ __all__ = ["LOST_RADIUS_CAP_M", "FleetState", "keep_clear"]
 LOST_RADIUS_CAP_M = 10.0
 #: EKF_STATUS_FLAGS bit EKF_POS_HORIZ_ABS.
 EKF_POS_HORIZ_ABS = 16
+#: EXTENDED_SYS_STATE landed_state MAV_LANDED_STATE_ON_GROUND.
+MAV_LANDED_STATE_ON_GROUND = 1
+#: The SYS_STATUS sensors (MAV_SYS_STATUS_SENSOR bits) a copter cannot hold a position without, by
+#: name. ArduPilot reports each as present and enabled and sets its health bit only while it works
+#: (``GCS::update_sensor_status_flags``): the gyros and accelerometers (every IMU healthy), the
+#: barometers (all healthy), the GPS (healthy with a 3D fix) and the AHRS (``AP_AHRS::healthy``, the
+#: EKF). A bit not both present and enabled is not judged. Not here: the compass (an EKF
+#: can fly on without it, and its health bit flickers near motors), the RC receiver (a GCS-only
+#: flight has none), the geofence (a breach is the fence's own failsafe, seen as a mode change),
+#: the pre-arm check (meaningless once armed), logging and the battery (its own failsafe).
+CRITICAL_SENSORS: dict[int, str] = {
+    0x01: "gyro",          # MAV_SYS_STATUS_SENSOR_3D_GYRO
+    0x02: "accelerometer",  # MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    0x08: "barometer",     # MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    0x20: "GPS",           # MAV_SYS_STATUS_SENSOR_GPS
+    0x200000: "AHRS/EKF",  # MAV_SYS_STATUS_AHRS
+}
+
+
+def unhealthy_sensors(present: int, enabled: int, health: int) -> list[str]:
+    """The :data:`CRITICAL_SENSORS` a SYS_STATUS reports present and enabled but not healthy, by name."""
+    bad = present & enabled & ~health
+    return [name for bit, name in CRITICAL_SENSORS.items() if bad & bit]
 
 
 def keep_clear(setpoints_m: NDArray[np.float64], obstacles_m: NDArray[np.float64], radii_m: NDArray[np.float64],
@@ -104,13 +131,16 @@ class FleetState:
 
     def check_health(self) -> None:
         """An active vehicle whose heartbeat still arrives but whose position has stopped (older than
-        twice the heartbeat timeout) or whose EKF reports no absolute position is unhealthy: an event,
-        then the loss policy (it re-attaches when healthy again)."""
+        twice the heartbeat timeout), whose EKF reports no absolute position or whose SYS_STATUS
+        reports a critical sensor unhealthy (:data:`CRITICAL_SENSORS`) is unhealthy: an event naming
+        the reason and the sensors, then the loss policy (it re-attaches when healthy again)."""
         ml = self.ml
         for s in list(self.active):
             reason = self.unhealthy(s)
             if reason is not None:
-                ml.event("unhealthy", s, reason=reason)
+                st = ml.backend.state(s)
+                ml.event("unhealthy", s, reason=reason,
+                         sensors=unhealthy_sensors(st.sensors_present, st.sensors_enabled, st.sensors_health))
                 self.mark_lost(s)
 
     def unhealthy(self, sysid: int) -> str | None:
@@ -124,6 +154,9 @@ class FleetState:
             return f"no position for {age * ml.time_scale:.1f} s (vehicle time) while its heartbeat arrives"
         if st.ekf_flags and not st.ekf_flags & EKF_POS_HORIZ_ABS:
             return f"EKF reports no absolute position (flags 0x{st.ekf_flags:04x})"
+        bad = unhealthy_sensors(st.sensors_present, st.sensors_enabled, st.sensors_health)
+        if bad:
+            return f"SYS_STATUS reports {', '.join(bad)} unhealthy (health 0x{st.sensors_health:08x})"
         return None
 
     def obstacles(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -153,6 +186,36 @@ class FleetState:
         if not pos:
             return np.zeros((0, 3)), np.zeros(0)
         return np.array(pos), np.array(radius)
+
+    def transmitters(self) -> tuple[list[int], NDArray[np.float64], NDArray[np.float64]]:
+        """Vehicles out of the chain that may still transmit: system ids, last known positions
+        ``(K, 3)`` (mission ENU m) and powers ``(K,)`` (W), for the planner's radio model
+        (:meth:`controller.optim.model_step.ModelStep.set_extra_transmitters`).
+
+        A lost vehicle, or one that left the chain, counts until it is known landed: heard
+        disarmed (its last HEARTBEAT; a lost one's is the last heard, so it counts while silent)
+        or EXTENDED_SYS_STATE ``MAV_LANDED_STATE_ON_GROUND``. Its power is the largest that may be
+        in force on it (:meth:`CapsFlight.in_force_w`: the last confirmed, or a write that may have
+        gone out since). It no longer follows the chain's schedule, so the model has it transmit
+        all the time.
+        """
+        ml = self.ml
+        b = ml.backend
+        ids: list[int] = []
+        pos: list[NDArray[np.float64]] = []
+        p_w: list[float] = []
+        for s in sorted(set(self.lost) | set(self.left)):
+            if not b.armed(s) or b.state(s).landed_state == MAV_LANDED_STATE_ON_GROUND:
+                continue
+            tel = b.position(s)
+            if tel is None or not np.all(np.isfinite(tel.position_m)):
+                continue
+            ids.append(s)
+            pos.append(tel.position_m)
+            p_w.append(float(ml.caps.in_force_w(s)))
+        if not ids:
+            return [], np.zeros((0, 3)), np.zeros(0)
+        return ids, np.array(pos), np.array(p_w)
 
     def check_modes(self) -> None:
         """Every active vehicle no longer in GUIDED leaves the chain (never fight the autopilot)."""
@@ -225,7 +288,8 @@ class FleetState:
     def _was_unhealthy(self, sysid: int) -> bool:
         """A vehicle lost for its health (not its heartbeat) re-attaches only once healthy again."""
         st = self.ml.backend.state(sysid)
-        return bool(st.ekf_flags and not st.ekf_flags & EKF_POS_HORIZ_ABS)
+        return bool(st.ekf_flags and not st.ekf_flags & EKF_POS_HORIZ_ABS) or bool(
+            unhealthy_sensors(st.sensors_present, st.sensors_enabled, st.sensors_health))
 
     async def _reattach(self, sysid: int) -> None:
         ml = self.ml

@@ -31,7 +31,7 @@ from numba import types as _nt
 from numpy.typing import NDArray
 
 __all__ = ["dense_pairs", "hop_rates", "link_state", "power_caps", "rate_vjp", "si_distances", "si_gains", "si_worst_w",
-           "sigmoid"]
+           "sigmoid", "stray_rx"]
 
 _f = _nt.float64
 _i = _nt.int64
@@ -94,12 +94,32 @@ def hop_rates(p_node_w: NDArray[np.float64], tx: NDArray[np.intp], coef: NDArray
         rates_out[e] = half_b_over_ln2 * (math.log1p(sir_out[e]) + math.log1p(sir_out[n_edges + e]))
 
 
+@numba.njit(_vec(_mat, _mat, _vec, _vec, _f), cache=True, error_model="numpy")
+def stray_rx(nodes_m, stray_m, stray_power_w, alpha_node, gain_scale):  # type: ignore[no-untyped-def]
+    """``(n,)`` ``sum_k P_k |h_kj|^2`` at every node ``j`` from the stray transmitters, W.
+
+    ``|h_kj|^2 = gain_scale d_kj^-alpha_node[j]`` (no fading draw: the mean gain); 0 without any.
+    """
+    n = nodes_m.shape[0]
+    out = np.zeros(n)
+    for a in range(n):
+        acc = 0.0
+        for k in range(stray_m.shape[0]):
+            dx = nodes_m[a, 0] - stray_m[k, 0]
+            dy = nodes_m[a, 1] - stray_m[k, 1]
+            dz = nodes_m[a, 2] - stray_m[k, 2]
+            d = math.sqrt(dx * dx + dy * dy + dz * dz)
+            acc += stray_power_w[k] * gain_scale * d ** (-alpha_node[a])
+        out[a] = acc
+    return out
+
+
 @numba.njit(_nt.Tuple((_mat, _mat, _mat, _vec))(
     _mat, _vec, _ivec, _ivec, _vec, _vec, _f, _mat, _vec, _mat, _f,
-    _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f, _f, _f), cache=True, error_model="numpy")
+    _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f, _f, _f, _vec), cache=True, error_model="numpy")
 def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, si_power_w, g2_si,  # type: ignore[no-untyped-def]
                alpha_a2g, pair_i, pair_j, pair_d_m, chi_w, zeta, kappa, ln_y0, r_int_m, cutoff_m,
-               floor_w, half_b_over_ln2):
+               floor_w, half_b_over_ln2, stray_rx_w):
     """Every link quantity of one configuration (``RadioModel.evaluate``'s arithmetic).
 
     Returns ``(si_h2, per_node, per_hop, rates_bps)``: ``per_node`` is ``(3, n)`` with rows
@@ -115,6 +135,8 @@ def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, s
     bounds the evaluation), the interference sum and the largest gain reduced in the same pass, and
     one ``(N+2, M)`` array written (the gains, which the VJP and the interference report need); the
     distances are not stored (:func:`si_distances`, and :func:`rate_vjp` forms them again).
+    ``stray_rx_w`` (``(n,)``, W, :func:`stray_rx`) is the stray transmitters' power at each node,
+    added to its SIR denominators next to the SI interference (exactly 0 adds nothing, bit for bit).
     """
     n = nodes_m.shape[0]
     m = si_m.shape[0]
@@ -164,7 +186,7 @@ def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, s
         h2[h] = g2_hop[h] * gain_scale * d ** (-alpha_hop[h])
         u_hop[h] = chi_w * zeta * sigmoid(-kappa * (d / r_int_m) - ln_y0) if d < cutoff_m else 0.0
         # the transmitter is excluded from its own receiver's safety sum (Q_ij = N \ {i, j})
-        den[h] = interference[j] + max(safety[j] - u_hop[h], 0.0) + floor_w
+        den[h] = interference[j] + stray_rx_w[j] + max(safety[j] - u_hop[h], 0.0) + floor_w
         coef[h] = h2[h] / den[h]
     rates = np.empty(n_hops // 2)
     hop_rates(p_node_w, tx, coef, half_b_over_ln2, sir, rates)
@@ -172,14 +194,16 @@ def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, s
 
 
 @numba.njit(_mat(_vec, _mat, _ivec, _ivec, _vec, _vec, _vec, _vec, _vec, _vec, _mat, _mat, _f,
-                 _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f), cache=True, error_model="numpy")
+                 _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f, _mat, _vec, _vec, _f), cache=True, error_model="numpy")
 def rate_vjp(g_edge, nodes_m, tx, rx, alpha_hop, sir, den_w, d_m, u_hop, si_power_w, si_h2,  # type: ignore[no-untyped-def]
              si_m, alpha_a2g, pair_i, pair_j, pair_d_m, chi_w, zeta, kappa, ln_y0, r_int_m,
-             half_b_over_ln2):
+             half_b_over_ln2, stray_m, stray_power_w, alpha_node, gain_scale):
     """``(n, 3)`` ``sum_e g_e d a_e / d r_node`` for every node (``RadioModel.rate_vjp``'s arithmetic).
 
     The three position dependences (gain, SI interference at the receiver, safety sum with the
-    transmitter's own term removed) are those of ``RadioModel.rate_vjp``'s docstring. The node-SI
+    transmitter's own term removed) are those of ``RadioModel.rate_vjp``'s docstring, and the stray
+    transmitters' interference at the receiver (fixed transmitters, like the SIs, at the exponent
+    ``alpha_node`` of the receiving node; none: nothing is added). The node-SI
     distances are formed again from ``nodes_m`` and ``si_m`` exactly as :func:`link_state` forms
     them (same operations, same bits), so the evaluation need not store them.
     """
@@ -211,6 +235,17 @@ def rate_vjp(g_edge, nodes_m, tx, rx, alpha_hop, sir, den_w, d_m, u_hop, si_powe
             dz = za - si_m[s_, 2]
             d = math.sqrt(dx * dx + dy * dy + dz * dz)
             c = -c_node[a] * si_power_w[s_] * si_h2[a, s_] * (-alpha_a2g) / (d * d)
+            grad[a, 0] += c * dx
+            grad[a, 1] += c * dy
+            grad[a, 2] += c * dz
+        # stray transmitters at the receiver: d(P_k g d^-alpha)/dr_a = -alpha P_k |h|^2 (r_a - r_k) / d^2
+        for k in range(stray_m.shape[0]):
+            dx = nodes_m[a, 0] - stray_m[k, 0]
+            dy = nodes_m[a, 1] - stray_m[k, 1]
+            dz = nodes_m[a, 2] - stray_m[k, 2]
+            d2 = dx * dx + dy * dy + dz * dz
+            h2k = gain_scale * math.sqrt(d2) ** (-alpha_node[a])
+            c = c_node[a] * stray_power_w[k] * h2k * alpha_node[a] / d2
             grad[a, 0] += c * dx
             grad[a, 1] += c * dy
             grad[a, 2] += c * dz
