@@ -76,6 +76,13 @@ _MAV_RESULT_ACCEPTED = 0
 _MAV_FRAME_GLOBAL_INT = 5
 _MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 
+#: MAVSDK instances :meth:`MavsdkBackend.close` could not destroy (a blocking call still in flight
+#: past its bound). They are kept referenced until the process exits: left to the garbage
+#: collector, ``Mavsdk.__del__`` destroys them at some later moment, under whatever still holds one
+#: of their systems, and MAVSDK's C++ core then aborts the whole process (seen once, as a native
+#: abort in the middle of the test suite). A leaked instance costs a thread and a socket.
+_NOT_DESTROYED: list[Any] = []
+
 
 def mavsdk_url(url: str) -> str:
     """A pymavlink-style link URL as MAVSDK spells it.
@@ -174,19 +181,27 @@ class MavsdkBackend(LinkBackend):
         if self._closed:
             return
         self._closed = True
-        for name, exc in await cancel_and_wait(self._tasks + [t for v in self._vehicles.values() for t in v.tasks]):
-            self.emit("task_error", 0, task=name, error=f"{type(exc).__name__}: {exc}")
-        # A blocking MAVSDK call still running (a lost vehicle's parameter write) ends by its own
-        # timeout; destroying MAVSDK under it would leave its thread blocked for good.
-        pending = list(self._inflight)
-        if pending:
-            await asyncio.to_thread(concurrent.futures.wait, pending, 2.0 * self._call_timeout_s)
-        if self._system_queries:
-            await asyncio.wait(list(self._system_queries), timeout=self._call_timeout_s)
-        if self._mav is not None and not self._inflight and not self._system_queries:
-            self._mav.destroy()
-        if self._executor is not None:
-            self._executor.shutdown(wait=False, cancel_futures=True)
+        try:
+            for name, exc in await cancel_and_wait(self._tasks + [t for v in self._vehicles.values() for t in v.tasks]):
+                self.emit("task_error", 0, task=name, error=f"{type(exc).__name__}: {exc}")
+            # A blocking MAVSDK call still running (a lost vehicle's parameter write) ends by its own
+            # timeout; destroying MAVSDK under it would leave its thread blocked for good.
+            pending = list(self._inflight)
+            if pending:
+                await asyncio.to_thread(concurrent.futures.wait, pending, 2.0 * self._call_timeout_s)
+            if self._system_queries:
+                await asyncio.wait(list(self._system_queries), timeout=self._call_timeout_s)
+        finally:
+            # destroyed here or never (_NOT_DESTROYED), on every way out, a cancellation included
+            if self._mav is not None:
+                if not self._inflight and not self._system_queries:
+                    self._mav.destroy()
+                else:
+                    _NOT_DESTROYED.append(self._mav)
+                    self.emit("mavsdk_not_destroyed", 0, calls_in_flight=len(self._inflight),
+                              system_queries=len(self._system_queries))
+            if self._executor is not None:
+                self._executor.shutdown(wait=False, cancel_futures=True)
 
     async def _discover(self) -> None:
         """Attach plugins and subscriptions to each expected system as MAVSDK finds it."""
