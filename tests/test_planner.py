@@ -450,3 +450,28 @@ def test_advance_holds_where_no_planned_placement_beats_the_measured_flow() -> N
     # under "last" the same call flies on along the plan
     last = Planner(m.replace(planner=dataclasses.replace(m.planner, lookahead_end="last")))
     assert last.advance(peak.uav_positions_m).step_m > 0.0
+
+
+def test_a_first_flight_short_of_the_plan_reaches_95_percent_in_one_period() -> None:
+    # layout 6 without eta: no iterate with 95% of the paper rule's final flow lies within one
+    # period's reach, but a placement one reach along the straight legs toward a later one does
+    m = _layout_without_eta(6).replace(planner=dataclasses.replace(load_mission(PAPER).planner, lookahead_end="last"))
+    paper_run = Planner(m.replace(planner=dataclasses.replace(m.planner, step_rule="paper"))).run()
+    final = paper_run[-1].max_flow_bps
+    start = paper_run[0].uav_positions_m
+    reach = Planner(m).reach_m
+    assert not any(r.max_flow_bps >= 0.95 * final for r in paper_run[1:]
+                   if np.max(np.linalg.norm(r.uav_positions_m - start, axis=1)) <= reach * (1 + 1e-12))
+    fast = Planner(m)
+    run = fast.run()
+    first = run[1]
+    assert first.max_flow_bps >= 0.95 * final and first.step_m == pytest.approx(reach, rel=1e-12)
+    assert fast.flown_model_iterations[0] == 0 and any("one reach toward model iterate" in e for e in first.events)
+    # the flights after it go on through the paper rule's iterates to its end
+    assert run[-1].max_flow_bps == final
+    np.testing.assert_array_equal(run[-1].uav_positions_m, paper_run[-1].uav_positions_m)
+    for before, after in itertools.pairwise(run):
+        assert np.max(np.linalg.norm(after.uav_positions_m - before.uav_positions_m, axis=1)) <= reach * (1 + 1e-12)
+    # advance flies the same first placement from the measured start
+    step = Planner(m).advance(start)
+    np.testing.assert_array_equal(step.uav_positions_m, first.uav_positions_m)

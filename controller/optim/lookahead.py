@@ -14,8 +14,10 @@ The picks (:data:`LOOKAHEAD_PICKS`, compared in docs/RESULTS.md "Mission time" b
 ``python benchmarks/mission_time.py --candidates``):
 
 - ``"good_first"`` (the default): the fewest flights to a placement with at least
-  :data:`LOOKAHEAD_GOOD_FRACTION` of the plan's final flow (among those, the fewest flights left
-  to the end, then the highest flow), then the fewest flights on to the end;
+  :data:`LOOKAHEAD_GOOD_FRACTION` of the flow where the flights end (among those, the fewest
+  flights left to the end, then the highest flow), then the fewest flights on to the end; when
+  they end before the plan's last placement (at its best), a first stage flies the fewest flights
+  to that fraction of the last placement's flow, the paper rule's end;
 - ``"min_flights"``: the fewest flights to the end;
 - along a fewest-flights path every flight goes to the highest flow that keeps the count (ties: the
   later placement);
@@ -113,6 +115,7 @@ def waypoints(x_m: NDArray[np.float64], flow_bps: NDArray[np.float64], reach_m: 
         raise ValueError(f"end {end} is not a placement of the plan (0..{x.shape[0] - 1})")
     if n <= 0:
         return []
+    x_full_n, last_flow = x.shape[0] - 1, float(flows[-1])
     x = x[: n + 1]
     flows = flows[: n + 1]
     periods = _flight_periods(x, reach_m)
@@ -137,13 +140,24 @@ def waypoints(x_m: NDArray[np.float64], flow_bps: NDArray[np.float64], reach_m: 
     if pick == "min_flights":
         return follow(0, n, to_end)
     if pick == "good_first":
-        reached = np.full(n + 1, math.inf)
-        reached[0] = 0.0
-        for i in range(n):
-            reached[i + 1:] = np.minimum(reached[i + 1:], reached[i] + periods[i])
-        good = [j for j in range(1, n + 1) if flows[j] >= LOOKAHEAD_GOOD_FRACTION * flows[n]]
-        g = min(good, key=lambda j: (reached[j], to_end[j], -flows[j]))
-        return follow(0, g, fewest_to(g)) + follow(g, n, to_end)
+        # ending before the plan's last placement (at its best): first the fewest flights to 95% of
+        # the last placement's flow (where the paper rule ends), then to 95% of the end's
+        bars = [LOOKAHEAD_GOOD_FRACTION * last_flow] if n < x_full_n and last_flow < flows[n] else []
+        bars.append(LOOKAHEAD_GOOD_FRACTION * flows[n])
+        path: list[int] = []
+        i = 0
+        for bar in bars:
+            if math.isfinite(flows[i]) and flows[i] >= bar:  # flows[0] is NaN unless the start's is given
+                continue
+            reached = np.full(n + 1, math.inf)
+            reached[i] = 0.0
+            for k in range(i, n):
+                reached[k + 1:] = np.minimum(reached[k + 1:], reached[k] + periods[k])
+            good = [j for j in range(i + 1, n + 1) if flows[j] >= bar]
+            g = min(good, key=lambda j: (reached[j], to_end[j], -flows[j]))
+            path += follow(i, g, fewest_to(g))
+            i = g
+        return path + follow(i, n, to_end)
     out: list[int] = []
     i = 0
     while i < n:

@@ -83,7 +83,11 @@ of the last, chosen by :meth:`Planner._waypoints`: the fewest flights to an iter
 :data:`LOOKAHEAD_GOOD_FRACTION` of the flow where the flights end, then the fewest on to that end.
 They end (``planner.lookahead_end``) at the plan's iterate of highest max flow (``"best"``, the
 default; the vehicles hold when no planned iterate beats the flow where they are) or at its last
-(``"last"``). The model trajectory is the paper rule's, so under ``"last"`` :meth:`run` ends at
+(``"last"``); ending at the best, the flights first take the fewest periods to that fraction of
+the last iterate's flow. A first flight that falls short of it may be replaced by a placement one
+reach along the straight legs toward a later iterate (:meth:`Planner._partial_flight`), the
+flights after it going on through the iterates. The model trajectory is the paper rule's, so
+under ``"last"`` :meth:`run` ends at
 the same placement, powers and flow in fewer flown iterations, and under ``"best"`` at the best
 flow that trajectory passes (``python benchmarks/mission_time.py``: the comparison, and the candidate
 picks of :data:`LOOKAHEAD_PICKS`, in docs/RESULTS.md "Mission time"). A step that starts exactly
@@ -117,6 +121,7 @@ from controller.optim.model_step import (
     ModelStep,
     max_flow_bps,
 )
+from controller.optim.safety import separate
 
 __all__ = [
     "HOLD_POWERS",
@@ -136,6 +141,10 @@ __all__ = [
 
 #: stopping test); at N = 8 one takes about 1 ms (``python benchmarks/planner.py``).
 LOOKAHEAD_MAX_ITERATIONS = 64
+
+#: Partial first flights tried (placements one reach out toward that many planned iterates), when
+#: the plan's first waypoint falls short of 95% of its last iterate's flow (:meth:`Planner._partial_flight`).
+LOOKAHEAD_PARTIAL_CANDIDATES = 8
 
 
 class Planner(ModelStep):
@@ -221,7 +230,7 @@ class Planner(ModelStep):
         return plan, False
 
     def _waypoints(self, start_m: NDArray[np.float64], plan: list[IterationResult],
-                   start_flow_bps: float) -> list[int]:
+                   start_flow_bps: float, start_flow_bps_known: float = math.nan) -> list[int]:
         """Which model iterates of ``plan`` to fly to (indices ``1..len(plan)``; 0 is ``start_m``,
         whose max flow is ``start_flow_bps``); empty when the vehicles should hold.
 
@@ -229,9 +238,47 @@ class Planner(ModelStep):
         ending where ``planner.lookahead_end`` says (:func:`controller.optim.lookahead.best_end`).
         """
         x = np.stack([np.asarray(start_m, dtype=float).reshape(-1, 3)] + [r.uav_positions_m for r in plan])
-        flows = np.array([math.nan] + [r.max_flow_bps for r in plan])
+        flows = np.array([start_flow_bps_known] + [r.max_flow_bps for r in plan])
         end = lookahead.best_end(flows, start_flow_bps) if self.lookahead_end == "best" else len(plan)
         return lookahead.waypoints(x, flows, self.reach_m, self.lookahead_pick, end=end)
+
+    def _partial_flight(self, start_m: NDArray[np.float64], plan: list[IterationResult],
+                        first: int) -> IterationResult | None:
+        """A first flight short of the plan, or ``None`` (mission ENU m).
+
+        When the first waypoint ``first`` reaches less than :data:`LOOKAHEAD_GOOD_FRACTION` of the
+        plan's last iterate's flow (the paper rule's end), every UAV may still fly one reach toward
+        a later iterate: the placements ``start + (x_k - start) reach / d_k`` on the straight legs
+        toward the first :data:`LOOKAHEAD_PARTIAL_CANDIDATES` iterates ``k`` beyond the reach (each
+        inside the safety box, which is convex; one that breaks the separation is skipped) are
+        evaluated, and the one of highest flow is flown to if it reaches that fraction. The flights
+        after it go on through the plan's iterates, so the run ends where it would have.
+        """
+        bar = LOOKAHEAD_GOOD_FRACTION * plan[-1].max_flow_bps
+        if plan[first - 1].max_flow_bps >= bar:
+            return None
+        start = np.asarray(start_m, dtype=float).reshape(-1, 3)
+        reach = self.reach_m
+        best: IterationResult | None = None
+        tried = 0
+        for k in range(first, len(plan) + 1):
+            x = plan[k - 1].uav_positions_m
+            d = max_displacement_m(x, start)
+            if d <= reach * (1.0 + lookahead.REACH_RTOL):
+                continue
+            y = start + (x - start) * (reach / d)
+            _, pushes = separate(y, self.box, self.fixed_m)
+            tried += 1
+            if not pushes:
+                res = self.evaluate(y, iteration=self._iteration)
+                if res.max_flow_bps >= bar and (best is None or res.max_flow_bps > best.max_flow_bps):
+                    best = dataclasses.replace(res, step_m=max_displacement_m(y, start), events=(
+                        f"lookahead: a first flight one reach toward model iterate {k} "
+                        f"({res.max_flow_bps:.1f} bit/s; the first waypoint had "
+                        f"{plan[first - 1].max_flow_bps:.1f})",))
+            if tried >= LOOKAHEAD_PARTIAL_CANDIDATES:
+                break
+        return best
 
     def advance(self, uav_m: NDArray[np.float64], p_w: NDArray[np.float64] | None = None) -> IterationResult:
         """One flown iteration under ``planner.step_rule`` from the given (measured) positions (mission ENU m).
@@ -260,6 +307,10 @@ class Planner(ModelStep):
                 f"lookahead: none of {len(plan)} planned placements beats the max flow here "
                 f"({here.max_flow_bps:.1f} bit/s): holding",))
         j = wps[0]
+        partial = self._partial_flight(uav, plan, j)
+        if partial is not None:
+            self.last_model_iterations, self.last_planned_iterations = 0, len(plan)
+            return partial
         self.last_model_iterations, self.last_planned_iterations = j, len(plan)
         chosen = plan[j - 1]
         return dataclasses.replace(chosen, step_m=max_displacement_m(chosen.uav_positions_m, uav),
@@ -318,7 +369,18 @@ class Planner(ModelStep):
                                                 results[0], 0, int(self.config.max_iterations))
         self.planned_model_iterations = len(plan)
         before, at = results[0], 0
-        for j in self._waypoints(before.uav_positions_m, plan, before.max_flow_bps):
+        wps = self._waypoints(before.uav_positions_m, plan, before.max_flow_bps)
+        partial = self._partial_flight(before.uav_positions_m, plan, wps[0]) if wps else None
+        if partial is not None:
+            # one reach toward the plan, then on through its iterates from there
+            before = dataclasses.replace(partial, iteration=len(results))
+            results.append(before)
+            self.flown_model_iterations.append(0)
+            if progress is not None:
+                progress(before)
+            wps = self._waypoints(before.uav_positions_m, plan, results[0].max_flow_bps,
+                                  start_flow_bps_known=before.max_flow_bps)
+        for j in wps:
             chosen = plan[j - 1]
             res = dataclasses.replace(chosen, iteration=len(results),
                                       step_m=max_displacement_m(chosen.uav_positions_m, before.uav_positions_m),
