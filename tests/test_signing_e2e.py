@@ -97,10 +97,11 @@ def test_controller_flies_a_keyed_swarm_and_never_reveals_the_key(tmp_path: Path
     assert b"Traceback" not in proc.stderr
 
     result = json.loads((tmp_path / "result.json").read_text())
-    assert result["iterations_flown"] == 3 and len(result["sysids"]) == 2
+    # the lookahead may converge (or hold at the best flow) before the 3-iteration cap
+    assert 1 <= result["iterations_flown"] <= 3 and len(result["sysids"]) == 2
     assert result["max_flow_bps"] > 0
     records = read_flight_log(tmp_path / "flight.jsonl")
-    assert sum(r["kind"] == "iteration" for r in records) == 3
+    assert sum(r["kind"] == "iteration" for r in records) == result["iterations_flown"]
 
     for name, blob in [("stdout", proc.stdout), ("stderr", proc.stderr)] + [
             (p.name, p.read_bytes()) for p in tmp_path.iterdir() if p.is_file() and p.name != "phrase.key"]:
@@ -120,7 +121,7 @@ def test_keyed_swarm_only_hears_signed_packets_from_the_controller(tmp_path: Pat
                                         for i, p in enumerate(swarm.ports)) + "]"
         mission = load_mission(_write_mission(tmp_path, key_in_mission=False, links=links))
         result = asyncio.run(fly(mission, signing_key=KEY, progress=False))
-        assert result["iterations_flown"] == 3
+        assert 1 <= result["iterations_flown"] <= 3
         for link in swarm.links:
             assert link.checker is not None
             assert link.checker.accepted > 5 and link.checker.rejected == 0
