@@ -216,8 +216,8 @@ def test_the_compiled_link_kernels_are_their_python_code(monkeypatch: pytest.Mon
     # the on-demand interference and its per-SI maximum are the evaluation's, bit for bit
     np.testing.assert_array_equal(fast[3], model.uav_interference_w(fast[1]))
     np.testing.assert_array_equal(fast[4], model.uav_interference_w(fast[1]).max(axis=0))
-    for name in ("sigmoid", "dense_pairs", "hop_rates", "link_state", "rate_vjp", "si_distances", "si_gains",
-                 "si_worst_w"):
+    for name in ("sigmoid", "dense_pairs", "hop_rates", "link_state", "_si_row", "_link_hops", "rate_vjp",
+                 "_vjp_hops", "_vjp_si_row", "_vjp_pairs", "si_distances", "si_gains", "si_worst_w"):
         monkeypatch.setattr(lk, name, getattr(lk, name).py_func)
     rng = np.random.default_rng(1)
     slow = run()
@@ -262,3 +262,84 @@ def test_power_caps_equal_the_per_si_minimum_bit_for_bit(i_th_dbm: Any) -> None:
     np.testing.assert_array_equal(model.power_caps_w(state), ref)
     np.testing.assert_array_equal(model.power_caps_w(dc.replace(state, si_gain_max=None)), ref)
     np.testing.assert_array_equal(state.si_gain_max, state.si_h2.max(axis=1))
+
+
+def _large_model(fading: str) -> tuple[RadioModel, np.ndarray, np.ndarray]:
+    """400 UAVs and 200 SIs (80 400 node-SI pairs: above ``PARALLEL_MIN_PAIRS``), SI thresholds per
+    SI (the compiled caps pass), two stray transmitters, neighbour pairs within the safety cutoff."""
+    import dataclasses as dc
+
+    from controller.model.mission import InterferenceConfig
+
+    rng = np.random.default_rng(7)
+    m = load_mission(PAPER)
+    n_uav, n_si = 400, 200
+    uav = np.column_stack([np.linspace(10.0, 900.0, n_uav) + rng.normal(0.0, 1.0, n_uav),
+                           rng.uniform(-4.0, 4.0, n_uav), rng.uniform(18.0, 30.0, n_uav)])
+    si = np.column_stack([rng.uniform(0.0, 900.0, n_si), rng.uniform(-100.0, 100.0, n_si), np.full(n_si, 20.0)])
+    inter = InterferenceConfig(si_m=si, si_power_dbm=rng.uniform(20.0, 30.0, n_si),
+                               i_th_dbm=rng.uniform(-40.0, -20.0, n_si))
+    m = dc.replace(m.replace(uav_initial_m=uav, uav_sysids=tuple(range(1, n_uav + 1))), interference=inter)
+    model = RadioModel(m, fading=fading, fading_seed=3)
+    model.set_extra_transmitters(uav[[5, 300]] + 3.0, np.array([0.1, 0.05]))
+    return model, uav, rng.uniform(0.01, 0.1, n_uav)
+
+
+@pytest.mark.parametrize("fading", ["none", "rayleigh"])
+def test_the_threaded_kernels_give_the_serial_bits(monkeypatch: pytest.MonkeyPatch, fading: str) -> None:
+    """Above the size threshold the evaluation, the rate VJP, the worst interference and the caps
+    run split over threads: every array is the serial kernels' bit for bit."""
+    import controller.model.link_kernels as lk
+
+    model, uav, p = _large_model(fading)
+    assert lk.PARALLEL_MIN_PAIRS <= 402 * 200  # the default threshold picks the threaded kernels here
+    g = np.random.default_rng(2).standard_normal(model.structure(400).topology.n_edges)
+
+    def run() -> list[np.ndarray]:
+        st = model.evaluate(uav, p)
+        assert st.pair_i.size > 100
+        return [st.si_h2, np.asarray(st.si_gain_max), st.interference_rx_w, st.safety_sum_w, st.den_w, st.sir,
+                st.rates_bps, model.rate_vjp(st, g), model.worst_interference_w(st), model.power_caps_w(st)]
+
+    monkeypatch.setattr(lk, "_N_THREADS", 2)  # (a one-core machine would otherwise stay serial)
+    monkeypatch.setattr(lk, "PARALLEL_MIN_PAIRS", 1 << 62)
+    serial = run()
+    monkeypatch.setattr(lk, "PARALLEL_MIN_PAIRS", 1)
+    calls = {"n": 0}
+    real_call = lk.parallel_call
+
+    def counting(kernel: Any, *args: Any) -> Any:
+        calls["n"] += 1
+        return real_call(kernel, *args)
+
+    monkeypatch.setattr(lk, "parallel_call", counting)
+    threaded = run()
+    assert calls["n"] == 4  # evaluation, VJP, worst interference, caps
+    for k, (a, b) in enumerate(zip(serial, threaded, strict=True)):
+        assert np.array_equal(a, b), k
+
+
+def test_the_threaded_kernels_take_concurrent_callers(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two Python threads (the embedded mock runs its vehicles in threads beside the planner) may
+    evaluate large missions at once: the calls into the threaded kernels are serialized (numba's
+    workqueue layer would abort the process otherwise) and each gets its own result."""
+    import threading
+
+    import controller.model.link_kernels as lk
+
+    monkeypatch.setattr(lk, "_N_THREADS", 2)
+    model, uav, p = _large_model("none")
+    g = np.ones(model.structure(400).topology.n_edges)
+    ref = model.rate_vjp(model.evaluate(uav, p), g)
+    out: list[bool] = []
+
+    def work() -> None:
+        for _ in range(3):
+            out.append(np.array_equal(model.rate_vjp(model.evaluate(uav, p), g), ref))
+
+    threads = [threading.Thread(target=work) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=60.0)
+    assert out == [True] * 6

@@ -177,7 +177,8 @@ def test_the_compiled_stray_kernels_are_their_python_code(monkeypatch: pytest.Mo
         return st.stray_rx_w, st.sir, model.rate_vjp(st, g)
 
     fast = run()
-    for name in ("sigmoid", "dense_pairs", "hop_rates", "link_state", "rate_vjp", "stray_rx"):
+    for name in ("sigmoid", "dense_pairs", "hop_rates", "link_state", "_si_row", "_link_hops", "rate_vjp",
+                 "_vjp_hops", "_vjp_si_row", "_vjp_pairs", "stray_rx"):
         monkeypatch.setattr(lk, name, getattr(lk, name).py_func)
     slow = run()
     for a, b in zip(fast, slow, strict=True):

@@ -15,6 +15,23 @@ point and once per backtracking trial (``python benchmarks/planner.py`` times wh
 model test (finite differences of the gradient, the safety sum against a dense sum) runs through
 them.
 
+Threads, bit for bit. Above ``PARALLEL_MIN_PAIRS`` node-SI pairs (:func:`use_parallel`; never at
+the paper's sizes, in the mock or in the missions' tests) :mod:`~controller.model.radio` calls the
+``*_par`` twins of the ``O(N M)`` kernels (:func:`link_state_par`, :func:`rate_vjp_par`,
+:func:`si_worst_w_par`, :func:`power_caps_par`), numba ``parallel=True`` with ``prange`` over the
+nodes. Every floating-point result is the serial kernel's bit for bit: a node's row (its gains, its
+interference sum, its largest gain, its VJP term) is one sequential loop over the SIs in the
+serial order inside one thread (the serial kernels call the very same row functions,
+:func:`_si_row`, :func:`_vjp_si_row`), and the per-SI maximum over the nodes is taken per row chunk
+and the chunks merged in order by the same comparison. Which threading layer numba picks depends
+on what is installed (``numba.config.THREADING_LAYER``: tbb, then omp, then workqueue); the
+workqueue layer aborts the process when two Python threads enter a parallel kernel at once, and
+the embedded mock runs threads in the planner's process, so every call goes through
+:func:`parallel_call`, which holds one process-wide lock (a second caller waits; the serial
+kernels take no lock). On a machine whose cores are busy with other work the threads can be
+slower than one (a thread that is not scheduled holds the others at the end of the loop):
+``python benchmarks/planner.py`` measures the line at N = 4096 and 16384 with them.
+
 Like :mod:`controller.optim.chain_ipm`, every kernel has an explicit signature and is cached on disk
 beside this file, so it is compiled (or loaded) when this module is imported and no control tick
 pays for compilation. ``error_model="numpy"``: a zero distance gives ``inf`` as numpy does rather
@@ -24,14 +41,28 @@ than raising. Set ``NUMBA_DISABLE_JIT=1`` to run the very same code as Python.
 from __future__ import annotations
 
 import math
+import threading
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 import numba
 import numpy as np
 from numba import types as _nt
 from numpy.typing import NDArray
 
-__all__ = ["dense_pairs", "hop_rates", "link_state", "power_caps", "rate_vjp", "si_distances", "si_gains", "si_worst_w",
-           "sigmoid", "stray_rx"]
+__all__ = ["PARALLEL_MIN_PAIRS", "dense_pairs", "hop_rates", "link_state", "link_state_par", "parallel_call",
+           "power_caps", "power_caps_par", "rate_vjp", "rate_vjp_par", "si_distances", "si_gains", "si_worst_w",
+           "si_worst_w_par", "sigmoid", "stray_rx", "use_parallel"]
+
+_T = TypeVar("_T")
+
+PARALLEL_MIN_PAIRS = 1 << 16
+"""Node-SI pairs from which :func:`use_parallel` picks the threaded kernels (smaller passes do not
+repay the threads' start-up, and the tests, the mock and the paper missions stay serial)."""
+
+_PARALLEL_LOCK = threading.Lock()
+_WORST_CHUNKS = 8
+_N_THREADS = int(getattr(numba.config, "NUMBA_NUM_THREADS", 1))
 
 _f = _nt.float64
 _i = _nt.int64
@@ -114,56 +145,39 @@ def stray_rx(nodes_m, stray_m, stray_power_w, alpha_node, gain_scale):  # type: 
     return out
 
 
-@numba.njit(_nt.Tuple((_mat, _mat, _mat, _vec))(
-    _mat, _vec, _ivec, _ivec, _vec, _vec, _f, _mat, _vec, _mat, _f,
-    _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f, _f, _f, _vec), cache=True, error_model="numpy")
-def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, si_power_w, g2_si,  # type: ignore[no-untyped-def]
-               alpha_a2g, pair_i, pair_j, pair_d_m, chi_w, zeta, kappa, ln_y0, r_int_m, cutoff_m,
-               floor_w, half_b_over_ln2, stray_rx_w):
-    """Every link quantity of one configuration (``RadioModel.evaluate``'s arithmetic).
-
-    Returns ``(si_h2, per_node, per_hop, rates_bps)``: ``per_node`` is ``(3, n)`` with rows
-    ``si_gain_max, interference_rx_w, safety_sum_w`` and ``per_hop`` is ``(6, 2E)`` with rows
-    ``d_m, h2, u_hop, den_w, coef, sir``, the :class:`~controller.model.radio.LinkState` fields of
-    the same names (``si_gain_max``: each node's largest gain to an SI, 0 without SIs). Four arrays
-    rather than eleven: handing each array back to Python costs about a microsecond, as much as
-    the whole arithmetic of a few nodes.
-    ``floor_w`` is added to every SIR denominator (``radio.SAFETY_TOL_W``). ``g2_si`` holds the
-    ``(N+2, M)`` fading draws of the node-SI links, or no rows without fading (every draw 1: the
-    gain is then ``gain_scale d^-alpha``, bit for bit what ``1.0 * gain_scale d^-alpha`` gives).
-    The node-SI loop is the one ``O(N M)`` part: one ``d ** -alpha`` per node and SI (its cost
-    bounds the evaluation), the interference sum and the largest gain reduced in the same pass, and
-    one ``(N+2, M)`` array written (the gains, which the VJP and the interference report need); the
-    distances are not stored (:func:`si_distances`, and :func:`rate_vjp` forms them again).
-    ``stray_rx_w`` (``(n,)``, W, :func:`stray_rx`) is the stray transmitters' power at each node,
-    added to its SIR denominators next to the SI interference (exactly 0 adds nothing, bit for bit).
-    """
-    n = nodes_m.shape[0]
+@numba.njit(_nt.void(_nt.intp, _mat, _mat, _vec, _mat, _f, _f, _nt.boolean, _mat, _mat),
+            cache=True, error_model="numpy")
+def _si_row(a, nodes_m, si_m, si_power_w, g2_si, gain_scale, alpha_a2g, faded, si_h2, per_node):  # type: ignore[no-untyped-def]
+    """Node ``a``'s node-SI row: its gains into ``si_h2[a]``, interference sum and largest gain into
+    ``per_node[1, a]`` and ``per_node[0, a]`` (one sequential loop over the SIs)."""
     m = si_m.shape[0]
+    xa, ya, za = nodes_m[a, 0], nodes_m[a, 1], nodes_m[a, 2]
+    acc = 0.0
+    top = 0.0
+    for s in range(m):
+        dx = xa - si_m[s, 0]
+        dy = ya - si_m[s, 1]
+        dz = za - si_m[s, 2]
+        d = math.sqrt(dx * dx + dy * dy + dz * dz)
+        g = (g2_si[a, s] * gain_scale if faded else gain_scale) * d ** (-alpha_a2g)
+        si_h2[a, s] = g
+        acc += g * si_power_w[s]
+        if g > top:
+            top = g
+    per_node[1, a] = acc
+    per_node[0, a] = top
+
+
+@numba.njit(_nt.Tuple((_mat, _vec))(
+    _mat, _vec, _ivec, _ivec, _vec, _vec, _f, _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f, _f, _f, _vec, _mat),
+    cache=True, error_model="numpy")
+def _link_hops(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, pair_i, pair_j, pair_d_m,  # type: ignore[no-untyped-def]
+               chi_w, zeta, kappa, ln_y0, r_int_m, cutoff_m, floor_w, half_b_over_ln2, stray_rx_w, per_node):
+    """:func:`link_state` after the node-SI rows: the safety sums (into ``per_node[2]``), the hops
+    and the rates; returns ``(per_hop, rates_bps)``."""
     n_hops = tx.shape[0]
-    faded = g2_si.shape[0] > 0
-    # SI interference at every primary node (the SIs are ground nodes: A2G)
-    si_h2 = np.empty((n, m))
-    per_node = np.zeros((3, n))
-    si_gain_max = per_node[0]
     interference = per_node[1]
     safety = per_node[2]
-    for a in range(n):
-        xa, ya, za = nodes_m[a, 0], nodes_m[a, 1], nodes_m[a, 2]
-        acc = 0.0
-        top = 0.0
-        for s in range(m):
-            dx = xa - si_m[s, 0]
-            dy = ya - si_m[s, 1]
-            dz = za - si_m[s, 2]
-            d = math.sqrt(dx * dx + dy * dy + dz * dz)
-            g = (g2_si[a, s] * gain_scale if faded else gain_scale) * d ** (-alpha_a2g)
-            si_h2[a, s] = g
-            acc += g * si_power_w[s]
-            if g > top:
-                top = g
-        interference[a] = acc
-        si_gain_max[a] = top
     # safety sum over the neighbour pairs within the cutoff
     for k in range(pair_i.shape[0]):
         u = chi_w * zeta * sigmoid(-kappa * (pair_d_m[k] / r_int_m) - ln_y0)
@@ -190,23 +204,83 @@ def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, s
         coef[h] = h2[h] / den[h]
     rates = np.empty(n_hops // 2)
     hop_rates(p_node_w, tx, coef, half_b_over_ln2, sir, rates)
+    return per_hop, rates
+
+
+@numba.njit(_nt.Tuple((_mat, _mat, _mat, _vec))(
+    _mat, _vec, _ivec, _ivec, _vec, _vec, _f, _mat, _vec, _mat, _f,
+    _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f, _f, _f, _vec), cache=True, error_model="numpy")
+def link_state(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, si_power_w, g2_si,  # type: ignore[no-untyped-def]
+               alpha_a2g, pair_i, pair_j, pair_d_m, chi_w, zeta, kappa, ln_y0, r_int_m, cutoff_m,
+               floor_w, half_b_over_ln2, stray_rx_w):
+    """Every link quantity of one configuration (``RadioModel.evaluate``'s arithmetic).
+
+    Returns ``(si_h2, per_node, per_hop, rates_bps)``: ``per_node`` is ``(3, n)`` with rows
+    ``si_gain_max, interference_rx_w, safety_sum_w`` and ``per_hop`` is ``(6, 2E)`` with rows
+    ``d_m, h2, u_hop, den_w, coef, sir``, the :class:`~controller.model.radio.LinkState` fields of
+    the same names (``si_gain_max``: each node's largest gain to an SI, 0 without SIs). Four arrays
+    rather than eleven: handing each array back to Python costs about a microsecond, as much as
+    the whole arithmetic of a few nodes.
+    ``floor_w`` is added to every SIR denominator (``radio.SAFETY_TOL_W``). ``g2_si`` holds the
+    ``(N+2, M)`` fading draws of the node-SI links, or no rows without fading (every draw 1: the
+    gain is then ``gain_scale d^-alpha``, bit for bit what ``1.0 * gain_scale d^-alpha`` gives).
+    The node-SI loop is the one ``O(N M)`` part: one ``d ** -alpha`` per node and SI (its cost
+    bounds the evaluation), the interference sum and the largest gain reduced in the same pass, and
+    one ``(N+2, M)`` array written (the gains, which the VJP and the interference report need); the
+    distances are not stored (:func:`si_distances`, and :func:`rate_vjp` forms them again).
+    ``stray_rx_w`` (``(n,)``, W, :func:`stray_rx`) is the stray transmitters' power at each node,
+    added to its SIR denominators next to the SI interference (exactly 0 adds nothing, bit for bit).
+    """
+    n = nodes_m.shape[0]
+    m = si_m.shape[0]
+    faded = g2_si.shape[0] > 0
+    # SI interference at every primary node (the SIs are ground nodes: A2G)
+    si_h2 = np.empty((n, m))
+    per_node = np.zeros((3, n))
+    for a in range(n):
+        _si_row(a, nodes_m, si_m, si_power_w, g2_si, gain_scale, alpha_a2g, faded, si_h2, per_node)
+    per_hop, rates = _link_hops(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, pair_i, pair_j, pair_d_m,
+                                chi_w, zeta, kappa, ln_y0, r_int_m, cutoff_m, floor_w, half_b_over_ln2, stray_rx_w,
+                                per_node)
     return si_h2, per_node, per_hop, rates
 
 
-@numba.njit(_mat(_vec, _mat, _ivec, _ivec, _vec, _vec, _vec, _vec, _vec, _vec, _mat, _mat, _f,
-                 _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f, _mat, _vec, _vec, _f), cache=True, error_model="numpy")
-def rate_vjp(g_edge, nodes_m, tx, rx, alpha_hop, sir, den_w, d_m, u_hop, si_power_w, si_h2,  # type: ignore[no-untyped-def]
-             si_m, alpha_a2g, pair_i, pair_j, pair_d_m, chi_w, zeta, kappa, ln_y0, r_int_m,
-             half_b_over_ln2, stray_m, stray_power_w, alpha_node, gain_scale):
-    """``(n, 3)`` ``sum_e g_e d a_e / d r_node`` for every node (``RadioModel.rate_vjp``'s arithmetic).
+@numba.njit(_nt.Tuple((_mat, _mat, _mat, _vec))(
+    _mat, _vec, _ivec, _ivec, _vec, _vec, _f, _mat, _vec, _mat, _f,
+    _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f, _f, _f, _vec), cache=True, error_model="numpy", parallel=True)
+def link_state_par(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, si_m, si_power_w, g2_si,  # type: ignore[no-untyped-def]
+                   alpha_a2g, pair_i, pair_j, pair_d_m, chi_w, zeta, kappa, ln_y0, r_int_m, cutoff_m,
+                   floor_w, half_b_over_ln2, stray_rx_w):
+    """:func:`link_state` with the node-SI rows split over threads (``prange`` over the nodes).
 
-    The three position dependences (gain, SI interference at the receiver, safety sum with the
-    transmitter's own term removed) are those of ``RadioModel.rate_vjp``'s docstring, and the stray
-    transmitters' interference at the receiver (fixed transmitters, like the SIs, at the exponent
-    ``alpha_node`` of the receiving node; none: nothing is added). The node-SI
-    distances are formed again from ``nodes_m`` and ``si_m`` exactly as :func:`link_state` forms
-    them (same operations, same bits), so the evaluation need not store them.
+    Bit for bit :func:`link_state`: each node's row (its gains, its interference sum, its largest
+    gain) is one sequential loop over the SIs in the same order, in one thread (:func:`_si_row`,
+    the serial kernel's own row); the hop and pair loops are the serial ones. Call it through
+    :func:`parallel_call` (module docstring: the lock).
     """
+    n = nodes_m.shape[0]
+    m = si_m.shape[0]
+    faded = g2_si.shape[0] > 0
+    si_h2 = np.empty((n, m))
+    per_node = np.empty((3, n))
+    for a in numba.prange(n):
+        per_node[2, a] = 0.0
+        _si_row(a, nodes_m, si_m, si_power_w, g2_si, gain_scale, alpha_a2g, faded, si_h2, per_node)
+    per_hop, rates = _link_hops(nodes_m, p_node_w, tx, rx, alpha_hop, g2_hop, gain_scale, pair_i, pair_j, pair_d_m,
+                                chi_w, zeta, kappa, ln_y0, r_int_m, cutoff_m, floor_w, half_b_over_ln2, stray_rx_w,
+                                per_node)
+    return si_h2, per_node, per_hop, rates
+
+
+_VJP_SIG = _mat(_vec, _mat, _ivec, _ivec, _vec, _vec, _vec, _vec, _vec, _vec, _mat, _mat, _f,
+                _ivec, _ivec, _vec, _f, _f, _f, _f, _f, _f, _mat, _vec, _vec, _f)
+
+
+@numba.njit(_nt.Tuple((_mat, _vec, _vec))(_vec, _mat, _ivec, _ivec, _vec, _vec, _vec, _vec, _f),
+            cache=True, error_model="numpy")
+def _vjp_hops(g_edge, nodes_m, tx, rx, alpha_hop, sir, den_w, d_m, half_b_over_ln2):  # type: ignore[no-untyped-def]
+    """:func:`rate_vjp`'s gain term per hop; returns ``(grad, cw, c_node)`` (``cw_h = w_h / den_h``,
+    ``c_node[j]`` their sum over the hops into ``j``)."""
     n = nodes_m.shape[0]
     n_hops = tx.shape[0]
     n_edges = n_hops // 2
@@ -224,33 +298,54 @@ def rate_vjp(g_edge, nodes_m, tx, rx, alpha_hop, sir, den_w, d_m, u_hop, si_powe
             v = s * (nodes_m[j, ax] - nodes_m[i, ax])
             grad[j, ax] -= v
             grad[i, ax] += v
+    return grad, cw, c_node
+
+
+@numba.njit(_nt.void(_nt.intp, _mat, _vec, _mat, _vec, _mat, _mat, _f, _mat, _vec, _vec, _f),
+            cache=True, error_model="numpy")
+def _vjp_si_row(a, grad, c_node, nodes_m, si_power_w, si_h2, si_m, alpha_a2g, stray_m, stray_power_w,  # type: ignore[no-untyped-def]
+                alpha_node, gain_scale):
+    """:func:`rate_vjp`'s SI and stray-transmitter terms at receiver ``a``, added to ``grad[a]``
+    (sequential loops over the SIs, then the stray transmitters)."""
+    if c_node[a] == 0.0:
+        return
     # SI interference at the receiver: dI_j / dr_j = -alpha sum_m P_m |h_mj|^2 (r_j - r_m) / d^2
-    for a in range(n):
-        if c_node[a] == 0.0:
-            continue
-        xa, ya, za = nodes_m[a, 0], nodes_m[a, 1], nodes_m[a, 2]
-        for s_ in range(si_power_w.shape[0]):
-            dx = xa - si_m[s_, 0]
-            dy = ya - si_m[s_, 1]
-            dz = za - si_m[s_, 2]
-            d = math.sqrt(dx * dx + dy * dy + dz * dz)
-            c = -c_node[a] * si_power_w[s_] * si_h2[a, s_] * (-alpha_a2g) / (d * d)
-            grad[a, 0] += c * dx
-            grad[a, 1] += c * dy
-            grad[a, 2] += c * dz
-        # stray transmitters at the receiver: d(P_k g d^-alpha)/dr_a = -alpha P_k |h|^2 (r_a - r_k) / d^2
-        for k in range(stray_m.shape[0]):
-            dx = nodes_m[a, 0] - stray_m[k, 0]
-            dy = nodes_m[a, 1] - stray_m[k, 1]
-            dz = nodes_m[a, 2] - stray_m[k, 2]
-            d2 = dx * dx + dy * dy + dz * dz
-            h2k = gain_scale * math.sqrt(d2) ** (-alpha_node[a])
-            c = c_node[a] * stray_power_w[k] * h2k * alpha_node[a] / d2
-            grad[a, 0] += c * dx
-            grad[a, 1] += c * dy
-            grad[a, 2] += c * dz
+    # (the row is accumulated in locals: the same additions in the same order as into grad[a])
+    xa, ya, za = nodes_m[a, 0], nodes_m[a, 1], nodes_m[a, 2]
+    gx, gy, gz = grad[a, 0], grad[a, 1], grad[a, 2]
+    ca = c_node[a]
+    for s_ in range(si_power_w.shape[0]):
+        dx = xa - si_m[s_, 0]
+        dy = ya - si_m[s_, 1]
+        dz = za - si_m[s_, 2]
+        d = math.sqrt(dx * dx + dy * dy + dz * dz)
+        c = -ca * si_power_w[s_] * si_h2[a, s_] * (-alpha_a2g) / (d * d)
+        gx += c * dx
+        gy += c * dy
+        gz += c * dz
+    # stray transmitters at the receiver: d(P_k g d^-alpha)/dr_a = -alpha P_k |h|^2 (r_a - r_k) / d^2
+    for k in range(stray_m.shape[0]):
+        dx = xa - stray_m[k, 0]
+        dy = ya - stray_m[k, 1]
+        dz = za - stray_m[k, 2]
+        d2 = dx * dx + dy * dy + dz * dz
+        h2k = gain_scale * math.sqrt(d2) ** (-alpha_node[a])
+        c = ca * stray_power_w[k] * h2k * alpha_node[a] / d2
+        gx += c * dx
+        gy += c * dy
+        gz += c * dz
+    grad[a, 0] = gx
+    grad[a, 1] = gy
+    grad[a, 2] = gz
+
+
+@numba.njit(_nt.void(_mat, _vec, _vec, _mat, _ivec, _ivec, _vec, _vec, _ivec, _ivec, _vec, _f, _f, _f, _f, _f),
+            cache=True, error_model="numpy")
+def _vjp_pairs(grad, cw, c_node, nodes_m, tx, rx, d_m, u_hop, pair_i, pair_j, pair_d_m, chi_w, zeta, kappa,  # type: ignore[no-untyped-def]
+               ln_y0, r_int_m):
+    """:func:`rate_vjp`'s safety-sum terms, added to ``grad``."""
     if pair_i.shape[0] == 0:
-        return grad
+        return
     # safety sum: every pair (p, q) within the cutoff, with p and with q as the receiver
     for k in range(pair_i.shape[0]):
         p, q = pair_i[k], pair_j[k]
@@ -263,7 +358,7 @@ def rate_vjp(g_edge, nodes_m, tx, rx, alpha_hop, sir, den_w, d_m, u_hop, si_powe
             grad[p, ax] -= v
             grad[q, ax] += v
     # remove the transmitter's own term from its receiver's sum
-    for h in range(n_hops):
+    for h in range(tx.shape[0]):
         if u_hop[h] > 0.0:
             i, j = tx[h], rx[h]
             t = -kappa * (d_m[h] / r_int_m) - ln_y0
@@ -273,6 +368,46 @@ def rate_vjp(g_edge, nodes_m, tx, rx, alpha_hop, sir, den_w, d_m, u_hop, si_powe
                 v = f * (nodes_m[j, ax] - nodes_m[i, ax])
                 grad[j, ax] += v
                 grad[i, ax] -= v
+
+
+@numba.njit(_VJP_SIG, cache=True, error_model="numpy")
+def rate_vjp(g_edge, nodes_m, tx, rx, alpha_hop, sir, den_w, d_m, u_hop, si_power_w, si_h2,  # type: ignore[no-untyped-def]
+             si_m, alpha_a2g, pair_i, pair_j, pair_d_m, chi_w, zeta, kappa, ln_y0, r_int_m,
+             half_b_over_ln2, stray_m, stray_power_w, alpha_node, gain_scale):
+    """``(n, 3)`` ``sum_e g_e d a_e / d r_node`` for every node (``RadioModel.rate_vjp``'s arithmetic).
+
+    The three position dependences (gain, SI interference at the receiver, safety sum with the
+    transmitter's own term removed) are those of ``RadioModel.rate_vjp``'s docstring, and the stray
+    transmitters' interference at the receiver (fixed transmitters, like the SIs, at the exponent
+    ``alpha_node`` of the receiving node; none: nothing is added). The node-SI
+    distances are formed again from ``nodes_m`` and ``si_m`` exactly as :func:`link_state` forms
+    them (same operations, same bits), so the evaluation need not store them.
+    """
+    grad, cw, c_node = _vjp_hops(g_edge, nodes_m, tx, rx, alpha_hop, sir, den_w, d_m, half_b_over_ln2)
+    for a in range(nodes_m.shape[0]):
+        _vjp_si_row(a, grad, c_node, nodes_m, si_power_w, si_h2, si_m, alpha_a2g, stray_m, stray_power_w,
+                    alpha_node, gain_scale)
+    _vjp_pairs(grad, cw, c_node, nodes_m, tx, rx, d_m, u_hop, pair_i, pair_j, pair_d_m, chi_w, zeta, kappa,
+               ln_y0, r_int_m)
+    return grad
+
+
+@numba.njit(_VJP_SIG, cache=True, error_model="numpy", parallel=True)
+def rate_vjp_par(g_edge, nodes_m, tx, rx, alpha_hop, sir, den_w, d_m, u_hop, si_power_w, si_h2,  # type: ignore[no-untyped-def]
+                 si_m, alpha_a2g, pair_i, pair_j, pair_d_m, chi_w, zeta, kappa, ln_y0, r_int_m,
+                 half_b_over_ln2, stray_m, stray_power_w, alpha_node, gain_scale):
+    """:func:`rate_vjp` with the receivers' SI terms split over threads (``prange`` over the nodes).
+
+    Bit for bit :func:`rate_vjp`: node ``a``'s row of the gradient gets its SI and stray terms in
+    one thread, in the serial order (:func:`_vjp_si_row`), after the hop terms and before the pair
+    terms, as in the serial kernel. Call it through :func:`parallel_call`.
+    """
+    grad, cw, c_node = _vjp_hops(g_edge, nodes_m, tx, rx, alpha_hop, sir, den_w, d_m, half_b_over_ln2)
+    for a in numba.prange(nodes_m.shape[0]):
+        _vjp_si_row(a, grad, c_node, nodes_m, si_power_w, si_h2, si_m, alpha_a2g, stray_m, stray_power_w,
+                    alpha_node, gain_scale)
+    _vjp_pairs(grad, cw, c_node, nodes_m, tx, rx, d_m, u_hop, pair_i, pair_j, pair_d_m, chi_w, zeta, kappa,
+               ln_y0, r_int_m)
     return grad
 
 
@@ -348,3 +483,64 @@ def si_worst_w(p_node_w, si_h2):  # type: ignore[no-untyped-def]
             if v > worst[s] or v != v:
                 worst[s] = v
     return worst
+
+
+@numba.njit(_vec(_mat, _vec, _f), cache=True, error_model="numpy", parallel=True)
+def power_caps_par(uav_si_gain, i_th_w, p_max_w):  # type: ignore[no-untyped-def]
+    """:func:`power_caps` with the UAV rows split over threads (each row's minimum one sequential
+    loop in the serial order: bit for bit). Call it through :func:`parallel_call`."""
+    n, m = uav_si_gain.shape
+    caps = np.empty(n)
+    for i in numba.prange(n):
+        c = p_max_w
+        for s in range(m):
+            q = i_th_w[s] / uav_si_gain[i, s]
+            if q < c:
+                c = q
+        caps[i] = c
+    return caps
+
+
+@numba.njit(_vec(_vec, _mat), cache=True, error_model="numpy", parallel=True)
+def si_worst_w_par(p_node_w, si_h2):  # type: ignore[no-untyped-def]
+    """:func:`si_worst_w` with the UAV rows split over threads in ``_WORST_CHUNKS`` contiguous chunks.
+
+    Each chunk runs the serial pass over its rows in order; the chunks' maxima are then merged in
+    chunk order by the same rule (a strictly larger value or a NaN replaces), so the result is the
+    serial one bit for bit: the first of equal maxima (a zero keeps its sign), the last NaN.
+    Call it through :func:`parallel_call`.
+    """
+    n, m = si_h2.shape
+    rows = n - 2
+    n_chunks = min(_WORST_CHUNKS, max(rows, 1))
+    part = np.empty((n_chunks, m))
+    for c in numba.prange(n_chunks):
+        lo = 1 + (rows * c) // n_chunks
+        hi = 1 + (rows * (c + 1)) // n_chunks
+        for s in range(m):
+            part[c, s] = -np.inf
+        for a in range(lo, hi):
+            p = p_node_w[a]
+            for s in range(m):
+                v = p * si_h2[a, s]
+                if v > part[c, s] or v != v:
+                    part[c, s] = v
+    worst = np.full(m, -np.inf)
+    for c in range(n_chunks):
+        for s in range(m):
+            v = part[c, s]
+            if v > worst[s] or v != v:
+                worst[s] = v
+    return worst
+
+
+def use_parallel(n_nodes: int, n_si: int) -> bool:
+    """Whether an ``n_nodes`` x ``n_si`` pass is large enough for the ``*_par`` kernels
+    (``>= PARALLEL_MIN_PAIRS`` node-SI pairs and more than one numba thread)."""
+    return n_nodes * n_si >= PARALLEL_MIN_PAIRS and _N_THREADS > 1
+
+
+def parallel_call(kernel: Callable[..., _T], *args: Any) -> _T:
+    """``kernel(*args)`` for a ``*_par`` kernel, one call at a time in this process (module docstring)."""
+    with _PARALLEL_LOCK:
+        return kernel(*args)

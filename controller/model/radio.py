@@ -56,6 +56,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -468,10 +469,13 @@ class RadioModel:
         p_node = self.node_powers(p_w)
         pi, pj, pd = self._pairs(s, nodes)
         stray = self._stray_rx_w(nodes)
-        si_h2, per_node, per_hop, rates = link_kernels.link_state(
-            nodes, p_node, s.topology.tx, s.topology.rx, s.alpha_hop, s.g2_hop, self.gain_scale,
-            self.si_m, self.si_power_w, s.g2_si, self.alpha_a2g, pi, pj, pd, self.chi_w, self.zeta,
-            self.kappa, self._ln_y0, self.r_int_m, self.cutoff_m, SAFETY_TOL_W, self._half_b_over_ln2, stray)
+        args = (nodes, p_node, s.topology.tx, s.topology.rx, s.alpha_hop, s.g2_hop, self.gain_scale,
+                self.si_m, self.si_power_w, s.g2_si, self.alpha_a2g, pi, pj, pd, self.chi_w, self.zeta,
+                self.kappa, self._ln_y0, self.r_int_m, self.cutoff_m, SAFETY_TOL_W, self._half_b_over_ln2, stray)
+        if link_kernels.use_parallel(nodes.shape[0], self.si_m.shape[0]):
+            si_h2, per_node, per_hop, rates = link_kernels.parallel_call(link_kernels.link_state_par, *args)
+        else:
+            si_h2, per_node, per_hop, rates = link_kernels.link_state(*args)
         return LinkState(
             topology=s.topology, nodes_m=nodes, p_node_w=p_node, d_m=per_hop[0], h2=per_hop[1], u_hop=per_hop[2],
             den_w=per_hop[3], coef=per_hop[4], sir=per_hop[5], rates_bps=rates, interference_rx_w=per_node[1],
@@ -512,6 +516,8 @@ class RadioModel:
 
         One compiled pass over the gains, no ``(N, M)`` product (:func:`~controller.model.link_kernels.si_worst_w`).
         """
+        if link_kernels.use_parallel(*state.si_h2.shape):
+            return link_kernels.parallel_call(link_kernels.si_worst_w_par, state.p_node_w, state.si_h2)
         return link_kernels.si_worst_w(state.p_node_w, state.si_h2)
 
     def power_caps_w(self, state: LinkState) -> NDArray[np.float64]:
@@ -526,7 +532,10 @@ class RadioModel:
                 return np.minimum(self.p_max_w, self._i_th_uniform / state.si_gain_max[1:-1])
         # one compiled pass over (N, M): the numpy version's (N, M) quotient cost more than the
         # rest of a line iteration at N = 4096 (python benchmarks/planner.py)
-        return link_kernels.power_caps(np.ascontiguousarray(state.uav_si_gain), self._i_th_c, self.p_max_w)
+        gains = np.ascontiguousarray(state.uav_si_gain)
+        if link_kernels.use_parallel(*gains.shape):
+            return link_kernels.parallel_call(link_kernels.power_caps_par, gains, self._i_th_c, self.p_max_w)
+        return link_kernels.power_caps(gains, self._i_th_c, self.p_max_w)
 
     # ------------------------------------------------------------------ exact derivatives
     def rate_vjp(self, state: LinkState, g_edge: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -552,12 +561,19 @@ class RadioModel:
         if g.shape[0] != topo.n_edges:
             raise ValueError(f"{g.shape[0]} edge weights for {topo.n_edges} edges")
         s = self.structure(topo.n_uav)
-        grad = link_kernels.rate_vjp(
+        grad = self._rate_vjp_kernel(
             g, state.nodes_m, topo.tx, topo.rx, s.alpha_hop, state.sir, state.den_w, state.d_m,
             state.u_hop, self.si_power_w, state.si_h2, self.si_m, self.alpha_a2g,
             state.pair_i, state.pair_j, state.pair_d_m, self.chi_w, self.zeta, self.kappa, self._ln_y0,
             self.r_int_m, self._half_b_over_ln2, *self._stray_vjp_args(state))
         return grad[1:-1]
+
+    @staticmethod
+    def _rate_vjp_kernel(*args: Any) -> NDArray[np.float64]:
+        """:func:`link_kernels.rate_vjp`, or its threaded twin (same bits) on a large node-SI pass."""
+        if link_kernels.use_parallel(*args[10].shape):
+            return link_kernels.parallel_call(link_kernels.rate_vjp_par, *args)
+        return link_kernels.rate_vjp(*args)
 
     def _stray_vjp_args(self, state: LinkState) -> tuple[NDArray[np.float64], NDArray[np.float64],
                                                          NDArray[np.float64], float]:

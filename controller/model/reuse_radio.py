@@ -39,7 +39,6 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.model import link_kernels
 from controller.model.mission import Mission
 from controller.model.radio import LinkState, RadioModel
 from controller.model.schedule import SlotPlan, slot_plan
@@ -194,7 +193,7 @@ class ScheduledRadioModel(RadioModel):
         s = self.structure(topo.n_uav)
         plan = state.plan
         half_b = self._half_b_over_ln2 * plan.share
-        grad = link_kernels.rate_vjp(
+        grad = self._rate_vjp_kernel(
             g, state.nodes_m, topo.tx, topo.rx, s.alpha_hop, state.sir, state.den_w, state.d_m,
             state.u_hop, self.si_power_w, state.si_h2, self.si_m, self.alpha_a2g,
             state.pair_i, state.pair_j, state.pair_d_m, self.chi_w, self.zeta, self.kappa, self._ln_y0,
