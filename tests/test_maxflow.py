@@ -177,3 +177,25 @@ def test_bad_inputs() -> None:
         mesh_max_flow(np.ones((3, 3)), source=1, sink=1)
     with pytest.raises(InputError, match="hop_rates_bps"):
         line_max_flow([1.0, -2.0])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_edge_list_max_flow_is_the_matrix_max_flow(seed: int) -> None:
+    """``mesh_edge_max_flow_bps`` builds the capacity matrix in one compiled pass: the same flow as
+    ``mesh_max_flow`` on the matrix numpy builds from the edge list, and bad rates still raise."""
+    from controller.model.maxflow import mesh_edge_max_flow_bps
+
+    rng = np.random.default_rng(seed)
+    n = 10
+    edges = np.array([(i, j) for i in range(n) for j in range(i + 1, n) if rng.uniform() < 0.6], dtype=np.intp)
+    rates = np.asarray(rng.uniform(0.0, 5000.0, size=edges.shape[0]), dtype=float)
+    rates[rng.uniform(size=rates.shape[0]) < 0.2] = 0.0
+    c = np.zeros((n, n))
+    c[edges[:, 0], edges[:, 1]] = rates
+    c[edges[:, 1], edges[:, 0]] = rates
+    assert mesh_edge_max_flow_bps(rates, edges, n) == mesh_max_flow(c, source=0, sink=n - 1).flow_bps
+    for bad in (np.nan, -1.0, np.inf):
+        r = rates.copy()
+        r[1] = bad
+        with pytest.raises(InputError, match="capacity_bps"):
+            mesh_edge_max_flow_bps(r, edges, n)

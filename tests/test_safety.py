@@ -34,3 +34,19 @@ def test_the_clear_scan_gives_what_the_pair_search_gives(monkeypatch: pytest.Mon
         np.testing.assert_array_equal(fast, slow)
         assert fast_events == slow_events
     assert answers == {True, False}
+
+
+@pytest.mark.parametrize("n", [1, 8, 300])
+def test_clip_to_box_is_numpys_clip_bit_for_bit(n: int) -> None:
+    """The compiled clip gives numpy's ``clip`` exactly, signed zeros and NaN included (positions
+    mission ENU m; a bound of 0 m meets -0.0, and a NaN stays a NaN for the checks after it)."""
+    rng = np.random.default_rng(n)
+    box = SafetyBox(geofence_min_m=(0.0, -50.0), geofence_max_m=(100.0, 0.0), altitude_min_m=-0.0,
+                    altitude_max_m=120.0, min_separation_m=2.0)
+    special = np.array([0.0, -0.0, np.nan, np.inf, -np.inf, 100.0, -50.0, 120.0, 1e300, -1e-300])
+    p = np.where(rng.uniform(size=(n, 3)) < 0.5, rng.choice(special, size=(n, 3)), rng.normal(50.0, 80.0, (n, 3)))
+    lo = np.array([0.0, -50.0, -0.0])
+    hi = np.array([100.0, 0.0, 120.0])
+    out = safety.clip_to_box(p, box)
+    assert out.tobytes() == np.clip(p, lo, hi).tobytes()
+    assert out is not p and not np.shares_memory(out, p)

@@ -249,13 +249,38 @@ def mesh_edge_max_flow_bps(rates_bps: NDArray[np.float64], edges: NDArray[np.int
     :func:`mesh_max_flow`, which raises its error. The same arithmetic either way, so the same value.
     """
     r = np.asarray(rates_bps, dtype=float)
+    e = np.asarray(edges)
+    if (n_nodes >= 2 and r.ndim == 1 and e.ndim == 2 and e.shape[1] == 2 and r.shape[0] == e.shape[0]
+            and e.dtype == np.intp):
+        c, ok = _edge_capacity(np.ascontiguousarray(r), np.ascontiguousarray(e), n_nodes)
+        if ok:
+            return _mesh_max_flow(c, 0, n_nodes - 1, 1e-12, 4, SMALL_MESH_NODES).flow_bps
+    # anything the compiled pass does not vouch for: numpy's assignment and the checked solver
     c = np.zeros((n_nodes, n_nodes))
-    i, j = edges[:, 0], edges[:, 1]
+    i, j = e[:, 0], e[:, 1]
     c[i, j] = r
     c[j, i] = r
-    if n_nodes >= 2 and r.shape[0] and bool(np.isfinite(r).all()) and r.min() >= 0.0 and bool(np.all(i != j)):
-        return _mesh_max_flow(c, 0, n_nodes - 1, 1e-12, 4, SMALL_MESH_NODES).flow_bps
     return mesh_max_flow(c, source=0, sink=n_nodes - 1).flow_bps
+
+
+@numba.njit(_nt.Tuple((_nt.float64[:, ::1], _nt.boolean))(_nt.float64[::1], _nt.intp[:, ::1], _nt.int64),
+            cache=True, error_model="numpy")
+def _edge_capacity(rates, edges, n_nodes):  # type: ignore[no-untyped-def]
+    """The symmetric ``(n, n)`` capacity matrix of undirected ``edges`` (all ``(i, j)`` entries, then
+    all ``(j, i)``, as the two numpy assignments write them) and whether it needs no checks: at least
+    one edge, every index in range, no self-loop, every rate finite and ``>= 0`` (NaN fails); on
+    ``False`` the caller builds it by numpy. Compiled: a dozen numpy calls cost more on the mesh."""
+    c = np.zeros((n_nodes, n_nodes))
+    ok = edges.shape[0] > 0
+    for k in range(edges.shape[0]):
+        i, j, v = edges[k, 0], edges[k, 1], rates[k]
+        if not (0 <= i < n_nodes and 0 <= j < n_nodes and i != j and v >= 0.0 and v < math.inf):
+            return c, False
+    for k in range(edges.shape[0]):
+        c[edges[k, 0], edges[k, 1]] = rates[k]
+    for k in range(edges.shape[0]):
+        c[edges[k, 1], edges[k, 0]] = rates[k]
+    return c, ok
 
 
 def _mesh_max_flow(c: NDArray[np.float64], source: int, sink: int, rtol: float, max_rounds: int,

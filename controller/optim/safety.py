@@ -49,7 +49,30 @@ def clip_to_box(positions_m: NDArray[np.float64], box: SafetyBox) -> NDArray[np.
     """Clip ``(N, 3)`` positions (mission ENU, m) to the geofence box and altitude bounds (a copy)."""
     lo, hi = _corners((box.geofence_min_m[0], box.geofence_min_m[1], box.altitude_min_m),
                       (box.geofence_max_m[0], box.geofence_max_m[1], box.altitude_max_m))
-    return np.clip(np.asarray(positions_m, dtype=float).reshape(-1, 3), lo, hi)
+    return _clip3(np.ascontiguousarray(np.asarray(positions_m, dtype=float).reshape(-1, 3)), lo, hi)
+
+
+_RO_VEC = _nt.Array(_nt.float64, 1, "C", readonly=True)
+
+
+@numba.njit([_nt.float64[:, ::1](_nt.float64[:, ::1], _RO_VEC, _RO_VEC),
+             _nt.float64[:, ::1](_nt.Array(_nt.float64, 2, "C", readonly=True), _RO_VEC, _RO_VEC)], cache=True)
+def _clip3(p, lo, hi):  # type: ignore[no-untyped-def]
+    """``numpy.clip(p, lo, hi)`` row by row, bit for bit: numpy's float rule ``max(x, lo)`` then
+    ``min(., hi)`` with a NaN kept and ``a > b ? a : b`` (``a < b ? a : b``), so ``-0.0`` against a
+    bound ``0.0`` gives the bound, as numpy does. Compiled: numpy's ``clip`` costs a few microseconds
+    per call, and the trajectory step projects every backtracking trial. ``lo`` and ``hi`` are the
+    read-only corners of :func:`_corners`."""
+    out = np.empty_like(p)
+    for i in range(p.shape[0]):
+        for k in range(3):
+            x = p[i, k]
+            if x == x:
+                x = x if x > lo[k] else lo[k]
+                if x == x:
+                    x = x if x < hi[k] else hi[k]
+            out[i, k] = x
+    return out
 
 
 #: Up to this many UAVs plus fixed nodes, :func:`separate` first asks :func:`_clear_of` whether any
