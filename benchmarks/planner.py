@@ -28,8 +28,11 @@ differences (``2 * 3N`` objective evaluations) and every eigenpair from a full d
 ``numpy.linalg.eigh``, timed in the same run on one typical step.
 Above N = 512 the line also gets ``si_sum_floor_ms``, the median time of a bare compiled loop of one
 ``sqrt`` and one ``d ** -alpha`` per node-SI pair (the exact interference sums and nothing else,
-what one radio evaluation cannot go below: the benchmark grows the SIs with N), in the same
-process, and ``iteration_over_floor``, ``ms_per_iteration`` over it.
+what one radio evaluation cannot go below on one core: the benchmark grows the SIs with N), in the
+same process, and ``iteration_over_floor``, ``ms_per_iteration`` over it. The floor loop is serial;
+at these sizes the planner's ``O(N M)`` kernels run over numba's threads
+(``link_kernels.PARALLEL_MIN_PAIRS``), so with a free second core an iteration can cost less than
+one floor.
 ``stage2_ipm_iterations_mean`` is the mean number of interior-point iterations of stage 2 over the
 product's steps, ``osqp_iterations_mean`` the mean number of OSQP ADMM iterations per step (stage
 1's, plus stage 2's only where its OSQP fallback ran). ``stage1_mismatches`` counts iterations whose

@@ -42,7 +42,9 @@ pair scan below 64 nodes, where building a tree costs more than it saves), so N 
 This module states the model and owns its configuration; the per-link arithmetic of
 :meth:`RadioModel.evaluate`, :meth:`RadioModel.with_powers` and :meth:`RadioModel.rate_vjp` runs as
 compiled loops in :mod:`controller.model.link_kernels` (numpy's per-call overhead on arrays of a few
-elements dominated the vectorized version at small N; see that module).
+elements dominated the vectorized version at small N; see that module). Above
+``link_kernels.PARALLEL_MIN_PAIRS`` node-SI pairs the ``O(N M)`` passes (evaluation, VJP, worst
+interference, per-SI caps) run as that module's threaded twins, which give the same bits.
 
 Node indexing follows docs/ARCHITECTURE.md: ``0 = BS, 1..N = UAVs in chain order, N+1 = UE``.
 Undirected edges are listed with the chain hops ``(k, k+1), k = 0..N`` first (the only edges of the
