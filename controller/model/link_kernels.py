@@ -28,8 +28,11 @@ on what is installed (``numba.config.THREADING_LAYER``: tbb, then omp, then work
 workqueue layer aborts the process when two Python threads enter a parallel kernel at once, and
 the embedded mock runs threads in the planner's process, so every call goes through
 :func:`parallel_call`, which holds one process-wide lock (a second caller waits; the serial
-kernels take no lock). On a machine whose cores are busy with other work the threads can be
-slower than one (a thread that is not scheduled holds the others at the end of the loop):
+kernels take no lock). Neither the omp nor the workqueue layer is fork-safe: a child forked after
+its parent ran a threaded kernel must not run one itself (``controller.figures.sweep`` forks
+workers, but its paper-size missions stay below the threshold). With the other cores busy the
+threads gain nothing and may lose a little (a thread that is not scheduled holds the others at
+the end of the loop); ``NUMBA_NUM_THREADS=1`` keeps every call serial, and
 ``python benchmarks/planner.py`` measures the line at N = 4096 and 16384 with them.
 
 Like :mod:`controller.optim.chain_ipm`, every kernel has an explicit signature and is cached on disk
