@@ -39,6 +39,9 @@ Like :mod:`controller.optim.chain_ipm`, every kernel has an explicit signature a
 beside this file, so it is compiled (or loaded) when this module is imported and no control tick
 pays for compilation. ``error_model="numpy"``: a zero distance gives ``inf`` as numpy does rather
 than raising. Set ``NUMBA_DISABLE_JIT=1`` to run the very same code as Python.
+
+The module is over 500 lines on purpose: each threaded twin must stay beside the serial kernel
+whose row functions it shares, since their equality bit for bit is the point of both.
 """
 
 from __future__ import annotations
