@@ -47,7 +47,7 @@ import concurrent.futures
 import json
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import AsyncIterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -252,8 +252,11 @@ class MavsdkBackend(LinkBackend):
                     asyncio.create_task(self._statustext(v)), asyncio.create_task(self._landed(v)),
                     asyncio.create_task(self._sys_status(v))]
 
-    async def _heartbeats(self, v: _Vehicle) -> None:
-        async for msg in v.direct.subscribe_message("HEARTBEAT"):
+    async def _direct(self, v: _Vehicle, name: str) -> AsyncIterator[dict[str, Any]]:
+        """The fields of every ``name`` message from vehicle ``v`` itself, raw through MavlinkDirect
+        (another system's, and one whose JSON does not decode, are skipped); the time spent here
+        and in the caller's handling counts as receive CPU (:attr:`receive_cpu_s`)."""
+        async for msg in v.direct.subscribe_message(name):
             t0 = time.thread_time()
             try:
                 if msg.system_id != v.sysid:
@@ -262,14 +265,18 @@ class MavsdkBackend(LinkBackend):
                     fields = json.loads(msg.fields_json)
                 except ValueError:
                     continue
-                if fields.get("autopilot") == 8:  # MAV_AUTOPILOT_INVALID: a GCS or peripheral
-                    continue
-                v.last_heartbeat_s = time.monotonic()
-                v.base_mode = int(fields.get("base_mode", 0))
-                v.custom_mode = int(fields.get("custom_mode", -1))
-                v.vehicle_type = int(fields.get("type", -1))
+                yield fields
             finally:
                 self.receive_cpu_s += time.thread_time() - t0
+
+    async def _heartbeats(self, v: _Vehicle) -> None:
+        async for fields in self._direct(v, "HEARTBEAT"):
+            if fields.get("autopilot") == 8:  # MAV_AUTOPILOT_INVALID: a GCS or peripheral
+                continue
+            v.last_heartbeat_s = time.monotonic()
+            v.base_mode = int(fields.get("base_mode", 0))
+            v.custom_mode = int(fields.get("custom_mode", -1))
+            v.vehicle_type = int(fields.get("type", -1))
 
     async def _positions(self, v: _Vehicle) -> None:
         async for pos in v.telemetry.subscribe_position():
@@ -293,20 +300,10 @@ class MavsdkBackend(LinkBackend):
         ``is_gyrometer_calibration_ok`` turns false) but has no barometer and no AHRS (EKF) flag,
         folds the GPS into ``is_global_position_ok`` and ``is_armable`` is the pre-arm bit, so it
         cannot name every sensor the health check needs."""
-        async for msg in v.direct.subscribe_message("SYS_STATUS"):
-            t0 = time.thread_time()
-            try:
-                if msg.system_id != v.sysid:
-                    continue
-                try:
-                    fields = json.loads(msg.fields_json)
-                except ValueError:
-                    continue
-                v.sensors_present = int(fields.get("onboard_control_sensors_present", 0))
-                v.sensors_enabled = int(fields.get("onboard_control_sensors_enabled", 0))
-                v.sensors_health = int(fields.get("onboard_control_sensors_health", 0))
-            finally:
-                self.receive_cpu_s += time.thread_time() - t0
+        async for fields in self._direct(v, "SYS_STATUS"):
+            v.sensors_present = int(fields.get("onboard_control_sensors_present", 0))
+            v.sensors_enabled = int(fields.get("onboard_control_sensors_enabled", 0))
+            v.sensors_health = int(fields.get("onboard_control_sensors_health", 0))
 
     async def _statustext(self, v: _Vehicle) -> None:
         async for st in v.telemetry.subscribe_status_text():
