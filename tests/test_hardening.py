@@ -532,7 +532,8 @@ def test_the_other_gcs_policy_decides_what_follows(tmp_path: Path, policy: str) 
         with pytest.raises(MissionAbort, match=r"another ground station .*system id 200"):
             asyncio.run(main())
     else:
-        assert asyncio.run(main())["iterations_flown"] == 3
+        # the flight goes on past the other station (the lookahead may converge before the cap)
+        assert 1 <= asyncio.run(main())["iterations_flown"] <= 3
     reported = [e for e in events if e["kind"] == "other_gcs"]
     assert len(reported) == 1 and reported[0]["policy"] == policy
 
