@@ -426,8 +426,8 @@ def test_lookahead_ends_at_the_best_flow_of_the_paper_trajectory_not_below_it() 
     flows = [r.max_flow_bps for r in paper_run]
     peak = int(np.argmax(flows))
     assert 0 < peak < len(paper_run) - 1 and flows[peak] > 1.2 * flows[-1]
-    best = Planner(m).run()  # the default: lookahead, flights end at the best iterate
-    assert m.planner.lookahead_end == "best"
+    assert m.planner.lookahead_end == "last"  # the default (docs/RESULTS.md: "best" can stall in flight)
+    best = Planner(m.replace(planner=dataclasses.replace(m.planner, lookahead_end="best"))).run()
     assert best[-1].max_flow_bps == flows[peak]
     np.testing.assert_array_equal(best[-1].uav_positions_m, paper_run[peak].uav_positions_m)
     last = Planner(m.replace(planner=dataclasses.replace(m.planner, lookahead_end="last"))).run()
@@ -440,7 +440,7 @@ def test_advance_holds_where_no_planned_placement_beats_the_measured_flow() -> N
     m = _layout_without_eta(6)
     paper_run = Planner(m.replace(planner=dataclasses.replace(m.planner, step_rule="paper"))).run()
     peak = paper_run[int(np.argmax([r.max_flow_bps for r in paper_run]))]
-    planner = Planner(m)
+    planner = Planner(m.replace(planner=dataclasses.replace(m.planner, lookahead_end="best")))
     held = planner.advance(peak.uav_positions_m)
     # the plan from the peak (the paper rule's next iterations) only climbs lambda_2 down the flow
     assert held.step_m == 0.0 and planner.last_model_iterations == 0 and planner.last_planned_iterations > 1

@@ -79,11 +79,9 @@ def test_sim_writes_null_for_infinite_thresholds(tmp_path: Path, capsys: pytest.
     doc = json.loads(raw)
     assert doc["i_th_dbm"] == [None] * 7
     assert doc["worst_margin_db"] is None
-    # the cap counts planned model iterations; the default rule flies fewer, to the best of them
+    # the cap counts planned model iterations; the default rule flies fewer, to the last of them
     assert "(3 planned, step rule lookahead)" in capsys.readouterr().err
-    assert doc["model_iterations"] <= 3 and doc["iterations"] == doc["flown_iterations"] <= doc["model_iterations"]
-    best = max(h["max_flow_bps"] for h in doc["history"])
-    assert doc["max_flow_bps"] == best
+    assert doc["model_iterations"] == 3 and doc["iterations"] == doc["flown_iterations"] <= 3
 
 
 def test_sim_rejects_a_bad_mission_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

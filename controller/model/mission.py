@@ -75,9 +75,9 @@ PLANE_MODES = ("3d", "xy", "xz", "yz")
 #: :mod:`controller.optim.planner`).
 STEP_RULES = ("paper", "lookahead")
 #: ``planner.lookahead_end``: where the ``"lookahead"`` rule's flights end: the plan's placement of
-#: highest max flow (``"best"``, the default) or its last (``"last"``, where the paper rule ends);
+#: highest max flow (``"best"``) or its last (``"last"``, the default, where the paper rule ends);
 #: :mod:`controller.optim.lookahead`.
-LOOKAHEAD_ENDS = ("best", "last")
+LOOKAHEAD_ENDS = ("last", "best")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -210,7 +210,7 @@ class PlannerConfig:
     min_power_stage: bool = True
     softmin_temperature_bps: float = 1000.0
     step_rule: str = "lookahead"
-    lookahead_end: str = "best"
+    lookahead_end: str = "last"
 
 
 @dataclass(frozen=True)

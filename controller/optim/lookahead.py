@@ -24,14 +24,15 @@ The picks (:data:`LOOKAHEAD_PICKS`, compared in docs/RESULTS.md "Mission time" b
 - ``"furthest"``: the latest placement within the reach; ``"first_exit"``: the last placement
   before the plan first leaves the reach; ``"best"``: the highest flow within the reach.
 
-Where the flights end (``planner.lookahead_end``). ``"last"``: at the plan's last placement, so a
-run flown through them ends where the paper rule's does. ``"best"`` (the default): at the plan's
-placement of highest max flow (:func:`best_end`), or nowhere (the vehicles hold) when no planned
-placement beats the flow where they are. The paper rule climbs lambda_2, not the flow, and on
+Where the flights end (``planner.lookahead_end``). ``"last"`` (the default): at the plan's last
+placement, so a run flown through them ends where the paper rule's does. ``"best"``: at the
+plan's placement of highest max flow (:func:`best_end`), or nowhere (the vehicles hold) when no
+planned placement beats the flow where they are. The paper rule climbs lambda_2, not the flow, and on
 the paper's SI layouts its flow passes a peak and falls back before the stopping test fires, by
 by up to 26% without eta (``python benchmarks/mission_time.py --candidates``, docs/RESULTS.md
 "Mission time"); flying to the best iterate keeps that peak, at least the last's flow by
-construction.
+construction. In flight, where each period plans only 64 iterations ahead, the hold can stop the
+climb before a later, higher rise (docs/RESULTS.md): hence not the default.
 Cost: ``O(T^2 N)`` distance tests for ``T`` placements of ``N`` UAVs.
 """
 

@@ -81,14 +81,15 @@ previous one's targets, holding its caps, with the stopping test above) and the 
 subsequence of them, each within :attr:`Planner.reach_m` (``max_speed_m_s * control_period_s``)
 of the last, chosen by :meth:`Planner._waypoints`: the fewest flights to an iterate with
 :data:`LOOKAHEAD_GOOD_FRACTION` of the flow where the flights end, then the fewest on to that end.
-They end (``planner.lookahead_end``) at the plan's iterate of highest max flow (``"best"``, the
-default; the vehicles hold when no planned iterate beats the flow where they are) or at its last
-(``"last"``); ending at the best, the flights first take the fewest periods to that fraction of
-the last iterate's flow. A first flight that falls short of it may be replaced by a placement one
-reach along the straight legs toward a later iterate (:meth:`Planner._partial_flight`), the
-flights after it going on through the iterates. The model trajectory is the paper rule's, so
-under ``"last"`` :meth:`run` ends at
-the same placement, powers and flow in fewer flown iterations, and under ``"best"`` at the best
+They end (``planner.lookahead_end``) at the plan's last iterate (``"last"``, the default) or at
+its iterate of highest max flow (``"best"``; the vehicles hold when no planned iterate beats the
+flow where they are, which in flight can stop the climb early: docs/RESULTS.md "Mission time");
+ending at the best, the flights first take the fewest periods to that fraction of the last
+iterate's flow. A first flight that falls short of it may be replaced by a placement one reach
+along the straight legs toward a later iterate (:meth:`Planner._partial_flight`), the flights
+after it going on through the iterates. The model trajectory is the paper rule's, so under
+``"last"`` :meth:`run` ends at the same placement, powers and flow in fewer flown iterations, and
+under ``"best"`` at the best
 flow that trajectory passes (``python benchmarks/mission_time.py``: the comparison, and the candidate
 picks of :data:`LOOKAHEAD_PICKS`, in docs/RESULTS.md "Mission time"). A step that starts exactly
 where the last one ended reuses its geometry and caps (bit for bit what an evaluation gives).
