@@ -46,6 +46,9 @@ KEY = hashlib.sha256(b"skyrelay fuzz key").digest()
 WRONG_KEY = hashlib.sha256(b"a stranger's key").digest()
 ORIGIN = GeoOrigin(35.7275, -78.6960, 100.0)
 #: Wall-clock bound on one call of a receive handler (a datagram is at most 64 kB here).
+#: A frame must not make a receive handler hang or loop. The bound is on the calling thread's CPU
+#: time, not wall time: a wall bound also counted the scheduler's pauses and failed once at
+#: 0.278 s on a loaded 2-core machine (no frame there costs more than a few ms of CPU).
 CALL_BOUND_S = 0.25
 EXAMPLES = int(os.environ.get("SKYRELAY_FUZZ_EXAMPLES", "200"))
 FUZZ = settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck))
@@ -149,10 +152,10 @@ def datagrams(frames_for: Callable[[str], list[bytes]]) -> st.SearchStrategy[byt
 
 
 def _timed(fn: Callable[[], Any]) -> Any:
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     out = fn()
-    elapsed = time.perf_counter() - t0
-    assert elapsed < CALL_BOUND_S, f"receive handler took {elapsed:.3f} s"
+    elapsed = time.thread_time() - t0
+    assert elapsed < CALL_BOUND_S, f"receive handler took {elapsed:.3f} s of CPU"
     return out
 
 
