@@ -231,16 +231,19 @@ class Planner(ModelStep):
         return plan, False
 
     def _waypoints(self, start_m: NDArray[np.float64], plan: list[IterationResult],
-                   start_flow_bps: float, start_flow_bps_known: float = math.nan) -> list[int]:
-        """Which model iterates of ``plan`` to fly to (indices ``1..len(plan)``; 0 is ``start_m``,
-        whose max flow is ``start_flow_bps``); empty when the vehicles should hold.
+                   beat_bps: float, start_flow_bps: float = math.nan) -> list[int]:
+        """Which model iterates of ``plan`` to fly to (indices ``1..len(plan)``; 0 is ``start_m``);
+        empty when the vehicles should hold.
 
         :func:`controller.optim.lookahead.waypoints` with this planner's reach and ``lookahead_pick``,
-        ending where ``planner.lookahead_end`` says (:func:`controller.optim.lookahead.best_end`).
+        ending where ``planner.lookahead_end`` says: under ``"best"`` at the best iterate if it beats
+        ``beat_bps``, the flow where the run started (:func:`controller.optim.lookahead.best_end`).
+        ``start_flow_bps`` is the flow at ``start_m`` when it is a flown placement off the plan (after
+        a partial first flight): a stage whose bar it already meets is skipped. NaN otherwise.
         """
         x = np.stack([np.asarray(start_m, dtype=float).reshape(-1, 3)] + [r.uav_positions_m for r in plan])
-        flows = np.array([start_flow_bps_known] + [r.max_flow_bps for r in plan])
-        end = lookahead.best_end(flows, start_flow_bps) if self.lookahead_end == "best" else len(plan)
+        flows = np.array([start_flow_bps] + [r.max_flow_bps for r in plan])
+        end = lookahead.best_end(flows, beat_bps) if self.lookahead_end == "best" else len(plan)
         return lookahead.waypoints(x, flows, self.reach_m, self.lookahead_pick, end=end)
 
     def _partial_flight(self, start_m: NDArray[np.float64], plan: list[IterationResult],
@@ -380,7 +383,7 @@ class Planner(ModelStep):
             if progress is not None:
                 progress(before)
             wps = self._waypoints(before.uav_positions_m, plan, results[0].max_flow_bps,
-                                  start_flow_bps_known=before.max_flow_bps)
+                                  start_flow_bps=before.max_flow_bps)
         for j in wps:
             chosen = plan[j - 1]
             res = dataclasses.replace(chosen, iteration=len(results),
