@@ -268,6 +268,28 @@ def test_the_mesh_transmits_the_caps_and_keeps_their_max_flow() -> None:
         assert max_flow_bps(pl.model.evaluate(res.uav_positions_m, res.maxmin_power_w)) <= at_caps * (1 + 1e-12)
 
 
+def test_the_mesh_stage_one_is_the_closed_form_and_osqp_agrees() -> None:
+    # the mesh transmits the caps, so stage 1 there is the TDMA closed form without an OSQP solve;
+    # an OSQP max-min at the same chain (an independent solver) reaches the same value
+    m = load_mission(PAPER)
+    mesh = m.replace(graph=dataclasses.replace(m.graph, topology="mesh"))
+    pl = Planner(mesh)
+    res = pl.step(m.uav_initial_m)
+    for _ in range(4):
+        res = pl.step(res.uav_positions_m)
+        assert res.power_osqp_iterations == 0 and res.stage1_rel_error == 0.0
+        assert res.maxmin_power_w is not None
+        np.testing.assert_array_equal(res.maxmin_power_w, res.p_cap_w)
+        st = pl.model.evaluate(res.uav_positions_m, res.p_cap_w)
+        args = (st.chain_coef_fwd, st.chain_coef_bwd, pl.model.bs_power_w, pl.model.ue_power_w,
+                np.full(mesh.n_uav, mesh.radio.p_min_w), res.p_cap_w)
+        closed = max_min_closed_form(*args, pl.model.bandwidth_hz)
+        assert res.max_min_rate_bps == pytest.approx(closed.min_rate_bps, rel=1e-12)
+        osqp = power.PowerAllocator(mesh.n_uav, pl.model.bandwidth_hz).max_min(*args)
+        assert osqp.min_rate_bps == pytest.approx(closed.min_rate_bps, rel=1e-6)
+    assert pl.stage1_mismatches == 0
+
+
 @pytest.mark.parametrize("objective", ["lambda2", "softmin"])
 def test_iteration_result_is_frozen_and_serializes_inf_as_null(objective: str) -> None:
     m = load_mission(PAPER)

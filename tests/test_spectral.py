@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from controller.model import spectral
 from controller.model.mission import Mission, load_mission
-from controller.model.radio import RadioModel
+from controller.model.radio import RadioModel, Topology
 from controller.model.spectral import (
     fiedler,
     fiedler_dense,
@@ -77,7 +78,7 @@ def relative_error(exact: np.ndarray | None, fd: np.ndarray) -> float:
 @pytest.mark.parametrize("variant", ["weighted", "normalized"])
 @pytest.mark.parametrize("topology,n_uav", [("line", 8), ("line", 150), ("mesh", 8), ("mesh", 14), ("mesh", 20)])
 def test_lambda2_matches_dense_eigh(topology: str, n_uav: int, variant: str) -> None:
-    # mesh 8 and 14 (10, 16 nodes): the compiled Jacobi path; mesh 20: LAPACK dsyevr; line: tridiagonal
+    # mesh: LAPACK dsyevr called from compiled code (spectral._mesh_second); line: tridiagonal
     m = mission(topology, variant, n_uav)
     model = RadioModel(m)
     rng = np.random.default_rng(n_uav)
@@ -92,6 +93,45 @@ def test_lambda2_matches_dense_eigh(topology: str, n_uav: int, variant: str) -> 
     # the smallest eigenvalue is 0 with eigenvector W^1/2 1 (weighted) or W^1/2 D^1/2 1 (normalized)
     vals = np.linalg.eigvalsh(laplacian_dense(state.rates_bps, state.topology, w, variant))
     assert abs(vals[0]) <= 1e-12 * scale and fast.lambda2 > 0
+
+
+def test_the_compiled_degree_sums_are_numpys_bit_for_bit() -> None:
+    # the compiled mesh Laplacian must have laplacian_dense's degrees, which numpy sums pairwise
+    rng = np.random.default_rng(7)
+    for n in [*range(1, 40), 127, 128, 129, 255, 256, 300, 1000]:
+        x = rng.standard_normal(n) * 10.0 ** rng.uniform(-4, 4, n)
+        assert spectral._pairwise_sum(x, 0, n) == x.sum() == x.reshape(1, -1).sum(axis=1)[0], n
+
+
+@pytest.mark.parametrize("variant", ["weighted", "normalized"])
+def test_the_compiled_mesh_eigensolver_is_scipys_dsyevr_bit_for_bit(variant: str) -> None:
+    # random sparse and full meshes of 3 to 60 nodes: the compiled build and LAPACK call give the
+    # very eigenpair scipy's dsyevr gives for laplacian_dense's matrix
+    rng = np.random.default_rng(11)
+    for n in [*range(3, 20), 31, 60]:
+        ii, jj = np.triu_indices(n, 1)
+        keep = rng.random(ii.size) < 0.6
+        keep[: n - 1] = True
+        edges = np.ascontiguousarray(np.column_stack([ii[keep], jj[keep]]).astype(np.intp))
+        rates = rng.uniform(100.0, 5000.0, edges.shape[0]) * 10.0 ** rng.uniform(-2, 2, edges.shape[0])
+        w = rng.uniform(0.5, 3.0, n)
+        topo = Topology(n_uav=n - 2, kind="mesh", edges=edges, tx=np.zeros(0, np.intp), rx=np.zeros(0, np.intp))
+        lam, vec, info = spectral._mesh_second(rates, edges, w, variant == "normalized", *spectral._workspace(n))
+        ref = spectral._dense_second(laplacian_dense(rates, topo, w, variant))
+        assert info == 0 and lam == ref.lambda2 and np.array_equal(vec, ref.vector), n
+        assert fiedler(rates, topo, w, variant).lambda2 == ref.lambda2
+
+
+def test_a_lapack_complaint_falls_back_to_the_checked_path() -> None:
+    # a NaN rate: the compiled call reports LAPACK's failure and the checked wrapper raises its error
+    n = 5
+    ii, jj = np.triu_indices(n, 1)
+    edges = np.ascontiguousarray(np.column_stack([ii, jj]).astype(np.intp))
+    rates = np.full(edges.shape[0], 100.0)
+    rates[3] = np.nan
+    topo = Topology(n_uav=n - 2, kind="mesh", edges=edges, tx=np.zeros(0, np.intp), rx=np.zeros(0, np.intp))
+    with pytest.raises(ValueError):
+        fiedler(rates, topo, np.ones(n), "weighted")
 
 
 @pytest.mark.parametrize("variant", ["weighted", "normalized"])

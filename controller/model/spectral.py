@@ -32,8 +32,8 @@ UAV within a few ``r_int`` of ``p`` or ``q`` changes ``a_pq`` (:meth:`RadioModel
 Eigensolvers: the line topology's matrix is tridiagonal (the LAPACK bisection and inverse iteration
 of ``scipy.linalg.eigh_tridiagonal`` with ``select='i', select_range=(1, 1)``, O(N) per
 eigenpair); the mesh is dense (LAPACK ``dsyevr`` for the second eigenpair, what
-``scipy.linalg.eigh`` with ``subset_by_index=[1, 1]`` runs), both called directly, and up to
-:data:`SMALL_MESH_NODES` nodes built and diagonalized by compiled Jacobi rotations. :func:`fiedler_dense` (full
+``scipy.linalg.eigh`` with ``subset_by_index=[1, 1]`` runs, the matrix built and the routine
+called from compiled code, :func:`_mesh_second`), both called directly. :func:`fiedler_dense` (full
 ``numpy.linalg.eigh``) is the reference for tests and the benchmark baseline only. The perturbation
 formula needs a simple ``lambda_2``; a repeated one has no gradient (only a subdifferential), and the
 planner's backtracking test then still guards every step.
@@ -44,11 +44,14 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
+from typing import Any
 
+import llvmlite.binding
 import numba
 import numpy as np
 import scipy.linalg
 from numba import types as _nt
+from numba.extending import get_cython_function_address
 from numpy.typing import NDArray
 
 from controller.model.mission import GraphConfig
@@ -155,88 +158,114 @@ def _dense_second(m: NDArray[np.float64]) -> Fiedler:
     cached per n: the wrapper's checks cost several times the solve at n = 10. A LAPACK complaint
     falls back to the wrapper, which raises the proper error.
     """
-    n = m.shape[0]
-    lw = _lwork.get(n)
-    if lw is None:
-        query = _SYEVR_LWORK(n, lower=0)
-        lw = _lwork[n] = (int(query[0]), int(query[1]))
+    lw = _workspace(m.shape[0])
     w, v, found, _, info = _SYEVR(m, compute_v=1, range="I", lower=0, il=2, iu=2, lwork=lw[0], liwork=lw[1])
     if info == 0 and found == 1:
         return Fiedler(float(w[0]), v[:, 0].copy())
-    vals, vecs = scipy.linalg.eigh(m, subset_by_index=[1, 1], check_finite=False)
+    vals, vecs = scipy.linalg.eigh(m, subset_by_index=[1, 1])  # raises on a NaN or inf entry, as the line does
     return Fiedler(float(vals[0]), np.asarray(vecs[:, 0], dtype=np.float64))
 
 
-#: Up to this many nodes the mesh's eigenpair comes from :func:`_small_mesh_second` (compiled
-#: matrix build and Jacobi rotations) instead of LAPACK through Python.
-SMALL_MESH_NODES = 16
+# LAPACK's dsyevr as scipy ships it (scipy.linalg.cython_lapack), called from compiled code by
+# symbol: registering the address under a name of our own lets numba cache the kernel on disk
+# (a ctypes function object would be a dynamic global, which numba will not cache).
+llvmlite.binding.add_symbol("skyrelay_lapack_dsyevr",
+                            get_cython_function_address("scipy.linalg.cython_lapack", "dsyevr"))
+_DSYEVR: Any = _nt.ExternalFunction("skyrelay_lapack_dsyevr", _nt.void(*([_nt.voidptr] * 21)))
 
 
-@numba.njit(_nt.Tuple((_nt.float64, _nt.float64[::1]))(_nt.float64[::1], _nt.intp[:, ::1], _nt.float64[::1],
-                                                        _nt.boolean), cache=True, error_model="numpy")
-def _small_mesh_second(rates, edges, weights, normalized):  # type: ignore[no-untyped-def]
-    """Second-smallest eigenpair of the mesh's ``M`` (:func:`laplacian_dense`) for a few nodes.
+@numba.njit(_nt.float64(_nt.float64[::1], _nt.int64, _nt.int64), cache=True, error_model="numpy")
+def _pairwise_sum(a, lo, n):  # type: ignore[no-untyped-def]
+    """``a[lo:lo + n].sum()`` in numpy's own order (its pairwise summation: eight running sums in
+    blocks of up to 128, halves above), so a compiled Laplacian has numpy's degrees bit for bit."""
+    if n < 8:
+        res = 0.0
+        for i in range(lo, lo + n):
+            res += a[i]
+        return res
+    if n <= 128:
+        r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+        r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+        i = 8
+        while i < n - (n % 8):
+            r0 += a[lo + i]
+            r1 += a[lo + i + 1]
+            r2 += a[lo + i + 2]
+            r3 += a[lo + i + 3]
+            r4 += a[lo + i + 4]
+            r5 += a[lo + i + 5]
+            r6 += a[lo + i + 6]
+            r7 += a[lo + i + 7]
+            i += 8
+        res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+        while i < n:
+            res += a[lo + i]
+            i += 1
+        return res
+    half = n // 2
+    half -= half % 8
+    return _pairwise_sum(a, lo, half) + _pairwise_sum(a, lo + half, n - half)
 
-    Builds ``M`` and diagonalizes it by cyclic Jacobi rotations (Golub and Van Loan, Sec. 8.5) until
-    the off-diagonal mass is below ``1e-30`` of the total (eigenvalues to a few ulp of ``||M||``);
-    about ten sweeps at 10 nodes, a few microseconds, where LAPACK's set-up through Python costs
-    tens.
+
+@numba.njit(_nt.Tuple((_nt.float64, _nt.float64[::1], _nt.int32))(
+    _nt.float64[::1], _nt.intp[:, ::1], _nt.float64[::1], _nt.boolean, _nt.int64, _nt.int64),
+    cache=True, error_model="numpy")
+def _mesh_second(rates, edges, weights, normalized, lwork, liwork):  # type: ignore[no-untyped-def]
+    """Second-smallest eigenpair of the mesh's ``M`` (:func:`laplacian_dense`), built and solved compiled.
+
+    ``M`` is built from the edge list as :func:`laplacian_dense` builds it (the same operations in
+    the same order, so the same bits), then LAPACK ``dsyevr`` with ``jobz='V', range='I', uplo='U',
+    il = iu = 2, abstol = 0`` and the workspace sizes ``lwork``, ``liwork`` of its query: the very
+    call :func:`_dense_second` (and ``scipy.linalg.eigh(m, subset_by_index=[1, 1])``) makes, made
+    without Python's per-argument checks, which cost more than the solve on the 10-node mesh.
+    Returns ``(lambda_2, v, info)``; ``info`` is 0, or LAPACK's code, or ``-100`` if dsyevr found
+    other than one eigenvalue (the caller then takes the checked path, which raises the error).
     """
     n = weights.shape[0]
     a = np.zeros((n, n))
     for e in range(edges.shape[0]):
         a[edges[e, 0], edges[e, 1]] = rates[e]
+    for e in range(edges.shape[0]):
         a[edges[e, 1], edges[e, 0]] = rates[e]
-    beta = np.zeros(n)
+    beta = np.empty(n)
     for i in range(n):
-        for j in range(n):
-            beta[i] += a[i, j]
+        beta[i] = _pairwise_sum(a[i], 0, n)  # as laplacian_dense's a.sum(axis=1)
     sc = np.empty(n)
     for i in range(n):
         sc[i] = 1.0 / math.sqrt(weights[i] * beta[i]) if normalized else 1.0 / math.sqrt(weights[i])
+    # LAPACK reads column-major: M[i, j] goes to m[j, i] (M is symmetric only up to rounding, and
+    # this is the upper triangle scipy's Fortran copy hands to dsyevr)
     m = np.empty((n, n))
-    total = 0.0
     for i in range(n):
         for j in range(n):
             lij = (beta[i] if i == j else 0.0) - a[i, j]
-            m[i, j] = sc[i] * lij * sc[j]
-            total += m[i, j] * m[i, j]
-    v = np.eye(n)
-    for _sweep in range(64):
-        off = 0.0
-        for p in range(n):
-            for q in range(p + 1, n):
-                off += m[p, q] * m[p, q]
-        if off <= 1e-30 * total:
-            break
-        for p in range(n - 1):
-            for q in range(p + 1, n):
-                apq = m[p, q]
-                if apq == 0.0:
-                    continue
-                theta = (m[q, q] - m[p, p]) / (2.0 * apq)
-                t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
-                if theta < 0.0:
-                    t = -t
-                c = 1.0 / math.sqrt(t * t + 1.0)
-                s = t * c
-                for k in range(n):
-                    mkp, mkq = m[k, p], m[k, q]
-                    m[k, p] = c * mkp - s * mkq
-                    m[k, q] = s * mkp + c * mkq
-                for k in range(n):
-                    mpk, mqk = m[p, k], m[q, k]
-                    m[p, k] = c * mpk - s * mqk
-                    m[q, k] = s * mpk + c * mqk
-                for k in range(n):
-                    vkp, vkq = v[k, p], v[k, q]
-                    v[k, p] = c * vkp - s * vkq
-                    v[k, q] = s * vkp + c * vkq
-    eig = np.empty(n)
-    for i in range(n):
-        eig[i] = m[i, i]
-    k = np.argsort(eig)[1]
-    return eig[k], v[:, k].copy()
+            m[j, i] = sc[i] * lij * sc[j]
+    ch = np.array([ord("V"), ord("I"), ord("U")], dtype=np.uint8)
+    # n, lda, il, iu, m (found), ldz, lwork, liwork, info
+    ints = np.array([n, n, 2, 2, 0, n, lwork, liwork, 0], dtype=np.int32)
+    reals = np.zeros(3)  # vl, vu, abstol
+    w = np.empty(n)
+    z = np.empty(n)
+    isuppz = np.empty(2, dtype=np.int32)
+    work = np.empty(lwork)
+    iwork = np.empty(liwork, dtype=np.int32)
+    _DSYEVR(ch[0:].ctypes, ch[1:].ctypes, ch[2:].ctypes, ints[0:].ctypes, m.ctypes, ints[1:].ctypes,
+            reals[0:].ctypes, reals[1:].ctypes, ints[2:].ctypes, ints[3:].ctypes, reals[2:].ctypes,
+            ints[4:].ctypes, w.ctypes, z.ctypes, ints[5:].ctypes, isuppz.ctypes, work.ctypes, ints[6:].ctypes,
+            iwork.ctypes, ints[7:].ctypes, ints[8:].ctypes)
+    info = ints[8]
+    if info == 0 and ints[4] != 1:
+        info = np.int32(-100)
+    return w[0], z, info
+
+
+def _workspace(n: int) -> tuple[int, int]:
+    """``dsyevr``'s workspace sizes for an ``n x n`` subset solve (its own query), kept per ``n``."""
+    lw = _lwork.get(n)
+    if lw is None:
+        query = _SYEVR_LWORK(n, lower=0)
+        lw = _lwork[n] = (int(query[0]), int(query[1]))
+    return lw
 
 
 # The last (rates, weights, variant, topology kind) and its eigenpair: a planner iteration asks for
@@ -278,9 +307,10 @@ def _fiedler(rates: NDArray[np.float64], topo: Topology, weights: NDArray[np.flo
         return _tridiagonal_second(diag, off)
     if variant not in VARIANTS:
         raise ValueError(f"unknown Laplacian variant {variant!r}")
-    if topo.n_nodes <= SMALL_MESH_NODES:
-        lam, vec = _small_mesh_second(np.ascontiguousarray(rates, dtype=float), topo.edges,
-                                      np.ascontiguousarray(weights, dtype=float), variant == "normalized")
+    lw, liw = _workspace(topo.n_nodes)
+    lam, vec, info = _mesh_second(np.ascontiguousarray(rates, dtype=float), topo.edges,
+                                  np.ascontiguousarray(weights, dtype=float), variant == "normalized", lw, liw)
+    if info == 0:
         return Fiedler(float(lam), vec)
     return _dense_second(laplacian_dense(rates, topo, weights, variant))
 

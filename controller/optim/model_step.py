@@ -128,15 +128,20 @@ class ModelStep:
         return lambda2_objective(self.model, uav_m, p_w, self.graph, gradient=gradient, state=state)
 
     def _allocate(self, state: LinkState, events: list[str]) -> Allocation:
-        """Stage 1 by OSQP (cross-checked against the TDMA closed form), then stage 2 if enabled."""
+        """Stage 1 by OSQP (cross-checked against the TDMA closed form), then stage 2 if enabled.
+
+        On the mesh and above :data:`STAGE1_OSQP_MAX_UAVS` UAVs stage 1 is the closed form alone.
+        """
         caps = self.model.power_caps_w(state)
         solver = self._power
         bs_w, ue_w = self.model.bs_power_w, self.model.ue_power_w
         args = (state.chain_coef_fwd, state.chain_coef_bwd, bs_w, ue_w, self.p_min_w, caps)
         r_closed = float(chain_hop_rates_bps(caps, state.chain_coef_fwd, state.chain_coef_bwd, bs_w, ue_w,
                                              self.model.bandwidth_hz).min())
-        if caps.shape[0] > STAGE1_OSQP_MAX_UAVS:
-            # beyond the solver's cross-check range the closed form is stage 1 (module docstring)
+        if caps.shape[0] > STAGE1_OSQP_MAX_UAVS or self.graph.topology == "mesh":
+            # beyond the solver's cross-check range the closed form is stage 1 (module docstring);
+            # the mesh transmits the caps (_stage2), which are this closed form, so an OSQP solve
+            # there would only cross-check an allocation nothing uses
             return self._stage2(args, caps, caps.copy(), r_closed, 0.0, 0, events)
         # Stage 1: OSQP sequential convex steps, warm-started by the allocator from the previous
         # iteration's stage-1 log powers clipped to the new caps (the caps move with the UAVs).

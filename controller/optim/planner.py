@@ -62,7 +62,8 @@ One iteration (:meth:`Planner.step`)
    allocation is kept and an event says so. On the mesh topology every UAV transmits at its cap:
    each link rate is non-decreasing in every power under TDMA, so the caps maximize the mesh max
    flow, while both stages protect only the chain hops, and the links they let go carry mesh
-   flow. Stage 1 still runs there for its cross-check.
+   flow. Stage 1 there is the closed form (every UAV at its cap, which is what the mesh
+   transmits), without OSQP: its solve would only cross-check an allocation nothing uses.
 4. **Max flow** BS -> UE (:mod:`controller.model.maxflow`) at the new positions and transmitted powers.
 
 Stopping (:meth:`Planner.run`): the paper stops when ``|R(t-1) - R(t-2)| <= epsilon``, starting from
