@@ -51,7 +51,9 @@ behind the default choices), then their means.
 
 Scenario per N: the paper's geometry stretched along x so the UAVs keep the paper's 22 m spacing
 (BS at the origin, 15 m; UE at ``22.2 (N + 1)`` m east, 25 m), ``7 ceil(N / 64)`` SIs at 20 m in a
-seeded uniform layout 100 m either side of the corridor, Table I radio values. The baseline runs
+seeded uniform layout 100 m either side of the corridor, Table I radio values. ``--si-count M`` puts
+``M`` SIs in every case instead (the targets then do not apply): with ``M`` fixed an iteration's
+cost is linear in N, while the default's ``M`` grows with N, so its cost grows as N M. The baseline runs
 fewer repeats at large N (one iteration there takes minutes). BLAS runs single-threaded in both
 paths (set before numpy is imported; an explicit ``OPENBLAS_NUM_THREADS`` in the environment wins).
 """
@@ -95,8 +97,8 @@ FD_STEP_M = 1e-4
 MAX_COORD_M = 100_000.0
 
 
-def scenario(n_uav: int, topology: str, min_power_stage: bool) -> Mission:
-    """The stretched paper scenario for ``n_uav`` UAVs (see the module docstring)."""
+def scenario(n_uav: int, topology: str, min_power_stage: bool, n_si: int | None = None) -> Mission:
+    """The stretched paper scenario for ``n_uav`` UAVs (see the module docstring); ``n_si`` SIs if given."""
     spacing = 22.2
     length = spacing * (n_uav + 1)
     x = spacing * np.arange(1, n_uav + 1)
@@ -104,7 +106,7 @@ def scenario(n_uav: int, topology: str, min_power_stage: bool) -> Mission:
     doc: dict[str, Any] = {
         "mission": {"name": f"bench-{topology}-{n_uav}", "origin": {"lat_deg": 35.7275, "lon_deg": -78.696}},
         "nodes": {"bs_m": [0.0, 0.0, 15.0], "ue_m": [length, 0.0, 25.0], "ue_kind": "aerial"},
-        "interference": {"layout": {"count": 7 * math.ceil(n_uav / 64), "seed": 1, "x_range_m": [0.0, length],
+        "interference": {"layout": {"count": n_si or 7 * math.ceil(n_uav / 64), "seed": 1, "x_range_m": [0.0, length],
                                     "y_range_m": [-100.0, 100.0], "altitude_m": 20.0},
                          "si_power_dbm": 30.0, "i_th_dbm": -30.0},
         "uavs": {"initial_m": np.column_stack([x, np.zeros(n_uav), z]).tolist(),
@@ -280,15 +282,17 @@ def time_fresh(planner: Planner, uav: NDArray[np.float64], steps: int, budget_s:
     return 1e3 * statistics.median(times)
 
 
-def run_case(topology: str, n_uav: int, emit: Callable[[dict[str, Any]], None]) -> None:
+def run_case(topology: str, n_uav: int, emit: Callable[[dict[str, Any]], None], n_si: int | None = None) -> None:
     reuse = topology == "reuse"
-    m = reuse_scenario(n_uav, True) if reuse else scenario(n_uav, topology, min_power_stage=True)
+    if reuse and n_si is not None:
+        raise SystemExit("--si-count applies to the line and mesh cases only")
+    m = reuse_scenario(n_uav, True) if reuse else scenario(n_uav, topology, min_power_stage=True, n_si=n_si)
     steps = {8: 80, 64: 40, 512: 15, 4096: 8, 16384: 4}.get(n_uav, 20)
     # the product iteration as a run or a lookahead makes it: trajectory step, stage 1, stage 2, max flow
     product = make_planner(m)
     t, t_max, ipm_mean, admm_mean = time_run(product, m.uav_initial_m, steps, budget_s=60.0)
     fresh = time_fresh(make_planner(m), m.uav_initial_m, steps, budget_s=60.0)
-    target = TARGET_MS.get((topology, n_uav))
+    target = TARGET_MS.get((topology, n_uav)) if n_si is None else None  # the targets are for the default SIs
     extra: dict[str, Any] = {} if target is None else {"target_ms": target, "target_met": t <= target}
     if n_uav > PRODUCT_ONLY_ABOVE:
         floor = si_sum_floor_ms(product, m.uav_initial_m)
@@ -401,6 +405,9 @@ def main(argv: list[str] | None = None) -> int:
                         default=["line:8", "line:64", "line:512", "line:4096", "line:16384", "mesh:8", "mesh:64",
                                  "reuse:8", "reuse:64", "reuse:512"],
                         help="topology:N pairs, topology line, mesh or reuse (default: all ten cases)")
+    parser.add_argument("--si-count", type=int, default=None, metavar="M",
+                        help="M SIs in every case instead of 7 per 64 UAVs (the cost at a fixed SI count: "
+                             "linear in N, where the default's growing M makes it N M)")
     parser.add_argument("--compare", type=int, nargs="*", metavar="SEED", default=None,
                         help="instead of timing, compare the objectives and Laplacian variants on "
                              "missions/paper.toml over these SI layout seeds (default 1..8)")
@@ -419,7 +426,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     for spec in args.cases:
         topology, n = spec.split(":")
-        run_case(topology, int(n), emit)
+        run_case(topology, int(n), emit, args.si_count)
     return 0
 
 

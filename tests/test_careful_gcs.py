@@ -375,6 +375,7 @@ def test_sigint_during_arming_through_the_cli(tmp_path):
     assert proc.returncode == 130, err[-2000:]
     records = read_flight_log(log)
     assert records[-1]["kind"] == "end" and records[-1]["status"] == "interrupted"
+    assert records[-1]["signal"] == "SIGINT" and "interrupted by SIGINT" in err
     events = [r for r in records if r["kind"] == "event"]
     stops = [r for r in events if r["event"] == "safe_stop"]
     assert len(stops) == 1
@@ -403,6 +404,7 @@ def test_sigterm_in_the_first_moment_still_writes_the_end_record(tmp_path):
     assert proc.returncode == 130, err[-2000:]
     records = read_flight_log(log)
     assert records[-1]["kind"] == "end" and records[-1]["status"] == "interrupted"
+    assert records[-1]["signal"] == "SIGTERM"
 
 
 # ---------------------------------------------------------------------------------------------- the end

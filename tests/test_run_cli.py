@@ -123,5 +123,8 @@ def test_sigterm_holds_flushes_and_exits_130(tmp_path):
     assert sum(r["kind"] == "iteration" for r in records) >= 2
     events = [r.get("event") for r in records if r["kind"] == "event"]
     assert "interrupted" in events and "safe_stop" in events
-    assert records[-1] == {**records[-1], "kind": "end", "status": "interrupted"}
+    # the signal is named in the event, the end record and the one-line message
+    assert [r.get("signal") for r in records if r.get("event") == "interrupted"] == ["SIGTERM"]
+    assert records[-1] == {**records[-1], "kind": "end", "status": "interrupted", "signal": "SIGTERM"}
+    assert "interrupted by SIGTERM" in err
     assert not (tmp_path / "r.json").exists()

@@ -92,9 +92,10 @@ def run(args: argparse.Namespace) -> int:
         log.write("end", status="failed", error=str(exc))
         print(f"skyrelay run: error: {exc}", file=sys.stderr)
         return EXIT_LINK_FAILURE
-    except (KeyboardInterrupt, asyncio.CancelledError):
-        log.write("end", status="interrupted")
-        print("skyrelay run: interrupted; the vehicles this run armed were stopped safely", file=sys.stderr)
+    except (KeyboardInterrupt, asyncio.CancelledError) as exc:
+        name = _signal_name(exc)
+        log.write("end", status="interrupted", signal=name)
+        print(f"skyrelay run: interrupted by {name}; the vehicles this run armed were stopped safely", file=sys.stderr)
         return EXIT_INTERRUPTED
     except InputError as exc:
         # found before any vehicle armed (the planner's iteration 0 on the mission), or from the model
@@ -134,9 +135,16 @@ def _catch_sigterm() -> None:
         return
 
     def raise_interrupt(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
+        raise KeyboardInterrupt("SIGTERM")
 
     signal.signal(signal.SIGTERM, raise_interrupt)
+
+
+def _signal_name(exc: BaseException) -> str:
+    """The signal that interrupted the run: the name :func:`fly`'s handlers and :func:`_catch_sigterm`
+    put in the exception, else SIGINT (Python's own Ctrl-C handler raises a bare KeyboardInterrupt)."""
+    arg = exc.args[0] if exc.args else None
+    return arg if isinstance(arg, str) and arg.startswith("SIG") else "SIGINT"
 
 
 def _block_signals(block: bool, which: Any = None) -> Any:
@@ -192,7 +200,9 @@ async def fly(mission: Any, *, backend: str = "pymavlink", log: Any = None, viz_
     installed = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         try:
-            loop.add_signal_handler(sig, task.cancel)  # type: ignore[union-attr]
+            # the signal's name travels as the cancellation message (the loop's `interrupted` event
+            # and the `end` record name it)
+            loop.add_signal_handler(sig, task.cancel, sig.name)  # type: ignore[union-attr]
             installed.append(sig)
         except (NotImplementedError, RuntimeError, ValueError):
             pass  # not the main thread (tests) or no signal support: Ctrl-C still raises

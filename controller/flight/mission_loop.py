@@ -379,9 +379,11 @@ class MissionLoop:
             out = await self.ending.finish(converged)
             self._notify("on_finish", out)
             return out
-        except asyncio.CancelledError:
-            self.event("interrupted")
-            await asyncio.shield(self.ending.safe_stop("interrupted"))
+        except asyncio.CancelledError as exc:
+            # `skyrelay run` cancels with the signal's name as the message; a bare cancel has none
+            cause = exc.args[0] if exc.args and isinstance(exc.args[0], str) else None
+            self.event("interrupted", **({"signal": cause} if cause else {}))
+            await asyncio.shield(self.ending.safe_stop(f"interrupted by {cause}" if cause else "interrupted"))
             raise
         except BaseException as exc:
             # any error, not only a link's: a planner ValueError, an OverflowError, a KeyboardInterrupt

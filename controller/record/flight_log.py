@@ -8,7 +8,8 @@ truncated final line but refusing corruption anywhere else.
 Record kinds (the ``"kind"`` key): ``"start"`` (mission name, backend, system ids in chain
 order), ``"event"`` (retries, clips, losses, re-plans, ...), ``"iteration"`` (measured positions,
 targets, powers, metrics of one control iteration), ``"result"`` (the result JSON) and ``"end"``
-(how the run ended). Positions are mission ENU metres; powers carry their unit in the key.
+(how the run ended: ``status`` completed, failed, bad_input or interrupted, the latter with
+the ``signal``'s name). Positions are mission ENU metres; powers carry their unit in the key.
 """
 
 from __future__ import annotations
