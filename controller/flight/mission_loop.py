@@ -382,7 +382,10 @@ class MissionLoop:
         except asyncio.CancelledError as exc:
             # `skyrelay run` cancels with the signal's name as the message; a bare cancel has none
             cause = exc.args[0] if exc.args and isinstance(exc.args[0], str) else None
-            self.event("interrupted", **({"signal": cause} if cause else {}))
+            if cause:
+                self.event("interrupted", signal=cause)
+            else:
+                self.event("interrupted")
             await asyncio.shield(self.ending.safe_stop(f"interrupted by {cause}" if cause else "interrupted"))
             raise
         except BaseException as exc:
