@@ -546,6 +546,47 @@ def test_lost_vehicle_back_disarmed_is_not_rearmed():
                    for e in obs.kinds)
 
 
+@pytest.mark.parametrize("rearm", [False, True])
+def test_lost_vehicle_back_armed_on_the_ground_in_guided_is_launched_or_left_out(rearm):
+    # silent from the 1st iteration until it is found lost, and meanwhile put down armed in GUIDED (motors idling, never
+    # auto-disarmed): position setpoints would not lift it, so re-attaching it where it sits would
+    # leave a relay on the ground in the chain. It is taken off again only with rearm_on_reattach.
+    mission = _mission(rearm_on_reattach=rearm)
+
+    async def main():
+        swarm = _swarm(mission)
+        try:
+            def at(k: int) -> None:
+                if k == 1:
+                    swarm.kill(6)
+                    swarm.inject(6, lambda v, now: v.params.set("DISARM_DELAY", 0))
+                    swarm.set_down_armed(6)
+
+            def back_once_lost(event: dict) -> None:
+                if event["kind"] == "vehicle_lost" and event.get("sysid") == 7:
+                    swarm.revive(6)
+
+            obs = _Events(on_event=back_once_lost, on_iteration=at)
+            _, result = await _run(swarm, mission, "pymavlink", iterations=18, observers=[obs])
+            return result, obs, swarm.position_enu_m(6)[2]
+        finally:
+            swarm.stop()
+
+    result, obs, z7 = asyncio.run(main())
+    back = [e for e in obs.kinds if e["kind"] == "vehicle_back" and e["sysid"] == 7]
+    assert back, "the vehicle's return was never noticed"
+    rejoined = [e for e in obs.kinds if e["kind"] == "rejoined" and e["sysid"] == 7]
+    if rearm:
+        # launched again (a take-off after its return), then back in the chain, flying
+        assert any(e["kind"] == "phase" and e.get("phase") == "arm_and_takeoff"
+                   and e["mission_time_s"] > back[0]["mission_time_s"] for e in obs.kinds)
+        assert rejoined and 7 in result["sysids"] and z7 > 5.0
+    else:
+        refused = [e for e in obs.kinds if e["kind"] == "not_rearmed" and e["sysid"] == 7]
+        assert refused and "armed on the ground in GUIDED" in refused[0]["reason"]
+        assert not rejoined and 7 not in result["sysids"] and z7 < 0.5
+
+
 def test_vehicle_losing_its_position_estimate_in_flight_is_unhealthy_and_lost():
     mission = _mission()
 

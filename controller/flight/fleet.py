@@ -12,9 +12,10 @@ mode and is never commanded again. The default is that it stays out: whoever cha
 a reason the controller cannot see, and taking it back would cancel a failsafe. With
 ``vehicles.rejoin_after_mode_change`` it rejoins when someone else puts it back in GUIDED (the
 controller never sets GUIDED on it). A lost vehicle whose heartbeat returns is re-attached in the
-background only if it is still armed in GUIDED (it then rejoins at its chain position at the start
-of an iteration); found disarmed it is re-armed and launched only with
-``vehicles.rearm_on_reattach``; found in another mode it leaves the chain.
+background only if it is still armed in GUIDED and in the air (it then rejoins at its chain
+position at the start of an iteration); found disarmed, or armed in GUIDED on the ground, it is
+(re-)armed and launched only with ``vehicles.rearm_on_reattach``; found in another mode it leaves
+the chain.
 
 Out of the chain is not out of the world: a lost vehicle, or one that left the chain and may
 still fly, stays an obstacle for separation (:meth:`FleetState.obstacles`) and, until it is known
@@ -272,6 +273,8 @@ class FleetState:
         now = time.monotonic()
         if ml.cfg.rejoin_after_mode_change:
             for s in sorted(self.left):
+                if self.left[s] in ("on_ground", "disarmed"):
+                    continue  # left on the ground by the re-attach below: launching it is rearm_on_reattach's call
                 if ml.backend.mode_name(s) == "GUIDED" and ml.backend.armed(s) and ml.backend.alive(s, hb):
                     del self.left[s]
                     self.lost.add(s)  # rejoins through the re-attach sequence below
@@ -296,14 +299,25 @@ class FleetState:
         b, cfg = ml.backend, ml.cfg
         try:
             async def sequence() -> bool:
+                # what EXTENDED_SYS_STATE said before the loss is stale (it may still say in the air):
+                # forget it and give the stream a moment, as the pre-flight adoption does
+                b.state(sysid).landed_state = 0
                 await ml.preflight.request_telemetry(sysid)
                 await ml.preflight.wait_positions([sysid], ml.wall(cfg.ekf_timeout_s))
-                if not b.armed(sysid):
+                deadline = time.monotonic() + ml.wall(1.5)
+                while not b.state(sysid).landed_state and time.monotonic() < deadline:
+                    await asyncio.sleep(ml.poll_s)
+                # armed in GUIDED on the ground (another GCS armed it, or it landed and was never
+                # disarmed): position setpoints would not lift it, so it is launched like a vehicle
+                # found disarmed, or left out, never re-attached where it sits
+                grounded = b.armed(sysid) and b.mode_name(sysid) == "GUIDED" and not ml.preflight.airborne(sysid)
+                if not b.armed(sysid) or grounded:
                     if not cfg.rearm_on_reattach:
                         # it restarted (or landed) on the ground: re-arming is the mission's call
-                        ml.event("not_rearmed", sysid, reason="found disarmed; vehicles.rearm_on_reattach is false")
+                        found = "armed on the ground in GUIDED" if grounded else "disarmed"
+                        ml.event("not_rearmed", sysid, reason=f"found {found}; vehicles.rearm_on_reattach is false")
                         self.lost.discard(sysid)
-                        self.left[sysid] = "disarmed"
+                        self.left[sysid] = "on_ground" if grounded else "disarmed"
                         return False
                     # it restarted on the ground, its radio maybe at the boot default: the lowest
                     # setting, then the power that keeps the caps on the climb, then arm and lift it
