@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numba
 import numpy as np
 import pytest
 from numpy.typing import NDArray
@@ -124,6 +125,7 @@ def test_interior_point_survives_chains_over_many_decades() -> None:
     assert certified >= 0.9 * trials
 
 
+@pytest.mark.skipif(numba.config.DISABLE_JIT, reason="compares the compiled kernel with its Python code")
 def test_the_compiled_kernel_is_its_python_code(monkeypatch: pytest.MonkeyPatch) -> None:
     """numba compiles the kernel without changing what it computes: the same chains run through the
     kernel's own Python source (every helper uncompiled too) take the same iterations to the same

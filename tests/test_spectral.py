@@ -6,6 +6,7 @@ import dataclasses
 from collections.abc import Callable
 from pathlib import Path
 
+import numba
 import numpy as np
 import pytest
 
@@ -103,6 +104,7 @@ def test_the_compiled_degree_sums_are_numpys_bit_for_bit() -> None:
         assert spectral._pairwise_sum(x, 0, n) == x.sum() == x.reshape(1, -1).sum(axis=1)[0], n
 
 
+@pytest.mark.skipif(numba.config.DISABLE_JIT, reason="calls the compiled LAPACK symbol")
 @pytest.mark.parametrize("variant", ["weighted", "normalized"])
 def test_the_compiled_mesh_eigensolver_is_scipys_dsyevr_bit_for_bit(variant: str) -> None:
     # random sparse and full meshes of 3 to 60 nodes: the compiled build and LAPACK call give the

@@ -307,6 +307,9 @@ def _fiedler(rates: NDArray[np.float64], topo: Topology, weights: NDArray[np.flo
         return _tridiagonal_second(diag, off)
     if variant not in VARIANTS:
         raise ValueError(f"unknown Laplacian variant {variant!r}")
+    if numba.config.DISABLE_JIT:
+        # uncompiled, the LAPACK symbol cannot be called: scipy's call, the same eigenpair bit for bit
+        return _dense_second(laplacian_dense(rates, topo, weights, variant))
     lw, liw = _workspace(topo.n_nodes)
     lam, vec, info = _mesh_second(np.ascontiguousarray(rates, dtype=float), topo.edges,
                                   np.ascontiguousarray(weights, dtype=float), variant == "normalized", lw, liw)
