@@ -5,12 +5,12 @@ from __future__ import annotations
 
 from typing import Any
 
-import numba
 import numpy as np
 import pytest
 from numpy.typing import NDArray
 from test_power import B_HZ, instance, slsqp_min_power
 
+from controller.model.link_kernels import JIT_DISABLED
 from controller.optim.chain_ipm import IpmResult, least_power_ipm
 from controller.optim.chain_rates import chain_hop_rates_bps
 from controller.optim.least_power import FEAS_RTOL
@@ -125,7 +125,7 @@ def test_interior_point_survives_chains_over_many_decades() -> None:
     assert certified >= 0.9 * trials
 
 
-@pytest.mark.skipif(numba.config.DISABLE_JIT, reason="compares the compiled kernel with its Python code")
+@pytest.mark.skipif(JIT_DISABLED, reason="compares the compiled kernel with its Python code")
 def test_the_compiled_kernel_is_its_python_code(monkeypatch: pytest.MonkeyPatch) -> None:
     """numba compiles the kernel without changing what it computes: the same chains run through the
     kernel's own Python source (every helper uncompiled too) take the same iterations to the same

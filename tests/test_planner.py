@@ -8,11 +8,11 @@ import json
 from pathlib import Path
 from typing import Any
 
-import numba
 import numpy as np
 import pytest
 
 from controller.core.errors import InputError
+from controller.model.link_kernels import JIT_DISABLED
 from controller.model.mission import InterferenceConfig, Mission, SafetyBox, load_mission
 from controller.optim import power
 from controller.optim.max_min import max_min_closed_form
@@ -373,7 +373,7 @@ def test_clip_setpoint_limits_speed_and_box_and_says_so() -> None:
 REFERENCE = Path(__file__).resolve().parent / "data" / "paper_rule_reference.json"
 
 
-@pytest.mark.skipif(numba.config.DISABLE_JIT, reason="the reference holds the compiled kernels' bits; "
+@pytest.mark.skipif(JIT_DISABLED, reason="the reference holds the compiled kernels' bits; "
                     "their uncompiled Python rounds differently in the last digit")
 def test_the_paper_rule_reproduces_the_run_from_before_the_step_rules_to_the_last_digit() -> None:
     ref = json.loads(REFERENCE.read_text(encoding="utf-8"))

@@ -6,13 +6,13 @@ import math
 from pathlib import Path
 from typing import Any
 
-import numba
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from controller.core.units import dbm_to_w, w_to_dbm
+from controller.model.link_kernels import JIT_DISABLED
 from controller.model.mission import Mission, load_mission, parse_mission
 from controller.model.radio import (
     SAFETY_TOL_W,
@@ -188,7 +188,7 @@ def _close_swarm(n_uav: int, seed: int) -> np.ndarray:
     return np.column_stack([x, rng.uniform(-4.0, 4.0, n_uav), rng.uniform(18.0, 30.0, n_uav)])
 
 
-@pytest.mark.skipif(numba.config.DISABLE_JIT, reason="compares the compiled kernels with their Python code")
+@pytest.mark.skipif(JIT_DISABLED, reason="compares the compiled kernels with their Python code")
 @pytest.mark.parametrize("topology, fading, n_uav", [("line", "none", 8), ("mesh", "rayleigh", 8),
                                                      ("line", "rayleigh", 70)])
 def test_the_compiled_link_kernels_are_their_python_code(monkeypatch: pytest.MonkeyPatch, topology: str,

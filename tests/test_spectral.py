@@ -6,11 +6,11 @@ import dataclasses
 from collections.abc import Callable
 from pathlib import Path
 
-import numba
 import numpy as np
 import pytest
 
 from controller.model import spectral
+from controller.model.link_kernels import JIT_DISABLED
 from controller.model.mission import Mission, load_mission
 from controller.model.radio import RadioModel, Topology
 from controller.model.spectral import (
@@ -104,7 +104,7 @@ def test_the_compiled_degree_sums_are_numpys_bit_for_bit() -> None:
         assert spectral._pairwise_sum(x, 0, n) == x.sum() == x.reshape(1, -1).sum(axis=1)[0], n
 
 
-@pytest.mark.skipif(numba.config.DISABLE_JIT, reason="calls the compiled LAPACK symbol")
+@pytest.mark.skipif(JIT_DISABLED, reason="calls the compiled LAPACK symbol")
 @pytest.mark.parametrize("variant", ["weighted", "normalized"])
 def test_the_compiled_mesh_eigensolver_is_scipys_dsyevr_bit_for_bit(variant: str) -> None:
     # random sparse and full meshes of 3 to 60 nodes: the compiled build and LAPACK call give the

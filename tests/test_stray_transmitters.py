@@ -12,13 +12,13 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import numba
 import numpy as np
 import pytest
 from test_radio import hand_sir, small_mission
 from test_reuse import _mission as reuse_mission
 from test_spectral import central_difference, crowded_configuration, mission, relative_error
 
+from controller.model.link_kernels import JIT_DISABLED
 from controller.model.mission import load_mission
 from controller.model.radio import RadioModel
 from controller.model.reuse_radio import ScheduledRadioModel
@@ -164,7 +164,7 @@ def test_the_planner_counts_stray_transmitters_and_reports_them(scheduled: bool)
         np.testing.assert_allclose(again.max_flow_bps, ref.max_flow_bps, rtol=1e-6)
 
 
-@pytest.mark.skipif(numba.config.DISABLE_JIT, reason="compares the compiled kernels with their Python code")
+@pytest.mark.skipif(JIT_DISABLED, reason="compares the compiled kernels with their Python code")
 def test_the_compiled_stray_kernels_are_their_python_code(monkeypatch: pytest.MonkeyPatch) -> None:
     import controller.model.link_kernels as lk
 

@@ -56,15 +56,18 @@ import numpy as np
 from numba import types as _nt
 from numpy.typing import NDArray
 
-__all__ = ["PARALLEL_MIN_PAIRS", "dense_pairs", "hop_rates", "link_state", "link_state_par", "parallel_call",
-           "power_caps", "power_caps_par", "rate_vjp", "rate_vjp_par", "si_distances", "si_gains", "si_worst_w",
-           "si_worst_w_par", "sigmoid", "stray_rx", "use_parallel"]
+__all__ = ["JIT_DISABLED", "PARALLEL_MIN_PAIRS", "dense_pairs", "hop_rates", "link_state", "link_state_par",
+           "parallel_call", "power_caps", "power_caps_par", "rate_vjp", "rate_vjp_par", "si_distances", "si_gains",
+           "si_worst_w", "si_worst_w_par", "sigmoid", "stray_rx", "use_parallel"]
 
 _T = TypeVar("_T")
 
 PARALLEL_MIN_PAIRS = 1 << 16
 """Node-SI pairs from which :func:`use_parallel` picks the threaded kernels (smaller passes do not
 repay the threads' start-up, and the tests, the mock and the paper missions stay serial)."""
+
+JIT_DISABLED = bool(getattr(numba.config, "DISABLE_JIT", False))
+"""Whether numba runs this package's kernels as plain Python (``NUMBA_DISABLE_JIT=1``)."""
 
 _PARALLEL_LOCK = threading.Lock()
 _WORST_CHUNKS = 8

@@ -54,6 +54,7 @@ from numba import types as _nt
 from numba.extending import get_cython_function_address
 from numpy.typing import NDArray
 
+from controller.model import link_kernels
 from controller.model.mission import GraphConfig
 from controller.model.radio import LinkState, RadioModel, Topology
 
@@ -307,7 +308,7 @@ def _fiedler(rates: NDArray[np.float64], topo: Topology, weights: NDArray[np.flo
         return _tridiagonal_second(diag, off)
     if variant not in VARIANTS:
         raise ValueError(f"unknown Laplacian variant {variant!r}")
-    if numba.config.DISABLE_JIT:
+    if link_kernels.JIT_DISABLED:
         # uncompiled, the LAPACK symbol cannot be called: scipy's call, the same eigenpair bit for bit
         return _dense_second(laplacian_dense(rates, topo, weights, variant))
     lw, liw = _workspace(topo.n_nodes)
