@@ -142,6 +142,9 @@ class CapMonitor:
             self._phase = self.phases()
             self._boot = self._phase == _IDX["boot"]
             self._phase_count = np.bincount(self._phase, minlength=len(PHASES))
+        # the boot default ends at the controller's first write, at this tick, not at the next phase
+        # update (a vehicle armed right after its write, within PHASE_EVERY ticks, is not at boot power)
+        self._boot &= ~self._written
         ph = self._phase
         self.ticks += 1
         self.time_s += dt_s * self._phase_count

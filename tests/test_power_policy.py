@@ -125,6 +125,15 @@ def test_watch_and_monitor_agree_with_the_report():
         swarm.restart(0)
         swarm.monitor.tick(0.02)
         assert "boot" in swarm.monitor.summary()["phases"]
+        # armed at boot power: counted; armed the tick after the first write (before the phases are
+        # re-derived, every few ticks): not at boot power, not counted
+        swarm.fleet.armed[0] = True
+        swarm.monitor.tick(0.02)
+        assert swarm.monitor.summary()["boot_armed_s"] == pytest.approx(0.02)
+        swarm.vehicles[0].params.set(m.vehicles.power_param, -20.0)
+        swarm.monitor.tick(0.02)
+        swarm.monitor.tick(0.02)
+        assert swarm.monitor.summary()["boot_armed_s"] == pytest.approx(0.02)
     finally:
         swarm.close()
 
