@@ -451,7 +451,7 @@ def test_lookahead_ends_at_the_best_flow_of_the_paper_trajectory_not_below_it() 
     flows = [r.max_flow_bps for r in paper_run]
     peak = int(np.argmax(flows))
     assert 0 < peak < len(paper_run) - 1 and flows[peak] > 1.2 * flows[-1]
-    assert m.planner.lookahead_end == "last"  # the default (docs/RESULTS.md: "best" can stall in flight)
+    assert m.planner.lookahead_end == "last"  # the default (docs/RESULTS.md "Where the flights end")
     best = Planner(m.replace(planner=dataclasses.replace(m.planner, lookahead_end="best"))).run()
     assert best[-1].max_flow_bps == flows[peak]
     np.testing.assert_array_equal(best[-1].uav_positions_m, paper_run[peak].uav_positions_m)
@@ -475,6 +475,24 @@ def test_advance_holds_where_no_planned_placement_beats_the_measured_flow() -> N
     # under "last" the same call flies on along the plan
     last = Planner(m.replace(planner=dataclasses.replace(m.planner, lookahead_end="last")))
     assert last.advance(peak.uav_positions_m).step_m > 0.0
+
+
+def test_best_looks_down_the_whole_trajectory_before_holding(monkeypatch: pytest.MonkeyPatch) -> None:
+    # the paper mission's first model iterate has less flow than the initial placement (1005.5 ->
+    # 993.6 bit/s) and the second more: with a one-iterate window, holding on the window alone would
+    # stop the mission at its start; "best" first looks down the paper trajectory from there
+    import controller.optim.planner as planner_module
+
+    monkeypatch.setattr(planner_module, "LOOKAHEAD_MAX_ITERATIONS", 1)
+    m = paper(lookahead_end="best")
+    pl = Planner(m)
+    start = pl.evaluate(m.uav_initial_m)
+    res = pl.advance(m.uav_initial_m)
+    assert pl.last_planned_iterations > 2 and not any("holding" in e for e in res.events)
+    assert res.step_m > 0.0 and res.max_flow_bps > start.max_flow_bps
+    # the window alone (the plan of one iterate) has nothing that beats the start
+    window = Planner(m)
+    assert window.step(m.uav_initial_m).max_flow_bps < start.max_flow_bps
 
 
 def test_a_first_flight_short_of_the_plan_reaches_95_percent_in_one_period() -> None:

@@ -83,8 +83,9 @@ subsequence of them, each within :attr:`Planner.reach_m` (``max_speed_m_s * cont
 of the last, chosen by :meth:`Planner._waypoints`: the fewest flights to an iterate with
 :data:`LOOKAHEAD_GOOD_FRACTION` of the flow where the flights end, then the fewest on to that end.
 They end (``planner.lookahead_end``) at the plan's last iterate (``"last"``, the default) or at
-its iterate of highest max flow (``"best"``; the vehicles hold when no planned iterate beats the
-flow where they are, which in flight can stop the climb early: docs/RESULTS.md "Mission time");
+its iterate of highest max flow (``"best"``; the vehicles hold when no iterate of the paper
+trajectory from where they are, to its stopping test or ``planner.max_iterations``, beats the flow
+there: docs/RESULTS.md "Mission time");
 ending at the best, the flights first take the fewest periods to that fraction of the last
 iterate's flow. A first flight that falls short of it may be replaced by a placement one reach
 along the straight legs toward a later iterate (:meth:`Planner._partial_flight`), the flights
@@ -231,6 +232,23 @@ class Planner(ModelStep):
             pos, held = res.uav_positions_m, self.held_powers(res)
         return plan, False
 
+    def _extend_plan(self, plan: list[IterationResult], budget: int) -> list[IterationResult]:
+        """Up to ``budget`` more model iterations after ``plan``'s last, to the stopping test.
+
+        :meth:`_plan_model` continued from the last iterate, with the stall count the plan ends on
+        (the trailing iterations within ``epsilon_bps`` of their predecessor), so ``plan`` plus the
+        result is the same list one longer :meth:`_plan_model` call makes.
+        """
+        eps = float(self.config.epsilon_bps)
+        stalled = 0
+        for before, after in zip(reversed(plan[:-1]), reversed(plan), strict=False):
+            if abs(after.max_flow_bps - before.max_flow_bps) > eps:
+                break
+            stalled += 1
+        last = plan[-1]
+        more, _ = self._plan_model(last.uav_positions_m, self.held_powers(last), last, stalled, budget)
+        return more
+
     def _waypoints(self, start_m: NDArray[np.float64], plan: list[IterationResult],
                    beat_bps: float, start_flow_bps: float = math.nan) -> list[int]:
         """Which model iterates of ``plan`` to fly to (indices ``1..len(plan)``; 0 is ``start_m``);
@@ -292,7 +310,10 @@ class Planner(ModelStep):
         model iterations of the paper rule from ``uav_m`` (:meth:`_plan_model`, stopping early at
         its stopping test), then the first waypoint of :meth:`_waypoints` over them; the result is
         that model iterate with ``step_m`` its largest displacement from ``uav_m`` and the events of
-        the model iterations up to it. :attr:`last_model_iterations` says how many model
+        the model iterations up to it. Under ``lookahead_end = "best"``, when nothing in that
+        window beats the flow at ``uav_m``, the plan is first extended to the stopping test or
+        ``planner.max_iterations`` (:meth:`_extend_plan`), and the vehicles hold only if nothing
+        on the whole trajectory does. :attr:`last_model_iterations` says how many model
         iterations lead to it, :attr:`last_planned_iterations` how many were planned.
         """
         if self.step_rule == "paper":
@@ -303,8 +324,15 @@ class Planner(ModelStep):
         # under "best" the flow where the vehicles are decides whether any planned placement is worth
         # flying to (one evaluation, against the plan's LOOKAHEAD_MAX_ITERATIONS steps)
         here = self.evaluate(uav, iteration=self._iteration) if self.lookahead_end == "best" else None
-        plan, _ = self._plan_model(uav, p, None, 0, LOOKAHEAD_MAX_ITERATIONS)
+        plan, converged = self._plan_model(uav, p, None, 0, LOOKAHEAD_MAX_ITERATIONS)
         wps = self._waypoints(uav, plan, math.nan if here is None else here.max_flow_bps)
+        if not wps and not converged and len(plan) < self.config.max_iterations:
+            # nothing in the window beats the flow here: before holding, look down the whole paper
+            # trajectory from here, as the sim's "best" does (its flow can dip for longer than the
+            # window and rise past this flow later; holding on the window alone stopped that climb)
+            assert here is not None
+            plan += self._extend_plan(plan, int(self.config.max_iterations) - len(plan))
+            wps = self._waypoints(uav, plan, here.max_flow_bps)
         if not wps:
             assert here is not None  # only "best" can leave nothing to fly to
             self.last_model_iterations, self.last_planned_iterations = 0, len(plan)
