@@ -23,6 +23,7 @@ import pytest
 
 from controller.core.units import dbm_to_w
 from controller.flight.embedded import swarm_links
+from controller.flight.ending import SETTLE_STILL_FRACTION
 from controller.flight.mission_loop import MissionLoop
 from controller.flight.observers import FlightLogObserver, MissionObserver, ProgressPrinter
 from controller.links.base import LinkError, MissionAbort, make_backend
@@ -96,8 +97,11 @@ def _check_flight(mission, result, truth, lost: tuple[int, ...] = ()):
     assert sorted(set(mission.uav_sysids) - set(sysids)) == sorted(lost)
     measured = np.array(result["measured_uav_positions_m"])
     readback = np.array(result["readback_uav_power_dbm"])
-    # the controller's view matches the vehicles' own state
-    np.testing.assert_allclose(measured, truth["positions_m"][idx], atol=0.3)
+    # the controller's view matches the vehicles' own state: measured at rest (ending.wait_settled),
+    # so within the settle bound of where the vehicles hold (measured on the approach, the vertical
+    # controller's last decimetres differed by up to 0.46 m)
+    at_rest_m = SETTLE_STILL_FRACTION * mission.vehicles.arrival_tolerance_m
+    np.testing.assert_allclose(measured, truth["positions_m"][idx], atol=at_rest_m)
     np.testing.assert_allclose(readback, truth["power_dbm"][idx], atol=1e-4)
     # flow rises (both measured: the flown placement at the start and at the end)
     assert result["max_flow_bps"] > 1.05 * result["initial_measured"]["max_flow_bps"]

@@ -1,7 +1,10 @@
 """The end of a flight: the end action, the safe stop, and the result JSON.
 
 One job: whatever way ``MissionLoop.run`` ends, the vehicles are left in a known state. A finished
-mission settles, measures the final placement (mission ENU m) and the read-back powers, then
+mission settles (arrival within half the arrival tolerance, then at rest: at most
+:data:`SETTLE_STILL_FRACTION` of it in motion over :data:`SETTLE_WINDOW_S`, bounded by one
+control period),
+measures the final placement (mission ENU m) and the read-back powers, then
 holds, lands or returns (``vehicles.end_action``) every vehicle still in the chain, its power first
 lowered (confirmed) to what keeps every interference cap on that action's path and the descent
 watched from telemetry (:mod:`controller.flight.power_policy`; a vehicle whose lower power is not
@@ -31,7 +34,14 @@ from controller.flight.preflight import FLIGHT_ALLOWANCE_S, FLIGHT_S_PER_M
 from controller.links.base import LinkError
 from controller.record.report import evaluate_configuration
 
-__all__ = ["Ending"]
+__all__ = ["SETTLE_STILL_FRACTION", "SETTLE_WINDOW_S", "Ending"]
+
+#: A vehicle is at rest for the final measurement when it moved at most this fraction of
+#: ``vehicles.arrival_tolerance_m`` (0.1 m at the default 0.5 m; a GPS-noisy vehicle gets a larger
+#: tolerance, and with it a larger bound) ...
+SETTLE_STILL_FRACTION = 0.2
+#: ... over the last this many vehicle seconds (10 position samples at ArduCopter's 10 Hz stream).
+SETTLE_WINDOW_S = 1.0
 
 
 class Ending:
@@ -117,6 +127,14 @@ class Ending:
             far_m = float(np.max(np.linalg.norm(here - final_sp, axis=1))) if keep else 0.0
             settle_s = 2 * cfg.control_period_s + 2.0 * far_m / float(ml.mission.safety.max_speed_m_s)
             await ml.wait_arrival(keep, final_sp, ml.wall(settle_s), 0.5 * cfg.arrival_tolerance_m)
+            # then at rest: the measured placement is the one the vehicles hold, not a point of
+            # their approach (bounded by one control period)
+            still_m = SETTLE_STILL_FRACTION * cfg.arrival_tolerance_m
+            moved = await ml.guard.wait_settled(keep, ml.wall(cfg.control_period_s), ml.wall(SETTLE_WINDOW_S),
+                                                still_m, poll_s=ml.poll_s)
+            if moved > still_m:
+                ml.event("final_unsettled", moved_m=round(moved, 3), window_s=SETTLE_WINDOW_S,
+                         reason="still moving after one control period: measured as it is")
         results = await ml.guard.each(sysids, lambda s: b.get_param(s, cfg.power_param, cfg.power_param_component))
         # one vehicle's failed read leaves it out of the measurement, never out of the end action
         read: dict[int, Any] = {}

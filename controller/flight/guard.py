@@ -14,6 +14,7 @@ Timeouts here are wall seconds; the caller converts vehicle seconds (see
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 from collections.abc import Awaitable, Callable, Sequence
 from typing import Any, TypeVar
@@ -108,6 +109,35 @@ class Guard:
         results = await self.each(sysids, fn)
         self.raise_first(results)
         return results  # type: ignore[return-value]
+
+    async def wait_settled(self, sysids: Sequence[int], timeout_wall_s: float, window_wall_s: float,
+                           still_m: float, *, poll_s: float) -> float:
+        """Wait until no live vehicle has moved more than ``still_m`` over the last ``window_wall_s``.
+
+        Arrival within a tolerance is not rest: ArduCopter's vertical controller is still closing
+        the last decimetres (and may overshoot them) when a vehicle first comes within it. Returns
+        the largest displacement (m) over the last window when it returns: at most ``still_m``
+        when settled, more when ``timeout_wall_s`` ran out first. Positions: mission ENU m.
+        """
+        b = self.backend
+        start = time.monotonic()
+        history: list[tuple[float, NDArray[np.float64]]] = []
+        moved = math.inf
+        while True:
+            now = time.monotonic()
+            pos, _ = b.positions(sysids)
+            live = np.array([b.alive(s, self._hb()) for s in sysids], dtype=bool)
+            history.append((now, pos))
+            while len(history) > 1 and history[1][0] <= now - window_wall_s:
+                history.pop(0)
+            if history[0][0] <= now - window_wall_s:
+                steps = np.linalg.norm(pos - history[0][1], axis=1)
+                moved = float(np.max(steps[live])) if live.any() else 0.0
+                if moved <= still_m:
+                    return moved
+            if now - start >= timeout_wall_s:
+                return moved
+            await asyncio.sleep(poll_s)
 
     async def wait_arrival(self, sysids: Sequence[int], targets_m: NDArray[np.float64], timeout_wall_s: float,
                            tolerance_m: float, *, poll_s: float, resend_wall_s: float,
