@@ -1,6 +1,7 @@
 """The mission loop flying 8 mock ArduCopters over UDP, on both link backends.
 
-What a user relies on: the measured max flow rises; every interference cap holds when computed
+What a user relies on: the measured max flow rises, and at rest it is the planned one (no relay
+left below its planned power by the write deadband); every interference cap holds when computed
 from the vehicles' true positions and their power parameters; the UAVs end within 1 m of the
 planner's targets and never closer than the minimum separation; the mission completes through
 10 % packet loss; a vehicle killed mid-mission leaves the others finishing on a re-planned chain
@@ -124,6 +125,13 @@ def test_mission_flies_and_holds_every_cap(backend, tmp_path):
     log.close()
     _check_flight(mission, result, truth)
     assert result["iterations_flown"] == 8 and result["backend"] == backend
+    # no relay is left below its planned power by more than the raise deadband (the caps have
+    # 10 dB to spare here, so none of them lowers a power), and so the flow measured at rest (true
+    # positions, read-back powers) is the planned one; with one symmetric 0.5 dB band relays ended
+    # up to 0.4 dB short and the measured flow 2-7% under the plan (power_policy.power_change_needed)
+    short_db = np.array(result["uav_power_dbm"]) - np.array(result["readback_uav_power_dbm"])
+    assert np.max(short_db) <= mission.vehicles.power_raise_deadband_db + 1e-4
+    assert result["max_flow_bps"] >= 0.98 * result["planned_max_flow_bps"]
     # separation held at every iteration, measured
     for rec in loop.iterations:
         d = np.linalg.norm(rec.measured_m[:, None] - rec.measured_m[None], axis=2)

@@ -1,10 +1,12 @@
 """The power-write policy, the controller's telemetry check and the mock's monitor, without a flight.
 
 What a user relies on: a power decrease is confirmed before the move that needs it and an increase
-is only sent when it is safe on the whole leg; a leg no radio setting can fly is shortened; the
-planning error names the vehicle and the SI; the tracking margin grows with what telemetry shows;
-the controller's check and the mock's monitor compute the same physics as the planner's report; a
-breach beyond tolerance makes ``skyrelay run`` exit 1 with one line.
+is only sent when it is safe on the whole leg; the write deadbands never leave a relay more than
+``power_raise_deadband_db`` below its planned power (its hop's rate, and so the flow, would
+drop); a leg no radio setting can fly is shortened; the planning error names the vehicle and the
+SI; the tracking margin grows with what telemetry shows; the controller's check and the mock's
+monitor compute the same physics as the planner's report; a breach beyond tolerance makes
+``skyrelay run`` exit 1 with one line.
 """
 
 from __future__ import annotations
@@ -18,7 +20,13 @@ import pytest
 
 from controller.core.units import dbm_to_w, w_to_dbm
 from controller.flight.cap_watch import CapWatch
-from controller.flight.power_policy import PathCapError, PowerPolicy, SpeedEstimate, stopping_distance_m
+from controller.flight.power_policy import (
+    PathCapError,
+    PowerPolicy,
+    SpeedEstimate,
+    power_change_needed,
+    stopping_distance_m,
+)
 from controller.model.mission import load_mission
 from controller.model.radio import channel_gain
 from controller.record.report import evaluate_configuration
@@ -66,6 +74,28 @@ def test_decrease_first_increase_with_the_move():
     still = policy.plan_move(a, towards, p_here, policy.p_max_w, float(w_to_dbm(p_here)))
     moving = policy.plan_move(a, towards, p_here, policy.p_max_w, float(w_to_dbm(p_here)), stopping_m=2.0)
     assert moving.flown_w < still.flown_w
+
+
+def test_the_deadbands_leave_a_relay_above_its_plan_not_below_it():
+    # 0.5 dB down, 0.05 dB up (the defaults): a power above plan only costs energy under TDMA
+    assert not power_change_needed(19.6, 20.0, 0.5, 0.05)
+    assert power_change_needed(19.4, 20.0, 0.5, 0.05)
+    assert power_change_needed(20.1, 20.0, 0.5, 0.05)
+    assert not power_change_needed(20.04, 20.0, 0.5, 0.05)
+    mission = _mission(np.zeros((0, 3)))
+    policy = PowerPolicy(mission)
+    assert (policy.deadband_db, policy.raise_deadband_db) == (0.5, 0.05)
+    a, b = np.array([0.0, 0.0, 20.0]), np.array([5.0, 0.0, 20.0])
+    confirmed_w = float(dbm_to_w(10.0))
+    # the plan asks 0.3 dB more: sent (one band of 0.5 dB would leave the hop 0.3 dB short)
+    up = policy.plan_move(a, b, confirmed_w, float(dbm_to_w(10.3)), 10.0)
+    assert up.write_dbm == pytest.approx(10.3) and not up.write_first
+    # 0.3 dB less: not sent, the vehicle flies on at the higher confirmed power
+    down = policy.plan_move(a, b, confirmed_w, float(dbm_to_w(9.7)), 10.0)
+    assert down.write_dbm is None and down.flown_w == confirmed_w
+    # both bands from the mission file
+    tight = PowerPolicy(mission.replace(vehicles=dataclasses.replace(mission.vehicles, power_raise_deadband_db=0.5)))
+    assert tight.plan_move(a, b, confirmed_w, float(dbm_to_w(10.3)), 10.0).write_dbm is None
 
 
 def test_a_leg_through_an_si_is_shortened_and_an_unsafe_start_is_a_planning_error():

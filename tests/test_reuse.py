@@ -330,6 +330,24 @@ def test_slot_safe_commands_hold_the_slot_sums_with_the_deadband() -> None:
     np.testing.assert_array_equal(cmd[~send], current[~send])
 
 
+def test_slot_safe_commands_send_a_raise_beyond_its_own_band() -> None:
+    m = _mission(n=8, k=2, eta="none")
+    model = ScheduledRadioModel(m)
+    sp = m.uav_initial_m
+    # powers low enough that every slot holds either way: only the bands decide
+    current = np.full(8, m.radio.p_min_w * 4.0)
+    planned = current * np.array([10 ** (0.3 / 10)] * 4 + [10 ** (-0.3 / 10)] * 4)
+    send, cmd = slot_safe_commands(model, sp, planned, current, tolerance_m=0.5, deadband_db=0.5,
+                                   low_w=m.radio.p_min_w, raise_deadband_db=0.05)
+    np.testing.assert_array_equal(send, [True] * 4 + [False] * 4)
+    np.testing.assert_allclose(cmd[:4], planned[:4])
+    np.testing.assert_array_equal(cmd[4:], current[4:])
+    # without a raise band the one band applies both ways (as before)
+    send, _ = slot_safe_commands(model, sp, planned, current, tolerance_m=0.5, deadband_db=0.5,
+                                 low_w=m.radio.p_min_w)
+    assert not send.any()
+
+
 def test_a_lost_vehicle_changes_the_slot_plan_without_a_new_planner() -> None:
     m = _mission(n=8, k=3, eta="none")
     pl = make_planner(m)

@@ -36,6 +36,7 @@ from controller.flight.power_policy import (
     MovePlan,
     PowerPolicy,
     SpeedEstimate,
+    power_change_needed,
     stopping_distance_m,
 )
 
@@ -227,7 +228,8 @@ class CapsFlight:
         new_dbm = np.asarray(w_to_dbm(np.minimum(np.asarray(planned_w, dtype=float).reshape(-1), safe_w)),
                              dtype=float).reshape(-1)
         change = {s: float(new_dbm[k]) for k, s in enumerate(sysids)
-                  if abs(new_dbm[k] - ml.power_dbm[s]) > ml.cfg.power_deadband_db
+                  if power_change_needed(float(new_dbm[k]), ml.power_dbm[s], self.power.deadband_db,
+                                         self.power.raise_deadband_db)
                   or self.in_force_w(s) > safe_w[k] * (1 + 1e-9)}
         await self.write_confirmed(change)
 
@@ -276,7 +278,8 @@ class CapsFlight:
             return planned
         current_w = np.asarray(dbm_to_w(np.array([ml.power_dbm.get(s, ml.mission.radio.p_max_dbm) for s in sysids])),
                                dtype=float).reshape(-1)
-        rule = slot_rule(setpoints_m, planned, current_w, ml.cfg.arrival_tolerance_m, ml.cfg.power_deadband_db)
+        rule = slot_rule(setpoints_m, planned, current_w, ml.cfg.arrival_tolerance_m, self.power.deadband_db,
+                         self.power.raise_deadband_db)
         return planned if rule is None else np.minimum(planned, np.asarray(rule[1], dtype=float).reshape(-1))
 
     async def order_moves(self, sysids: Sequence[int], measured_m: NDArray[np.float64],

@@ -33,6 +33,16 @@ Rules (positions mission ENU m, powers W):
   lowered (confirmed) to what is safe on that path before the command; a vehicle whose lower power
   cannot be confirmed holds instead. Ctrl-C tells every vehicle to hold at its measured position,
   which lies inside the region of its current leg, where its power is already safe: no write.
+- **Deadbands** (:func:`power_change_needed`): a power write costs a PARAM_SET round trip (and on
+  ArduPilot a write to parameter storage), so small changes are not sent, but the two directions
+  differ. A relay left *above* its planned power only spends energy: under TDMA a hop's rate
+  depends on its own transmitter's power alone, so the flow does not drop; the cap rules above
+  still force every decrease a cap needs. A relay left *below* its plan loses rate on its hop at
+  once, and the min-power stage sets every hop to the bottleneck rate, so any hop below plan lowers
+  the max flow. Hence ``vehicles.power_deadband_db`` (0.5 dB) bounds how far above its plan a
+  vehicle is left and ``vehicles.power_raise_deadband_db`` (0.05 dB) how far below. With one
+  symmetric 0.5 dB band the paper mission ended with relays up to 0.34 dB below plan and a
+  measured max flow 5.2% under the planned one (4546.9 against 4794.4 bit/s; docs/RESULTS.md).
 
 Tracking margin (:class:`TrackingMargin`): the region of a leg is widened by ``r``, measured from
 telemetry as the largest deviation of any vehicle from the region of the leg it was commanded
@@ -77,6 +87,7 @@ __all__ = [
     "PowerPolicy",
     "SpeedEstimate",
     "TrackingMargin",
+    "power_change_needed",
     "stopping_distance_m",
 ]
 
@@ -88,6 +99,16 @@ POSITION_QUANTUM_M = 0.02
 DEFAULT_ACCEL_M_S2 = 2.5
 #: Bisection steps when a move must be shortened (1/2^12 of the leg).
 _SHORTEN_STEPS = 12
+
+
+def power_change_needed(new_dbm: float, current_dbm: float, deadband_db: float, raise_deadband_db: float) -> bool:
+    """Whether a power change from ``current_dbm`` to the plan's ``new_dbm`` (dBm) is worth a write.
+
+    Decreases within ``deadband_db`` are not sent (the vehicle stays above its plan: energy, not
+    flow), increases within ``raise_deadband_db`` are not sent (the vehicle stays below its plan:
+    its hop's rate is short by that much). The cap rules force their own writes on top of this.
+    """
+    return current_dbm - new_dbm > deadband_db or new_dbm - current_dbm > raise_deadband_db
 
 
 class PathCapError(MissionAbort):
@@ -190,6 +211,7 @@ class PowerPolicy:
         self.p_max_w = float(radio.p_max_w)
         self.p_min_dbm = float(radio.p_min_dbm)
         self.deadband_db = float(mission.vehicles.power_deadband_db)
+        self.raise_deadband_db = float(mission.vehicles.power_raise_deadband_db)
         self.takeoff_alt_m = float(mission.vehicles.takeoff_altitude_m)
         self.tracking = TrackingMargin(floor_m=float(mission.vehicles.arrival_tolerance_m))
         #: per vehicle, a written value not yet confirmed (dBm): it may be in force
@@ -276,7 +298,8 @@ class PowerPolicy:
         flown = max(min(want, p_leg), self.p_min_w)
         flown_dbm = float(w_to_dbm(flown))
         must_lower = in_force_w > p_leg * (1.0 + 1e-9)
-        changed = abs(flown_dbm - confirmed_dbm) > self.deadband_db or confirmed_dbm > float(w_to_dbm(p_point)) + 1e-6
+        changed = (power_change_needed(flown_dbm, confirmed_dbm, self.deadband_db, self.raise_deadband_db)
+                   or confirmed_dbm > float(w_to_dbm(p_point)) + 1e-6)
         write = flown_dbm if (must_lower or changed) else None
         # only a decrease the leg needs waits for its read-back; one the leg does not need (the power
         # in force is already safe on all of it) goes out with the setpoint, like an increase

@@ -248,6 +248,7 @@ class VehiclesConfig:
     control_period_s: float = 2.0
     arrival_tolerance_m: float = 0.5
     power_deadband_db: float = 0.5
+    power_raise_deadband_db: float = 0.05
     end_action: str = "land"
     loss_policy: str = "replan"
     other_gcs: str = "refuse"
@@ -552,6 +553,7 @@ def parse_mission(data: dict[str, Any], source: str = "<mission>", base_dir: Pat
         arrival_tolerance_m=v.number("arrival_tolerance_m", vd.arrival_tolerance_m, low=0.0, low_open=True,
                                      high=1000.0),
         power_deadband_db=v.number("power_deadband_db", vd.power_deadband_db, low=0.0, high=100.0),
+        power_raise_deadband_db=v.number("power_raise_deadband_db", vd.power_raise_deadband_db, low=0.0, high=100.0),
         end_action=v.string("end_action", vd.end_action, choices=("land", "rtl", "hold")),
         loss_policy=v.string("loss_policy", vd.loss_policy, choices=("replan", "abort")),
         other_gcs=v.string("other_gcs", vd.other_gcs, choices=("refuse", "continue", "abort")),

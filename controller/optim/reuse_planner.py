@@ -83,14 +83,15 @@ class SchedulePlanner(Planner):
         return not self.model.plan(n_uav).is_tdma
 
     def power_commands(self, setpoints_m: NDArray[np.float64], planned_w: NDArray[np.float64],
-                       current_w: NDArray[np.float64], tolerance_m: float, deadband_db: float
+                       current_w: NDArray[np.float64], tolerance_m: float, deadband_db: float,
+                       raise_deadband_db: float | None = None
                        ) -> tuple[NDArray[np.bool_], NDArray[np.float64]] | None:
         """:func:`slot_safe_commands` under reuse; ``None`` under TDMA (the per-UAV rule of the mission loop)."""
         n = np.asarray(setpoints_m).reshape(-1, 3).shape[0]
         if not self._reuse_plan(n):
             return None
         return slot_safe_commands(self.model, setpoints_m, planned_w, current_w, tolerance_m, deadband_db,
-                                  self.p_min_w)
+                                  self.p_min_w, raise_deadband_db)
 
     def _allocate(self, state: LinkState, events: list[str]) -> Allocation:
         assert isinstance(state, ScheduledLinkState)
@@ -153,16 +154,20 @@ class SchedulePlanner(Planner):
 
 def slot_safe_commands(model: ScheduledRadioModel, setpoints_m: NDArray[np.float64], planned_w: NDArray[np.float64],
                        current_w: NDArray[np.float64], tolerance_m: float, deadband_db: float,
-                       low_w: float) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
+                       low_w: float, raise_deadband_db: float | None = None
+                       ) -> tuple[NDArray[np.bool_], NDArray[np.float64]]:
     """The caps-in-flight rule on the slot sums: which vehicles get a new power, and every commanded power.
 
     Each UAV's gain to each SI is grown by ``(d / (d - r))^alpha`` (a vehicle up to ``r =
     tolerance_m`` short of its setpoint, towards the SI, mission ENU m); the planned powers (W) are
     pulled down until every slot sum holds at those grown gains (the UAVs of a broken slot along
     ``P^(1-t) lo^t``, so a UAV at the radio's lowest setting ``low_w`` stays there unless the caps
-    need less: the cap wins); and the deadband (dB) keeps a vehicle at ``current_w`` only while
-    every slot it transmits in still holds with it: the vehicles of a broken slot are all sent their
-    new powers (with every vehicle sent, every slot holds). Returns ``(send, commanded_w)``.
+    need less: the cap wins); and the deadbands (dB) keep a vehicle at ``current_w`` (no more than
+    ``deadband_db`` above its new power, no more than ``raise_deadband_db`` below it, which is
+    ``deadband_db`` when None: :func:`controller.flight.power_policy.power_change_needed`'s rule)
+    only while every slot it transmits in still holds with it: the vehicles of a broken slot are
+    all sent their new powers (with every vehicle sent, every slot holds). Returns
+    ``(send, commanded_w)``.
     """
     sp = np.asarray(setpoints_m, dtype=float).reshape(-1, 3)
     n = sp.shape[0]
@@ -187,9 +192,11 @@ def slot_safe_commands(model: ScheduledRadioModel, setpoints_m: NDArray[np.float
         # the radio's lowest setting stays the floor unless the caps themselves need less (the cap wins)
         lo = pull_back_uniform(rows, rhs, np.minimum(np.minimum(low_w, per_uav), upper))
         new = pull_back(np.maximum(upper, lo), rows, rhs, lo)
-    with np.errstate(divide="ignore"):
-        moved_db = np.abs(10.0 * np.log10(new / current))
-    send = ~(moved_db <= deadband_db)
+    up_db = deadband_db if raise_deadband_db is None else raise_deadband_db
+    with np.errstate(divide="ignore", invalid="ignore"):
+        moved_db = 10.0 * np.log10(new / current)
+    # NaN (0 / 0) and infinities are sent, as any change beyond a band
+    send = ~((moved_db >= -deadband_db) & (moved_db <= up_db))
     for _ in range(n + 1):
         cmd = np.where(send, new, current)
         if rows.shape[0] == 0:
