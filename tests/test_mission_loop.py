@@ -145,6 +145,8 @@ def test_mission_flies_and_holds_every_cap(backend, tmp_path):
     records = read_flight_log(tmp_path / "flight.jsonl")
     kinds = [r["kind"] for r in records]
     assert kinds[0] == "start" and kinds.count("iteration") == 8 and kinds.count("result") == 1
+    # every iteration logs the flow measured at the end of its period beside the plan's
+    assert all(r["measured_max_flow_bps"] > 0 for r in records if r["kind"] == "iteration")
     # the result follows every iteration; only link events of the shutdown may come after it
     last_iteration = len(kinds) - 1 - kinds[::-1].index("iteration")
     assert kinds.index("result") > last_iteration

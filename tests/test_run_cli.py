@@ -71,6 +71,13 @@ def test_paper_mission_under_two_minutes(tmp_path):
     assert wall < 120.0
     result = json.loads((tmp_path / "r.json").read_text())
     assert result["caps_hold"] and result["max_flow_bps"] > 2 * result["initial_measured"]["max_flow_bps"]
+    # the measured figure is the planned one at the end (one symmetric 0.5 dB power deadband left
+    # it 5-7% under), and so is each iteration's once the vehicles have arrived
+    assert result["max_flow_bps"] >= 0.98 * result["planned_max_flow_bps"]
+    arrived = [r for r in read_flight_log(tmp_path / "f.jsonl") if r["kind"] == "iteration" and r["arrived"]]
+    assert arrived
+    for r in arrived:
+        assert r["measured_max_flow_bps"] == pytest.approx(r["max_flow_bps"], rel=0.03)
 
 
 def test_missing_mission_is_exit_2_one_line(tmp_path, capsys):

@@ -168,6 +168,8 @@ def test_mission_observer_follows_a_lost_vehicle(mission: Mission, tmp_path: Pat
         def __init__(self, res: IterationResult, sysids: tuple[int, ...], t: float) -> None:
             self.iteration, self.sysids, self.mission_time_s = res.iteration, sysids, t
             self.measured_m = res.uav_positions_m + 0.25  # the vehicles lag their targets
+            # the flow where they are at the end of the period (NaN: no positions, nothing logged)
+            self.measured_max_flow_bps = 0.97 * res.max_flow_bps if t < 3.0 else float("nan")
 
     path = tmp_path / "run.rrd"
     obs = RerunMissionObserver(RerunLogger(mission, rrd_path=path))
@@ -189,6 +191,11 @@ def test_mission_observer_follows_a_lost_vehicle(mission: Mission, tmp_path: Pat
         second.uav_positions_m[-1], atol=1e-4)
     assert len(contents.at_iteration("/world/links", "LineStrips3D:strips", second.iteration)) == len(survivors) + 1
     assert any("vehicle_lost" in t[0] for t in contents.temporal["/events"]["TextLog:text"])
+    # the measured flow beside the plan's, in the flow view (under its origin), where there is one
+    measured = contents.temporal["/metrics/max_flow_bps/measured"]
+    assert measured["iteration"] == [first.iteration]
+    assert measured["Scalars:scalars"][0][0] == pytest.approx(0.97 * first.max_flow_bps)
+    assert contents.static["/metrics/max_flow_bps/measured"]["SeriesLines:names"] == [["max flow R measured (bit/s)"]]
 
 
 def test_cli_flags(mission: Mission, tmp_path: Path) -> None:

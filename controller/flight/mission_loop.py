@@ -64,7 +64,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.core.units import w_to_dbm
+from controller.core.units import dbm_to_w, w_to_dbm
 from controller.flight.caps_flight import CapsFlight
 from controller.flight.ending import Ending
 from controller.flight.fleet import FleetState, keep_clear
@@ -73,6 +73,7 @@ from controller.flight.observers import IterationRecord, MissionObserver
 from controller.flight.preflight import TELEMETRY_RATE_HZ, Preflight
 from controller.links.base import LinkBackend, LinkError, LinkEvent, MissionAbort
 from controller.model.mission import Mission, VehicleLink
+from controller.record.report import evaluate_configuration
 
 __all__ = [
     "TELEMETRY_RATE_HZ",
@@ -312,6 +313,11 @@ class MissionLoop:
 
         alive_ids = [s for s in sysids if s in self.active]
         readback = np.array([self.power_dbm[s] for s in sysids])
+        # what the chain carries where it is at the end of the period, with the powers read back
+        # (the iteration's max_flow_bps is the plan's, at its targets with its powers)
+        here_m, _ = b.positions(sysids)
+        measured_flow = (float(evaluate_configuration(self.mission, here_m, np.asarray(dbm_to_w(readback)))
+                               ["max_flow_bps"]) if np.isfinite(here_m).all() else math.nan)
         margin = float(getattr(result, "worst_margin_db", math.nan))
         record = IterationRecord(
             iteration=k, mission_time_s=self.mission_time_s(), sysids=tuple(sysids), measured_m=measured,
@@ -321,6 +327,7 @@ class MissionLoop:
             n_vehicles=len(self.chain), arrived=bool(arrived), controller_cpu_s=cpu_s,
             controller_wall_s=wall_s, planner_cpu_s=planner_cpu_s, events=list(self._iteration_events),
             flown_worst_margin_db=self.caps.cap_watch.iterations.get(k, math.inf),
+            measured_max_flow_bps=measured_flow,
         )
         return record, result
 

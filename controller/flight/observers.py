@@ -61,6 +61,9 @@ class IterationRecord:
     events: list[dict[str, Any]] = field(default_factory=list)
     #: worst cap margin (dB) over the telemetry samples of this iteration's move (controller.flight.cap_watch)
     flown_worst_margin_db: float = math.inf
+    #: max flow (bit/s) where the vehicles are at the end of this iteration's period, with the powers
+    #: read back (``max_flow_bps`` is the plan's, at its targets with its powers); NaN without positions
+    measured_max_flow_bps: float = math.nan
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -73,6 +76,7 @@ class IterationRecord:
             "power_dbm": self.power_dbm,
             "readback_power_dbm": self.readback_power_dbm,
             "max_flow_bps": self.max_flow_bps,
+            "measured_max_flow_bps": self.measured_max_flow_bps,
             "lambda2": self.lambda2,
             "worst_margin_db": self.worst_margin_db,
             "alive": self.alive,
@@ -172,7 +176,10 @@ class ProgressPrinter(MissionObserver):
 
     def on_iteration(self, record: IterationRecord, result: Any) -> None:
         margin = f"{record.worst_margin_db:+.2f} dB" if math.isfinite(record.worst_margin_db) else "no cap"
-        print(f"iter {record.iteration:3d}  max flow {format_rate(record.max_flow_bps):>14}  "
+        measured = (format_rate(record.measured_max_flow_bps) if math.isfinite(record.measured_max_flow_bps)
+                    else "n/a")
+        print(f"iter {record.iteration:3d}  max flow {format_rate(record.max_flow_bps):>14} planned, "
+              f"{measured:>14} measured  "
               f"lambda2 {record.lambda2:.4g}  worst margin {margin}  "
               f"alive {record.alive}/{record.n_vehicles}  "
               f"{'arrived' if record.arrived else 'period'}", file=self.stream, flush=True)
@@ -198,7 +205,8 @@ class RerunMissionObserver(MissionObserver):
 
     def on_iteration(self, record: IterationRecord, result: IterationLike) -> None:
         self.logger.log_iteration(result, time_s=float(record.mission_time_s), sysids=tuple(record.sysids),
-                                  measured_m=np.asarray(record.measured_m, dtype=float))
+                                  measured_m=np.asarray(record.measured_m, dtype=float),
+                                  measured_max_flow_bps=float(record.measured_max_flow_bps))
 
     def on_finish(self, result: dict[str, Any]) -> None:
         self.logger.flush()

@@ -8,9 +8,9 @@ every recording (``skyrelay sim --rrd``, ``run --rrd``, ``--spawn``):
 - left, three quarters of the height, the 3D scene of ``world`` (mission ENU metres, z up): BS, UE,
   the SIs labelled with their caps, the hops coloured by rate (bottleneck magenta), the UAVs with
   their trajectories and planner targets, the geofence; below it the event log;
-- right, stacked: the max flow R and lambda_2 over iterations, every UAV's transmit power with the
-  cap ``power/cap_dbm``, every SI's received interference with its I_th; the caps are grey, thin
-  reference series (rerun draws no horizontal rule of its own);
+- right, stacked: the max flow R (planned and, in flight, measured) and lambda_2 over iterations,
+  every UAV's transmit power with the cap ``power/cap_dbm``, every SI's received interference with
+  its I_th; the caps are grey, thin reference series (rerun draws no horizontal rule of its own);
 - the time panel on the ``iteration`` timeline (``time``, mission seconds, is the other one).
 
 :func:`read_blueprint` reads the saved layout with rerun's own reader (the blueprint is a second

@@ -12,7 +12,9 @@ the SDK's global recording, so tests and sweeps can hold several at once). The r
 - ``world/links``: one segment per hop, coloured by rate (red = slow, green = fast) and labelled
   with the rate; the bottleneck hop is drawn thicker and labelled ``bottleneck``;
 - ``metrics/max_flow_bps``, ``metrics/lambda2``, ``power/<sysid>_dbm`` and ``interference/<k>_dbm``
-  (received interference and, when finite, the cap ``I_th`` as a second series) as Scalars;
+  (received interference and, when finite, the cap ``I_th`` as a second series) as Scalars; a
+  flown mission adds ``metrics/max_flow_bps/measured`` (the flow where the vehicles are at the end
+  of each period, with the powers read back) in the same view;
 - ``power/cap_dbm``: the UAVs' power cap ``radio.p_max_dbm`` as a reference line beside their powers;
 - two timelines: ``iteration`` (sequence) and ``time`` (seconds: mission time when the caller gives
   it, otherwise wall-clock seconds since the logger was opened).
@@ -74,6 +76,8 @@ APPLICATION_ID = "skyrelay"
 _RATE_STOPS = np.array([[215, 48, 39], [252, 174, 97], [254, 224, 139], [166, 217, 106], [26, 152, 80]], float)
 _BOTTLENECK_RGB = (230, 0, 230)
 _BS_RGB, _UE_RGB, _SI_RGB, _UAV_RGB = (40, 90, 230), (20, 170, 60), (220, 40, 40), (250, 170, 20)
+#: the measured max flow beside the plan's (which keeps rerun's default colour)
+_MEASURED_RGB = (120, 120, 120)
 
 class IterationLike(Protocol):
     """What the logger reads from a planner iteration (``controller.optim.iteration.IterationResult``).
@@ -135,6 +139,7 @@ class _Row:
     targets_m: NDArray[np.float64] | None     # (n, 3) planner targets when positions are measured
     power_dbm: NDArray[np.float64]            # (n,)
     max_flow_bps: float
+    measured_max_flow_bps: float              # NaN unless a flown iteration gave one
     lambda2: float
     hop_rates_bps: NDArray[np.float64]        # (n + 1,)
     si_interference_dbm: NDArray[np.float64]  # (M,)
@@ -210,6 +215,7 @@ class RerunLogger:
         self._last_iteration = 0
         self._styled: set[int] = set()
         self._styled_targets: set[int] = set()
+        self._measured_series = False
         self._closed = False
         self._sysids = tuple(int(s) for s in mission.uav_sysids)
         self._i_th_dbm = np.asarray(mission.interference.i_th_dbm, dtype=float).reshape(-1)
@@ -258,7 +264,8 @@ class RerunLogger:
     # ------------------------------------------------------------------------------------------
 
     def log_iteration(self, result: IterationLike, time_s: float | None = None, *,
-                      sysids: Sequence[int] | None = None, measured_m: NDArray[np.float64] | None = None) -> None:
+                      sysids: Sequence[int] | None = None, measured_m: NDArray[np.float64] | None = None,
+                      measured_max_flow_bps: float | None = None) -> None:
         """Buffer one planner iteration; send the buffer if ``flush_interval_s`` has passed.
 
         Parameters
@@ -274,6 +281,9 @@ class RerunLogger:
             ``(n, 3)`` measured positions (mission ENU m) of a flown iteration. When given, the UAV
             entities show where the vehicles are and the planner targets go to
             ``world/uav/<sysid>/target``.
+        measured_max_flow_bps:
+            A flown iteration's measured max flow (bit/s), logged to ``metrics/max_flow_bps/measured``
+            beside the plan's (None or NaN: none).
         """
         if self._closed:
             raise RuntimeError("RerunLogger.log_iteration after close()")
@@ -292,7 +302,9 @@ class RerunLogger:
         row = _Row(iteration=int(result.iteration), time_s=float(now - self._t0) if time_s is None else float(time_s),
                    sysids=ids, positions_m=pos, targets_m=None if measured_m is None else targets,
                    power_dbm=np.array(result.uav_power_dbm, dtype=float).reshape(-1),
-                   max_flow_bps=float(result.max_flow_bps), lambda2=float(result.lambda2),
+                   max_flow_bps=float(result.max_flow_bps),
+                   measured_max_flow_bps=math.nan if measured_max_flow_bps is None else float(measured_max_flow_bps),
+                   lambda2=float(result.lambda2),
                    hop_rates_bps=np.array(result.hop_rates_bps, dtype=float).reshape(-1),
                    si_interference_dbm=si_dbm, trail_len={sid: len(self._trail[sid]) for sid in ids})
         self._rows.append(row)
@@ -326,6 +338,14 @@ class RerunLogger:
         scalars = descriptor("Scalars", "scalars")
         rec.send_columns("metrics/max_flow_bps", indexes=idx,
                          columns=[column(scalars, "scalar", [r.max_flow_bps for r in rows])])
+        flown = [r for r in rows if math.isfinite(r.measured_max_flow_bps)]
+        if flown:
+            if not self._measured_series:
+                rec.log("metrics/max_flow_bps/measured", rr.SeriesLines(names=["max flow R measured (bit/s)"],
+                                                                        colors=[_MEASURED_RGB]), static=True)
+                self._measured_series = True
+            rec.send_columns("metrics/max_flow_bps/measured", indexes=index(flown),
+                             columns=[column(scalars, "scalar", [r.measured_max_flow_bps for r in flown])])
         rec.send_columns("metrics/lambda2", indexes=idx,
                          columns=[column(scalars, "scalar", [r.lambda2 for r in rows])])
         rec.send_columns("power/cap_dbm", indexes=idx,
