@@ -130,7 +130,12 @@ def test_params_through_loss_and_duplicates(backend, mission):
     async def main():
         events: list = []
         swarm = MockSwarm(mission=mission, base_port=None, speedup=SPEEDUP, ekf_warmup_s=0.0).start()
-        b = _backend(backend, mission, events, ack_timeout_s=0.2, retries=12)
+        # MAVSDK's parameter client retries on its own and gives up only after 3 s (measured with
+        # every packet lost); a write's budget (ack_timeout_s x (retries + 1) + 1 s) must hold a
+        # failed set, its read-back and a second attempt, or one unlucky exchange is the whole budget
+        # (seen once on CI: 3.6 s, of which the set took 2 s and the read-back got the rest)
+        timing = dict(ack_timeout_s=0.2, retries=12) if backend == "pymavlink" else dict(ack_timeout_s=0.5, retries=15)
+        b = _backend(backend, mission, events, **timing)
         try:
             links = swarm_links(swarm, mission.uav_sysids)
             await b.connect(links)
