@@ -96,6 +96,16 @@ def test_the_deadbands_leave_a_relay_above_its_plan_not_below_it():
     # both bands from the mission file
     tight = PowerPolicy(mission.replace(vehicles=dataclasses.replace(mission.vehicles, power_raise_deadband_db=0.5)))
     assert tight.plan_move(a, b, confirmed_w, float(dbm_to_w(10.3)), 10.0).write_dbm is None
+    # where a cap, not the plan, sets the power, an increase waits for the 0.5 dB band: the last
+    # tenths of a dB onto the path-safe limit are the slack for tracking error (power_policy)
+    capped = PowerPolicy(_mission([[20.0, 0.0, 20.0]]))
+    limit_w = min(capped.path_power_w(np.array([a, b]))[0], capped.point_caps_w(b[None])[0])
+    assert limit_w < capped.p_max_w
+    below = float(w_to_dbm(limit_w)) - 0.3
+    plan = capped.plan_move(a, b, float(dbm_to_w(below)), capped.p_max_w, below)
+    assert plan.write_dbm is None
+    plan = capped.plan_move(a, b, float(dbm_to_w(below - 0.3)), capped.p_max_w, below - 0.3)
+    assert plan.write_dbm == pytest.approx(float(w_to_dbm(limit_w)))
 
 
 def test_a_leg_through_an_si_is_shortened_and_an_unsafe_start_is_a_planning_error():

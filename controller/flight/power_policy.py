@@ -43,6 +43,12 @@ Rules (positions mission ENU m, powers W):
   vehicle is left and ``vehicles.power_raise_deadband_db`` (0.05 dB) how far below. With one
   symmetric 0.5 dB band the paper mission ended with relays up to 0.34 dB below plan and a
   measured max flow 5.2% under the planned one (4546.9 against 4794.4 bit/s; docs/RESULTS.md).
+  The raise band applies where the plan sets the power. Where a cap sets it (the path-safe power
+  is below the plan), an increase still waits for the 0.5 dB band, as before: raising a relay the
+  last few tenths of a dB onto its path-safe limit gains little flow and spends the slack that
+  absorbs tracking error beyond the measured margin. With the raise band on cap-limited increases
+  too, CI saw one move over a cap, +0.57 dB for 4.5 vehicle-seconds (MAVSDK, reference_loss =
+  "none"). Nine flights of the same case did not repeat it, and the one band never showed it.
 
 Tracking margin (:class:`TrackingMargin`): the region of a leg is widened by ``r``, measured from
 telemetry as the largest deviation of any vehicle from the region of the leg it was commanded
@@ -298,7 +304,10 @@ class PowerPolicy:
         flown = max(min(want, p_leg), self.p_min_w)
         flown_dbm = float(w_to_dbm(flown))
         must_lower = in_force_w > p_leg * (1.0 + 1e-9)
-        changed = (power_change_needed(flown_dbm, confirmed_dbm, self.deadband_db, self.raise_deadband_db)
+        # the raise band where the plan sets the power, the deadband where a cap does (module docstring)
+        cap_limited = float(planned_w) > min(p_point, p_leg) * (1.0 + 1e-9)
+        up_db = self.deadband_db if cap_limited else self.raise_deadband_db
+        changed = (power_change_needed(flown_dbm, confirmed_dbm, self.deadband_db, up_db)
                    or confirmed_dbm > float(w_to_dbm(p_point)) + 1e-6)
         write = flown_dbm if (must_lower or changed) else None
         # only a decrease the leg needs waits for its read-back; one the leg does not need (the power

@@ -48,6 +48,8 @@ TELEMETRY_RATE_HZ = 10.0
 #: on top of a fixed allowance: ArduCopter's default WPNAV speeds are 5 m/s across, 2.5 m/s up.
 FLIGHT_S_PER_M = 1.0
 FLIGHT_ALLOWANCE_S = 30.0
+#: Vehicle seconds a refused take-off is watched for a climb (the ack was lost) or a disarm (DISARM_DELAY ran out).
+TAKEOFF_REFUSAL_WATCH_S = 3.0
 #: Wall seconds between progress events while waiting for first contact or a position.
 PROGRESS_PERIOD_S = 5.0
 #: Relative altitude (m above home) above which an armed vehicle without a landed state flies.
@@ -328,10 +330,19 @@ class Preflight:
                     return
                 except LinkError as exc:
                     # NAV_TAKEOFF is not idempotent: when its ack is lost the retry is refused as
-                    # the vehicle already climbs. A climb in telemetry is the real acceptance.
-                    await asyncio.sleep(ml.wall(1.0))
-                    tel = b.position(s)
-                    if tel is not None and tel.position_m[2] > ground_z[s] + 0.3:
+                    # the vehicle already climbs. A climb in telemetry is the real acceptance. A
+                    # refusal because the vehicle disarmed itself (DISARM_DELAY ran out while the
+                    # arm or take-off exchange was retried) is told by the armed flag, which the
+                    # next heartbeats bring (1 Hz, and one may be lost): watch both for a while.
+                    deadline = time.monotonic() + ml.wall(TAKEOFF_REFUSAL_WATCH_S)
+                    climbing = False
+                    while True:
+                        tel = b.position(s)
+                        climbing = tel is not None and tel.position_m[2] > ground_z[s] + 0.3
+                        if climbing or not b.armed(s) or time.monotonic() >= deadline:
+                            break
+                        await asyncio.sleep(ml.poll_s)
+                    if climbing:
                         ml.event("takeoff_ack_lost", s, error=str(exc))
                         return
                     if b.armed(s) or attempt == 2:

@@ -164,7 +164,8 @@ def slot_safe_commands(model: ScheduledRadioModel, setpoints_m: NDArray[np.float
     ``P^(1-t) lo^t``, so a UAV at the radio's lowest setting ``low_w`` stays there unless the caps
     need less: the cap wins); and the deadbands (dB) keep a vehicle at ``current_w`` (no more than
     ``deadband_db`` above its new power, no more than ``raise_deadband_db`` below it, which is
-    ``deadband_db`` when None: :func:`controller.flight.power_policy.power_change_needed`'s rule)
+    ``deadband_db`` when None or where the slot caps pulled the power below the plan:
+    :func:`controller.flight.power_policy.power_change_needed`'s rule)
     only while every slot it transmits in still holds with it: the vehicles of a broken slot are
     all sent their new powers (with every vehicle sent, every slot holds). Returns
     ``(send, commanded_w)``.
@@ -192,7 +193,9 @@ def slot_safe_commands(model: ScheduledRadioModel, setpoints_m: NDArray[np.float
         # the radio's lowest setting stays the floor unless the caps themselves need less (the cap wins)
         lo = pull_back_uniform(rows, rhs, np.minimum(np.minimum(low_w, per_uav), upper))
         new = pull_back(np.maximum(upper, lo), rows, rhs, lo)
-    up_db = deadband_db if raise_deadband_db is None else raise_deadband_db
+    # the raise band where the plan sets the power, the deadband where the slot caps pulled it down
+    up_db = np.where(new < planned * (1.0 - 1e-12), deadband_db,
+                     deadband_db if raise_deadband_db is None else raise_deadband_db)
     with np.errstate(divide="ignore", invalid="ignore"):
         moved_db = 10.0 * np.log10(new / current)
     # NaN (0 / 0) and infinities are sent, as any change beyond a band
