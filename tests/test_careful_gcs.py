@@ -167,6 +167,48 @@ def test_second_run_adopts_a_landing_a_grounded_armed_and_hovering_swarm(backend
     assert modes == ["GUIDED"] * 8
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_take_off_refused_after_an_auto_disarm_is_armed_again_though_the_disarm_shows_late(backend):
+    # DISARM_DELAY ran out while vehicle 3's arm or take-off exchange was retried (seen on CI with
+    # 10 % loss): ArduCopter disarmed and refused NAV_TAKEOFF, and the heartbeat that shows the
+    # disarm came 2 s late (one lost, at 1 Hz). The controller used to look once, after 1 s, see
+    # "armed" and give up on the mission; it must watch, arm again and take off.
+    mission = _mission()
+    obs = _Events()
+
+    async def main():
+        swarm = _swarm(mission)
+        try:
+            b = make_backend(backend, mission.origin, ack_timeout_s=mission.vehicles.ack_timeout_s,
+                             retries=mission.vehicles.retries, gcs_heartbeat_period_s=1.0 / SPEEDUP)
+            real_takeoff, real_armed = b.takeoff, b.armed
+            refused_at: list[float] = []
+
+            async def takeoff(sysid: int, altitude_m: float) -> None:
+                if sysid == 3 and not refused_at:
+                    swarm.inject(2, lambda v, now: v._disarm("auto disarm"))
+                    refused_at.append(time.monotonic())
+                    raise LinkError(f"{b.describe(sysid)}: takeoff refused (FAILED): Disarming motors (auto disarm)")
+                await real_takeoff(sysid, altitude_m)
+
+            def armed(sysid: int) -> bool:
+                if sysid == 3 and refused_at and time.monotonic() - refused_at[0] < 2.0 / SPEEDUP:
+                    return True  # the disarmed heartbeat has not arrived yet
+                return real_armed(sysid)
+
+            b.takeoff, b.armed = takeoff, armed  # type: ignore[method-assign]
+            loop = MissionLoop(mission, b, swarm_links(swarm, mission.uav_sysids), time_scale=SPEEDUP,
+                               observers=[obs], max_iterations=1)
+            result = await loop.run()
+            return result, swarm.position_enu_m(2)[2]
+        finally:
+            swarm.stop()
+
+    result, z3 = asyncio.run(main())
+    assert [e["sysid"] for e in obs.kinds if e["kind"] == "disarmed_before_takeoff"] == [3]
+    assert result["iterations_flown"] == 1 and 3 in result["sysids"] and z3 > 5.0
+
+
 def test_airborne_vehicle_in_a_pilot_mode_is_not_taken_over():
     mission = _mission()
 
