@@ -82,6 +82,9 @@ def test_the_deadbands_leave_a_relay_above_its_plan_not_below_it():
     assert power_change_needed(19.4, 20.0, 0.5, 0.05)
     assert power_change_needed(20.1, 20.0, 0.5, 0.05)
     assert not power_change_needed(20.04, 20.0, 0.5, 0.05)
+    # where a cap, not the plan, sets the new power, increases too wait for the 0.5 dB band
+    assert not power_change_needed(20.3, 20.0, 0.5, 0.05, cap_limited=True)
+    assert power_change_needed(20.6, 20.0, 0.5, 0.05, cap_limited=True)
     mission = _mission(np.zeros((0, 3)))
     policy = PowerPolicy(mission)
     assert (policy.deadband_db, policy.raise_deadband_db) == (0.5, 0.05)

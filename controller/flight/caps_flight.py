@@ -227,10 +227,9 @@ class CapsFlight:
         safe_w = self.power.point_caps_w(positions_m, self.fading_g2(len(sysids)))
         planned = np.asarray(planned_w, dtype=float).reshape(-1)
         new_dbm = np.asarray(w_to_dbm(np.minimum(planned, safe_w)), dtype=float).reshape(-1)
-        # the raise band where the plan sets the power, the deadband where the cap does (power_policy)
-        up_db = np.where(safe_w < planned, self.power.deadband_db, self.power.raise_deadband_db)
         change = {s: float(new_dbm[k]) for k, s in enumerate(sysids)
-                  if power_change_needed(float(new_dbm[k]), ml.power_dbm[s], self.power.deadband_db, float(up_db[k]))
+                  if power_change_needed(float(new_dbm[k]), ml.power_dbm[s], self.power.deadband_db,
+                                         self.power.raise_deadband_db, cap_limited=bool(safe_w[k] < planned[k]))
                   or self.in_force_w(s) > safe_w[k] * (1 + 1e-9)}
         await self.write_confirmed(change)
 

@@ -107,14 +107,18 @@ DEFAULT_ACCEL_M_S2 = 2.5
 _SHORTEN_STEPS = 12
 
 
-def power_change_needed(new_dbm: float, current_dbm: float, deadband_db: float, raise_deadband_db: float) -> bool:
-    """Whether a power change from ``current_dbm`` to the plan's ``new_dbm`` (dBm) is worth a write.
+def power_change_needed(new_dbm: float, current_dbm: float, deadband_db: float, raise_deadband_db: float,
+                        cap_limited: bool = False) -> bool:
+    """Whether a power change from ``current_dbm`` to ``new_dbm`` (dBm) is worth a write.
 
     Decreases within ``deadband_db`` are not sent (the vehicle stays above its plan: energy, not
-    flow), increases within ``raise_deadband_db`` are not sent (the vehicle stays below its plan:
-    its hop's rate is short by that much). The cap rules force their own writes on top of this.
+    flow). Increases within ``raise_deadband_db`` are not sent (the vehicle stays below its plan:
+    its hop's rate is short by that much), or within ``deadband_db`` when ``cap_limited`` (a cap,
+    not the plan, sets ``new_dbm``: the slack against tracking error, module docstring). The cap
+    rules force their own writes on top of this.
     """
-    return current_dbm - new_dbm > deadband_db or new_dbm - current_dbm > raise_deadband_db
+    up_db = deadband_db if cap_limited else raise_deadband_db
+    return current_dbm - new_dbm > deadband_db or new_dbm - current_dbm > up_db
 
 
 class PathCapError(MissionAbort):
@@ -304,10 +308,8 @@ class PowerPolicy:
         flown = max(min(want, p_leg), self.p_min_w)
         flown_dbm = float(w_to_dbm(flown))
         must_lower = in_force_w > p_leg * (1.0 + 1e-9)
-        # the raise band where the plan sets the power, the deadband where a cap does (module docstring)
         cap_limited = float(planned_w) > min(p_point, p_leg) * (1.0 + 1e-9)
-        up_db = self.deadband_db if cap_limited else self.raise_deadband_db
-        changed = (power_change_needed(flown_dbm, confirmed_dbm, self.deadband_db, up_db)
+        changed = (power_change_needed(flown_dbm, confirmed_dbm, self.deadband_db, self.raise_deadband_db, cap_limited)
                    or confirmed_dbm > float(w_to_dbm(p_point)) + 1e-6)
         write = flown_dbm if (must_lower or changed) else None
         # only a decrease the leg needs waits for its read-back; one the leg does not need (the power
