@@ -80,9 +80,13 @@ class _Events(MissionObserver):
             self._it(record.iteration)
 
 
-async def _run(swarm: MockSwarm, mission, backend: str, *, iterations: int, observers=(), planner=None):
+async def _run(swarm: MockSwarm, mission, backend: str, *, iterations: int, observers=(), planner=None,
+               wrap_backend=None):
+    """Fly ``iterations`` on ``swarm``; ``wrap_backend(b)`` may patch the link backend first."""
     b = make_backend(backend, mission.origin, ack_timeout_s=mission.vehicles.ack_timeout_s,
                      retries=mission.vehicles.retries, gcs_heartbeat_period_s=1.0 / SPEEDUP)
+    if wrap_backend is not None:
+        wrap_backend(b)
     loop = MissionLoop(mission, b, swarm_links(swarm, mission.uav_sysids), time_scale=SPEEDUP,
                        observers=list(observers), max_iterations=iterations, planner=planner)
     return loop, await loop.run()
@@ -179,27 +183,27 @@ def test_a_take_off_refused_after_an_auto_disarm_is_armed_again_though_the_disar
     async def main():
         swarm = _swarm(mission)
         try:
-            b = make_backend(backend, mission.origin, ack_timeout_s=mission.vehicles.ack_timeout_s,
-                             retries=mission.vehicles.retries, gcs_heartbeat_period_s=1.0 / SPEEDUP)
-            real_takeoff, real_armed = b.takeoff, b.armed
             refused_at: list[float] = []
 
-            async def takeoff(sysid: int, altitude_m: float) -> None:
-                if sysid == 3 and not refused_at:
-                    swarm.inject(2, lambda v, now: v._disarm("auto disarm"))
-                    refused_at.append(time.monotonic())
-                    raise LinkError(f"{b.describe(sysid)}: takeoff refused (FAILED): Disarming motors (auto disarm)")
-                await real_takeoff(sysid, altitude_m)
+            def late_disarm(b) -> None:
+                real_takeoff, real_armed = b.takeoff, b.armed
 
-            def armed(sysid: int) -> bool:
-                if sysid == 3 and refused_at and time.monotonic() - refused_at[0] < 2.0 / SPEEDUP:
-                    return True  # the disarmed heartbeat has not arrived yet
-                return real_armed(sysid)
+                async def takeoff(sysid: int, altitude_m: float) -> None:
+                    if sysid == 3 and not refused_at:
+                        swarm.inject(2, lambda v, now: v._disarm("auto disarm"))
+                        refused_at.append(time.monotonic())
+                        raise LinkError(f"{b.describe(sysid)}: takeoff refused (FAILED): "
+                                        "Disarming motors (auto disarm)")
+                    await real_takeoff(sysid, altitude_m)
 
-            b.takeoff, b.armed = takeoff, armed  # type: ignore[method-assign]
-            loop = MissionLoop(mission, b, swarm_links(swarm, mission.uav_sysids), time_scale=SPEEDUP,
-                               observers=[obs], max_iterations=1)
-            result = await loop.run()
+                def armed(sysid: int) -> bool:
+                    if sysid == 3 and refused_at and time.monotonic() - refused_at[0] < 2.0 / SPEEDUP:
+                        return True  # the disarmed heartbeat has not arrived yet
+                    return real_armed(sysid)
+
+                b.takeoff, b.armed = takeoff, armed
+
+            _, result = await _run(swarm, mission, backend, iterations=1, observers=[obs], wrap_backend=late_disarm)
             return result, swarm.position_enu_m(2)[2]
         finally:
             swarm.stop()

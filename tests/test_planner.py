@@ -252,13 +252,18 @@ def test_mesh_flow_is_at_least_the_chain_flow() -> None:
     assert res.max_flow_bps > 0 and np.isfinite(res.lambda2)
 
 
-def test_the_mesh_transmits_the_caps_and_keeps_their_max_flow() -> None:
-    # under TDMA every link rate rises with every power, so the caps maximize the mesh max flow;
-    # the chain-hop power stages must not be what the mesh transmits (they lost up to half of it)
+def _paper_mesh_first_step() -> tuple[Mission, Planner, IterationResult]:
+    """The paper mission on the mesh topology, its planner and the first step from the start."""
     m = load_mission(PAPER)
     mesh = m.replace(graph=dataclasses.replace(m.graph, topology="mesh"))
     pl = Planner(mesh)
-    res = pl.step(m.uav_initial_m)
+    return mesh, pl, pl.step(m.uav_initial_m)
+
+
+def test_the_mesh_transmits_the_caps_and_keeps_their_max_flow() -> None:
+    # under TDMA every link rate rises with every power, so the caps maximize the mesh max flow;
+    # the chain-hop power stages must not be what the mesh transmits (they lost up to half of it)
+    _, pl, res = _paper_mesh_first_step()
     for _ in range(5):
         res = pl.step(res.uav_positions_m, pl.held_powers(res))
         np.testing.assert_array_equal(res.uav_power_w, res.p_cap_w)
@@ -272,10 +277,7 @@ def test_the_mesh_transmits_the_caps_and_keeps_their_max_flow() -> None:
 def test_the_mesh_stage_one_is_the_closed_form_and_osqp_agrees() -> None:
     # the mesh transmits the caps, so stage 1 there is the TDMA closed form without an OSQP solve;
     # an OSQP max-min at the same chain (an independent solver) reaches the same value
-    m = load_mission(PAPER)
-    mesh = m.replace(graph=dataclasses.replace(m.graph, topology="mesh"))
-    pl = Planner(mesh)
-    res = pl.step(m.uav_initial_m)
+    mesh, pl, res = _paper_mesh_first_step()
     for _ in range(4):
         res = pl.step(res.uav_positions_m)
         assert res.power_osqp_iterations == 0 and res.stage1_rel_error == 0.0
