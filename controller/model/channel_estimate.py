@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.distance import cdist
-from scipy.stats import norm
+from scipy.special import ndtri  # norm.isf(r) is -ndtri(r); scipy.stats costs seconds of import
 
 __all__ = ["ChannelEstimate", "EstimateConfig"]
 
@@ -59,7 +59,7 @@ class EstimateConfig:
 
     @property
     def z(self) -> float:
-        return float(norm.isf(self.cap_risk))
+        return float(-ndtri(self.cap_risk)) + 0.0  # + 0.0: z = 0, not -0, at risk 0.5
 
 
 _Voxel = tuple[int, int, int]
