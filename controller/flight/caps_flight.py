@@ -93,8 +93,9 @@ class CapsFlight:
         self.accel_m_s2: dict[int, float] = {}
         #: the longest recent power-write round trip, vehicle s (decays by half per write)
         self.write_s = 0.0
-        #: per vehicle (wall time, largest power that may be in force, W) after every write and read-back
-        self.power_log: dict[int, list[tuple[float, float]]] = {}
+        #: per vehicle (wall time, largest power that may be in force W, settled) after every write and
+        #: read-back; ``settled``: no write was unconfirmed then, so the power in force is known exactly
+        self.power_log: dict[int, list[tuple[float, float, bool]]] = {}
 
     # ------------------------------------------------------------------ state and samples
     def in_force_w(self, sysid: int) -> float:
@@ -103,8 +104,9 @@ class CapsFlight:
         return self.power.in_force_w(sysid, self.power_dbm.get(sysid, ctx.mission.radio.p_max_dbm))
 
     def note_power(self, sysid: int) -> None:
-        """Log (wall time, largest power that may be in force, W) after a write or a read-back."""
-        self.power_log.setdefault(sysid, []).append((time.monotonic(), self.in_force_w(sysid)))
+        """Log (wall time, largest power that may be in force W, settled) after a write or a read-back."""
+        settled = sysid not in self.power.unconfirmed_dbm
+        self.power_log.setdefault(sysid, []).append((time.monotonic(), self.in_force_w(sysid), settled))
 
     def in_force_at_w(self, sysid: int, t_wall: float) -> float:
         """The largest power that may have been in force on ``sysid`` at wall time ``t_wall`` (W)."""

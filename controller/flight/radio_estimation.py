@@ -35,6 +35,11 @@ __all__ = ["FIT_PERIOD_S", "POWER_GUARD_S", "RadioEstimation"]
 POWER_GUARD_S = 0.1
 #: the estimate is fitted again at most this often (wall s); it runs in the worker process, off the loop
 FIT_PERIOD_S = 0.5
+#: a relay-to-relay report is placed where its transmitter was when heard: interpolated between two
+#: fixes at most TRACK_GAP_S apart, or the nearest fix within TRACK_NEAR_S (vehicle s); else dropped
+TRACK_GAP_S, TRACK_NEAR_S = 1.5, 0.25
+#: fixes kept per vehicle for that (a few seconds of reports)
+TRACK_KEPT = 32
 
 
 def _fit(est: ChannelEstimate) -> tuple[ChannelEstimate, float]:
@@ -71,6 +76,8 @@ class RadioEstimation:
         self._fit_task: asyncio.Future[tuple[ChannelEstimate, float]] | None = None
         #: wall seconds of the last fit (on the worker)
         self.fit_s = 0.0
+        #: per vehicle its recent fixes (wall time, mission ENU m), from its reports and its telemetry
+        self.tracks: dict[int, list[tuple[float, NDArray[np.float64]]]] = {}
 
     # ------------------------------------------------------------------ reports -> gains
     def ingest(self) -> int:
@@ -78,8 +85,8 @@ class RadioEstimation:
         ctx = self.ctx
         b = ctx.backend
         ids = list(ctx.chain)
-        here, _ = b.positions(ids)
-        where = {s: here[k] for k, s in enumerate(ids)}
+        here, age_s = b.positions(ids)
+        now = time.monotonic()
         batch: list[tuple[int, Any]] = []
         for s in ids:
             try:
@@ -92,16 +99,44 @@ class RadioEstimation:
                     self.dropped += 1
                 else:
                     batch.append((s, rep))
-        if batch:
-            # one conversion for every report (the frame conversion is the costly part per report)
-            xs = np.asarray(b.origin.geodetic_to_enu(np.array([rep.lla for _, rep in batch], dtype=float)),
-                            dtype=float).reshape(-1, 3)
-            for (s, rep), x in zip(batch, xs, strict=True):
-                self._add(s, x, rep.name, rep.value_dbm, where, rep.received_s)
+        # one conversion for every report (the frame conversion is the costly part per report)
+        xs = np.asarray(b.origin.geodetic_to_enu(np.array([rep.lla for _, rep in batch], dtype=float)),
+                        dtype=float).reshape(-1, 3) if batch else np.zeros((0, 3))
+        # every report carries its vehicle's position when it arrived: the track on which a relay's
+        # transmission is placed when a neighbour reports it (where it was then, not where it is now)
+        for (s, rep), x in zip(batch, xs, strict=True):
+            self._fix(s, rep.received_s, x)
+        for k, s in enumerate(ids):
+            if np.isfinite(here[k]).all() and np.isfinite(age_s[k]):
+                self._fix(s, now - float(age_s[k]), here[k])
+        for (s, rep), x in zip(batch, xs, strict=True):
+            self._add(s, x, rep.name, rep.value_dbm, rep.received_s)
         return len(batch)
 
-    def _add(self, s: int, x: NDArray[np.float64], name: str, value_dbm: float,
-             where: dict[int, NDArray[np.float64]], t_wall: float) -> None:
+    def _fix(self, sysid: int, t_wall: float, x_m: NDArray[np.float64]) -> None:
+        """One fix of ``sysid``'s track: at wall time ``t_wall``, at ``x_m`` (mission ENU m)."""
+        track = self.tracks.setdefault(sysid, [])
+        if track and abs(track[-1][0] - t_wall) < 1e-3:
+            return  # one burst of reports, one fix
+        bisect.insort(track, (t_wall, np.array(x_m, dtype=float)), key=lambda e: e[0])
+        del track[:-TRACK_KEPT]
+
+    def position_at(self, sysid: int, t_wall: float) -> NDArray[np.float64] | None:
+        """Where ``sysid`` was at wall time ``t_wall`` (mission ENU m) by its track, or None when no fix
+        is near enough (:data:`TRACK_GAP_S`, :data:`TRACK_NEAR_S`, vehicle seconds)."""
+        track = self.tracks.get(sysid)
+        if not track:
+            return None
+        scale = self.ctx.clock.time_scale  # vehicle seconds per wall second
+        k = bisect.bisect_right(track, t_wall, key=lambda e: e[0])
+        before, after = (track[k - 1] if k > 0 else None), (track[k] if k < len(track) else None)
+        if before is not None and after is not None and (after[0] - before[0]) * scale <= TRACK_GAP_S:
+            u = (t_wall - before[0]) / (after[0] - before[0]) if after[0] > before[0] else 0.0
+            return np.asarray(before[1] + u * (after[1] - before[1]), dtype=float)
+        near = min((e for e in (before, after) if e is not None), key=lambda e: abs(e[0] - t_wall))
+        return near[1].copy() if abs(near[0] - t_wall) * scale <= TRACK_NEAR_S else None
+
+    def _add(self, s: int, x: NDArray[np.float64], name: str, value_dbm: float, t_wall: float) -> None:
         m = self.ctx.mission
         est = self.estimate
         kind, ident = name[2:3], name[3:]
@@ -116,11 +151,12 @@ class RadioEstimation:
         elif kind == "V" and ident.isdigit():
             o = int(ident)
             tx_dbm = self._settled_dbm(o, t_wall)
-            if o == s or o not in where or tx_dbm is None or not np.isfinite(where[o]).all():
+            tx_m = self.position_at(o, t_wall) if o != s else None
+            if tx_dbm is None or tx_m is None:
                 self.dropped += 1
                 return
             self.latest_gain_db[(s, name)] = value_dbm - tx_dbm
-            est.add_link(True, (o, s), where[o], x, value_dbm - tx_dbm)
+            est.add_link(True, (o, s), tx_m, x, value_dbm - tx_dbm)
         else:
             self.dropped += 1
 
@@ -134,7 +170,9 @@ class RadioEstimation:
         k = bisect.bisect_right(log, t_wall, key=lambda e: e[0]) - 1
         if k < 0 or t_wall - log[k][0] < POWER_GUARD_S or (k + 1 < len(log) and log[k + 1][0] - t_wall < POWER_GUARD_S):
             return None
-        if sysid in self.caps.power.unconfirmed_dbm and k == len(log) - 1:
+        if not log[k][2]:
+            # between a write and its read-back the vehicle transmits the old power or the new one (the
+            # log keeps the larger, which the caps need): a decrease would be read as a weaker channel
             return None
         return float(w_to_dbm(log[k][1]))
 

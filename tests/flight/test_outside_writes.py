@@ -128,4 +128,4 @@ def test_values_written_by_someone_else_are_found_and_judged(tmp_path: Path, bac
     assert speeds and speeds[0]["sysid"] == sysids[1] and speeds[0]["found_cm_s"] == pytest.approx(1500.0)
     assert result["final_speed_cm_s"] == pytest.approx(100.0 * mission.safety.max_speed_m_s)
     # the power found was the one in force: the caps were judged with it from then on
-    assert any(10 * math.log10(w * 1e3) == pytest.approx(26.0) for _, w in loop.caps.power_log[sysids[0]])
+    assert any(10 * math.log10(w * 1e3) == pytest.approx(26.0) for _, w, _ in loop.caps.power_log[sysids[0]])
