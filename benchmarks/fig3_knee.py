@@ -79,11 +79,14 @@ def main(argv: list[str] | None = None) -> int:
     base, layout = load_mission(path), read_layout(path)
     t0 = time.perf_counter()
     rows = []
-    for labels, mission, lay in variants(base, layout):
+    cases = variants(base, layout)
+    for k, (labels, mission, lay) in enumerate(cases, start=1):
         specs = [RunSpec(make_variant(mission, lay, seed=s, mode="3d", reference_loss="none", i_th_dbm=th),
                          labels={**labels, "i_th_dbm": th}, seed=s)
                  for th in CAPS_DBM for s in SEEDS]
-        outcomes = run_specs(specs, workers=args.workers, progress=False, desc=labels["factor"])
+        # one tqdm bar per variant on stderr (stdout keeps the JSON lines)
+        outcomes = run_specs(specs, workers=args.workers, progress=True,
+                             desc=f"fig3_knee {k}/{len(cases)} {labels['factor']}")
         mean = [float(np.mean([o.final_flow_bps for o in outcomes if o.labels["i_th_dbm"] == th])) for th in CAPS_DBM]
         row = {**labels, "knee_i_max_dbm": knee_dbm(CAPS_DBM, mean),
                "knee_i_max_dbm_5pct": knee_dbm(CAPS_DBM, mean, 0.05),

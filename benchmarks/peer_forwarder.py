@@ -11,7 +11,7 @@ directly (``udpout://``, no peer rule), on one in-process mock vehicle streaming
   this process too, the same in both modes; the difference is the forwarder's), and, with the
   forwarder, its CPU per frame forwarded (the difference divided by the frames).
 
-Prints one JSON line per mode. Run: ``python benchmarks/peer_forwarder.py`` (about 30 s).
+Prints one JSON line per mode (a tqdm bar on stderr). Run: ``python benchmarks/peer_forwarder.py`` (about 30 s).
 """
 
 from __future__ import annotations
@@ -19,10 +19,13 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import math
+import sys
 import time
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from controller.links import mavsdk_link
 from controller.links.base import make_backend
@@ -30,7 +33,8 @@ from controller.model.mission import VehicleLink
 from sitl_mock.swarm import MockSwarm
 
 
-async def _measure(mode: str, args: argparse.Namespace) -> dict[str, Any]:
+async def _measure(mode: str, args: argparse.Namespace, bar: Any) -> dict[str, Any]:
+    """One mode's figures; ``bar`` (tqdm) advances per param trip and per second of the CPU window."""
     swarm = MockSwarm(count=1, base_port=None, ekf_warmup_s=0.0).start()
     original = mavsdk_link.MavsdkBackend._peer_locked
     if mode == "direct":
@@ -50,9 +54,13 @@ async def _measure(mode: str, args: argparse.Namespace) -> dict[str, Any]:
             t0 = time.perf_counter()
             await b.get_param(1, "WPNAV_SPEED", 1)
             trips.append((time.perf_counter() - t0) * 1e3)
+            bar.update(1)
         frames0 = sum(f.to_mavsdk + f.to_vehicle for f in getattr(b, "forwarders", []))
         cpu0, wall0 = time.process_time(), time.monotonic()
-        await asyncio.sleep(args.seconds)
+        # the window in whole seconds of sleep (the bar's few updates cost both modes alike)
+        for _ in range(math.ceil(args.seconds)):
+            await asyncio.sleep(args.seconds / math.ceil(args.seconds))
+            bar.update(1)
         cpu_per_s = (time.process_time() - cpu0) / (time.monotonic() - wall0)
         frames = sum(f.to_mavsdk + f.to_vehicle for f in getattr(b, "forwarders", [])) - frames0
         await b.close()
@@ -70,7 +78,10 @@ def main() -> None:
     parser.add_argument("--params", type=int, default=200, help="param round trips timed (default 200)")
     parser.add_argument("--seconds", type=float, default=8.0, help="CPU window, wall s (default 8)")
     args = parser.parse_args()
-    rows = [asyncio.run(_measure(mode, args)) for mode in ("direct", "forwarder")]
+    modes = ("direct", "forwarder")
+    with tqdm(total=len(modes) * (args.params + math.ceil(args.seconds)), desc="peer_forwarder", unit="step",
+              file=sys.stderr, dynamic_ncols=True) as bar:
+        rows = [asyncio.run(_measure(mode, args, bar)) for mode in modes]
     direct, fwd = rows
     if fwd["frames_forwarded_per_s"] > 0:
         fwd["forwarder_cpu_us_per_frame"] = round(

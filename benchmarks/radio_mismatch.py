@@ -11,7 +11,8 @@ on ``missions/paper.toml`` with ``reference_loss = "none"`` (eta not applied: th
 world the mission flies with ``radio.estimation = "off"`` and ``"on"``, and, for the parametric
 families, an informed run (the mission given the world's true exponents and reference loss, no
 estimation). One JSON line per world on stdout: the mock's worst true excess over a cap airborne,
-vehicle-seconds over a cap airborne, the true final flow, and the informed run's true flow.
+vehicle-seconds over a cap airborne, the true final flow, and the informed run's true flow; a tqdm
+bar of the flights on stderr.
 
     python benchmarks/radio_mismatch.py --worlds 2 [--families exponent,offset,shadowing] [--speedup 10] [--cap-risk P]
 """
@@ -29,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -73,13 +75,16 @@ def informed(mission: Mission, world: World) -> Mission:
                                                      carrier_hz=f_c, estimation="off"))
 
 
-def fly_once(mission: Mission, world: World, label: str) -> dict[str, Any]:
+def fly_once(mission: Mission, world: World, label: str, bar: Any) -> dict[str, Any]:
+    """One flight's figures; ``bar`` (tqdm) shows ``label`` while it flies and advances after it."""
     t0 = time.monotonic()
-    print(f"radio_mismatch: {label} ...", file=sys.stderr, flush=True)
+    bar.set_postfix_str(label)
     try:
         r = asyncio.run(fly(mission, progress=PROGRESS, world=world))
     except Exception as exc:  # noqa: BLE001 - a failed flight (overload: a timeout) is a line, not the end
         return {"error": f"{type(exc).__name__}: {exc}", "wall_s": round(time.monotonic() - t0, 1)}
+    finally:
+        bar.update(1)
     caps = r.get("true_caps_in_flight", {})
     return {"worst_excess_airborne_db": caps.get("worst_excess_airborne_db"),
             "vehicle_s_over_cap_airborne": caps.get("vehicle_s_over_cap_airborne"),
@@ -105,21 +110,25 @@ def main() -> int:
     global PROGRESS
     PROGRESS = args.progress
     base = base_mission(args.speedup, args.max_iterations, args.cap_risk)
-    for family in args.families.split(","):
+    families = args.families.split(",")
+    flights = sum(args.worlds * (2 if family == "shadowing" else 3) for family in families)
+    bar = tqdm(total=flights, desc="radio_mismatch", unit="flight", file=sys.stderr, dynamic_ncols=True)
+    for family in families:
         for k in range(args.first, args.first + args.worlds):
             truth = draw(family, k)
             line: dict[str, Any] = {"family": family, "world": k, "truth": dataclasses.asdict(truth)}
             for mode in ("off", "on"):
                 m = base.replace(radio=dataclasses.replace(base.radio, estimation=mode))
-                line[mode] = fly_once(m, World(m, truth), f"{family} {k} estimation {mode}")
+                line[mode] = fly_once(m, World(m, truth), f"{family} {k} estimation {mode}", bar)
             if family != "shadowing":
                 world = World(base, truth)
                 mi = informed(base, world)
-                line["informed"] = fly_once(mi, World(mi, ChannelTruth(seed=k)), f"{family} {k} informed")
+                line["informed"] = fly_once(mi, World(mi, ChannelTruth(seed=k)), f"{family} {k} informed", bar)
                 flow = line["informed"].get("true_final_flow_bps")
                 if flow and line["on"].get("true_final_flow_bps") is not None:
                     line["on_over_informed"] = line["on"]["true_final_flow_bps"] / flow
             print(json.dumps(line), flush=True)
+    bar.close()
     return 0
 
 

@@ -16,7 +16,7 @@ the machine is; ``cpu_overhead_percent_end_to_end`` (process CPU time, every thr
 ``rrd_file`` (the default batched logger writing an .rrd, what ``--rrd`` does), ``memory``
 (rerun's in-memory sink, no disk) and ``rrd_file_every_iteration`` (``flush_interval_s = 0``: one
 ``send_columns`` batch per iteration, the mission loop's situation, where the control period is
-seconds rather than milliseconds).
+seconds rather than milliseconds). A tqdm bar of the pairs of runs on stderr, updated between timings.
 
 Usage: ``python benchmarks/viz_overhead.py [--repeats 7] [--mission missions/paper.toml]``
 """
@@ -26,11 +26,14 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+from tqdm import tqdm
 
 from controller.model.mission import load_mission
 from controller.optim.planner import Planner
@@ -81,6 +84,7 @@ def main() -> None:
     _time_plain(mission)  # warm caches and imports
     for make in cases.values():
         _time_logged(mission, make)
+    bar = tqdm(total=len(cases) * args.repeats, desc="viz_overhead", unit="pair", file=sys.stderr, dynamic_ncols=True)
     for name, make in cases.items():
         plain, plain_cpu, loop, whole, whole_cpu = [], [], [], [], []
         n_it = 0
@@ -93,6 +97,7 @@ def main() -> None:
             loop.append(tl)
             whole.append(tw)
             whole_cpu.append(cw)
+            bar.update(1)   # between pairs: nothing of the bar's inside a timing
         tp, tl, tw = statistics.median(plain), statistics.median(loop), statistics.median(whole)
         cp, cw = statistics.median(plain_cpu), statistics.median(whole_cpu)
         print(json.dumps({"case": name, "iterations": n_it, "ips_without": round(n_it / tp, 1),
@@ -102,6 +107,7 @@ def main() -> None:
                           "logging_cpu_ms_per_iteration": round(1e3 * (cw - cp) / n_it, 3),
                           "ms_per_iteration_without": round(1e3 * tp / n_it, 3),
                           "ms_per_iteration_with": round(1e3 * tl / n_it, 3)}), flush=True)
+    bar.close()
 
 
 if __name__ == "__main__":
