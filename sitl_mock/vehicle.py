@@ -109,7 +109,10 @@ def ground_curvature(lat_deg: float, alt_m: float) -> tuple[float, float]:
 
     Returns ``(c_e, c_n)`` in 1/m: the surface is at ``z = -(c_e x**2 + c_n y**2)`` (ENU metres),
     with ``c = 1 / (2 (R + h))`` for the prime-vertical radius along east and the meridian radius
-    along north (within 2 micrometres of the exact surface at 3.2 km).
+    along north (within 2 micrometres of the exact surface at 3.2 km). This is SITL's ground
+    (libraries/SITL/SIM_Aircraft.cpp): ``Aircraft::hagl`` measures height from ``ground_level``, the
+    home altitude, and ``ground_height_difference`` is 0 without terrain, so the ground is at home's
+    altitude everywhere, which the tangent plane leaves behind with the distance.
     """
     a, f = 6378137.0, 1.0 / 298.257223563
     e2 = f * (2.0 - f)
