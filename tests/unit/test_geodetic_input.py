@@ -1,7 +1,8 @@
 """Geodetic positions and sites files in a mission (controller/model/geodetic_input.py).
 
 - ``missions/field_geodetic.toml`` (lat/lon, SIs from a GeoJSON file) loads to the nodes of its ENU
-  twin ``missions/field_enu.toml`` within a millimetre, caps per site included;
+  twin ``missions/field_enu.toml`` within a millimetre, caps per site included, and its model run
+  (``skyrelay sim``, the default objective) visits the twin's placements within 1 cm;
 - ``agl_m`` is above the origin's altitude, ``alt_m`` AMSL, both through frames.py's exact transform;
 - a CSV of sites with per-site caps and powers, and a default from the mission for blank cells;
 - every bad input is one line naming the dotted key: a bad file, a point beyond 100 km, a missing
@@ -10,10 +11,12 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+from support.bad_input import run_cli
 
 from controller.core.errors import InputError
 from controller.core.frames import GeoOrigin
@@ -68,6 +71,24 @@ def test_the_geodetic_example_is_its_enu_twin() -> None:
     np.testing.assert_array_equal(geo.interference.si_power_dbm, enu.interference.si_power_dbm)
 
 
+def test_the_geodetic_examples_model_run_is_its_enu_twins(tmp_path: Path) -> None:
+    """Algorithm 1 under the default objective, every iteration: the same placements within 1 cm."""
+    runs = {}
+    for name in ("enu", "geodetic"):
+        out = tmp_path / f"{name}.json"
+        rc, _, err = run_cli(["sim", str(MISSIONS / f"field_{name}.toml"), "--out", str(out)])
+        assert rc == 0, err
+        runs[name] = json.loads(out.read_text())
+    enu, geo = runs["enu"], runs["geodetic"]
+    assert geo["objective"] == enu["objective"] == "flow" and geo["iterations"] == enu["iterations"] >= 2
+    assert [h["iteration"] for h in geo["history"]] == [h["iteration"] for h in enu["history"]]
+    for g, e in zip(geo["history"], enu["history"], strict=True):
+        assert np.linalg.norm(np.subtract(g["uav_positions_m"], e["uav_positions_m"]), axis=1).max() < 0.01
+    assert np.linalg.norm(np.subtract(geo["uav_positions_m"], enu["uav_positions_m"]), axis=1).max() < 0.01
+    assert geo["max_flow_bps"] == pytest.approx(enu["max_flow_bps"], rel=1e-6)
+    assert geo["caps_hold"] is enu["caps_hold"] is True
+
+
 def test_agl_is_above_the_origin_and_alt_is_amsl(tmp_path: Path) -> None:
     lat, lon, _ = _geo([150.0, -80.0, 0.0])
     agl = load_mission(_mission(tmp_path, bs=f"{{ lat_deg = {lat!r}, lon_deg = {lon!r}, agl_m = 15.0 }}"))
@@ -78,6 +99,14 @@ def test_agl_is_above_the_origin_and_alt_is_amsl(tmp_path: Path) -> None:
     np.testing.assert_allclose(agl.bs_m[:2], [150.0, -80.0], atol=1e-3)
     drop_m = (150.0**2 + 80.0**2) / (2 * 6_371_000.0)
     assert agl.bs_m[2] == pytest.approx(15.0 - drop_m, abs=2e-4)
+
+
+def test_enu_lists_and_geodetic_tables_mix_in_one_list(tmp_path: Path) -> None:
+    lat, lon, alt = _geo([70.0, 55.0, 20.0])
+    m = load_mission(_mission(tmp_path, interference=f"si_m = [[40.0, -30.0, 20.0], {{ lat_deg = {lat!r}, "
+                              f"lon_deg = {lon!r}, alt_m = {alt!r} }}, [110.0, -20.0, 18.0]]"))
+    np.testing.assert_allclose(m.interference.si_m, [[40.0, -30.0, 20.0], [70.0, 55.0, 20.0], [110.0, -20.0, 18.0]],
+                               atol=1e-6)
 
 
 def test_sites_from_csv_with_per_site_values_and_a_mission_default(tmp_path: Path) -> None:
