@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import minimize
+from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -352,6 +353,8 @@ def main(argv: list[str] | None = None) -> int:
     base = load_mission(PAPER)
     print(json.dumps({"gradient_check_rel": float(f"{check_gradient(base):.3g}")}), flush=True)
     rows = []
+    bar = tqdm(total=len(args.readings) * len(args.layouts), desc="optimality", unit="case", file=sys.stderr,
+               dynamic_ncols=True)  # stdout keeps the JSON lines
     for reading in args.readings:
         for seed in args.layouts:
             m = layout_mission(base, seed).replace(radio=dataclasses.replace(base.radio, reference_loss=reading))
@@ -360,6 +363,8 @@ def main(argv: list[str] | None = None) -> int:
                 row.pop("reference_positions_m")
             rows.append(row)
             print(json.dumps(row), flush=True)
+            bar.update(1)
+    bar.close()
     ratios = [r["ratio"] for r in rows if r["ratio"] is not None]
     paper = [r["paper_rule_ratio"] for r in rows if r["paper_rule_ratio"] is not None]
     print(json.dumps({"summary": "all", "cases": len(rows), "ratio_mean": round(statistics.mean(ratios), 4),

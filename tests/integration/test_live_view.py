@@ -8,8 +8,9 @@ live can be read back with rerun's reader and compared with the ``.rrd`` written
   same rows as the file (both sinks at once, rerun's ``set_sinks``);
 - ``skyrelay run --connect URL --rrd FILE`` (a short flight on the embedded mock): the same, with the
   measured max flow of every flown iteration;
-- ``skyrelay sim --spawn``: no display here, so ``rerun`` on the PATH is a stub that records how it
-  was started and runs that same headless relay on the port it was given; the data arrive there;
+- ``skyrelay sim --spawn`` and ``skyrelay run --spawn``: no display here, so ``rerun`` on the PATH is a
+  stub that records how it was started and runs that same headless relay on the port it was given;
+  the data arrive there;
 - a viewer that is not there costs the live view only: the run exits 0 and the ``.rrd`` is complete;
 - a URL rerun cannot use, or ``--spawn`` with ``--connect``, is one line and exit 2 before any work.
 """
@@ -129,8 +130,9 @@ def test_run_streams_the_flight_live_and_writes_the_rrd(tmp_path: Path) -> None:
     assert len(saved_contents.temporal[measured]["Scalars:scalars"]) == 2  # the two flown iterations
 
 
-def test_spawn_starts_the_viewer_on_the_path_and_streams_to_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-                                                              ) -> None:
+@pytest.mark.parametrize("command", ["sim", "run"])
+def test_spawn_starts_the_viewer_on_the_path_and_streams_to_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                              command: str) -> None:
     port, live, argv_file = _free_port(), tmp_path / "live.rrd", tmp_path / "viewer-argv"
     stub_dir = tmp_path / "bin"
     stub_dir.mkdir()
@@ -146,8 +148,13 @@ os.execv({str(RERUN)!r}, [{str(RERUN)!r}, "--port", port, "--save", {str(live)!r
     monkeypatch.setenv("PATH", f"{stub_dir}{os.pathsep}{os.environ['PATH']}")
     monkeypatch.setattr(viz, "SPAWN_PORT", port)
     saved = tmp_path / "saved.rrd"
+    mission = _mission(tmp_path)
+    extra: list[str] = []
+    if command == "run":  # a short flight on the embedded mock, ending in a hold
+        mission.write_text(mission.read_text().replace('end_action = "land"', 'end_action = "hold"'))
+        extra = ["--log", str(tmp_path / "f.jsonl"), "--max-iterations", "2"]
     try:
-        assert main(["sim", str(_mission(tmp_path)), "--out", str(tmp_path / "r.json"), "--rrd", str(saved),
+        assert main([command, str(mission), "--out", str(tmp_path / "r.json"), "--rrd", str(saved), *extra,
                      "--spawn"]) == 0
     finally:
         if argv_file.exists():  # the viewer rerun started (detached): this test's own, by its pid
