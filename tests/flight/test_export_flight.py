@@ -6,6 +6,8 @@ One short flight of ``missions/field_geodetic.toml`` on the embedded mock, then:
   (every element in the KML 2.2 namespace), the plan against QGroundControl's loader rules (the keys,
   types and versions PlanMasterController, MissionController, GeoFenceController, QGCFencePolygon and
   RallyPointController check);
+- the GeoJSON and the KML opened by GDAL (through pyogrio: the GeoJSON and LIBKML drivers QGIS and
+  ogr2ogr read them with), every feature's role, fields and vertices as GDAL returns them;
 - every exported point, converted back through ``frames.py``, is the result's (final placement,
   BS, UE, SIs with their caps, geofence corners) or the flight log's (tracks) within 1 cm.
 """
@@ -14,13 +16,16 @@ from __future__ import annotations
 
 import json
 import shutil
+import struct
 from pathlib import Path
 from typing import Any
 from xml.etree import ElementTree as ET
 
 import geojson  # type: ignore[import-untyped]
 import numpy as np
+import pyogrio  # type: ignore[import-untyped]
 import pytest
+from pyogrio.raw import read as ogr_read  # type: ignore[import-untyped]
 
 from controller.__main__ import main
 from controller.core.frames import GeoOrigin
@@ -210,6 +215,84 @@ def test_plan_of_one_vehicle_is_its_flown_route(flight: Flight) -> None:
     assert np.abs(pts - flight.track(sysid)).max() < CM
 
 
+def _wkb_vertices(wkb: bytes) -> np.ndarray:
+    """The vertices ``(k, 3)`` (lon, lat, alt; alt NaN for 2D) of a WKB Point, LineString or Polygon (all rings)."""
+    order = "<" if wkb[0] == 1 else ">"
+    (kind,) = struct.unpack_from(order + "I", wkb, 1)
+    if kind & 0x80000000:  # GDAL's 2.5D flag
+        base, dim = kind & 0xFF, 3
+    else:  # ISO: 1001 Point Z, 1002 LineString Z, ...
+        base, dim = kind % 1000, 3 if kind // 1000 in (1, 3) else 2
+    at = 5
+
+    def points(n: int) -> list[tuple[float, ...]]:
+        nonlocal at
+        vals = struct.unpack_from(order + "d" * (n * dim), wkb, at)
+        at += 8 * n * dim
+        return [tuple(vals[k * dim:(k + 1) * dim]) + ((np.nan,) if dim == 2 else ()) for k in range(n)]
+
+    def count() -> int:
+        nonlocal at
+        (n,) = struct.unpack_from(order + "I", wkb, at)
+        at += 4
+        return int(n)
+
+    if base == 1:
+        out = points(1)
+    elif base == 2:
+        out = points(count())
+    elif base == 3:
+        out = [p for _ in range(count()) for p in points(count())]
+    else:
+        raise AssertionError(f"unexpected WKB geometry type {kind}")
+    return np.array(out, dtype=float)
+
+
+def _gdal_features(path: Path) -> dict[str, list[tuple[dict[str, Any], np.ndarray]]]:
+    """Every feature GDAL reads from ``path``, by its ``role`` field: (fields, vertices lon/lat/alt)."""
+    out: dict[str, list[tuple[dict[str, Any], np.ndarray]]] = {}
+    for layer, _ in pyogrio.list_layers(path):
+        meta, _, geoms, values = ogr_read(path, layer=layer)
+        assert meta["crs"] == "EPSG:4326"
+        names = list(meta["fields"])
+        for k, wkb in enumerate(geoms):
+            fields = {n: values[j][k] for j, n in enumerate(names)}
+            out.setdefault(str(fields["role"]), []).append((fields, _wkb_vertices(bytes(wkb))))
+    return out
+
+
+@pytest.mark.parametrize(("fmt", "driver"), [("geojson", "GeoJSON"), ("kml", "LIBKML")])
+def test_gdal_opens_the_geojson_and_the_kml_and_reads_every_position_back(flight: Flight, tmp_path: Path, fmt: str,
+                                                                           driver: str) -> None:
+    path = tmp_path / f"export.{fmt}"
+    path.write_bytes(flight.export(fmt))
+    assert pyogrio.read_info(path, layer=pyogrio.list_layers(path)[0][0])["driver"] == driver
+    feats = _gdal_features(path)
+    r = flight.result
+
+    def enu(vertices: np.ndarray) -> np.ndarray:
+        return np.array([flight.enu(lat, lon, alt) for lon, lat, alt in vertices])
+
+    (bs,), (ue,) = feats["bs"], feats["ue"]
+    assert np.linalg.norm(enu(bs[1])[0] - r["bs"]) < CM and np.linalg.norm(enu(ue[1])[0] - r["ue"]) < CM
+    uavs = feats["uav"]
+    assert [int(float(f["sysid"])) for f, _ in uavs] == r["sysids"]
+    for (_, xyz), pos in zip(uavs, r["measured_uav_positions_m"], strict=True):
+        assert np.linalg.norm(enu(xyz)[0] - pos) < CM
+    sis = feats["si"]
+    assert [float(f["i_th_dbm"]) for f, _ in sis] == r["i_th_dbm"]
+    for (_, xyz), pos in zip(sis, r["si"], strict=True):
+        assert np.linalg.norm(enu(xyz)[0] - pos) < CM
+    tracks = {int(float(f["sysid"])): xyz for f, xyz in feats["track"]}
+    assert sorted(tracks) == sorted(r["sysids"])
+    for sysid, xyz in tracks.items():
+        assert np.abs(enu(xyz) - flight.track(sysid)).max() < CM
+    (_, ring), = feats["geofence"]
+    assert len(ring) == 5 and np.array_equal(ring[0], ring[-1], equal_nan=True)
+    corners = np.array([flight.enu(lat, lon, flight.origin.alt_m)[:2] for lon, lat, _ in ring[:4]])
+    assert np.abs(corners - flight.fence_corners_m()).max() < CM
+
+
 def test_the_committed_examples_parse(monkeypatch: pytest.MonkeyPatch) -> None:
     """docs/examples: the paper mission's plan, KML and GeoJSON as ``skyrelay export`` wrote them."""
     examples = ROOT / "docs" / "examples"
@@ -223,3 +306,8 @@ def test_the_committed_examples_parse(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(geojson.geometry, "DEFAULT_PRECISION", 9)
     doc = geojson.loads((examples / "paper.geojson").read_text())
     assert doc.is_valid, doc.errors()
+    for name, driver in (("paper.kml", "LIBKML"), ("paper.geojson", "GeoJSON")):  # and GDAL opens both
+        path = examples / name
+        assert pyogrio.read_info(path, layer=pyogrio.list_layers(path)[0][0])["driver"] == driver
+        feats = _gdal_features(path)
+        assert len(feats["uav"]) == 8 and len(feats["si"]) == 7 and len(feats["track"]) == 8, name
