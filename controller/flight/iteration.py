@@ -83,13 +83,16 @@ class ControlIteration:
         # cap: Planner.step's default, what Planner.run passes); the powers the vehicles transmit
         # (min-power stage, deadband) are an output of the iteration, not the step's input.
         await radio.refresh(measured, sysids)
+        hold_margin_m = math.nan
         if isinstance(planner, FlowPlanner):
             # the flow planner plans the caps over the tracking margin the power rule holds them over
-            planner.set_hold_margin(caps.power.margin_m)
+            hold_margin_m = caps.power.margin_m
+            planner.set_hold_margin(hold_margin_m)
         if isinstance(planner, FlowPlanner) and planner.needs_search(measured):
             # the flow planner's whole search again (a vehicle lost or back, a stray transmitter):
             # off the event loop, as before the first leg, so heartbeats and the watchdog keep running
             ctx.event("phase", phase="plan_search")
+            ctx.event("search_from", from_m=measured.tolist(), hold_margin_m=hold_margin_m)
             await ctx.worker.prepare(planner, measured)
         cpu_plan = time.thread_time()
         result = planner.advance(measured)
@@ -155,6 +158,7 @@ class ControlIteration:
             flown_worst_margin_db=caps.cap_watch.iterations.get(k, math.inf),
             measured_max_flow_bps=measured_flow, reported_max_flow_bps=reported_flow,
             radio_gains_db=radio.gains_view(sysids, here_m),
+            hold_margin_m=hold_margin_m,
         )
         return record, result
 

@@ -186,6 +186,9 @@ class MissionLoop:
                 measured, _ = self.backend.positions(list(self.active))
                 self.planner.set_hold_margin(self.caps.power.margin_m)  # as each iteration does
                 self.event("phase", phase="plan_search")
+                # where the search starts and the margin it plans over (the log's, not the console's):
+                # a replay of the flight log repeats the search
+                self.event("search_from", from_m=measured.tolist(), hold_margin_m=self.caps.power.margin_m)
                 await self.worker.prepare(self.planner, measured)
             out = await self.ending.finish(await self._iterate())
             # nobody left behind silently: who is still armed in the air, where and why (skyrelay run

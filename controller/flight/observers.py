@@ -71,6 +71,9 @@ class IterationRecord:
     #: per sysid, its strongest SI link's gain (dB) as measured, by the mission's law, by the
     #: estimate, and the estimate's standard deviation there (controller.flight.radio_estimation)
     radio_gains_db: dict[int, dict[str, float]] | None = None
+    #: the tracking margin (m) the flow planner planned this iteration's caps over (its
+    #: ``set_hold_margin``); NaN for the other planners
+    hold_margin_m: float = math.nan
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -96,6 +99,7 @@ class IterationRecord:
             "planner_cpu_s": self.planner_cpu_s,
             "events": self.events,
             "flown_worst_margin_db": self.flown_worst_margin_db,
+            "hold_margin_m": self.hold_margin_m,
         }
 
 
