@@ -55,7 +55,7 @@ __all__ = [
 
 APPLICATION_ID = "skyrelay"
 #: Where ``--connect`` streams without a URL: a viewer started with plain ``rerun`` (rerun's default).
-DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
+DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/relay"
 #: The port ``--spawn`` starts the viewer on (rerun's default, so a viewer already open is reused).
 SPAWN_PORT = 9876
 
@@ -145,7 +145,7 @@ class RerunLogger:
     spawn:
         Open a rerun viewer and stream to it.
     connect:
-        Stream to the rerun viewer or relay already listening at this URL (``rerun+http://HOST:PORT/proxy``);
+        Stream to the rerun viewer or relay already listening at this URL (``rerun+http://HOST:PORT/relay``);
         ``""`` for rerun's default, :data:`DEFAULT_CONNECT_URL`. Alongside ``rrd_path`` both sinks get
         every message (``set_sinks``); a viewer that cannot be reached costs the live view only.
     recording_id:
@@ -197,13 +197,13 @@ class RerunLogger:
             # start the viewer without connecting, so file and viewer sinks can be set together
             # (rerun reuses a viewer already listening on the port)
             self.recording.spawn(port=SPAWN_PORT, connect=False)
-            sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{SPAWN_PORT}/proxy"))
+            sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{SPAWN_PORT}/relay"))
         self.connect_url = (connect or DEFAULT_CONNECT_URL) if connect is not None else None
         if self.connect_url is not None:
             try:
                 sinks.append(rr.GrpcSink(self.connect_url))
             except (RuntimeError, ValueError) as exc:
-                raise InputError("--connect", self.connect_url, "a rerun URL rerun+http://HOST:PORT/proxy "
+                raise InputError("--connect", self.connect_url, "a rerun URL rerun+http://HOST:PORT/relay "
                                  f"({str(exc).splitlines()[0]})") from None
         if sinks:
             self.recording.set_sinks(*sinks, default_blueprint=mission_blueprint(mission))

@@ -106,11 +106,24 @@ def _same_recording(live: RrdContents, saved: RrdContents) -> None:
             == saved.temporal["/metrics/max_flow_bps"]["Scalars:scalars"])
 
 
-def test_connect_streams_to_rerun_and_the_rrd_is_written_too(tmp_path: Path) -> None:
+@pytest.mark.parametrize("path", ["relay", "proxy"])  # rerun's path, and the older one it still accepts
+def test_connect_streams_to_rerun_and_the_rrd_is_written_too(tmp_path: Path, path: str) -> None:
     port, live, saved = _free_port(), tmp_path / "live.rrd", tmp_path / "saved.rrd"
     with rerun_relay(port, live):
         assert main(["sim", str(_mission(tmp_path)), "--out", str(tmp_path / "r.json"), "--rrd", str(saved),
-                     "--connect", f"rerun+http://127.0.0.1:{port}/proxy"]) == 0
+                     "--connect", f"rerun+http://127.0.0.1:{port}/{path}"]) == 0
+    _same_recording(read_rrd(live), read_rrd(saved))
+
+
+def test_a_bare_connect_streams_to_the_default_url(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--connect`` without a URL: rerun's default (``rerun+http://127.0.0.1:9876/relay``, where a plain
+    ``rerun`` listens), here moved to a free port so the test stays off the fixed one."""
+    assert viz.DEFAULT_CONNECT_URL == "rerun+http://127.0.0.1:9876/relay"
+    port, live, saved = _free_port(), tmp_path / "live.rrd", tmp_path / "saved.rrd"
+    monkeypatch.setattr(viz, "DEFAULT_CONNECT_URL", f"rerun+http://127.0.0.1:{port}/relay")
+    with rerun_relay(port, live):
+        assert main(["sim", str(_mission(tmp_path)), "--out", str(tmp_path / "r.json"), "--rrd", str(saved),
+                     "--connect"]) == 0
     _same_recording(read_rrd(live), read_rrd(saved))
 
 
@@ -121,7 +134,7 @@ def test_run_streams_the_flight_live_and_writes_the_rrd(tmp_path: Path) -> None:
     mission.write_text(mission.read_text().replace('end_action = "land"', 'end_action = "hold"'))
     with rerun_relay(port, live):
         assert main(["run", str(mission), "--out", str(tmp_path / "r.json"), "--log", str(tmp_path / "f.jsonl"),
-                     "--max-iterations", "2", "--rrd", str(saved), "--connect", f"rerun+http://127.0.0.1:{port}/proxy"]
+                     "--max-iterations", "2", "--rrd", str(saved), "--connect", f"rerun+http://127.0.0.1:{port}/relay"]
                     ) == 0
     live_contents, saved_contents = read_rrd(live), read_rrd(saved)
     _same_recording(live_contents, saved_contents)
@@ -173,13 +186,13 @@ def test_a_viewer_that_is_not_there_costs_only_the_live_view(tmp_path: Path, cap
                                                             ) -> None:
     saved = tmp_path / "saved.rrd"
     assert main(["sim", str(_mission(tmp_path)), "--out", str(tmp_path / "r.json"), "--rrd", str(saved),
-                 "--connect", f"rerun+http://127.0.0.1:{_free_port()}/proxy"]) == 0
+                 "--connect", f"rerun+http://127.0.0.1:{_free_port()}/relay"]) == 0
     assert "rerun viewer:" in capsys.readouterr().err
     assert _iterations(read_rrd(saved))[:2] == [0, 1]
 
 
 @pytest.mark.parametrize(("extra", "expected"), [
-    (["--connect", "http://127.0.0.1:9876/proxy"], "--connect = 'http://127.0.0.1:9876/proxy': expected a rerun URL"),
+    (["--connect", "http://127.0.0.1:9876/relay"], "--connect = 'http://127.0.0.1:9876/relay': expected a rerun URL"),
     (["--spawn", "--connect"], "expected either --spawn (a new viewer) or --connect (a running one)"),
 ])
 def test_bad_live_view_options_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str],
