@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support.bad_input import run_cli
+from support.bad_input import assert_one_line_error, run_cli
 
 from controller.core.errors import InputError
 from controller.core.frames import GeoOrigin
@@ -175,6 +175,24 @@ def test_bad_geodetic_input_is_one_line_naming_the_key(tmp_path: Path, bs: str, 
                                                        files: dict[str, str], key: str, expected: str) -> None:
     text = _error(_mission(tmp_path, bs=bs, interference=interference, files=files))
     assert text.startswith(f"{tmp_path / 'm.toml'}: {key} = ") and expected in text, text
+
+
+@pytest.mark.parametrize(("bs", "interference", "files", "key", "value"), [
+    ("[0.0, 0.0, 15.0]", 'sites = "s.geojson"', {"s.geojson": "{not json"}, "interference.sites", "s.geojson"),
+    ("{ lat_deg = 36.8, lon_deg = -78.696, alt_m = 100.0 }", "si_m = []", {}, "nodes.bs_m", "36.8"),
+    ("[0.0, 0.0, 15.0]", 'sites = "s.csv"', {"s.csv": "lat_deg,alt_m\n35.7,120\n"}, "interference.sites",
+     "s.csv"),
+])
+@pytest.mark.parametrize("command", ["sim", "run"])
+def test_the_commands_refuse_bad_geodetic_input_in_one_line(tmp_path: Path, bs: str, interference: str,
+                                                            files: dict[str, str], key: str, value: str,
+                                                            command: str) -> None:
+    """What a user meets: exit 2, one line naming the key and the value, nothing written, nothing flown."""
+    out = tmp_path / "r.json"
+    rc, _, err = run_cli([command, str(_mission(tmp_path, bs=bs, interference=interference, files=files)),
+                          "--out", str(out)])
+    assert_one_line_error(rc, err, key, value)
+    assert not out.exists()
 
 
 def test_the_validation_still_checks_the_converted_values(tmp_path: Path) -> None:
