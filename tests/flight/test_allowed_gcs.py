@@ -5,9 +5,10 @@ MAVProxy 1.8.75 (the real program in a subprocess, one ``--master`` per vehicle 
 controller starts, as a pilot's station is on the field:
 
 - with its system id in ``vehicles.allowed_gcs`` the flight completes with every vehicle, the
-  station recorded as ``known_gcs`` and never as ``other_gcs``;
+  station recorded as ``known_gcs`` and never as ``other_gcs`` (on both backends, pymavlink and MAVSDK);
 - with an id the mission does not know, ``other_gcs = "refuse"`` (the default) refuses the swarm
-  before any mode change or arming, one line naming the station (parameters: see the test);
+  before any mode change or arming, one line naming the station (parameters: see the test), on both
+  backends;
 - the pilot's mode change (MAVProxy's ``mode LOITER`` on one vehicle) still takes that vehicle out of
   the chain, as it does without the key, and the flight goes on with the others.
 """
@@ -110,12 +111,13 @@ def _params(vehicle: Any) -> dict[str, float]:
     return {spec.name: value for _, spec, value in vehicle.params.items()}
 
 
-def _with_pilot(mission: Mission, tmp_path: Path, scenario: Any) -> tuple[Any, MockSwarm]:
+def _with_pilot(mission: Mission, tmp_path: Path, scenario: Any, backend_name: str = "pymavlink"
+                ) -> tuple[Any, MockSwarm]:
     swarm = MockSwarm(mission=mission, base_port=None, speedup=SPEEDUP, ekf_warmup_s=0.5).start()
     pilot = Pilot(list(swarm.ports), PILOT_SYSID, tmp_path)
     try:
         pilot.expect(r"Detected vehicle \d+:1")  # connected and heartbeating before the controller starts
-        backend = make_backend("pymavlink", mission.origin, ack_timeout_s=0.3, retries=5,
+        backend = make_backend(backend_name, mission.origin, ack_timeout_s=0.3, retries=5,
                                gcs_heartbeat_period_s=0.2)
         loop = MissionLoop(mission, backend, swarm_links(swarm, mission.uav_sysids), time_scale=SPEEDUP)
         return asyncio.run(scenario(loop, pilot, swarm)), swarm
@@ -124,13 +126,14 @@ def _with_pilot(mission: Mission, tmp_path: Path, scenario: Any) -> tuple[Any, M
         swarm.stop()
 
 
-def test_a_flight_with_an_allowed_mavproxy_station_completes(tmp_path: Path) -> None:
+@pytest.mark.parametrize("backend_name", ["pymavlink", "mavsdk"])
+def test_a_flight_with_an_allowed_mavproxy_station_completes(tmp_path: Path, backend_name: str) -> None:
     mission = _mission(tmp_path, f"[[{PILOT_SYSID}, 230]]")  # MAVProxy's default component id
 
     async def scenario(loop: MissionLoop, pilot: Pilot, swarm: MockSwarm) -> tuple[dict[str, Any], MissionLoop]:
         return await loop.run(), loop
 
-    (result, loop), _ = _with_pilot(mission, tmp_path, scenario)
+    (result, loop), _ = _with_pilot(mission, tmp_path, scenario, backend_name)
     assert result["iterations_flown"] >= 1 and sorted(result["sysids"]) == sorted(mission.uav_sysids)
     assert not result["lost_sysids"]
     kinds = [e["kind"] for e in loop.events]
@@ -139,7 +142,8 @@ def test_a_flight_with_an_allowed_mavproxy_station_completes(tmp_path: Path) -> 
     assert known and {(e["other_sysid"], e["other_compid"]) for e in known} == {(PILOT_SYSID, 230)}
 
 
-def test_an_unknown_station_is_refused_before_anything_is_written(tmp_path: Path) -> None:
+@pytest.mark.parametrize("backend_name", ["pymavlink", "mavsdk"])
+def test_an_unknown_station_is_refused_before_anything_is_written(tmp_path: Path, backend_name: str) -> None:
     # the mission knows a station, but not this one (another system id; and a component of the same id
     # that is not MAVProxy's would not match either)
     mission = _mission(tmp_path, f"[{PILOT_SYSID + 1}, [{PILOT_SYSID}, 190]]")
@@ -152,7 +156,7 @@ def test_an_unknown_station_is_refused_before_anything_is_written(tmp_path: Path
             await loop.run()
         return str(info.value), loop
 
-    (line, loop), swarm = _with_pilot(mission, tmp_path, scenario)
+    (line, loop), swarm = _with_pilot(mission, tmp_path, scenario, backend_name)
     assert f"another ground station (system id {PILOT_SYSID})" in line and "\n" not in line
     phases = [e.get("phase") for e in loop.events if e["kind"] == "phase"]
     assert "guided" not in phases and "arm_and_takeoff" not in phases and "adopt" not in phases
