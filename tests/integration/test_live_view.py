@@ -8,8 +8,9 @@ live can be read back with rerun's reader and compared with the ``.rrd`` written
   same rows as the file (both sinks at once, rerun's ``set_sinks``);
 - ``skyrelay run --connect URL --rrd FILE`` (a short flight on the embedded mock): the same, with the
   measured max flow of every flown iteration;
-- ``skyrelay sim --spawn``: no display here, so ``rerun`` on the PATH is a stub that records how it
-  was started and runs that same headless relay on the port it was given; the data arrive there;
+- ``skyrelay sim --spawn`` and ``skyrelay run --spawn``: no display here, so ``rerun`` on the PATH is a
+  stub that records how it was started and runs that same headless relay on the port it was given;
+  the data arrive there;
 - a viewer that is not there costs the live view only: the run exits 0 and the ``.rrd`` is complete;
 - a URL rerun cannot use, or ``--spawn`` with ``--connect``, is one line and exit 2 before any work.
 """
@@ -105,11 +106,24 @@ def _same_recording(live: RrdContents, saved: RrdContents) -> None:
             == saved.temporal["/metrics/max_flow_bps"]["Scalars:scalars"])
 
 
-def test_connect_streams_to_rerun_and_the_rrd_is_written_too(tmp_path: Path) -> None:
+@pytest.mark.parametrize("path", ["relay", "proxy"])  # rerun's path, and the older one it still accepts
+def test_connect_streams_to_rerun_and_the_rrd_is_written_too(tmp_path: Path, path: str) -> None:
     port, live, saved = _free_port(), tmp_path / "live.rrd", tmp_path / "saved.rrd"
     with rerun_relay(port, live):
         assert main(["sim", str(_mission(tmp_path)), "--out", str(tmp_path / "r.json"), "--rrd", str(saved),
-                     "--connect", f"rerun+http://127.0.0.1:{port}/proxy"]) == 0
+                     "--connect", f"rerun+http://127.0.0.1:{port}/{path}"]) == 0
+    _same_recording(read_rrd(live), read_rrd(saved))
+
+
+def test_a_bare_connect_streams_to_the_default_url(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--connect`` without a URL: rerun's default (``rerun+http://127.0.0.1:9876/relay``, where a plain
+    ``rerun`` listens), here moved to a free port so the test stays off the fixed one."""
+    assert viz.DEFAULT_CONNECT_URL == "rerun+http://127.0.0.1:9876/relay"
+    port, live, saved = _free_port(), tmp_path / "live.rrd", tmp_path / "saved.rrd"
+    monkeypatch.setattr(viz, "DEFAULT_CONNECT_URL", f"rerun+http://127.0.0.1:{port}/relay")
+    with rerun_relay(port, live):
+        assert main(["sim", str(_mission(tmp_path)), "--out", str(tmp_path / "r.json"), "--rrd", str(saved),
+                     "--connect"]) == 0
     _same_recording(read_rrd(live), read_rrd(saved))
 
 
@@ -120,7 +134,7 @@ def test_run_streams_the_flight_live_and_writes_the_rrd(tmp_path: Path) -> None:
     mission.write_text(mission.read_text().replace('end_action = "land"', 'end_action = "hold"'))
     with rerun_relay(port, live):
         assert main(["run", str(mission), "--out", str(tmp_path / "r.json"), "--log", str(tmp_path / "f.jsonl"),
-                     "--max-iterations", "2", "--rrd", str(saved), "--connect", f"rerun+http://127.0.0.1:{port}/proxy"]
+                     "--max-iterations", "2", "--rrd", str(saved), "--connect", f"rerun+http://127.0.0.1:{port}/relay"]
                     ) == 0
     live_contents, saved_contents = read_rrd(live), read_rrd(saved)
     _same_recording(live_contents, saved_contents)
@@ -129,8 +143,9 @@ def test_run_streams_the_flight_live_and_writes_the_rrd(tmp_path: Path) -> None:
     assert len(saved_contents.temporal[measured]["Scalars:scalars"]) == 2  # the two flown iterations
 
 
-def test_spawn_starts_the_viewer_on_the_path_and_streams_to_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-                                                              ) -> None:
+@pytest.mark.parametrize("command", ["sim", "run"])
+def test_spawn_starts_the_viewer_on_the_path_and_streams_to_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                              command: str) -> None:
     port, live, argv_file = _free_port(), tmp_path / "live.rrd", tmp_path / "viewer-argv"
     stub_dir = tmp_path / "bin"
     stub_dir.mkdir()
@@ -146,8 +161,13 @@ os.execv({str(RERUN)!r}, [{str(RERUN)!r}, "--port", port, "--save", {str(live)!r
     monkeypatch.setenv("PATH", f"{stub_dir}{os.pathsep}{os.environ['PATH']}")
     monkeypatch.setattr(viz, "SPAWN_PORT", port)
     saved = tmp_path / "saved.rrd"
+    mission = _mission(tmp_path)
+    extra: list[str] = []
+    if command == "run":  # a short flight on the embedded mock, ending in a hold
+        mission.write_text(mission.read_text().replace('end_action = "land"', 'end_action = "hold"'))
+        extra = ["--log", str(tmp_path / "f.jsonl"), "--max-iterations", "2"]
     try:
-        assert main(["sim", str(_mission(tmp_path)), "--out", str(tmp_path / "r.json"), "--rrd", str(saved),
+        assert main([command, str(mission), "--out", str(tmp_path / "r.json"), "--rrd", str(saved), *extra,
                      "--spawn"]) == 0
     finally:
         if argv_file.exists():  # the viewer rerun started (detached): this test's own, by its pid
@@ -166,13 +186,13 @@ def test_a_viewer_that_is_not_there_costs_only_the_live_view(tmp_path: Path, cap
                                                             ) -> None:
     saved = tmp_path / "saved.rrd"
     assert main(["sim", str(_mission(tmp_path)), "--out", str(tmp_path / "r.json"), "--rrd", str(saved),
-                 "--connect", f"rerun+http://127.0.0.1:{_free_port()}/proxy"]) == 0
+                 "--connect", f"rerun+http://127.0.0.1:{_free_port()}/relay"]) == 0
     assert "rerun viewer:" in capsys.readouterr().err
     assert _iterations(read_rrd(saved))[:2] == [0, 1]
 
 
 @pytest.mark.parametrize(("extra", "expected"), [
-    (["--connect", "http://127.0.0.1:9876/proxy"], "--connect = 'http://127.0.0.1:9876/proxy': expected a rerun URL"),
+    (["--connect", "http://127.0.0.1:9876/relay"], "--connect = 'http://127.0.0.1:9876/relay': expected a rerun URL"),
     (["--spawn", "--connect"], "expected either --spawn (a new viewer) or --connect (a running one)"),
 ])
 def test_bad_live_view_options_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str],
