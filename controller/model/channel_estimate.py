@@ -5,7 +5,9 @@ positions in mission ENU metres) fit the paper's law ``-gain_dB = 10 alpha_c log
 (``alpha_a2a``, ``alpha_a2g`` per class, one reference-loss offset ``delta``; a weak prior at the
 mission's values), then the residual of every UAV-SI link as a Gaussian-process field over the
 UAV's position (one field per SI, squared-exponential kernel, kriging in dB), and give for any
-point the residual's mean and standard deviation, parametric uncertainty included. A cap relies on
+point the residual's mean and standard deviation. The law's parameter covariance is part of each
+field's kernel (universal kriging), so a measured place pins its gain whatever the parameters and an
+unmeasured one carries both uncertainties. A cap relies on
 the gain at points the vehicle has not been: :meth:`ChannelEstimate.si_upper_db` is the one-sided
 ``1 - risk`` quantile, the chance-constraint margin. Reports that disagree with the rest (a single
 bin, or all of one vehicle's bins of one SI, far outside the leave-out prediction of the others)
@@ -145,6 +147,19 @@ class ChannelEstimate:
         d2 = cdist(a, b, "sqeuclidean")
         return np.asarray(self.sigma_db ** 2 * np.exp(-0.5 * d2 / self._length_m ** 2))
 
+    def _law_basis(self, si: int, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """``(P, 2)`` the UAV-SI law's sensitivity to (offset, alpha_a2g) at UAV points ``x`` (mission
+        ENU m): ``-gain_dB = delta + alpha_a2g L``, ``L = 10 log10 d``."""
+        d = np.maximum(np.linalg.norm(x - self.si_m[si], axis=-1), 1e-3)
+        return np.column_stack([np.ones(d.size), 10.0 * np.log10(d)])
+
+    def _total_kernel(self, si: int, a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+        """SI ``si``'s gain covariance about the fitted law: the shadowing field plus the law's own
+        uncertainty (universal kriging: ``k(a, b) + h(a)' C h(b)``, ``C`` the parameters' covariance), so
+        a measured place pins the gain there whatever the parameters, and an unmeasured one carries both."""
+        c = self.theta_cov[np.ix_((0, 2), (0, 2))]
+        return self._kernel(a, b) + self._law_basis(si, a) @ c @ self._law_basis(si, b).T
+
     def _noise_var(self, n: NDArray[np.float64]) -> NDArray[np.float64]:
         # measurement noise and 1 dB quantization averaged over the bin, plus the field's spread inside it
         inside = 2.0 * (1.0 - math.exp(-0.25 * self.cfg.voxel_m ** 2 / self.cfg.decorrelation_m ** 2))
@@ -219,7 +234,7 @@ class ChannelEstimate:
             if not sel.any():
                 self.fields[m] = None
                 continue
-            k = self._kernel(x[sel], x[sel]) + np.diag(noise[sel])
+            k = self._total_kernel(m, x[sel], x[sel]) + np.diag(noise[sel])
             k_inv = np.linalg.inv(k)
             self.fields[m] = _SiField(x_m=x[sel], alpha=k_inv @ r_si[sel], k_inv=k_inv)
         self.fitted = True
@@ -282,19 +297,18 @@ class ChannelEstimate:
         p = np.asarray(points_m, dtype=float).reshape(-1, 3)
         m = self.si_m.shape[0]
         mean = np.zeros((p.shape[0], m))
-        var = np.full((p.shape[0], m), self.sigma_db ** 2)
+        var = np.zeros((p.shape[0], m))
+        c = self.theta_cov[np.ix_((0, 2), (0, 2))]
         for j, f in enumerate(self.fields):
+            h = self._law_basis(j, p)
+            prior = self.sigma_db ** 2 + np.einsum("pi,ij,pj->p", h, c, h)  # field and law, unmeasured
             if f is None:
+                var[:, j] = prior
                 continue
-            ks = self._kernel(p, f.x_m)
+            ks = self._total_kernel(j, p, f.x_m)
             mean[:, j] = ks @ f.alpha
-            var[:, j] = self.sigma_db ** 2 - ((ks @ f.k_inv) * ks).sum(axis=1)
-        # the law's own uncertainty: -gain = delta + alpha_a2g L, L = 10 log10 d
-        diff = p[:, None, :] - self.si_m[None, :, :]
-        ld = 10.0 * np.log10(np.maximum(np.sqrt((diff ** 2).sum(axis=-1)), 1e-3))
-        c = self.theta_cov
-        var_param = c[0, 0] + 2.0 * c[0, 2] * ld + c[2, 2] * ld ** 2
-        return mean, np.sqrt(np.maximum(var, 0.0) + np.maximum(var_param, 0.0))
+            var[:, j] = prior - ((ks @ f.k_inv) * ks).sum(axis=1)
+        return mean, np.sqrt(np.maximum(var, 0.0))
 
     def si_upper_db(self, points_m: ArrayLike) -> NDArray[np.float64]:
         """``(P, M)`` the ``1 - cap_risk`` upper bound (dB) of each UAV-SI gain above the fitted law."""

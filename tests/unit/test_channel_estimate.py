@@ -136,3 +136,57 @@ def test_radio_model_on_a_learned_channel(mission) -> None:
         dn[i, k] -= h
         fd = (gw @ model.evaluate(up, p).rates_bps - gw @ model.evaluate(dn, p).rates_bps) / (2 * h)
         assert grad[i, k] == pytest.approx(fd, rel=1e-5, abs=1e-9)
+
+
+def test_the_gain_bound_is_the_joint_gaussian_posterior_of_law_and_field(mission) -> None:
+    """Universal kriging checked by another road: the posterior of (law parameters, field at the bins,
+    field at the query points) conditioned on the residuals as one Gaussian vector, then the gain
+    about the fitted law at the query points, against :meth:`ChannelEstimate.si_residual`."""
+    world = World(mission, ChannelTruth(shadowing_sigma_db=5.0, shadowing_decorrelation_m=30.0, seed=4))
+    est = ChannelEstimate(mission, EstimateConfig(decorrelation_m=30.0))
+    _fly(mission, world, est, steps=12)
+    est.fit()
+    si, _, x, y, n, ld = est._si_arrays()
+    res = y + (rows := np.column_stack([np.ones(si.size), np.zeros(si.size), ld])) @ est.theta + est.eta0_db
+    c = est.theta_cov[np.ix_((0, 2), (0, 2))]
+    length = est.cfg.decorrelation_m / np.sqrt(2.0)
+    queries = np.asarray(mission.uav_initial_m, dtype=float)[[1, 5]] + np.array([[0.0, 6.0, 3.0], [20.0, -40.0, 0.0]])
+    mean, sd = est.si_residual(queries)
+    for m in (0, 3):
+        sel = si == m
+        xs, r, noise = x[sel], res[sel], est._noise_var(n[sel])
+        pts = np.vstack([xs, queries])
+        k_f = est.sigma_db ** 2 * np.exp(-0.5 * ((pts[:, None] - pts[None]) ** 2).sum(-1) / length ** 2)
+        h = np.column_stack([np.ones(len(pts)), 10 * np.log10(np.linalg.norm(pts - est.si_m[m], axis=1))])
+        # latent z = (beta [2], field at pts); the residual at a bin is -(h beta) + field + noise (the
+        # gain falls as delta + alpha L grow), the query gain about the law -(h beta) + field
+        cov_z = np.block([[c, np.zeros((2, len(pts)))], [np.zeros((len(pts), 2)), k_f]])
+        a = np.hstack([-h, np.eye(len(pts))])  # gains about the law at every point, from z
+        cov_g = a @ cov_z @ a.T
+        b, q = slice(0, len(xs)), slice(len(xs), None)
+        k_obs = cov_g[b, b] + np.diag(noise)
+        w = np.linalg.solve(k_obs, cov_g[b, q])
+        np.testing.assert_allclose(mean[:, m], w.T @ r, rtol=1e-8, atol=1e-9)
+        np.testing.assert_allclose(sd[:, m] ** 2, np.diag(cov_g[q, q] - cov_g[q, b] @ w), rtol=1e-8, atol=1e-9)
+    assert rows.shape[0] == si.size
+
+
+def test_a_measured_place_pins_its_gain_whatever_the_law_parameters(mission) -> None:
+    """Where a relay has hovered and reported, the bound's margin is the measurement's (a fraction of
+    the field's sigma); where nobody has been, it is the field and the law together."""
+    world = World(mission, ChannelTruth(shadowing_sigma_db=6.0, shadowing_decorrelation_m=30.0, seed=2))
+    est = ChannelEstimate(mission, EstimateConfig(decorrelation_m=30.0, cap_risk=0.001))
+    _fly(mission, world, est)
+    est.fit()
+    start = np.asarray(mission.uav_initial_m, dtype=float)
+    _, sd_here = est.si_residual(start + np.array([0.0, 20.0, 0.0]))
+    _, sd_far = est.si_residual(start + np.array([0.0, -200.0, 0.0]))
+    assert np.median(sd_here) < 0.5 * est.sigma_db
+    # 200 m from every bin the field is all unknown (its whole variance stays); the law's part is
+    # what the bins left of it (they bear on the parameters wherever they were taken)
+    far = start + np.array([0.0, -200.0, 0.0])
+    c = est.theta_cov[np.ix_((0, 2), (0, 2))]
+    for m in range(est.si_m.shape[0]):
+        h = est._law_basis(m, far)
+        assert np.all(sd_far[:, m] ** 2 >= 0.999 * est.sigma_db ** 2)
+        assert np.all(sd_far[:, m] ** 2 <= est.sigma_db ** 2 + np.einsum("pi,ij,pj->p", h, c, h) + 1e-9)
