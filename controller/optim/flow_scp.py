@@ -9,11 +9,12 @@ At a placement ``r`` (mission ENU m, chain order) with every UAV at its cap, one
           u_ij . (dr_i - dr_j) >= d_min - d_ij      separation (pairs near enough to matter), linearized
           |dr| <= Delta (per coordinate), |dq| <= DQ_TRUST
 
-(``F`` the flow at ``r``, a small proximal term keeps the QP strictly convex) and accepts the step
-if the true flow at ``r + dr`` (projected onto the safety box, every UAV at its new cap) rises; the
-trust radius ``Delta`` grows when the model predicted the gain well and shrinks otherwise. One OSQP
-problem per sparsity pattern (chain length, which UAVs each hop's rate depends on, which pairs may
-meet), set up once and then ``update()``-d and warm-started at every step.
+(``F`` the flow at ``r``; the objective also carries ``1/2 [dr dq] B [dr dq]``, a damped-BFGS model of
+the Lagrangian's curvature from the QPs' duals, and a small proximal term keeps it strictly convex)
+and accepts the step if the true flow at ``r + dr`` (projected onto the safety box, every UAV at
+its new cap) rises; the trust radius ``Delta`` grows when the model predicted the gain well and
+shrinks otherwise. One OSQP problem per sparsity pattern (chain length, which UAVs each hop's rate
+depends on, which pairs may meet), set up once and then ``update()``-d and warm-started at every step.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from numpy.typing import NDArray
 
 from controller.model.mission import SafetyBox
 from controller.model.radio import LinkState, RadioModel
-from controller.optim.flow_objective import flow_at, linearize
+from controller.optim.flow_objective import FlowLinearization, flow_at, linearize
 from controller.optim.safety import project
 
 __all__ = ["DQ_TRUST", "FlowSCP", "ScpResult"]
@@ -46,6 +47,13 @@ EPS = 1e-3
 EPS_TIGHT = 1e-5
 #: Weight of the cap rows (nepers): their residual is held this much tighter than the hop rows'.
 CAP_ROW_WEIGHT = 10.0
+#: Up to this many UAVs the QP's objective carries a quasi-Newton model of the Lagrangian's curvature
+#: in positions and log powers (dense, damped BFGS): on caps-bound ridges a first-order step is held
+#: to a fraction of a metre by the hops' curvature across the ridge. Above, the proximal term alone.
+QN_MAX_UAVS = 32
+#: The curvature model's first guess in the directions not yet stepped along, as a fraction of the
+#: first step's curvature.
+QN_INITIAL = 1e-3
 #: Up to this many UAVs every pair (and every UAV with BS and UE) has a separation row and every hop
 #: row every UAV's columns (one sparsity pattern for good); above, the rows follow the neighbours.
 ALL_PAIRS_MAX_UAVS = 32
@@ -60,6 +68,9 @@ class ScpResult:
     state: LinkState
     iterations: int
     accepted: int
+    #: the quasi-Newton curvature model where the ascent ended (``(4N, 4N)`` in m and nepers), to
+    #: continue from, or ``None``
+    hessian: NDArray[np.float64] | None = None
 
 
 class _Pattern:
@@ -133,6 +144,17 @@ class _Pattern:
         self.perm = order.data.astype(np.intp) - 1
         self.col_of = self.cols
         self.indices, self.indptr = order.indices, order.indptr
+        # the objective's pattern: the 4N block's upper triangle (dense) with a curvature model, its diagonal without
+        nb = 4 * n
+        if n <= QN_MAX_UAVS:
+            pr, pc = np.triu_indices(nb)
+            order_p = np.lexsort((pr, pc))
+            self.p_rows, self.p_cols = pr[order_p], pc[order_p]
+        else:
+            self.p_rows = self.p_cols = np.arange(nb)
+        self.p_indptr = np.concatenate([[0], np.cumsum(np.bincount(self.p_cols, minlength=nv))])
+        prox = np.concatenate([np.full(3 * n, RHO_X), np.full(n, RHO_Q)])
+        self.p_prox = np.where(self.p_rows == self.p_cols, prox[self.p_rows], 0.0)
         self.solver: osqp.OSQP | None = None
 
     def __getstate__(self) -> dict[str, object]:
@@ -143,6 +165,18 @@ class _Pattern:
 
     def matrix(self, values: NDArray[np.float64]) -> sp.csc_matrix:
         return sp.csc_matrix((values[self.perm], self.indices, self.indptr), shape=(self.m, 4 * self.n + 1))
+
+    def objective(self, hessian: NDArray[np.float64] | None, col_scale: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The values of the QP's ``P`` (upper triangle, in :meth:`objective_matrix`'s order) in the scaled unknowns."""
+        data = self.p_prox
+        if hessian is not None:
+            data = data + hessian[self.p_rows, self.p_cols] * col_scale[self.p_rows] * col_scale[self.p_cols]
+        return data
+
+    def objective_matrix(self, data: NDArray[np.float64]) -> sp.csc_matrix:
+        """``P`` with the values ``data``, every pattern entry kept (zeros too: OSQP's pattern is fixed)."""
+        nv = 4 * self.n + 1
+        return sp.csc_matrix((data, self.p_rows, self.p_indptr), shape=(nv, nv))
 
 
 class FlowSCP:
@@ -204,11 +238,11 @@ class FlowSCP:
         return pat
 
     # ------------------------------------------------------------------ one QP
-    def _qp(self, uav: NDArray[np.float64], state: LinkState, flow: float, delta_m: float
-            ) -> NDArray[np.float64] | None:
-        """The QP step ``[dr (3N), dq (N), s]`` at ``uav``, or ``None`` if OSQP did not solve it."""
+    def _qp(self, uav: NDArray[np.float64], lin: FlowLinearization, flow: float, delta_m: float,
+            hessian: NDArray[np.float64] | None = None) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
+        """The QP step ``[dr (3N), dq (N), s]`` at ``uav`` and the rows' duals, or ``None`` if OSQP did not
+        solve it. ``hessian`` (``(4N, 4N)``, m and nepers) is a curvature model of the Lagrangian."""
         n = uav.shape[0]
-        lin = linearize(self.model, state)
         # dense rows at small N: one pattern for good
         dense = n <= ALL_PAIRS_MAX_UAVS
         hop_nz = np.ones((n + 1, n), dtype=bool) if dense else np.any(lin.d_rate_d_x != 0.0, axis=2)
@@ -260,13 +294,13 @@ class FlowSCP:
         a_mat = pat.matrix(values)
         q_vec = np.zeros(nv)
         q_vec[-1] = -1.0
+        p_data = pat.objective(hessian if n <= QN_MAX_UAVS else None, col_scale)
         if pat.solver is None:
-            p_mat = sp.diags(np.concatenate([np.full(3 * n, RHO_X), np.full(n, RHO_Q), [0.0]])).tocsc()
             pat.solver = osqp.OSQP()
-            pat.solver.setup(P=sp.triu(p_mat).tocsc(), q=q_vec, A=a_mat, l=lo, u=hi, verbose=False,
+            pat.solver.setup(P=pat.objective_matrix(p_data), q=q_vec, A=a_mat, l=lo, u=hi, verbose=False,
                              eps_abs=EPS, eps_rel=EPS, max_iter=1000, polish=True, warm_start=True)
         else:
-            pat.solver.update(Ax=a_mat.data, l=lo, u=hi)
+            pat.solver.update(Px=p_data, Ax=a_mat.data, l=lo, u=hi)
         dq_hi = hi[b0 + 3 * n:b0 + 4 * n]
 
         def feasible(x_scaled: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -289,6 +323,7 @@ class FlowSCP:
             return None
         raw = float(res.x[-1])
         v = feasible(res.x)
+        y = np.asarray(res.y, dtype=float)
         if raw - 1.0 > 0.0 and v[-1] - 1.0 < 0.5 * (raw - 1.0):
             # most of the gain OSQP saw was its tolerance: once more, tighter, from where it ended
             pat.solver.update_settings(eps_abs=EPS_TIGHT, eps_rel=EPS_TIGHT, max_iter=2000)
@@ -298,32 +333,69 @@ class FlowSCP:
             if tight.info.status_val in (1, 2) and tight.x is not None and np.all(np.isfinite(tight.x)):
                 raw = float(tight.x[-1])
                 v = feasible(tight.x)
+                y = np.asarray(tight.y, dtype=float)
         self.last_qp_s = raw
-        return v
+        return v, y
+
+    def _lagrangian_gradient(self, uav: NDArray[np.float64], lin: FlowLinearization, y: NDArray[np.float64],
+                             flow: float) -> NDArray[np.float64]:
+        """``sum_r y_r grad c_r`` over the QP's nonlinear rows (hop rates over ``flow``, caps, separation)
+        at ``uav`` (mission ENU m): ``(4N,)`` in positions (per m) and log powers (per neper).
+
+        The rows and their duals ``y`` are those of the QP solved at the previous placement; the
+        difference of this gradient between two placements is the secant BFGS follows.
+        """
+        n = uav.shape[0]
+        pat = self._patterns[n]
+        yh = y[:n + 1] / flow
+        gx = np.einsum("k,kic->ic", yh, lin.d_rate_d_x)
+        gq = yh @ lin.d_rate_d_q
+        mc = self.capped.size
+        if mc:
+            yc = y[pat.cap_row0:pat.sep_row0].reshape(n, mc) * CAP_ROW_WEIGHT
+            gx += np.einsum("im,imc->ic", yc, lin.d_log_si_gain[:, self.capped])
+        if pat.pairs.size:
+            nodes = np.vstack([uav, self.fixed_m])
+            a, b = pat.pairs[:, 0], pat.pairs[:, 1]
+            diff = nodes[a] - nodes[b]
+            d = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+            w = (y[pat.sep_row0:pat.box_row0] / np.where(d > 0, d, 1.0))[:, None] * diff
+            full = np.zeros((n + 2, 3))
+            np.add.at(full, a, w)
+            np.add.at(full, b, -w)
+            gx += full[:n]
+        return np.concatenate([gx.ravel(), gq])
 
     # ------------------------------------------------------------------ the ascent
     def ascend(self, uav_m: NDArray[np.float64], max_iterations: int = 60, delta_m: float = 10.0,
-               delta_max_m: float = 40.0, rtol: float = 1e-6) -> ScpResult:
+               delta_max_m: float = 40.0, rtol: float = 1e-6,
+               hessian: NDArray[np.float64] | None = None) -> ScpResult:
         """Trust-region SCP from ``uav_m`` (mission ENU m) until the flow stops rising; never ends below the start.
 
         ``delta_m`` is the first trust radius (per coordinate, m), at most ``delta_max_m``. Stops
         after ``max_iterations`` QPs, when the radius falls below 1 cm, or when two accepted steps
-        in a row gain less than ``rtol`` of the flow.
+        in a row gain less than ``rtol`` of the flow. ``hessian`` continues the curvature model of
+        an earlier ascent (:attr:`ScpResult.hessian`) that ended at ``uav_m``.
         """
         x = project(np.asarray(uav_m, dtype=float).reshape(-1, 3), self.box, self.fixed_m, self.frozen_axis)
         flow, st = flow_at(self.model, x)
         start_flow, start_x, start_st = flow, x, st
         n = x.shape[0]
+        qn = n <= QN_MAX_UAVS
+        b_mat = None if not qn or hessian is None or hessian.shape != (4 * n, 4 * n) else hessian.copy()
+        lin = linearize(self.model, st) if flow > 0.0 else None
         accepted, small, it = 0, 0, 0
         delta = float(delta_m)
-        while it < max_iterations and delta >= 0.01 and flow > 0.0:
+        while it < max_iterations and delta >= 0.01 and flow > 0.0 and lin is not None:
             it += 1
-            v = self._qp(x, st, flow, delta)
-            if v is None:
+            out = self._qp(x, lin, flow, delta, b_mat)
+            if out is None:
                 delta *= 0.5
                 continue
+            v, y = out
             dx = v[:3 * n].reshape(n, 3)
-            predicted = (float(v[-1]) - 1.0) * flow
+            curv = 0.0 if b_mat is None else 0.5 * float(v[:4 * n] @ b_mat @ v[:4 * n])
+            predicted = (float(v[-1]) - 1.0 - curv) * flow
             if predicted <= 0.0 or (self.last_qp_s - 1.0) * flow <= rtol * flow * 1e-3:
                 # no gain seen, or one within OSQP's tolerance (which on a ridge is the size of a
                 # step's gain): a smaller radius, until it is below 1 cm
@@ -334,7 +406,15 @@ class FlowSCP:
             if f1 > flow:
                 ratio = (f1 - flow) / predicted
                 small = small + 1 if f1 - flow < rtol * flow else 0
-                x, flow, st = cand, f1, st1
+                lin1 = linearize(self.model, st1)
+                if qn:
+                    b_mat = _bfgs(b_mat, np.concatenate([(cand - x).ravel(), lin1.log_p - lin.log_p]),
+                                  self._lagrangian_gradient(cand, lin1, y, flow)
+                                  - self._lagrangian_gradient(x, lin, y, flow))
+                    if b_mat is not None:
+                        # the QP's rows are relative to the flow where it is set up: so is its curvature
+                        b_mat *= flow / f1
+                x, flow, st, lin = cand, f1, st1, lin1
                 accepted += 1
                 if ratio > 0.75:
                     # also when the step stayed inside the radius: the proximal term, scaled to the
@@ -348,4 +428,30 @@ class FlowSCP:
                 delta *= 0.25
         if flow < start_flow:
             x, flow, st = start_x, start_flow, start_st
-        return ScpResult(x, flow, st, it, accepted)
+        return ScpResult(x, flow, st, it, accepted, b_mat)
+
+
+def _bfgs(b_mat: NDArray[np.float64] | None, step: NDArray[np.float64], secant: NDArray[np.float64]
+          ) -> NDArray[np.float64] | None:
+    """Powell's damped BFGS update of the curvature model ``b_mat`` by a ``step`` and the change of the
+    Lagrangian's gradient along it (``secant``). Stays positive definite (the QP convex). The first
+    pair starts from :data:`QN_INITIAL` of its own curvature scale in every direction: a model of
+    only the curvature seen (a full scaled identity held every later step to a fraction of a metre
+    after a first step up a steep slope)."""
+    ss = float(step @ step)
+    if ss <= 1e-18:
+        return b_mat
+    sy = float(step @ secant)
+    if b_mat is None:
+        if sy <= 0.0:
+            return None
+        b_mat = np.eye(step.size) * (QN_INITIAL * float(secant @ secant) / sy)
+    bs = b_mat @ step
+    sbs = float(step @ bs)
+    if sbs <= 0.0:
+        return b_mat
+    if sy < 0.2 * sbs:
+        theta = 0.8 * sbs / (sbs - sy)
+        secant = theta * secant + (1.0 - theta) * bs
+        sy = float(step @ secant)
+    return b_mat + np.outer(secant, secant) / sy - np.outer(bs, bs) / sbs

@@ -15,7 +15,7 @@ from controller.figures.sweep import chain_initial_m
 from controller.model.mission import InterferenceConfig, Mission, load_mission, si_layout
 from controller.model.radio import RadioModel
 from controller.optim.flow_objective import flow_at, linearize
-from controller.optim.flow_scp import FlowSCP
+from controller.optim.flow_scp import CAP_ROW_WEIGHT, FlowSCP, _bfgs
 
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "missions" / "paper.toml"
@@ -87,6 +87,77 @@ def test_log_si_gain_gradient_matches_central_differences(make: Callable[[], Mis
     # the log of the caps: every UAV at min(P_max, min_m I_th / |h_im|^2)
     caps = np.minimum(m.radio.p_max_w, (m.interference.i_th_w[None, :] / np.exp(lin.log_si_gain)).min(axis=1))
     np.testing.assert_allclose(np.exp(lin.log_p), caps, rtol=1e-12)
+
+
+@pytest.mark.parametrize("make", CASES)
+def test_the_curvature_model_s_lagrangian_gradient_matches_central_differences(make: Callable[[], Mission]) -> None:
+    """The secant the local step's BFGS model follows is the change of ``sum_r y_r grad c_r`` over the
+    QP's nonlinear rows (hop rates over the flow, caps in dB, separation distances): that gradient,
+    for any duals ``y``, against central differences of ``sum_r y_r c_r`` (powers held, as the rows)."""
+    m = make()
+    model = RadioModel(m)
+    scp = FlowSCP(model, m.safety, np.vstack([m.bs_m, m.ue_m]))
+    x = perturbed(m, 5)
+    flow, st = flow_at(model, x)
+    lin = linearize(model, st)
+    scp._qp(x, lin, flow, 4.0)  # sets the QP's rows up at this chain length
+    pat = scp._patterns[x.shape[0]]
+    y = np.random.default_rng(6).normal(0.0, 1.0, pat.m)
+    n = x.shape[0]
+    p = st.p_node_w[1:-1]
+    capped = scp.capped
+    nodes_fixed = np.vstack([m.bs_m, m.ue_m])
+
+    def rows(xx: np.ndarray) -> float:
+        rates = model.evaluate(xx, p).chain_rates_bps / flow
+        val = float(y[:n + 1] @ rates)
+        if capped.size:
+            lg = np.log(model.evaluate(xx, p).uav_si_gain[:, capped])
+            val += CAP_ROW_WEIGHT * float(y[pat.cap_row0:pat.sep_row0] @ lg.ravel())
+        nodes = np.vstack([xx, nodes_fixed])
+        d = np.linalg.norm(nodes[pat.pairs[:, 0]] - nodes[pat.pairs[:, 1]], axis=1)
+        return val + float(y[pat.sep_row0:pat.box_row0] @ d)
+
+    grad = scp._lagrangian_gradient(x, lin, y, flow)
+    h = 1e-4
+    fd = np.zeros(3 * n)
+    for i in range(n):
+        for c in range(3):
+            e = np.zeros_like(x)
+            e[i, c] = h
+            fd[3 * i + c] = (rows(x + e) - rows(x - e)) / (2 * h)
+    np.testing.assert_allclose(grad[:3 * n], fd, rtol=1e-5, atol=1e-7 * np.abs(fd).max())
+    # in the log powers only the hop rows are nonlinear (the caps are linear in q)
+    fdq = np.zeros(n)
+    for i in range(n):
+        dq = np.zeros(n)
+        dq[i] = 1e-6
+        up = model.evaluate(x, p * np.exp(dq)).chain_rates_bps / flow
+        dn = model.evaluate(x, p * np.exp(-dq)).chain_rates_bps / flow
+        fdq[i] = float(y[:n + 1] @ (up - dn)) / 2e-6
+    np.testing.assert_allclose(grad[3 * n:], fdq, rtol=1e-5, atol=1e-7 * np.abs(fdq).max())
+
+
+def test_the_curvature_model_keeps_the_secant_and_stays_positive_definite() -> None:
+    """Damped BFGS: a step with positive curvature is reproduced exactly (``B s = y``); one with
+    negative curvature (a ridge's other side) is damped and leaves the model positive definite."""
+    rng = np.random.default_rng(8)
+    k = 12
+    a = rng.normal(size=(k, k))
+    hess = a @ a.T + 0.1 * np.eye(k)
+    s1 = rng.normal(size=k)
+    b1 = _bfgs(None, s1, hess @ s1)
+    assert b1 is not None
+    np.testing.assert_allclose(b1 @ s1, hess @ s1, rtol=1e-10)
+    s2 = rng.normal(size=k)
+    b2 = _bfgs(b1, s2, hess @ s2)
+    assert b2 is not None
+    np.testing.assert_allclose(b2 @ s2, hess @ s2, rtol=1e-9)
+    s3 = rng.normal(size=k)
+    b3 = _bfgs(b2, s3, -(hess @ s3))
+    assert b3 is not None
+    assert np.linalg.eigvalsh(b3).min() > 0.0
+    assert _bfgs(None, s3, -(hess @ s3)) is None  # no model from a first step with negative curvature
 
 
 def box_and_separation_ok(m: Mission, x: np.ndarray) -> bool:
@@ -180,9 +251,10 @@ def test_caps_under_a_hold_margin_are_the_flight_rule_s_and_their_log_gain_gradi
 def test_the_local_step_climbs_the_caps_bound_ridges_to_where_slsqp_finds_no_more(
         n_uav: int, n_si: int, i_th_dbm: float, seed: int, start: str) -> None:
     """Without eta the caps bind everywhere and the best placements lie on narrow ridges: from the
-    search's own starts the local step must not stop short of the top (SLSQP on the independent
-    epigraph form, started where it ends, gains less than 1%; a radius-bound step once stopped at
-    half the flow SLSQP then found)."""
+    search's own starts the local step must reach the top within 100 steps (SLSQP on the independent
+    epigraph form, started where it ends, gains less than 0.5%; a radius-bound step once stopped at
+    half the flow SLSQP then found, and a first-order one, without the curvature model, ended 2% and
+    4% short on two of these after 80)."""
     sys.path.insert(0, str(ROOT / "benchmarks"))
     from optimality import Reference
 
@@ -194,7 +266,7 @@ def test_the_local_step_climbs_the_caps_bound_ridges_to_where_slsqp_finds_no_mor
     lo = np.array([*b.geofence_min_m, b.altitude_min_m])
     hi = np.array([*b.geofence_max_m, b.altitude_max_m])
     x0 = dict(start_placements(m.bs_m, m.ue_m, n_uav, lo, hi))[start]
-    res = scp.ascend(x0, max_iterations=300, delta_m=4.0, rtol=1e-7)
+    res = scp.ascend(x0, max_iterations=100, delta_m=4.0, rtol=1e-7)
     assert box_and_separation_ok(m, res.uav_m)
     _, polished = Reference(m).solve(res.uav_m, maxiter=300)
-    assert polished <= res.flow_bps * 1.01
+    assert polished <= res.flow_bps * 1.005
