@@ -156,6 +156,8 @@ class _Pattern:
         prox = np.concatenate([np.full(3 * n, RHO_X), np.full(n, RHO_Q)])
         self.p_prox = np.where(self.p_rows == self.p_cols, prox[self.p_rows], 0.0)
         self.solver: osqp.OSQP | None = None
+        #: whether the solver's P holds a curvature model (else the proximal term alone)
+        self.curved = False
 
     def __getstate__(self) -> dict[str, object]:
         # the solver is set up again on first use (it does not pickle; see PowerAllocator.__getstate__)
@@ -294,13 +296,18 @@ class FlowSCP:
         a_mat = pat.matrix(values)
         q_vec = np.zeros(nv)
         q_vec[-1] = -1.0
-        p_data = pat.objective(hessian if n <= QN_MAX_UAVS else None, col_scale)
+        curved = hessian is not None and n <= QN_MAX_UAVS
         if pat.solver is None:
             pat.solver = osqp.OSQP()
-            pat.solver.setup(P=pat.objective_matrix(p_data), q=q_vec, A=a_mat, l=lo, u=hi, verbose=False,
+            pat.solver.setup(P=pat.objective_matrix(pat.objective(hessian if curved else None, col_scale)), q=q_vec,
+                             A=a_mat, l=lo, u=hi, verbose=False,
                              eps_abs=EPS, eps_rel=EPS, max_iter=1000, polish=True, warm_start=True)
+        elif curved or pat.curved:
+            # P changes only with a curvature model (or back to the proximal term alone)
+            pat.solver.update(Px=pat.objective(hessian if curved else None, col_scale), Ax=a_mat.data, l=lo, u=hi)
         else:
-            pat.solver.update(Px=p_data, Ax=a_mat.data, l=lo, u=hi)
+            pat.solver.update(Ax=a_mat.data, l=lo, u=hi)
+        pat.curved = curved
         dq_hi = hi[b0 + 3 * n:b0 + 4 * n]
 
         def feasible(x_scaled: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -383,11 +390,13 @@ class FlowSCP:
         n = x.shape[0]
         qn = n <= QN_MAX_UAVS
         b_mat = None if not qn or hessian is None or hessian.shape != (4 * n, 4 * n) else hessian.copy()
-        lin = linearize(self.model, st) if flow > 0.0 else None
+        lin: FlowLinearization | None = None
         accepted, small, it = 0, 0, 0
         delta = float(delta_m)
-        while it < max_iterations and delta >= 0.01 and flow > 0.0 and lin is not None:
+        while it < max_iterations and delta >= 0.01 and flow > 0.0:
             it += 1
+            if lin is None:
+                lin = linearize(self.model, st)
             out = self._qp(x, lin, flow, delta, b_mat)
             if out is None:
                 delta *= 0.5
@@ -406,8 +415,9 @@ class FlowSCP:
             if f1 > flow:
                 ratio = (f1 - flow) / predicted
                 small = small + 1 if f1 - flow < rtol * flow else 0
-                lin1 = linearize(self.model, st1)
+                lin1 = None  # linearized where the next step needs it (the curvature model at once)
                 if qn:
+                    lin1 = linearize(self.model, st1)
                     b_mat = _bfgs(b_mat, np.concatenate([(cand - x).ravel(), lin1.log_p - lin.log_p]),
                                   self._lagrangian_gradient(cand, lin1, y, flow)
                                   - self._lagrangian_gradient(x, lin, y, flow))

@@ -35,11 +35,11 @@ from controller.optim.safety import project
 __all__ = ["ROUNDS", "FlowPlanner", "SearchResult", "start_placements"]
 
 #: The search's rounds (successive halving): how many starts go on (all in the first) and how many
-#: more local steps each gets; the last round climbs to convergence (two steps in a row gaining less
-#: than POLISH_RTOL of the flow, or a trust radius below 1 cm) or its step budget. Where the caps
-#: bind the best placements lie on narrow ridges; the local step's curvature model, carried from
-#: round to round, climbs them in some tens of steps, and the last round polishes the best two
-#: (and the paper trajectory's end).
+#: more local steps each gets at most; a start stops early once converged (two steps in a row
+#: gaining less than POLISH_RTOL of the flow, or a trust radius below 1 cm). Where the caps bind
+#: the best placements lie on narrow ridges; the local step's curvature model, carried from round
+#: to round, climbs them in some tens of steps, and the last round polishes the best two (and the
+#: paper trajectory's end).
 ROUNDS = ((0, 6), (18, 16), (6, 40), (3, 120))
 POLISH_RTOL = 1e-5
 #: Local steps the target gets, warm, from each period's measurements (in flight).
@@ -219,8 +219,7 @@ class FlowPlanner(Planner):
             # the paper trajectory's end stays in every round: the result never ends below it
             paper = [c for c in pool if c[1] == starts[0][0]]
             pool = (paper + [c for c in pool if c[1] != starts[0][0]])[:keep]
-            last = steps == ROUNDS[-1][1]
-            pool = [(self.scp.ascend(r.uav_m, max_iterations=steps, delta_m=4.0, rtol=POLISH_RTOL if last else 0.0,
+            pool = [(self.scp.ascend(r.uav_m, max_iterations=steps, delta_m=4.0, rtol=POLISH_RTOL,
                                      hessian=r.hessian), label) for r, label in pool]
         top, label = max(pool, key=lambda c: c[0].flow_bps)
         best = (top.flow_bps, label, top.uav_m)
