@@ -78,6 +78,8 @@ class _SiField:
     x_m: NDArray[np.float64]
     alpha: NDArray[np.float64]
     k_inv: NDArray[np.float64]
+    #: the law's basis at the bins (:meth:`ChannelEstimate._law_basis`), for the cross-covariance
+    h_m: NDArray[np.float64]
 
 
 class ChannelEstimate:
@@ -153,12 +155,13 @@ class ChannelEstimate:
         d = np.maximum(np.linalg.norm(x - self.si_m[si], axis=-1), 1e-3)
         return np.column_stack([np.ones(d.size), 10.0 * np.log10(d)])
 
-    def _total_kernel(self, si: int, a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
-        """SI ``si``'s gain covariance about the fitted law: the shadowing field plus the law's own
-        uncertainty (universal kriging: ``k(a, b) + h(a)' C h(b)``, ``C`` the parameters' covariance), so
-        a measured place pins the gain there whatever the parameters, and an unmeasured one carries both."""
-        c = self.theta_cov[np.ix_((0, 2), (0, 2))]
-        return self._kernel(a, b) + self._law_basis(si, a) @ c @ self._law_basis(si, b).T
+    def _total_kernel(self, a: NDArray[np.float64], h_a: NDArray[np.float64], b: NDArray[np.float64],
+                      h_b: NDArray[np.float64]) -> NDArray[np.float64]:
+        """An SI's gain covariance about the fitted law between points ``a`` and ``b`` (law bases
+        ``h_a``, ``h_b``): the shadowing field plus the law's own uncertainty (universal kriging:
+        ``k(a, b) + h(a)' C h(b)``, ``C`` the parameters' covariance), so a measured place pins the gain
+        there whatever the parameters, and an unmeasured one carries both."""
+        return self._kernel(a, b) + h_a @ self.theta_cov[np.ix_((0, 2), (0, 2))] @ h_b.T
 
     def _noise_var(self, n: NDArray[np.float64]) -> NDArray[np.float64]:
         # measurement noise and 1 dB quantization averaged over the bin, plus the field's spread inside it
@@ -234,9 +237,9 @@ class ChannelEstimate:
             if not sel.any():
                 self.fields[m] = None
                 continue
-            k = self._total_kernel(m, x[sel], x[sel]) + np.diag(noise[sel])
-            k_inv = np.linalg.inv(k)
-            self.fields[m] = _SiField(x_m=x[sel], alpha=k_inv @ r_si[sel], k_inv=k_inv)
+            h = self._law_basis(m, x[sel])
+            k_inv = np.linalg.inv(self._total_kernel(x[sel], h, x[sel], h) + np.diag(noise[sel]))
+            self.fields[m] = _SiField(x_m=x[sel], alpha=k_inv @ r_si[sel], k_inv=k_inv, h_m=h)
         self.fitted = True
 
     def _loo_keep(self, si: NDArray[np.intp], sysid: NDArray[np.intp], x: NDArray[np.float64],
@@ -305,7 +308,7 @@ class ChannelEstimate:
             if f is None:
                 var[:, j] = prior
                 continue
-            ks = self._total_kernel(j, p, f.x_m)
+            ks = self._total_kernel(p, h, f.x_m, f.h_m)
             mean[:, j] = ks @ f.alpha
             var[:, j] = prior - ((ks @ f.k_inv) * ks).sum(axis=1)
         return mean, np.sqrt(np.maximum(var, 0.0))

@@ -187,6 +187,6 @@ def test_a_measured_place_pins_its_gain_whatever_the_law_parameters(mission) -> 
     far = start + np.array([0.0, -200.0, 0.0])
     c = est.theta_cov[np.ix_((0, 2), (0, 2))]
     for m in range(est.si_m.shape[0]):
-        h = est._law_basis(m, far)
+        h = np.column_stack([np.ones(len(far)), 10 * np.log10(np.linalg.norm(far - est.si_m[m], axis=1))])
         assert np.all(sd_far[:, m] ** 2 >= 0.999 * est.sigma_db ** 2)
         assert np.all(sd_far[:, m] ** 2 <= est.sigma_db ** 2 + np.einsum("pi,ij,pj->p", h, c, h) + 1e-9)
