@@ -20,6 +20,7 @@ import time
 from collections.abc import Sequence
 
 import numpy as np
+from numpy.typing import NDArray
 
 from controller.core.units import dbm_to_w
 from controller.flight.caps_flight import CapsFlight
@@ -37,7 +38,19 @@ from controller.optim.iteration import IterationResult
 from controller.optim.safety import clip_setpoint, clip_to_box
 from controller.record.report import evaluate_configuration
 
-__all__ = ["ControlIteration"]
+__all__ = ["ControlIteration", "search_from"]
+
+
+async def search_from(ctx: FlightContext, planner: FlowPlanner, measured_m: NDArray[np.float64],
+                      hold_margin_m: float) -> None:
+    """The flow planner's whole search from the measured positions ``measured_m`` (mission ENU m),
+    planning the caps over ``hold_margin_m`` (m), in the worker process: off the event loop, so
+    heartbeats, telemetry and the watchdog keep running while the vehicles hover. The log records
+    where it started and the margin it planned over (a replay of the flight log repeats it)."""
+    planner.set_hold_margin(hold_margin_m)
+    ctx.event("phase", phase="plan_search")
+    ctx.event("search_from", from_m=np.asarray(measured_m).tolist(), hold_margin_m=hold_margin_m)
+    await ctx.worker.prepare(planner, measured_m)
 
 
 class ControlIteration:
@@ -89,11 +102,8 @@ class ControlIteration:
             hold_margin_m = caps.power.margin_m
             planner.set_hold_margin(hold_margin_m)
         if isinstance(planner, FlowPlanner) and planner.needs_search(measured):
-            # the flow planner's whole search again (a vehicle lost or back, a stray transmitter):
-            # off the event loop, as before the first leg, so heartbeats and the watchdog keep running
-            ctx.event("phase", phase="plan_search")
-            ctx.event("search_from", from_m=measured.tolist(), hold_margin_m=hold_margin_m)
-            await ctx.worker.prepare(planner, measured)
+            # the whole search again (a vehicle lost or back, a stray transmitter), as before the first leg
+            await search_from(ctx, planner, measured, hold_margin_m)
         cpu_plan = time.thread_time()
         result = planner.advance(measured)
         planner_cpu_s = time.thread_time() - cpu_plan

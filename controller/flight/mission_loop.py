@@ -27,7 +27,7 @@ from controller.flight.ending import Ending
 from controller.flight.events import EventBus
 from controller.flight.fleet import FleetState
 from controller.flight.guard import Guard, VehicleLost
-from controller.flight.iteration import ControlIteration
+from controller.flight.iteration import ControlIteration, search_from
 from controller.flight.observers import IterationRecord, MissionObserver
 from controller.flight.other_gcs import OtherGcsPolicy
 from controller.flight.preflight import TELEMETRY_RATE_HZ, Preflight
@@ -181,15 +181,10 @@ class MissionLoop:
             # from here on a vehicle that falls silent is lost (before, silence is an error)
             watchdog = asyncio.create_task(self.guard.watchdog())
             if isinstance(self.planner, FlowPlanner) and self.planner.needs_prepare:
-                # the flow planner's search (a second or more) before the first leg, off the event loop
-                # so heartbeats, telemetry and the watchdog keep running while the vehicles hover
+                # the flow planner's search (a second or more) before the first leg, over the margin
+                # each iteration plans over
                 measured, _ = self.backend.positions(list(self.active))
-                self.planner.set_hold_margin(self.caps.power.margin_m)  # as each iteration does
-                self.event("phase", phase="plan_search")
-                # where the search starts and the margin it plans over (the log's, not the console's):
-                # a replay of the flight log repeats the search
-                self.event("search_from", from_m=measured.tolist(), hold_margin_m=self.caps.power.margin_m)
-                await self.worker.prepare(self.planner, measured)
+                await search_from(self.ctx, self.planner, measured, self.caps.power.margin_m)
             out = await self.ending.finish(await self._iterate())
             # nobody left behind silently: who is still armed in the air, where and why (skyrelay run
             # names them last and exits EXIT_LEFT_FLYING for one the mission did not ask to stay up)
