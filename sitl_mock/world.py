@@ -12,7 +12,6 @@ file the world is the mission's own channel (no shadowing), which is what the mo
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -21,7 +20,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from controller.core.errors import InputError
-from controller.core.files import read_user_text
+from controller.core.toml_file import read_toml
 
 __all__ = ["FEATURES", "ChannelTruth", "ReportConfig", "ShadowField", "World", "load_world", "parse_world"]
 
@@ -269,10 +268,4 @@ def parse_world(data: dict[str, Any], mission: Any, source: str = "world") -> Wo
 
 def load_world(path: str | Path, mission: Any) -> World:
     """Read and validate a WORLD.toml for ``mission``; raise :class:`InputError` on the first bad value."""
-    source = str(path)
-    text = read_user_text(Path(path), "--world", MAX_WORLD_BYTES, "TOML file")
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{source}: TOML syntax", str(exc), "valid TOML") from None
-    return parse_world(data, mission, source)
+    return parse_world(read_toml(path, "--world", MAX_WORLD_BYTES), mission, str(path))

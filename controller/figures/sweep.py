@@ -20,7 +20,6 @@ import math
 import os
 import sys
 import time
-import tomllib
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -32,6 +31,8 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from controller.core.errors import InputError
+from controller.core.files import MAX_MISSION_BYTES
+from controller.core.toml_file import read_toml
 from controller.model.mission import PLANE_MODES, Mission, si_layout
 from controller.optim.reuse_planner import make_planner
 
@@ -69,8 +70,7 @@ def read_layout(mission_path: str | Path) -> SiLayout:
     box rather than by fixed ``si_m`` points.
     """
     path = Path(mission_path)
-    with path.open("rb") as fh:
-        data = tomllib.load(fh)
+    data = read_toml(path, "mission file", MAX_MISSION_BYTES)
     lay = data.get("interference", {}).get("layout")
     if not isinstance(lay, dict):
         raise InputError(f"{path}: interference.layout", "<missing>",

@@ -5,8 +5,7 @@ a bad value, whichever check catches it, becomes the one line a user reads: file
 what was expected (``paper.toml: radio.alpha_a2g = -2.3: expected a finite number in (0, 10]``).
 :func:`expected` words a field from its definition, for the error and the format's tables alike;
 choices are ``Literal`` types (:class:`OneOf`) behind ``str`` attributes.
-Vectors and point lists are in the mission frame (ENU metres). :func:`toml_nesting` guards the raw
-text before ``tomllib``, whose recursive parser would otherwise exhaust the stack.
+Vectors and point lists are in the mission frame (ENU metres).
 """
 
 from __future__ import annotations
@@ -15,25 +14,45 @@ import math
 import types
 from typing import Annotated, Any, Union, get_args, get_origin
 
-from pydantic import ConfigDict, Field, GetCoreSchemaHandler, Strict, ValidationError
+from pydantic import ConfigDict, Field, GetCoreSchemaHandler, Strict, ValidationError, ValidationInfo
 from pydantic.fields import FieldInfo
 from pydantic_core import CoreSchema, PydanticCustomError, core_schema
 
 from controller.core.errors import InputError
 
-__all__ = ["LINK_SCHEMES", "MAX_EXTENT_M", "MAX_INTEGER_DIGITS", "MAX_TOML_NESTING", "SECTION", "Bool", "Check",
-           "Expect", "Int", "LinkUrl", "Num", "OneOf", "PerSi", "PointList", "Str", "Vector", "expected", "input_error",
-           "key", "range_text", "rule", "toml_nesting", "unwrap"]
+__all__ = [
+    "MAX_EXTENT_M",
+    "MAX_UAVS",
+    "SECTION",
+    "SEED",
+    "Bool",
+    "Check",
+    "Expect",
+    "Int",
+    "Num",
+    "OneOf",
+    "PerSi",
+    "PointList",
+    "Str",
+    "Vector",
+    "context",
+    "expected",
+    "fail",
+    "input_error",
+    "key",
+    "listlike",
+    "range_text",
+    "rule",
+    "unwrap",
+]
 
 #: Largest |coordinate| of any mission position, geofence corner or SI box, metres (mission ENU):
 #: it keeps the mock's int32 GLOBAL_INT fields, path gains and the planner's rates in range.
 MAX_EXTENT_M = 100_000.0
-#: Deepest nesting of arrays and inline tables accepted in a mission file (the format needs 3).
-MAX_TOML_NESTING = 32
-#: Longest integer accepted anywhere in a mission (digits); larger ones are refused by value.
-MAX_INTEGER_DIGITS = 20
-#: Network link schemes of a vehicle URL (pymavlink's spelling; the MAVSDK backend maps them).
-LINK_SCHEMES = ("udpin", "udpout", "udp", "tcp", "tcpin")
+#: The most UAVs a mission can have: each needs its own MAVLink system id, and there are 255 (1..255).
+MAX_UAVS = 255
+#: The largest seed a mission key takes (numpy's generators take any non-negative integer).
+SEED = 2**63 - 1
 
 #: Every section: unknown keys refused, numbers finite (and frozen, by its decorator).
 SECTION = ConfigDict(extra="forbid", allow_inf_nan=False)
@@ -41,6 +60,11 @@ Num = Annotated[float, Strict()]  # an int is a number too; a bool or a string i
 Int = Annotated[int, Strict()]
 Bool = Annotated[bool, Strict()]
 Str = Annotated[str, Strict()]
+
+
+def context(info: ValidationInfo) -> dict[str, Any]:
+    """The tables validated before this one (empty when a section is built in code)."""
+    return info.context if isinstance(info.context, dict) else {}
 
 
 def key(default: Any, doc: str, *, shown: str | None = None, **bounds: Any) -> Any:
@@ -52,13 +76,13 @@ class Expect(str):
     """``Annotated`` metadata: what a field accepts, in words, where its type does not say it."""
 
 
-def _fail(expected: str, **ctx: Any) -> PydanticCustomError:
+def fail(expected: str, **ctx: Any) -> PydanticCustomError:
     return PydanticCustomError("mission", "expected {expected}", {"expected": expected, **ctx})
 
 
 def rule(key: str, value: Any, expected: str) -> PydanticCustomError:
     """A broken rule between keys, reported at ``key`` (the full dotted key) with ``value``."""
-    return _fail(expected, key=key, value=value)
+    return fail(expected, key=key, value=value)
 
 
 def _bound(x: float) -> str:
@@ -84,7 +108,7 @@ def _number(v: Any, low: float, high: float, allow_inf: bool = False) -> float |
     return x if (math.isinf(x) and x > 0 and allow_inf) or (math.isfinite(x) and low <= x <= high) else None
 
 
-def _listlike(v: Any) -> bool:
+def listlike(v: Any) -> bool:
     return isinstance(v, list | tuple) or type(v).__name__ == "ndarray"
 
 
@@ -118,9 +142,9 @@ class Vector(Check):
         self.n, self.expected = n, f"a list of {n} finite numbers in [-{MAX_EXTENT_M:g}, {MAX_EXTENT_M:g}] m"
 
     def check(self, v: Any, sub: str = "") -> tuple[float, ...]:
-        xs = [_number(x, -MAX_EXTENT_M, MAX_EXTENT_M) for x in v] if _listlike(v) and len(v) == self.n else [None]
+        xs = [_number(x, -MAX_EXTENT_M, MAX_EXTENT_M) for x in v] if listlike(v) and len(v) == self.n else [None]
         if any(x is None for x in xs):
-            raise _fail(self.expected, sub=sub, value=v) if sub else _fail(self.expected)
+            raise fail(self.expected, sub=sub, value=v) if sub else fail(self.expected)
         return tuple(x for x in xs if x is not None)
 
 
@@ -130,8 +154,8 @@ class PointList(Check):
     expected = "a list of [x, y, z] points in metres"
 
     def check(self, v: Any) -> tuple[tuple[float, ...], ...]:
-        if not _listlike(v):
-            raise _fail(self.expected)
+        if not listlike(v):
+            raise fail(self.expected)
         return tuple(Vector(3).check(p, f"[{i}]") for i, p in enumerate(v))
 
 
@@ -147,53 +171,11 @@ class PerSi(Check):
     def item(self, v: Any, key: str = "") -> float:
         x = _number(v, self.low, self.high, self.allow_inf)
         if x is None:
-            raise rule(key, v, self.one) if key else _fail(self.one)
+            raise rule(key, v, self.one) if key else fail(self.one)
         return x
 
     def check(self, v: Any) -> Any:
-        return v if _listlike(v) else self.item(v)
-
-
-class StationList(Check):
-    """Known ground stations: system ids (any component) or ``[sysid, compid]`` pairs; a bad one by index."""
-
-    expected = "a list of system ids in [1, 255] or [sysid, compid] pairs (compid in [0, 255])"
-
-    def check(self, v: Any) -> tuple[tuple[int, int | None], ...]:
-        if not _listlike(v):
-            raise _fail(self.expected)
-        def whole(x: Any, low: int) -> bool:
-            return isinstance(x, int) and not isinstance(x, bool) and low <= x <= 255
-
-        out: list[tuple[int, int | None]] = []
-        for k, item in enumerate(v):
-            sysid, compid = (item[0], item[1]) if _listlike(item) and len(item) == 2 else (item, None)
-            if (_listlike(item) and len(item) != 2) or not whole(sysid, 1) or not (compid is None
-                                                                                  or whole(compid, 0)):
-                raise _fail(self.expected, sub=f"[{k}]", value=item)
-            out.append((int(sysid), None if compid is None else int(compid)))
-        return tuple(out)
-
-
-class LinkUrl(Check):
-    """A vehicle link URL as the backends open it: ``scheme:host:port`` or a serial device."""
-
-    expected = ("udpin:HOST:PORT, udpout:HOST:PORT, udp:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT "
-                "(PORT 1..65535) or a serial device such as /dev/ttyUSB0:57600")
-
-    def check(self, url: Any) -> str:
-        if not isinstance(url, str):
-            raise _fail("a string")
-        if url.startswith("/") or url.upper().startswith("COM"):
-            device, sep, baud = url.replace(",", ":").rpartition(":")
-            ok = not sep or (baud.isdigit() and 0 < int(baud) <= 10_000_000 and bool(device))
-        else:
-            p = url.split(":")
-            ok = (len(p) == 3 and p[0] in LINK_SCHEMES and bool(p[1]) and not any(c.isspace() for c in p[1])
-                  and p[2].isdigit() and 1 <= int(p[2]) <= 65535)
-        if not ok:
-            raise _fail(self.expected)
-        return url
+        return v if listlike(v) else self.item(v)
 
 
 def unwrap(ann: Any, meta: list[Any] | None = None) -> Any:
@@ -258,31 +240,3 @@ def input_error(err: ValidationError, cls: Any, source: str, path: str, prefix: 
                           "spelling)")
     fi = _field(cls, e["loc"])
     return InputError(where, ctx.get("value", e["input"]), ctx.get("expected") or (expected(fi) if fi else "?"))
-
-
-def toml_nesting(text: str) -> int:
-    """The deepest nesting of ``[`` and ``{`` in TOML ``text``, outside strings and comments.
-
-    A linear scan, not a parser: table headers count as one or two levels, far below
-    :data:`MAX_TOML_NESTING`; an unterminated string ends the scan (tomllib then reports it).
-    """
-    depth = deepest = i = 0
-    while i < len(text):
-        c = text[i]
-        if c in "[{":
-            depth += 1
-            deepest = max(deepest, depth)
-        elif c in "]}":
-            depth = max(0, depth - 1)
-        elif c == "#":
-            i = j if (j := text.find("\n", i)) >= 0 else len(text)
-            continue
-        elif c in "\"'":
-            quote = c * 3 if text.startswith(c * 3, i) else c
-            j = i + len(quote)
-            while j < len(text) and not text.startswith(quote, j) and (len(quote) == 3 or text[j] != "\n"):
-                j += 2 if c == '"' and text[j] == "\\" else 1
-            i = j + len(quote)
-            continue
-        i += 1
-    return deepest

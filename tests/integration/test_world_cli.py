@@ -24,12 +24,15 @@ def _skyrelay(*args: str) -> subprocess.CompletedProcess[str]:
     (["run", "missions/paper.toml", "--world", "{missing}"], "--world"),
     (["mock", "--world", "{ok}"], "--world"),
     (["mock", "--mission", "missions/paper.toml", "--world", "{bad}"], "channel.alpha"),
+    (["run", "missions/paper.toml", "--world", "{deep}"], "TOML nesting"),
 ])
 def test_world_errors_are_one_line_and_exit_2(tmp_path: Path, args: list[str], text: str) -> None:
     ok, bad = tmp_path / "ok.toml", tmp_path / "bad.toml"
     ok.write_text("[channel]\nalpha_a2g = 2.1\n")
     bad.write_text("[channel]\nalpha = 2.1\n")
-    files = {"ok": str(ok), "bad": str(bad), "missing": str(tmp_path / "none.toml")}
+    deep = tmp_path / "deep.toml"
+    deep.write_text("[channel]\nx = " + "[" * 5000 + "]" * 5000 + "\n")
+    files = {"ok": str(ok), "bad": str(bad), "missing": str(tmp_path / "none.toml"), "deep": str(deep)}
     p = _skyrelay(*(a.format(**files) for a in args))
     assert p.returncode == 2, p.stderr
     lines = p.stderr.strip().splitlines()

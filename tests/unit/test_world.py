@@ -75,3 +75,17 @@ def test_world_file_keys_and_errors(mission, tmp_path: Path) -> None:
                         ({"reports": {"enabled": 1}}, "reports.enabled")):
         with pytest.raises(InputError, match=field.replace("[", r"\[").replace("]", r"\]")):
             parse_world(data, mission)
+
+
+@pytest.mark.parametrize(("text", "field"), [
+    ("[channel]\nseed = 1" + "0" * 5000 + "\n", "TOML value"),
+    ("[channel]\nx = " + "[" * 5000 + "]" * 5000 + "\n", "TOML nesting"),
+    ("[channel]\nx = " + "{a = " * 3000 + "1" + "}" * 3000 + "\n", "TOML nesting"),
+    ("[channel\n", "TOML syntax"),
+], ids=["5000-digit-integer", "arrays-nested-5000-deep", "tables-nested-3000-deep", "syntax"])
+def test_a_hostile_world_file_is_one_input_error(mission, tmp_path: Path, text: str, field: str) -> None:
+    """tomllib alone raises RecursionError or ValueError on these: a traceback instead of one line."""
+    p = tmp_path / "w.toml"
+    p.write_text(text)
+    with pytest.raises(InputError, match=f"^{p}: {field} = "):
+        load_world(p, mission)
