@@ -108,7 +108,10 @@ def test_the_event_loop_keeps_its_pace_while_a_search_holds_a_cpu_in_the_worker(
     assert offload.fallback is None and offload.calls_in_process == 2
     # the search is a second or more of CPU; in a thread it takes the loop's GIL for 5 ms slices
     assert ticks >= 50
-    assert longest_gap_s < 0.1
+    # a search that held the GIL stalled the loop for seconds (10 s in one CI run); the bound leaves
+    # room for the OS scheduler on a loaded 2-core machine (0.108 s seen while three xdist workers,
+    # their flights and a mypy run shared it), the CPU share below is the sharp test
+    assert longest_gap_s < 0.5
     # the search's CPU is spent in the worker: in a thread this process would burn a core (share ~1)
     assert cpu_share[0] < 0.4, cpu_share
 
