@@ -4,12 +4,13 @@ Every key is defined once: one field of a section (a frozen pydantic dataclass) 
 default, ``Field`` bounds or ``Literal`` choices and description, the sections by topic in
 :mod:`~controller.model.mission_places` (where things are), :mod:`~controller.model.mission_radio`
 (the model and the method) and :mod:`~controller.model.mission_vehicles` (how the vehicles are flown);
-this module reads the file, validates its tables in order and builds the :class:`Mission`. To add a key, add the field (with
-:func:`~controller.model.mission_schema.key`) and run ``python -m controller.model.mission_doc
---write``, which regenerates the tables of ``docs/MISSION_FORMAT.md`` (a test fails while they
-differ). Rules between keys are model validators; earlier tables reach them as the validation
-context. The first bad value stops the load with one line naming file, dotted key, value and
-expectation; unknown keys are errors, so a typo never silently falls back to a default.
+this module reads the file, validates its tables in order and builds the :class:`Mission`. To add
+a key, add the field (with :func:`~controller.model.mission_schema.key`) and run ``python -m
+controller.model.mission_doc --write``, which regenerates the tables of ``docs/MISSION_FORMAT.md``
+(a test fails while they differ). Rules between keys are model validators; earlier tables reach
+them as the validation context. The first bad value stops the load with one line naming file,
+dotted key, value and expectation; unknown keys are errors, so a typo never silently falls back to
+a default.
 
 Units follow the key names (``_m`` metres, ``_dbm`` dBm, ``_s`` seconds); the :class:`Mission`
 converts dBm to W once (``p_max_w`` and friends). Positions (``nodes.bs_m``, ``uavs.initial_m``, ...)
