@@ -7,9 +7,11 @@ test escapes the tiers. The suite runs on pytest-xdist workers (``-n auto``: :da
 none for the unit tier alone). Under ``--dist loadgroup`` each integration file's tests run on one
 worker in file order (module fixtures built once, module-level generators drawn in order), and the
 flights are dealt test by test into ``SKYRELAY_FLIGHT_WORKERS`` groups (default :data:`WORKERS`).
-A flight spends most of its wall time waiting on the mock's scaled clock (about half a core), so
-three at once fit two cores; the controller's CPU-heavy work runs in its own worker process
-(:mod:`controller.flight.worker_process`), off the event loop that the timing depends on.
+A flight spends most of its wall time waiting on the mock's scaled clock (the suite kept
+1.5 of the two cores busy on three workers), so four at once fit two cores (the whole suite 448 s
+against 537 s on three, same machine, no rerun); the controller's CPU-heavy work runs in its own
+worker process (:mod:`controller.flight.worker_process`), off the event loop that the timing
+depends on.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from sitl_mock import MockSwarm
 TESTS = Path(__file__).resolve().parent
 TIERS = ("unit", "integration", "flight")
 #: pytest-xdist workers for ``-n auto`` (``PYTEST_XDIST_AUTO_NUM_WORKERS`` overrides)
-WORKERS = 3
+WORKERS = 4
 FLIGHT_GROUPS = max(1, int(os.environ.get("SKYRELAY_FLIGHT_WORKERS", str(WORKERS))))
 _flights = itertools.count()
 #: reruns of a failed flight test (pytest-rerunfailures); 0 makes every flight strict
