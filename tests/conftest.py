@@ -73,7 +73,8 @@ def pytest_itemcollected(item: pytest.Item) -> None:
     if tier == "flight":
         # a whole flight runs on the mock's scaled clock (SPEEDUP vehicle seconds per wall second), and
         # on the 2-core machine one scheduler stall can cost it a parameter answer or a heartbeat
-        # (seen on MAVSDK flights, each of which passes alone): one rerun, reported as such by -ra
+        # (seen on MAVSDK flights, each of which passes alone): one rerun, named in the summary by
+        # -raR (-ra alone only counts it)
         item.add_marker(pytest.mark.flaky(reruns=FLIGHT_RERUNS))
         group = "flight" if FLIGHT_GROUPS == 1 else f"flight-{next(_flights) % FLIGHT_GROUPS}"
     else:
