@@ -5,10 +5,12 @@ posterior (``controller.model.channel_estimate``). Where the relay hovers, that 
 reports' own: a report is the true gain plus ``noise_db`` (1 dB) of noise, quantized to 1 dB, so
 ``n`` of them pin the gain to ``sqrt((noise_db^2 + 1/12) / n)`` at best. This prints, for ``n``
 reports at one place (after a 100 m approach path of 2 reports per 5 m), the posterior deviation
-the estimator gives, that measurement limit, and the margin at each ``--cap-risk``: the flow a
-parametric world loses against an informed run (which keeps no margin) is this margin's.
+the estimator gives, that measurement limit, the margin at each ``--cap-risk``, and what a hold
+adds on top (``path_upper_db`` of the place with a ``--hold-margin-m`` tracking margin, over the
+place's own bound): the flow a parametric world loses against an informed run (which keeps no
+margin) is this margin's.
 
-    python benchmarks/radio_margin.py [--cap-risk 0.001,0.01] [--seed 0]
+    python benchmarks/radio_margin.py [--cap-risk 0.001,0.01] [--hold-margin-m 1.5] [--seed 0]
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from controller.model.mission import load_mission  # noqa: E402
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cap-risk", default="0.001,0.01", help="comma-separated per-cap risks")
+    ap.add_argument("--hold-margin-m", type=float, default=1.5, help="tracking margin of a hold, m")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     m = load_mission(ROOT / "missions" / "paper.toml")
@@ -57,6 +60,8 @@ def main() -> None:
                "measurement_limit_db": round(math.sqrt((1.0 + 1.0 / 12.0) / n), 3)}
         for risk in (float(r) for r in args.cap_risk.split(",")):
             row[f"margin_db_at_risk_{risk:g}"] = round(EstimateConfig(cap_risk=risk).z * sd, 2)
+        hold = est.path_upper_db(place[None], args.hold_margin_m) - est.si_upper_db(place[None]).max(axis=0)
+        row["hold_widening_db"] = round(float(hold.max()), 2)
         print(json.dumps(row))
 
 

@@ -7,10 +7,9 @@ test escapes the tiers. The suite runs on pytest-xdist workers (``-n auto``: :da
 none for the unit tier alone). Under ``--dist loadgroup`` each integration file's tests run on one
 worker in file order (module fixtures built once, module-level generators drawn in order), and the
 flights are dealt test by test into ``SKYRELAY_FLIGHT_WORKERS`` groups (default :data:`WORKERS`).
-A flight spends most of its wall time waiting on the mock's scaled clock (the suite kept
-1.5 of the two cores busy on three workers), so four at once fit two cores (the whole suite 448 s
-against 537 s on three, same machine, no rerun); the controller's CPU-heavy work runs in its own
-worker process (:mod:`controller.flight.worker_process`), off the event loop that the timing
+A flight spends most of its wall time waiting on the mock's scaled clock, so four at once fit
+two cores (measured in docs/ARCHITECTURE.md, "Tests"); the controller's CPU-heavy work runs in its
+own worker process (:mod:`controller.flight.worker_process`), off the event loop that the timing
 depends on.
 """
 
