@@ -100,10 +100,12 @@ class ControlIteration:
         if isinstance(planner, FlowPlanner):
             # the flow planner plans the caps over the tracking margin the power rule holds them over
             hold_margin_m = caps.power.margin_m
-            planner.set_hold_margin(hold_margin_m)
-        if isinstance(planner, FlowPlanner) and planner.needs_search(measured):
-            # the whole search again (a vehicle lost or back, a stray transmitter), as before the first leg
-            await search_from(ctx, planner, measured, hold_margin_m)
+            if planner.needs_search(measured):
+                # the whole search again (a vehicle lost or back, a stray transmitter), as before the
+                # first leg (search_from sets the margin too)
+                await search_from(ctx, planner, measured, hold_margin_m)
+            else:
+                planner.set_hold_margin(hold_margin_m)
         cpu_plan = time.thread_time()
         result = planner.advance(measured)
         planner_cpu_s = time.thread_time() - cpu_plan
