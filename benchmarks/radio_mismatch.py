@@ -15,6 +15,7 @@ vehicle-seconds over a cap airborne, the true final flow, and the informed run's
 bar of the flights on stderr.
 
     python benchmarks/radio_mismatch.py --worlds 2 [--families exponent,offset,shadowing] [--speedup 10] [--cap-risk P]
+        [--modes off,on,informed]
 """
 
 from __future__ import annotations
@@ -106,26 +107,32 @@ def main() -> int:
     ap.add_argument("--max-iterations", type=int, default=30)
     ap.add_argument("--progress", action="store_true", help="each flight's progress lines on stderr")
     ap.add_argument("--cap-risk", type=float, default=None, help="radio.cap_risk (default: the mission's)")
+    ap.add_argument("--modes", default="off,on,informed",
+                    help="which flights per world (default off,on,informed; informed only for the parametric families)")
     args = ap.parse_args()
+    modes = args.modes.split(",")
+    if not modes or not set(modes) <= {"off", "on", "informed"}:
+        ap.error(f"--modes {args.modes!r}: expected a comma-separated subset of off,on,informed")
     global PROGRESS
     PROGRESS = args.progress
     base = base_mission(args.speedup, args.max_iterations, args.cap_risk)
     families = args.families.split(",")
-    flights = sum(args.worlds * (2 if family == "shadowing" else 3) for family in families)
+    flights = sum(args.worlds * len([m for m in modes if m != "informed" or family != "shadowing"])
+                  for family in families)
     bar = tqdm(total=flights, desc="radio_mismatch", unit="flight", file=sys.stderr, dynamic_ncols=True)
     for family in families:
         for k in range(args.first, args.first + args.worlds):
             truth = draw(family, k)
             line: dict[str, Any] = {"family": family, "world": k, "truth": dataclasses.asdict(truth)}
-            for mode in ("off", "on"):
+            for mode in [m for m in ("off", "on") if m in modes]:
                 m = base.replace(radio=dataclasses.replace(base.radio, estimation=mode))
                 line[mode] = fly_once(m, World(m, truth), f"{family} {k} estimation {mode}", bar)
-            if family != "shadowing":
+            if family != "shadowing" and "informed" in modes:
                 world = World(base, truth)
                 mi = informed(base, world)
                 line["informed"] = fly_once(mi, World(mi, ChannelTruth(seed=k)), f"{family} {k} informed", bar)
                 flow = line["informed"].get("true_final_flow_bps")
-                if flow and line["on"].get("true_final_flow_bps") is not None:
+                if flow and "on" in line and line["on"].get("true_final_flow_bps") is not None:
                     line["on_over_informed"] = line["on"]["true_final_flow_bps"] / flow
             print(json.dumps(line), flush=True)
     bar.close()
