@@ -15,7 +15,7 @@ vehicle-seconds over a cap airborne, the true final flow, and the informed run's
 bar of the flights on stderr.
 
     python benchmarks/radio_mismatch.py --worlds 2 [--families exponent,offset,shadowing] [--speedup 10] [--cap-risk P]
-        [--modes off,on,informed]
+        [--listen-s S] [--max-iterations K] [--modes off,on,informed]
 """
 
 from __future__ import annotations
@@ -46,11 +46,14 @@ PROGRESS = False
 SPEED_OF_LIGHT_M_S = 299_792_458.0
 
 
-def base_mission(speedup: float, max_iterations: int, cap_risk: float | None = None) -> Mission:
+def base_mission(speedup: float, max_iterations: int, cap_risk: float | None = None,
+                 listen_s: float | None = None) -> Mission:
     m = load_mission(ROOT / "missions" / "paper.toml")
     radio = dataclasses.replace(m.radio, reference_loss="none")
     if cap_risk is not None:
         radio = dataclasses.replace(radio, cap_risk=cap_risk)
+    if listen_s is not None:
+        radio = dataclasses.replace(radio, listen_s=listen_s)
     return m.replace(radio=radio,
                      mock=dataclasses.replace(m.mock, speedup=speedup, ekf_warmup_s=1.0),
                      planner=dataclasses.replace(m.planner, max_iterations=max_iterations))
@@ -104,9 +107,11 @@ def main() -> int:
     ap.add_argument("--first", type=int, default=0, help="index of the first world (default 0)")
     ap.add_argument("--families", default=",".join(FAMILIES))
     ap.add_argument("--speedup", type=float, default=10.0, help="mock speedup (default 10)")
-    ap.add_argument("--max-iterations", type=int, default=30)
+    ap.add_argument("--max-iterations", type=int, default=60,
+                    help="planner.max_iterations (default 60: convergence and the listen after it)")
     ap.add_argument("--progress", action="store_true", help="each flight's progress lines on stderr")
     ap.add_argument("--cap-risk", type=float, default=None, help="radio.cap_risk (default: the mission's)")
+    ap.add_argument("--listen-s", type=float, default=None, help="radio.listen_s (default: the mission's)")
     ap.add_argument("--modes", default="off,on,informed",
                     help="which flights per world (default off,on,informed; informed only for the parametric families)")
     args = ap.parse_args()
@@ -115,7 +120,7 @@ def main() -> int:
         ap.error(f"--modes {args.modes!r}: expected a comma-separated subset of off,on,informed")
     global PROGRESS
     PROGRESS = args.progress
-    base = base_mission(args.speedup, args.max_iterations, args.cap_risk)
+    base = base_mission(args.speedup, args.max_iterations, args.cap_risk, args.listen_s)
     families = args.families.split(",")
     flights = sum(args.worlds * len([m for m in modes if m != "informed" or family != "shadowing"])
                   for family in families)

@@ -13,6 +13,7 @@ propagates; every way out names the vehicles left flying. docs/ARCHITECTURE.md d
 from __future__ import annotations
 
 import asyncio
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -151,7 +152,9 @@ class MissionLoop:
     async def _iterate(self) -> bool:
         """The iterations up to convergence or the cap; whether they converged."""
         self.event("phase", phase="iterate", max_iterations=self.max_iterations)
-        rule = Convergence(self.mission.planner.epsilon_bps)
+        listen_s = float(self.mission.radio.listen_s)
+        rule = Convergence(self.mission.planner.epsilon_bps,
+                           math.ceil(listen_s / float(self.mission.vehicles.control_period_s) - 1e-9))
         for k in range(1, self.max_iterations + 1):
             record, result = await self.control.fly(k)
             self.record.iterations.append(record)
@@ -159,9 +162,14 @@ class MissionLoop:
             self.bus.iteration(record, result)
             held = any(e.get("kind") == "move_held" for e in record.events)
             en_route = bool(getattr(self.planner, "en_route", False))
-            if rule.update(record.sysids, record.max_flow_bps, float(result.step_m), held=held, en_route=en_route):
+            learning = self.radio.enabled and self.radio.applied
+            if rule.update(record.sysids, record.max_flow_bps, float(result.step_m), held=held, en_route=en_route,
+                           learning=learning):
                 return True
-        return False
+            if rule.listening == rule.listen_iterations:
+                # converged: the reports heard at the placement narrow the caps' margins, so hold and listen
+                self.event("listen", iteration=k, iterations=rule.listen_iterations, listen_s=listen_s)
+        return rule.listening is not None  # converged, its listen cut short by the cap
 
     async def run(self) -> dict[str, Any]:
         """Fly the mission; return the result JSON (see :meth:`Ending.result_json`)."""

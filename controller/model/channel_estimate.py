@@ -322,17 +322,22 @@ class ChannelEstimate:
         """``(M,)`` the upper bound (dB) over a polyline (mission ENU m) widened by ``margin_m``.
 
         Evaluated on points at most ``D / 6`` apart along the polyline, plus the field's possible
-        change within half that spacing and the margin (``z sigma sqrt(2 (1 - rho))``).
+        change within half the spacing used and the margin (``z sigma sqrt(2 (1 - rho))``). A single
+        waypoint (a hold) is evaluated where it is: only the margin widens it.
         """
         w = np.asarray(waypoints_m, dtype=float).reshape(-1, 3)
         step = self.cfg.decorrelation_m / 6.0
         pts = [w[0]]
+        spacing_m = 0.0
         for a, b in itertools.pairwise(w):
-            k = max(int(math.ceil(float(np.linalg.norm(b - a)) / step)), 1)
+            length_m = float(np.linalg.norm(b - a))
+            k = max(int(math.ceil(length_m / step)), 1)
+            spacing_m = max(spacing_m, length_m / k)
             t = np.linspace(0.0, 1.0, k + 1)[1:]
             pts.extend(a + t[:, None] * (b - a))
         ub = self.si_upper_db(np.array(pts)).max(axis=0)
-        reach = 0.5 * step + max(float(margin_m), 0.0)
+        # every point of a segment lies within half a spacing of a sample point
+        reach = 0.5 * spacing_m + max(float(margin_m), 0.0)
         rho = math.exp(-(reach / self.cfg.decorrelation_m) ** 2)
         return np.asarray(ub + self.z * self.sigma_db * math.sqrt(2.0 * (1.0 - rho)))
 

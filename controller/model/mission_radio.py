@@ -68,6 +68,8 @@ class RadioConfig:
                         ge=1e-9, le=0.5)
     shadowing_decorrelation_m: Num = key(20.0, "shadowing decorrelation distance the estimator assumes",
                                          ge=1.0, le=1e5)
+    listen_s: Num = key(60.0, "after convergence, a learning flight holds and listens this long, vehicle s "
+                        "(see below)", ge=0.0, le=86400.0)
 
     @model_validator(mode="wrap")
     @classmethod

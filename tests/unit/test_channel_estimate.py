@@ -76,6 +76,29 @@ def test_shadowing_field_is_learned_where_measured_and_uncertain_elsewhere(missi
     assert est.path_upper_db(far[:1], 1.0).min() > est.path_upper_db(measured[:1], 1.0).min()
 
 
+def test_a_hold_is_widened_by_its_margin_and_a_leg_by_its_sample_spacing(mission) -> None:
+    world = World(mission, ChannelTruth(shadowing_sigma_db=6.0, shadowing_decorrelation_m=30.0, seed=2))
+    est = ChannelEstimate(mission, EstimateConfig(decorrelation_m=30.0))
+    _fly(mission, world, est)
+    est.fit()
+    place = np.asarray(mission.uav_initial_m)[2] + np.array([0.0, 6.0, 0.0])
+
+    def widening_db(reach_m: float) -> float:
+        return est.z * est.sigma_db * float(np.sqrt(2.0 * (1.0 - np.exp(-(reach_m / 30.0) ** 2))))
+
+    # a point: its own bound and the field's change within the margin, no sample spacing
+    for margin_m in (0.0, 1.5):
+        np.testing.assert_allclose(est.path_upper_db(place[None], margin_m),
+                                   est.si_upper_db(place[None])[0] + widening_db(margin_m), rtol=0, atol=1e-9)
+    # a leg of 12 m sampled every D / 6 = 5 m gives 3 spacings of 4 m: widened by half of 4 m
+    leg = np.array([place, place + np.array([12.0, 0.0, 0.0])])
+    samples = place + np.linspace(0.0, 1.0, 4)[:, None] * np.array([12.0, 0.0, 0.0])
+    np.testing.assert_allclose(est.path_upper_db(leg, 1.5),
+                               est.si_upper_db(samples).max(axis=0) + widening_db(2.0 + 1.5), rtol=0, atol=1e-9)
+    # and the widened bound covers the bound anywhere on the leg, between the samples too
+    dense = place + np.linspace(0.0, 1.0, 241)[:, None] * np.array([12.0, 0.0, 0.0])
+    assert np.all(est.path_upper_db(leg, 0.0) >= est.si_upper_db(dense).max(axis=0))
+
 @pytest.mark.parametrize("sigma_db", [0.0, 6.0])
 def test_a_radio_30_db_off_is_rejected_and_does_not_raise_a_cap(mission, sigma_db: float) -> None:
     truth = ChannelTruth(shadowing_sigma_db=sigma_db, shadowing_decorrelation_m=40.0, seed=3)

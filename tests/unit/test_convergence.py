@@ -3,7 +3,9 @@
 - two consecutive iterations on the same chain whose flow changes by at most ``epsilon_bps`` end it;
 - a step the planner rejected outright (``step_m == 0``) on the same chain ends it at once;
 - an iteration in which a vehicle held neither counts nor ends it, and a re-planned chain starts afresh;
-- a planner still flying to a chosen placement (``en_route``) does not stall on a repeated plan.
+- a planner still flying to a chosen placement (``en_route``) does not stall on a repeated plan;
+- a flight that learns its channel listens after converging: it flies its listen iterations on,
+  whatever the flow does meanwhile, and then ends.
 """
 
 from __future__ import annotations
@@ -14,8 +16,8 @@ CHAIN = (1, 2, 3)
 
 
 def _feed(rule: Convergence, flows: list[float], *, chain: tuple[int, ...] = CHAIN, step_m: float = 5.0,
-          held: bool = False, en_route: bool = False) -> list[bool]:
-    return [rule.update(chain, f, step_m, held=held, en_route=en_route) for f in flows]
+          held: bool = False, en_route: bool = False, learning: bool = False) -> list[bool]:
+    return [rule.update(chain, f, step_m, held=held, en_route=en_route, learning=learning) for f in flows]
 
 
 def test_two_small_changes_in_a_row_converge_and_one_does_not():
@@ -52,3 +54,23 @@ def test_a_planner_en_route_does_not_stall_on_a_repeated_plan():
     rule = Convergence(epsilon_bps=1.0)
     assert _feed(rule, [100.0, 100.0, 100.0, 100.0], en_route=True) == [False] * 4
     assert _feed(rule, [100.0], step_m=0.0) == [True]
+
+
+def test_a_learning_flight_listens_for_its_listen_iterations_then_ends():
+    rule = Convergence(epsilon_bps=1.0, listen_iterations=12)
+    # converged at the third iteration; then flat (a step of the estimate comes later), then rising
+    assert _feed(rule, [100.0, 100.2, 100.4], learning=True) == [False] * 3
+    assert rule.listening == 12
+    listen = [100.4] * 6 + [100.4 + 5.0 * k for k in range(1, 6)]
+    assert _feed(rule, listen, learning=True) == [False] * 11
+    assert _feed(rule, [130.0], learning=True) == [True]  # the twelfth: listen_iterations flown
+    # a held iteration or a new chain during the listen does not restart it
+    rule = Convergence(epsilon_bps=1.0, listen_iterations=2)
+    assert _feed(rule, [100.0, 100.2, 100.4], learning=True) == [False] * 3
+    assert _feed(rule, [50.0], chain=(1, 3), held=True, learning=True) == [False]
+    assert _feed(rule, [50.0], chain=(1, 3), learning=True) == [True]
+
+
+def test_no_listen_without_a_learned_channel_or_with_listen_zero():
+    assert _feed(Convergence(epsilon_bps=1.0, listen_iterations=30), [100.0, 100.2, 100.4]) == [False, False, True]
+    assert _feed(Convergence(epsilon_bps=1.0), [100.0, 100.2, 100.4], learning=True) == [False, False, True]
