@@ -9,7 +9,7 @@ chosen placement (``FlowPlanner.en_route``) has not stalled when its plan repeat
 learns its channel then listens: it flies ``listen_iterations`` more iterations at the converged
 placement (``radio.listen_s``), because every report heard there narrows the chance-constraint
 margin its caps keep and the powers rise with it. The listen has no early end: the estimate
-tightens in steps, and a flow flat for ten control periods rose again after them (docs/RESULTS.md).
+tightens in steps, and a flow flat for eight control periods rose again after them (docs/RESULTS.md).
 """
 
 from __future__ import annotations
