@@ -168,7 +168,8 @@ class MissionLoop:
                 return True
             if rule.listening == rule.listen_iterations:
                 # converged: the reports heard at the placement narrow the caps' margins, so hold and listen
-                self.event("listen", iteration=k, iterations=rule.listen_iterations, listen_s=listen_s)
+                self.event("listen", iteration=k, iterations=rule.listen_iterations, listen_s=listen_s,
+                           reports=self.radio.estimate.reports)
         return rule.listening is not None  # converged, its listen cut short by the cap
 
     async def run(self) -> dict[str, Any]:

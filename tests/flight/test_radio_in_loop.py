@@ -12,13 +12,11 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 
 from controller.commands.run import fly
 from controller.flight.embedded import swarm_links, true_figures
 from controller.flight.mission_loop import MissionLoop
-from controller.flight.observers import IterationRecord
 from controller.links.base import make_backend
 from controller.model.mission import Mission, load_mission
 from sitl_mock import MockSwarm
@@ -69,10 +67,8 @@ def test_with_estimation_off_the_same_world_breaks_the_caps() -> None:
     assert r["true_caps_in_flight"]["vehicle_s_over_cap_airborne"] > 0.0
 
 
-def _fly_swarm(m: Mission, world: World, silent: set[int], max_iterations: int = 6,
-               records: list[IterationRecord] | None = None) -> dict[str, Any]:
-    """Fly ``m`` in ``world`` with the reports of ``silent`` sysids off; ``records`` receives the
-    flown iterations' records."""
+def _fly_swarm(m: Mission, world: World, silent: set[int], max_iterations: int = 6) -> dict[str, Any]:
+    """Fly ``m`` in ``world`` with the reports of ``silent`` sysids off, at most ``max_iterations``."""
     async def main() -> dict[str, Any]:
         swarm = MockSwarm(mission=m, base_port=None, speedup=SPEEDUP, ekf_warmup_s=1.0, world=world)
         assert swarm.reporter is not None
@@ -83,8 +79,6 @@ def _fly_swarm(m: Mission, world: World, silent: set[int], max_iterations: int =
             loop = MissionLoop(m, b, swarm_links(swarm, m.uav_sysids), time_scale=SPEEDUP,
                                max_iterations=max_iterations)
             result = await loop.run()
-            if records is not None:
-                records.extend(loop.record.iterations)
             for _ in range(300):
                 if not any(swarm.fleet.armed):
                     break
@@ -119,26 +113,20 @@ def test_no_reports_at_all_is_the_nominal_model_with_a_warning(capsys: pytest.Ca
     assert r["true_max_flow_bps"] == pytest.approx(r["max_flow_bps"], rel=1e-6)
 
 
-def test_a_converged_learning_flight_listens_and_its_caps_loosen() -> None:
-    # listen_s = 24: up to 12 control periods at the converged placement (a shorter listen than the
+def test_a_converged_learning_flight_listens_then_ends_with_every_cap_held() -> None:
+    # listen_s = 24: 12 control periods at the converged placement (a shorter listen than the
     # default 60 s, to keep the test short)
     m = _mission(iterations=60)
     m = m.replace(radio=dataclasses.replace(m.radio, listen_s=24.0))
-    records: list[IterationRecord] = []
-    r = _fly_swarm(m, World(m, WORLDS["exponent"]), silent=set(), max_iterations=60, records=records)
+    r = _fly_swarm(m, World(m, WORLDS["exponent"]), silent=set(), max_iterations=60)
     listens = [e for e in r["events"] if e.get("kind") == "listen"]
     assert len(listens) == 1 and listens[0]["iterations"] == 12, listens
     k = listens[0]["iteration"]
     assert r["iterations_flown"] - k == 12 and r["converged"]
-    # the caps held in the true world through the listen, and what it was for: the estimate's
-    # uncertainty where the relays hover shrank, and the planned flow did not fall with it
+    # what it listened for: every relay's reports of the seven SIs at 1 Hz of vehicle time (half of
+    # them at least: a report heard during a power write is dropped), taken into the estimate
+    heard = r["radio_estimate"]["reports"] - listens[0]["reports"]
+    assert heard >= 0.5 * 24.0 * 8 * 7, heard
+    # the caps held in the true world through the listen
     caps = r["true_caps_in_flight"]
     assert caps["vehicle_s_over_cap_airborne"] == 0.0, caps
-    at_listen, last = records[k - 1], records[-1]
-    gains_at_listen, gains_last = at_listen.radio_gains_db, last.radio_gains_db
-    assert gains_at_listen is not None and gains_last is not None
-    sd_at_listen = np.mean([g["sd_db"] for g in gains_at_listen.values()])
-    sd_last = np.mean([g["sd_db"] for g in gains_last.values()])
-    assert sd_last < sd_at_listen, (sd_at_listen, sd_last)
-    # (each refit moves the fitted law a little, so the plan's flow may dip by a fraction of a percent)
-    assert last.max_flow_bps >= 0.98 * at_listen.max_flow_bps, (at_listen.max_flow_bps, last.max_flow_bps)

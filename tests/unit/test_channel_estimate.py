@@ -76,6 +76,28 @@ def test_shadowing_field_is_learned_where_measured_and_uncertain_elsewhere(missi
     assert est.path_upper_db(far[:1], 1.0).min() > est.path_upper_db(measured[:1], 1.0).min()
 
 
+def test_listening_at_a_place_narrows_the_bound_there(mission) -> None:
+    # what radio.listen_s is for: reports heard where a relay hovers narrow its caps' margin there
+    world = World(mission, ChannelTruth(alpha_a2a=2.2, alpha_a2g=2.15, eta_offset_db=4.0))
+    est = ChannelEstimate(mission)
+    _fly(mission, world, est)
+    est.fit()
+    place = np.asarray(mission.uav_initial_m)[3:4] + np.array([0.0, 29.0, 0.0])  # where the relay stopped
+    rng = np.random.default_rng(5)
+    margins_db = []
+    for _ in range(3):
+        _, sd = est.si_residual(place)
+        margins_db.append(float((est.z * sd).max()))
+        g_si = 10 * np.log10(world.si_gain(place))[0]
+        for _ in range(30):  # 30 s of hovering at 1 Hz: 30 more reports of every SI
+            for j in range(g_si.shape[0]):
+                est.add_si(j, 4, place[0], float(np.round(g_si[j] + rng.normal(0, 1.0))))
+        est.fit()
+    assert margins_db[0] > margins_db[1] > margins_db[2], margins_db
+    # about as 1 / sqrt(reports): the last 30 reports narrow it less than the 30 before
+    assert margins_db[0] - margins_db[1] > margins_db[1] - margins_db[2] > 0.0, margins_db
+
+
 def test_a_hold_is_widened_by_its_margin_and_a_leg_by_its_sample_spacing(mission) -> None:
     world = World(mission, ChannelTruth(shadowing_sigma_db=6.0, shadowing_decorrelation_m=30.0, seed=2))
     est = ChannelEstimate(mission, EstimateConfig(decorrelation_m=30.0))
