@@ -31,6 +31,9 @@ class Convergence:
         self.previous_chain: tuple[int, ...] = ()
         #: consecutive iterations whose flow changed by at most epsilon on the same chain
         self.stalled = 0
+        #: the convergence rule has held once (a listen may follow)
+        self.converged = False
+
 
     def update(self, chain: tuple[int, ...], max_flow_bps: float, step_m: float, *, held: bool,
                en_route: bool, learning: bool = False) -> bool:
@@ -40,14 +43,15 @@ class Convergence:
         if self.listening is not None:
             self.listening -= 1
             return self.listening <= 0
-        if self._converged(chain, max_flow_bps, step_m, held=held, en_route=en_route):
+        if self._rule_holds(chain, max_flow_bps, step_m, held=held, en_route=en_route):
+            self.converged = True
             if learning and self.listen_iterations:
                 self.listening = self.listen_iterations
                 return False
             return True
         return False
 
-    def _converged(self, chain: tuple[int, ...], max_flow_bps: float, step_m: float, *, held: bool,
+    def _rule_holds(self, chain: tuple[int, ...], max_flow_bps: float, step_m: float, *, held: bool,
                    en_route: bool) -> bool:
         same_chain = chain == self.previous_chain
         if not held and not en_route and same_chain and abs(max_flow_bps - self.previous_flow_bps) <= self.epsilon_bps:

@@ -162,15 +162,14 @@ class MissionLoop:
             self.bus.iteration(record, result)
             held = any(e.get("kind") == "move_held" for e in record.events)
             en_route = bool(getattr(self.planner, "en_route", False))
-            learning = self.radio.enabled and self.radio.applied
             if rule.update(record.sysids, record.max_flow_bps, float(result.step_m), held=held, en_route=en_route,
-                           learning=learning):
+                           learning=self.radio.applied):
                 return True
             if rule.listening == rule.listen_iterations:
                 # converged: the reports heard at the placement narrow the caps' margins, so hold and listen
                 self.event("listen", iteration=k, iterations=rule.listen_iterations, listen_s=listen_s,
                            reports=self.radio.estimate.reports)
-        return rule.listening is not None  # converged, its listen cut short by the cap
+        return rule.converged  # the cap came first; converged if it cut a listen short
 
     async def run(self) -> dict[str, Any]:
         """Fly the mission; return the result JSON (see :meth:`Ending.result_json`)."""

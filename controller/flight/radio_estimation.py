@@ -69,6 +69,7 @@ class RadioEstimation:
         #: per (receiving sysid, report name) the latest measured gain, dB
         self.latest_gain_db: dict[tuple[int, str], float] = {}
         self.warned = False
+        #: the learned channel is in use (planner, path rule, cap watch); only ever set with estimation on
         self.applied = False
         self.dropped = 0
         self._fitted_s = -math.inf
@@ -279,7 +280,7 @@ class RadioEstimation:
     def gains_view(self, sysids: list[int], uav_m: NDArray[np.float64]) -> dict[int, dict[str, float]] | None:
         """Per vehicle at ``uav_m`` (mission ENU m) its strongest SI link as measured (latest report),
         by the mission's law, by the estimate (law and field) and the estimate's sd, dB; None before a fit."""
-        if not (self.enabled and self.applied) or not np.isfinite(uav_m).all():
+        if not self.applied or not np.isfinite(uav_m).all():
             return None
         m = self.ctx.mission
         est = self.estimate

@@ -60,7 +60,7 @@ def test_a_learning_flight_listens_for_its_listen_iterations_then_ends():
     rule = Convergence(epsilon_bps=1.0, listen_iterations=12)
     # converged at the third iteration; then flat (a step of the estimate comes later), then rising
     assert _feed(rule, [100.0, 100.2, 100.4], learning=True) == [False] * 3
-    assert rule.listening == 12
+    assert rule.listening == 12 and rule.converged  # an iteration cap from here on ends a converged flight
     listen = [100.4] * 6 + [100.4 + 5.0 * k for k in range(1, 6)]
     assert _feed(rule, listen, learning=True) == [False] * 11
     assert _feed(rule, [130.0], learning=True) == [True]  # the twelfth: listen_iterations flown
@@ -72,5 +72,7 @@ def test_a_learning_flight_listens_for_its_listen_iterations_then_ends():
 
 
 def test_no_listen_without_a_learned_channel_or_with_listen_zero():
-    assert _feed(Convergence(epsilon_bps=1.0, listen_iterations=30), [100.0, 100.2, 100.4]) == [False, False, True]
+    rule = Convergence(epsilon_bps=1.0, listen_iterations=30)
+    assert _feed(rule, [100.0, 100.2]) == [False, False] and not rule.converged
+    assert _feed(rule, [100.4]) == [True] and rule.converged
     assert _feed(Convergence(epsilon_bps=1.0), [100.0, 100.2, 100.4], learning=True) == [False, False, True]
