@@ -37,6 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller.core.units import dbm_to_w
+from sitl_mock.truth_kernels import judge
 from sitl_mock.world import World
 
 __all__ = ["AIRBORNE", "HOLD_SPEED_M_S", "PHASES", "PHASE_EVERY", "CapMonitor"]
@@ -78,6 +79,7 @@ class CapMonitor:
         self.vehicles = list(vehicles)
         n, m = fleet.n, self.si_m.shape[0]
         self.sysids = [int(v.sysid) for v in self.vehicles]
+        self._sysid_array = np.array(self.sysids, dtype=np.int64)
         self._boot_dbm = np.array([v.params.get(self.param) for v in self.vehicles], dtype=float)
         self._written = np.zeros(n, dtype=bool)
         self._count = np.zeros(n, dtype=np.int64)
@@ -120,10 +122,10 @@ class CapMonitor:
         out[(self._count >= 3) & (speed > HOLD_SPEED_M_S)] = _IDX["move"]
         out[self._count == 2] = _IDX["transit"]
         out[self._count <= 1] = _IDX["takeoff"]
-        out[np.isin(mode, (_LOITER, _BRAKE))] = _IDX["hold"]
+        out[(mode == _LOITER) | (mode == _BRAKE)] = _IDX["hold"]
         out[armed & (mode == _RTL)] = _IDX["rtl"]
         out[armed & (mode == _LAND)] = _IDX["land"]
-        on_ground = ~flying & ~(armed & np.isin(mode, (_RTL, _LAND)))
+        on_ground = ~flying & ~(armed & ((mode == _RTL) | (mode == _LAND)))
         out[on_ground] = np.where(self._written[on_ground], _IDX["ground"], _IDX["boot"])
         return out
 
@@ -156,19 +158,8 @@ class CapMonitor:
             self.boot_after_gcs_s += dt_s * sum(1 for i in np.flatnonzero(self._boot) if self.vehicles[i].gcs_seen)
         if not self.capped.any():
             return
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = p_w[:, None] * self.world.si_gain(self.fleet.pos_m) * self._inv_i_th
-        over = ratio.max(axis=1) > 1.0
-        if over.any():
-            np.add.at(self.time_over_s, ph[over], dt_s)
-        worst = self.worst_ratio[ph]
-        better = ratio > worst
-        if better.any():
-            for v, m in zip(*np.nonzero(better), strict=True):
-                k = ph[v]
-                if ratio[v, m] > self.worst_ratio[k, m]:
-                    self.worst_ratio[k, m] = ratio[v, m]
-                    self.worst_sysid[k, m] = self.sysids[v]
+        judge(np.ascontiguousarray(p_w, dtype=float), self.world.si_gain(self.fleet.pos_m), self._inv_i_th, ph,
+              dt_s, self.worst_ratio, self.worst_sysid, self._sysid_array, self.time_over_s)
 
     @property
     def worst_db(self) -> NDArray[np.float64]:

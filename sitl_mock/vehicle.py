@@ -1,7 +1,8 @@
-"""Mock ArduCopter vehicles: the vectorized point-mass flight model and each vehicle's flight logic.
+"""Mock ArduCopter vehicles: the point-mass flight model and each vehicle's flight logic.
 
 :class:`Fleet` holds the state of all N vehicles as numpy arrays (positions and velocities in the
-mission ENU frame, metres and m/s) and steps them together at 50 Hz simulated: a position or
+mission ENU frame, metres and m/s) and steps them together at 50 Hz simulated
+(:func:`sitl_mock.kinematics.step`, one compiled loop): a position or
 velocity target is turned into a desired velocity by ArduPilot's square-root position controller
 (linear near the target, constant deceleration further out), limited by the vehicle's speed,
 climb and descent parameters, then reached under its acceleration limits. The ground is the WGS84
@@ -27,9 +28,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 import sitl_mock.fence as fence_mod
+import sitl_mock.kinematics as kinematics
 from controller.core.units import dbm_to_w
 from sitl_mock.auto import RUNNING, AutoMission
 from sitl_mock.fence import Fence, fence_names
+from sitl_mock.kinematics import BATT_CELLS, CTRL_ACC, CTRL_LAND, CTRL_OFF, CTRL_POS, CTRL_VEL, GRAVITY_M_S2
 from sitl_mock.params import ParamStore
 
 __all__ = [
@@ -48,7 +51,6 @@ __all__ = [
 
 #: Flight model step, simulated seconds (50 Hz).
 PHYSICS_DT_S = 0.02
-GRAVITY_M_S2 = 9.80665
 
 # ArduCopter custom_mode numbers (ArduCopter 4.6, a multicopter build: no AUTOROTATE, heli only)
 STABILIZE, ACRO, ALT_HOLD, AUTO, GUIDED, LOITER, RTL, CIRCLE, LAND, BRAKE = 0, 1, 2, 3, 4, 5, 6, 7, 9, 17
@@ -86,22 +88,9 @@ _NAV_TAKEOFF, _DO_LAND_START = 22, 189  # MAV_CMD ids
 #: Magic param2 of MAV_CMD_COMPONENT_ARM_DISARM that skips the checks (ArduPilot's force value).
 FORCE_ARM_MAGIC = 21196.0
 
-# Fleet control kinds
-CTRL_OFF, CTRL_POS, CTRL_VEL, CTRL_LAND, CTRL_ACC = 0, 1, 2, 3, 4
-
-# ArduPilot's default position-controller gains (PSC_POSXY_P, PSC_POSZ_P), 1/s
-KP_XY = 1.0
-KP_Z = 1.0
 LANDED_SPEED_M_S = 0.2
 #: Seconds on the ground in LAND before the landing detector trips and the motors disarm.
 LAND_DISARM_DELAY_S = 2.0
-#: Battery model: 4S LiPo, hover current and a per-speed increment.
-BATT_CELLS = 4
-HOVER_CURRENT_A = 12.0
-CURRENT_PER_SPEED_A = 0.8
-AVIONICS_CURRENT_A = 0.6
-RADIO_PA_EFFICIENCY = 0.25
-BATT_RESISTANCE_OHM = 0.015
 
 
 def ground_curvature(lat_deg: float, alt_m: float) -> tuple[float, float]:
@@ -120,13 +109,6 @@ def ground_curvature(lat_deg: float, alt_m: float) -> tuple[float, float]:
     w = math.sqrt(1.0 - e2 * s * s)
     n_radius, m_radius = a / w, a * (1.0 - e2) / w**3
     return 0.5 / (n_radius + alt_m), 0.5 / (m_radius + alt_m)
-
-
-def _sqrt_speed(dist_m: NDArray[np.float64], accel_m_s2: NDArray[np.float64], kp: float) -> NDArray[np.float64]:
-    """ArduPilot's sqrt_controller speed for a distance: kp*d near, sqrt(2 a (d - a/(2 kp^2))) far."""
-    linear_m = accel_m_s2 / (kp * kp)
-    far = np.sqrt(np.maximum(2.0 * accel_m_s2 * (dist_m - 0.5 * linear_m), 0.0))
-    return np.where(dist_m > linear_m, far, kp * dist_m)
 
 
 class Fleet:
@@ -181,81 +163,13 @@ class Fleet:
         return -(self.curv_e * x * x + self.curv_n * y * y)
 
     def step(self, dt_s: float) -> None:
-        """Advance every vehicle by ``dt_s`` simulated seconds."""
-        p, v = self.pos_m, self.vel_m_s
-        err = self.target_pos_m - p
-        dxy = np.hypot(err[:, 0], err[:, 1])
-        sp = np.minimum(_sqrt_speed(dxy, self.axy_max, KP_XY), self.vxy_max)
-        scale = np.divide(sp, dxy, out=np.zeros_like(dxy), where=dxy > 1e-9)
-        vdes = np.empty_like(v)
-        vdes[:, 0] = err[:, 0] * scale
-        vdes[:, 1] = err[:, 1] * scale
-        vz = np.sign(err[:, 2]) * _sqrt_speed(np.abs(err[:, 2]), self.az_max, KP_Z)
-        vdes[:, 2] = np.clip(vz, -self.vdn_max, self.vup_max)
-
-        kind = self.kind
-        vel_mode = kind == CTRL_VEL
-        if vel_mode.any():
-            tv = self.target_vel_m_s[vel_mode]
-            txy = np.hypot(tv[:, 0], tv[:, 1])
-            lim = np.minimum(1.0, np.divide(self.vxy_max[vel_mode], txy, out=np.ones_like(txy), where=txy > 1e-9))
-            vdes[vel_mode, 0] = tv[:, 0] * lim
-            vdes[vel_mode, 1] = tv[:, 1] * lim
-            vdes[vel_mode, 2] = np.clip(tv[:, 2], -self.vdn_max[vel_mode], self.vup_max[vel_mode])
-        acc = kind == CTRL_ACC
-        if acc.any():
-            # an attitude target: the tilt accelerates, the thrust is a climb rate
-            vdes[acc, 0:2] = v[acc, 0:2] + self.target_acc_m_s2[acc, 0:2] * dt_s
-            sp = np.hypot(vdes[acc, 0], vdes[acc, 1])
-            lim = np.minimum(1.0, np.divide(self.vxy_max[acc], sp, out=np.ones_like(sp), where=sp > 1e-9))
-            vdes[acc, 0] *= lim
-            vdes[acc, 1] *= lim
-            vdes[acc, 2] = np.clip(self.target_vel_m_s[acc, 2], -self.vdn_max[acc], self.vup_max[acc])
-        land = kind == CTRL_LAND
-        if land.any():
-            high = p[land, 2] > self.land_alt_low_m[land]
-            vdes[land, 2] = -np.where(high, self.land_high_m_s[land], self.land_low_m_s[land])
-
-        dv = vdes - v
-        dvxy = np.hypot(dv[:, 0], dv[:, 1])
-        max_dxy = self.axy_max * dt_s
-        k = np.minimum(1.0, np.divide(max_dxy, dvxy, out=np.ones_like(dvxy), where=dvxy > 1e-12))
-        dv[:, 0] *= k
-        dv[:, 1] *= k
-        max_dz = self.az_max * dt_s
-        np.clip(dv[:, 2], -max_dz, max_dz, out=dv[:, 2])
-        off = kind == CTRL_OFF
-        if off.any():
-            # no thrust: free fall, with air drag bleeding off horizontal speed
-            dv[off, 0] = -v[off, 0] * min(1.0, 0.5 * dt_s)
-            dv[off, 1] = -v[off, 1] * min(1.0, 0.5 * dt_s)
-            dv[off, 2] = -GRAVITY_M_S2 * dt_s
-        v += dv
-        self.acc_m_s2 = dv / dt_s
-        p += v * dt_s
-
-        gz = self.ground_z(p)
-        self.ground_m = gz
-        ground = p[:, 2] <= gz
-        if ground.any():
-            p[ground, 2] = gz[ground]
-            v[ground, 2] = np.maximum(v[ground, 2], 0.0)
-            # friction: a vehicle resting on the ground does not slide
-            resting = ground & (vdes[:, 2] <= 0.0)
-            v[resting, 0] = 0.0
-            v[resting, 1] = 0.0
-
-        yaw_err = (self.target_yaw_rad - self.yaw_rad + math.pi) % (2 * math.pi) - math.pi
-        # ArduCopter's default yaw rate limit is about 90 deg/s
-        self.yaw_rad += np.clip(yaw_err, -math.pi / 2 * dt_s, math.pi / 2 * dt_s)
-
-        speed = np.sqrt(np.einsum("ij,ij->i", v, v))
-        remaining = np.clip(1.0 - self.batt_consumed_mah / self.batt_capacity_mah, 0.0, 1.0)
-        v_nominal = BATT_CELLS * (3.5 + 0.7 * remaining)
-        radio_a = self.tx_power_w / RADIO_PA_EFFICIENCY / v_nominal
-        self.current_a = AVIONICS_CURRENT_A + radio_a + self.armed * (HOVER_CURRENT_A + CURRENT_PER_SPEED_A * speed)
-        self.batt_consumed_mah += self.current_a * dt_s / 3.6
-        self.voltage_v = v_nominal - self.current_a * BATT_RESISTANCE_OHM
+        """Advance every vehicle by ``dt_s`` simulated seconds (:func:`sitl_mock.kinematics.step`)."""
+        kinematics.step(dt_s, self.curv_e, self.curv_n, self.pos_m, self.vel_m_s, self.acc_m_s2, self.yaw_rad,
+                        self.kind, self.target_pos_m, self.target_vel_m_s, self.target_acc_m_s2,
+                        self.target_yaw_rad, self.armed, self.vxy_max, self.vup_max, self.vdn_max, self.axy_max,
+                        self.az_max, self.land_low_m_s, self.land_high_m_s, self.land_alt_low_m,
+                        self.batt_capacity_mah, self.batt_consumed_mah, self.current_a, self.voltage_v,
+                        self.tx_power_w, self.ground_m)
 
     def battery_remaining(self, i: int) -> float:
         """Remaining battery fraction of vehicle ``i``, in [0, 1]."""

@@ -21,6 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from controller.core.errors import InputError
 from controller.core.toml_file import read_toml
+from sitl_mock.truth_kernels import a2g_gains
 
 __all__ = ["FEATURES", "ChannelTruth", "ReportConfig", "ShadowField", "World", "load_world", "parse_world"]
 
@@ -126,7 +127,7 @@ class World:
         self.bs_m = np.asarray(m.bs_m, dtype=float)
         self.ue_m = np.asarray(m.ue_m, dtype=float)
         self.ue_aerial = bool(m.ue_aerial)
-        self.si_m = np.asarray(m.interference.si_m, dtype=float).reshape(-1, 3)
+        self.si_m = np.ascontiguousarray(np.asarray(m.interference.si_m, dtype=float).reshape(-1, 3))
         self.si_power_w = np.asarray(m.interference.si_power_w, dtype=float).reshape(-1)
 
     @property
@@ -160,6 +161,8 @@ class World:
     def si_gain(self, uav_m: ArrayLike) -> NDArray[np.float64]:
         """``(N, M)`` true gains UAV ``i`` <-> SI ``m`` (A2G: the SIs are on the ground)."""
         uav = np.asarray(uav_m, dtype=float).reshape(-1, 3)
+        if self.shadow.sigma_db == 0.0:  # the cap monitor's every tick: one compiled loop
+            return a2g_gains(np.ascontiguousarray(uav), self.si_m, self.alpha_a2g, self.eta_db)
         with np.errstate(divide="ignore"):
             return self.gain(uav[:, None, :], self.si_m[None, :, :], False)
 
