@@ -19,6 +19,7 @@ import itertools
 import os
 import socket
 import subprocess
+import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -54,9 +55,20 @@ def pytest_xdist_auto_num_workers(config: pytest.Config) -> int:
 
 def pytest_configure(config: pytest.Config) -> None:
     """In the main process, before xdist starts its workers: the numba kernels compiled into their disk
-    cache once (half a minute in a fresh clone), which every worker and its forkserver then load."""
-    if not hasattr(config, "workerinput"):
-        import controller.optim.flow_search  # noqa: F401 - imports every numba kernel
+    cache once, which every worker and its forkserver then load.
+
+    In a fresh clone that is 20 s of one core, so it runs on two: the radio model's kernels (the
+    longest, imported by most of the rest) in a child process while this one compiles those that do
+    not import them (the stage-2 interior point, the mock's physics and ground truth).
+    """
+    if hasattr(config, "workerinput"):
+        return
+    child = subprocess.Popen([sys.executable, "-c", "import controller.model.link_kernels"])
+    import controller.optim.chain_ipm
+    import sitl_mock.kinematics
+    import sitl_mock.truth_kernels  # noqa: F401
+    child.wait()
+    import controller.optim.flow_search  # noqa: F401 - imports every other numba kernel
 
 
 def pytest_itemcollected(item: pytest.Item) -> None:
