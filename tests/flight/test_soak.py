@@ -161,6 +161,7 @@ def test_soak_16_vehicles_lossy_restarts_then_kill_9(tmp_path: Path) -> None:
             time.sleep(0.1)
         sim_reached_s = swarm.clock.sim_s
         assert proc.poll() is None, f"controller exited early ({proc.returncode}): {stderr_path.read_text()[-1500:]}"
+        killed_at_s = time.monotonic() - wall0  # wall seconds since the controller was started
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)
     finally:
@@ -186,10 +187,17 @@ def test_soak_16_vehicles_lossy_restarts_then_kill_9(tmp_path: Path) -> None:
     records = read_flight_log(log)
     assert len(records) >= len(complete)
     iterations = [r for r in records if r["kind"] == "iteration"]
-    # with 20% loss each iteration waits for 16 parameter round trips, retried at 0.5 s: ~1 s of
-    # wall, more on a loaded machine (the lookahead plans up to 64 model iterations per period; 9
-    # were seen under load 3 on 2 cores): the controller must keep iterating, not reach a count
-    assert len(iterations) >= 5, len(iterations)
+    # with 20% loss each way an iteration waits for 16 parameter round trips, a lost one costing an
+    # ack timeout of 0.5 s wall (at most 9 tries): 2 to 4 s of wall, 5 to 8 iterations in the
+    # soak's 24 s (and fewer when a loaded machine adds its own delays). The controller must keep
+    # iterating to the kill, not reach a count: no gap between iterations longer than two retry
+    # budgets, nor from the last one to the kill (its log's clock starts after the imports, so
+    # the kill, timed from the start of the process, is given 3 s more)
+    ends = [float(r["wall_s"]) for r in iterations]
+    budget_s = 2 * 9 * 0.5
+    assert len(ends) >= 3, ends
+    assert max(np.diff(ends), default=0.0) <= budget_s, ends
+    assert killed_at_s - ends[-1] <= budget_s + 3.0, (ends, killed_at_s)
     assert [r["iteration"] for r in iterations] == list(range(1, len(iterations) + 1))
 
     # every vehicle accounted for. Replaying the log in order: vehicle_lost takes a vehicle out,
