@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from controller.model.mission import Mission
 from sitl_mock.channels import MAX_CHANNELS, Channels
 from sitl_mock.faults import SwarmFaults
+from sitl_mock.geo_track import GeoTrack
 from sitl_mock.loop_thread import LoopThread
 from sitl_mock.monitor import CapMonitor
 from sitl_mock.pacer import Pacer
@@ -126,7 +127,8 @@ class MockSwarm(LoopThread):
         self.clock = Clock(0.0, time.time(), self.speedup)
         self.fleet = Fleet(roster.home_m, ground_curvature(origin.lat_deg, origin.alt_m))
         self.streams = StreamTable(n)
-        self._geo = origin.enu_to_geodetic(self.fleet.pos_m)
+        self._geo_track = GeoTrack(origin, n)
+        self._geo = self._geo_track.geodetic(self.fleet.pos_m)
         self._geo_step = -1
         self._step = 0
         if per_vehicle_keys is None:
@@ -201,7 +203,7 @@ class MockSwarm(LoopThread):
     def geo(self) -> NDArray[np.float64]:
         """(N, 3) lat_deg, lon_deg, alt_m AMSL of every vehicle, computed once per physics step."""
         if self._geo_step != self._step:
-            self._geo = self.origin.enu_to_geodetic(self.fleet.pos_m)
+            self._geo = self._geo_track.geodetic(self.fleet.pos_m)
             self._geo_step = self._step
         return self._geo
 
