@@ -5,9 +5,10 @@ mm, and a swarm sends one nearly every physics step, so a full ENU -> WGS84 conv
 (:meth:`controller.core.frames.GeoOrigin.enu_to_geodetic`, pymap3d) per step was a large part of the
 mock's CPU. :class:`GeoTrack` converts each vehicle exactly at a reference point and moves it by
 the conversion's Jacobian there (central differences of the same conversion) while it stays
-within :data:`LINEAR_RADIUS_M` of it: the map's curvature is about ``1 / R_earth``, so the
-first-order error within that radius is below ``LINEAR_RADIUS_M**2 / R_earth``, some 1e-6 m,
-four orders below the message's resolution. Positions are mission ENU metres.
+within :data:`LINEAR_RADIUS_M` of it: the map's second derivatives are of order ``1 / R_earth``,
+so the first-order error within that radius is of order ``LINEAR_RADIUS_M**2 / R_earth``, about
+1e-6 m (held under 3e-6 m by tests/unit/test_mock_geo_track.py), four orders below the message's
+resolution. Positions are mission ENU metres.
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ from controller.core.frames import GeoOrigin
 LINEAR_RADIUS_M = 2.0
 #: the central differences' step, m
 _H_M = 1.0
+#: a reference point and its six neighbours +-H along each ENU axis, converted together
+_STENCIL_M = np.concatenate([np.zeros((1, 3)), _H_M * np.eye(3), -_H_M * np.eye(3)])
 
 
 class GeoTrack:
@@ -47,9 +50,7 @@ class GeoTrack:
         return lla
 
     def _rebase(self, rows: NDArray[np.intp], enu_m: NDArray[np.float64]) -> None:
-        # the point and its six neighbours +-H along each axis, in one conversion
-        steps = np.concatenate([np.zeros((1, 3)), _H_M * np.eye(3), -_H_M * np.eye(3)])
-        lla = self.origin.enu_to_geodetic(enu_m[:, None, :] + steps[None, :, :])
+        lla = self.origin.enu_to_geodetic(enu_m[:, None, :] + _STENCIL_M[None, :, :])
         self.ref_enu[rows] = enu_m
         self.ref_lla[rows] = lla[:, 0]
         diff = lla[:, 1:4] - lla[:, 4:7]

@@ -9,9 +9,11 @@ from hypothesis import strategies as st
 from controller.core.frames import GeoOrigin
 from sitl_mock.geo_track import LINEAR_RADIUS_M, GeoTrack
 
-#: GLOBAL_POSITION_INT's resolution is 1e-7 degree and 1 mm; the track must be far finer
-LLA_TOLERANCE = np.array([1e-10, 1e-10, 1e-5])
-
+#: GLOBAL_POSITION_INT's resolution is 1e-7 degree (1 cm) and 1 mm; the track must be far finer:
+#: of the order LINEAR_RADIUS_M**2 / R_earth (0.6e-6 m) of the module docstring (1.5e-6 m seen
+#: over 150 random origins)
+TOLERANCE_M = 3e-6
+M_PER_DEG = 111_320.0  # of latitude, and of longitude at the equator
 
 @settings(max_examples=40, deadline=None)
 @given(lat=st.floats(-80.0, 80.0), lon=st.floats(-180.0, 179.999), alt=st.floats(-100.0, 4000.0),
@@ -31,7 +33,9 @@ def test_the_track_reports_what_the_full_conversion_does(lat: float, lon: float,
         want = origin.enu_to_geodetic(pos)
         err = np.abs(got - want)
         err[:, 1] = np.minimum(err[:, 1], 360.0 - err[:, 1])  # either side of the antimeridian
-        assert np.all(err <= LLA_TOLERANCE), (err.max(axis=0), pos)
+        m_per_deg_lon = M_PER_DEG * np.cos(np.radians(want[:, 0]))
+        err_m = err * np.column_stack([np.full(len(err), M_PER_DEG), m_per_deg_lon, np.ones(len(err))])
+        assert np.all(err_m <= TOLERANCE_M), (err_m.max(axis=0), pos)
     assert track.conversions < 120 * n  # it did not convert every step
 
 
