@@ -7,7 +7,7 @@ test escapes the tiers. The suite runs on pytest-xdist workers (``-n auto``: :da
 none for the unit tier alone). Under ``--dist loadgroup`` each integration file's tests run on one
 worker in file order (module fixtures built once, module-level generators drawn in order), and the
 flights are dealt test by test into ``SKYRELAY_FLIGHT_WORKERS`` groups (default :data:`WORKERS`).
-A flight spends most of its wall time waiting on the mock's scaled clock, so four at once fit
+A flight spends much of its wall time waiting on the mock's scaled clock, so six at once fit
 two cores (measured in docs/ARCHITECTURE.md, "Tests"); the controller's CPU-heavy work runs in its
 own worker process (:mod:`controller.flight.worker_process`), off the event loop that the timing
 depends on.
@@ -33,7 +33,7 @@ from sitl_mock import MockSwarm
 TESTS = Path(__file__).resolve().parent
 TIERS = ("unit", "integration", "flight")
 #: pytest-xdist workers for ``-n auto`` (``PYTEST_XDIST_AUTO_NUM_WORKERS`` overrides)
-WORKERS = 4
+WORKERS = 6
 FLIGHT_GROUPS = max(1, int(os.environ.get("SKYRELAY_FLIGHT_WORKERS", str(WORKERS))))
 _flights = itertools.count()
 #: reruns of a failed flight test (pytest-rerunfailures); 0 makes every flight strict
