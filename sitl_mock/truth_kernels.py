@@ -48,20 +48,18 @@ def judge(p_w: NDArray[np.float64], gain: NDArray[np.float64], inv_i_th_w: NDArr
           time_over_s: NDArray[np.float64]) -> None:  # pragma: no cover - compiled
     """One tick's caps: vehicle ``i`` puts ``p_w[i] gain[i, m]`` into SI ``m``, against the cap
     ``1 / inv_i_th_w[m]`` (0: no cap). Adds ``dt_s`` to its phase's ``time_over_s`` when any cap is
-    exceeded (not when a ratio is NaN, as numpy's row max says), and raises the phase's
-    ``worst_ratio`` (with the vehicle's sysid) where it is exceeded, in place."""
+    exceeded, and raises the phase's ``worst_ratio`` (with the vehicle's sysid) where it is
+    exceeded, in place. A NaN ratio (``0 x inf``: a vehicle on an uncapped SI, or silent on one)
+    exceeds nothing, and never hides another SI's breach by the same vehicle."""
     for i in range(p_w.shape[0]):
         k = phase[i]
-        row_max = -math.inf
-        nan = False
+        over = False
         for m in range(gain.shape[1]):
             r = p_w[i] * gain[i, m] * inv_i_th_w[m]
-            if math.isnan(r):
-                nan = True
-            elif r > row_max:
-                row_max = r
+            if r > 1.0:  # False for NaN
+                over = True
             if r > worst_ratio[k, m]:
                 worst_ratio[k, m] = r
                 worst_sysid[k, m] = sysids[i]
-        if not nan and row_max > 1.0:
+        if over:
             time_over_s[k] += dt_s

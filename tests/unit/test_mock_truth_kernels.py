@@ -20,7 +20,7 @@ def _gains_reference(uav, si, alpha, eta_db):
 def _judge_reference(p_w, gain, inv, ph, dt_s, worst_ratio, worst_sysid, sysids, time_over_s):
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = p_w[:, None] * gain * inv
-    over = ratio.max(axis=1) > 1.0
+    over = (ratio > 1.0).any(axis=1)  # a NaN (0 x inf) exceeds nothing and hides nothing
     if over.any():
         np.add.at(time_over_s, ph[over], dt_s)
     better = ratio > worst_ratio[ph]
@@ -59,3 +59,13 @@ def test_one_ticks_judgement_is_the_array_form(seed: int, n: int, m: int, ticks:
         _judge_reference(p_w, gain, inv, ph, 0.02, ref[0], ref[1], sysids, ref[2])
     for a, b in zip((worst, worst_sysid, time_over), ref, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_a_vehicle_on_an_uncapped_si_still_counts_its_breach_of_a_capped_one() -> None:
+    # SI 0 uncapped with the vehicle on it (0 x inf = NaN), SI 1 capped and exceeded 10 times over
+    p_w, gain, inv = np.array([0.1]), np.array([[np.inf, 1e-4]]), np.array([0.0, 1e6])
+    worst, worst_sysid, time_over = np.zeros((2, 2)), np.zeros((2, 2), dtype=np.int64), np.zeros(2)
+    judge(p_w, gain, inv, np.array([1], dtype=np.intp), 0.02, worst, worst_sysid, np.array([7], dtype=np.int64),
+          time_over)
+    assert time_over.tolist() == [0.0, 0.02]
+    assert worst[1].tolist() == [0.0, 0.1 * 1e-4 * 1e6] and worst_sysid[1].tolist() == [0, 7]
