@@ -39,6 +39,9 @@ N = 16
 SPEEDUP = 25.0
 SIM_DURATION_S = 600.0
 DROP = 0.2
+#: the mission's ack timeout (wall s: acks are not scaled) and resends: one operation's retry budget
+ACK_TIMEOUT_S = 0.5
+RETRIES = 8
 #: Wall-clock budget of the whole soak (the swarm's clock may slip behind wall * SPEEDUP on a busy
 #: machine; the test then ends at this bound with fewer simulated minutes, and says so).
 WALL_BUDGET_S = 60.0
@@ -86,8 +89,8 @@ epsilon_bps = 0.0
 {f"links = [{links}]" if ports else ""}
 control_period_s = {2.0 * wall_s:.4f}
 heartbeat_timeout_s = {20.0 * wall_s:.4f}
-ack_timeout_s = 0.5
-retries = 8
+ack_timeout_s = {ACK_TIMEOUT_S}
+retries = {RETRIES}
 arm_timeout_s = 20.0
 loss_policy = "replan"
 """
@@ -188,13 +191,13 @@ def test_soak_16_vehicles_lossy_restarts_then_kill_9(tmp_path: Path) -> None:
     assert len(records) >= len(complete)
     iterations = [r for r in records if r["kind"] == "iteration"]
     # with 20% loss each way an iteration waits for 16 parameter round trips, a lost one costing an
-    # ack timeout of 0.5 s wall (at most 9 tries): 2 to 4 s of wall, 5 to 8 iterations in the
+    # ack timeout of ACK_TIMEOUT_S wall (at most RETRIES + 1 tries): 2 to 4 s of wall, 5 to 8 iterations in the
     # soak's 24 s (and fewer when a loaded machine adds its own delays). The controller must keep
     # iterating to the kill, not reach a count: no gap between iterations longer than two retry
     # budgets, nor from the last one to the kill (its log's clock starts after the imports, so
     # the kill, timed from the start of the process, is given 3 s more)
     ends = [float(r["wall_s"]) for r in iterations]
-    budget_s = 2 * 9 * 0.5
+    budget_s = 2 * (RETRIES + 1) * ACK_TIMEOUT_S
     assert len(ends) >= 3, ends
     assert max(np.diff(ends), default=0.0) <= budget_s, ends
     assert killed_at_s - ends[-1] <= budget_s + 3.0, (ends, killed_at_s)
