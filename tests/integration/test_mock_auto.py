@@ -109,6 +109,9 @@ def test_auto_flies_the_mission_with_pause_land_and_rtl(swarm: MockSwarm) -> Non
         assert float(np.hypot(*swarm.fleet.vel_m_s[0, :2])) <= 3.05
         # NAV_LAND at its position, then disarmed: the mission is complete
         assert watch(lambda: not swarm.armed(0), 60)
+        # the land item is reached at the disarm: its MISSION_ITEM_REACHED and MISSION_CURRENT may
+        # still be on the wire when the mock's state says disarmed
+        watch(lambda: reached[-1:] == [5] and currents[-1:] == [5], 5.0)
         assert np.linalg.norm(swarm.position_enu_m(0)[:2] - (home1[:2] + np.array([20.0, 30.0]))) < 1.0
         assert reached == [1, 2, 4, 5] and currents[:1] == [1] and 4 in currents and currents[-1] == 5
         assert c1.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_MISSION_CURRENT).result == M.MAV_RESULT_ACCEPTED
